@@ -1,0 +1,52 @@
+# Gear pair of the study (../shared/MODEL.md §1) and the defaults for what it leaves open.
+#
+# Every dimensional value is a quantity string ("6 mm", "206 GPa"); a bare number is read
+# as SI (m, kg, s, N, rad). Units are checked: a length given in kg is refused.
+# Pairs of values are [gear 1 (pinion, input), gear 2 (wheel, output)].
+
+gear_pair:
+  teeth: [35, 45]
+  module: 6 mm
+  pressure_angle: 20 deg              # standard (not given by the study)
+  addendum_coefficient: 1.0           # standard basic rack
+  dedendum_coefficient: 1.25          # standard basic rack: root radius r - 1.25 m
+  root_fillet_coefficient: 0.38       # rack tip fillet radius / m (documents the blank; see README)
+  face_width: 24 mm                   # a solid steel disc of the given masses is 23-24 mm wide
+  youngs_modulus: 206 GPa             # steel
+  poisson_ratio: 0.3                  # steel
+  bore_to_root_ratio: 0.5             # shaft bore radius / root radius (fillet foundation)
+  mass: [6.5 kg, 10.2 kg]
+  # The study prints the inertias in kg*mm^2; that cannot hold (a 6.5 kg steel disc of
+  # 105 mm pitch radius has Iz ~ 0.036 kg*m^2), so they are read as kg*m^2.
+  rocking_inertia: [0.024 kg*m^2, 0.058 kg*m^2]   # Ix = Iy
+  polar_inertia: [0.043 kg*m^2, 0.11 kg*m^2]      # Iz, about the mass centre
+  backlash: 0.2 mm                    # half-gap b of the dead-zone force law
+  center_distance_deviation: 0.01 mm  # e_a, added to the nominal centre distance
+  eccentricity: [0.05 mm, 0.05 mm]    # geometric eccentricity e1, e2
+  eccentricity_phase: [0 deg, 0 deg]  # psi1, psi2
+  load_lever: 0.01 m                  # tau: axial offset of the mesh force from mid-face
+
+supports:
+  bearing_stiffness: [1.0e9 N/m, 1.0e9 N/m]          # kx = ky, per gear
+  rocking_stiffness: [1.0e7 N*m/rad, 1.0e7 N*m/rad]  # k_theta_x = k_theta_y, per gear
+  damping_ratio: 0.02                                # zeta on each support mode
+
+mesh:
+  damping_ratio: 0.07        # xi in c = xi * sqrt(k m1 m2 / (m1 + m2)), typical 0.03-0.1
+  gyroscopic: standard       # standard | study | none (see README, model section)
+
+# Linear tip relief, the same on both gears: length along the line of action from each
+# tip inward, and the amount of material removed at the tip.
+reliefs:
+  none:  {length: 0 mm, amount: 0 mm}
+  short: {length: 2 mm, amount: 0.02 mm}
+  long:  {length: 6 mm, amount: 0.02 mm}
+
+solver:
+  # RK4 step. "auto" picks it from the highest linearized mode and the mesh period at
+  # max_speed (see README: choice of the time step).
+  time_step: auto
+  max_speed: 5000 rpm
+  steps_per_mesh_period: 64   # at max_speed, when time_step is auto
+  steps_per_highest_period: 40
+  stiffness_table_points: 1201

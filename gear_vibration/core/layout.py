@@ -1,0 +1,77 @@
+"""Flat array layouts shared by the compiled kernel and the Python layer above it.
+
+The kernel sees the gear pair as one float64 parameter vector ``P`` (indices below, SI
+units), one stiffness table and a 20-entry state vector. Keeping the layout in one place
+lets the kernel stay free of Python objects.
+"""
+
+# State vector: q1 = [x1, y1, thx1, thy1, thz1], q2 = [...], then their rates.
+# x along the centre line from gear 1 to gear 2, y = z cross x, z along gear 1's spin
+# (gear 1 turns counter-clockwise seen from +z). thz1, thz2 are vibratory angles, both
+# counter-clockwise positive: thz1 along gear 1's rotation, thz2 against gear 2's.
+X1, Y1, TX1, TY1, TZ1, X2, Y2, TX2, TY2, TZ2 = range(10)
+NQ = 10
+NSTATE = 20
+
+# Parameter vector P.
+(
+    M1, M2,            # masses (kg)
+    IR1, IR2,          # rocking inertias Ix = Iy (kg m^2)
+    IZ1, IZ2,          # polar inertias about the mass centre (kg m^2)
+    ECC1, ECC2,        # geometric eccentricities (m)
+    PSI1, PSI2,        # eccentricity phases (rad)
+    RB1, RB2,          # base radii (m)
+    CD,                # centre distance l = nominal + e_a (m)
+    ALPHA_T,           # reference pressure angle (rad)
+    INV_ALPHA_T,       # inv(alpha_t)
+    BACKLASH,          # half-gap b (m)
+    TAU,               # load lever (m)
+    KB1, KB2,          # bearing stiffness kx = ky (N/m)
+    KR1, KR2,          # rocking stiffness (N m/rad)
+    CB1, CB2,          # bearing damping (N s/m)
+    CR1, CR2,          # rocking damping (N m s/rad)
+    MESH_XI,           # mesh damping ratio
+    MESH_MASS,         # m1 m2 / (m1 + m2) (kg), in the mesh damping
+    GYRO,              # 0 none, 1 standard (rotor), 2 study form
+    RATIO,             # z1 / z2
+    PITCH1,            # 2 pi / z1 (rad)
+    ROLL_REF,          # gear 1 roll at the start of action, reference geometry (rad)
+    ROLL_END,          # gear 1 roll at the end of action (its tip) (rad)
+    TIP2_REACH,        # sqrt(ra2^2 - rb2^2): gear 2's tip point from T2 (m)
+    RELIEF_LEN,        # tip relief length along the line of action (m)
+    RELIEF_AMT,        # tip relief amount at the tip (m)
+    K_CONST,           # > 0: constant mesh stiffness (N/m), one pair, no relief
+    TABLE_ROLL0,       # first roll angle of the stiffness table (rad)
+    TABLE_DROLL,       # roll step of the stiffness table (rad)
+    WRAP1,             # gear 1 angle period after which the pair repeats (rad)
+    BLOWUP,            # |DTE| or |displacement| beyond which the state has blown up (m)
+    COS_AT, SIN_AT,    # cos, sin of alpha_t
+    ALPHA_REF,         # pressure angle at the centre distance CD (rad): series centre
+    COS_REF,           # cos(ALPHA_REF) = (rb1 + rb2) / CD
+    ACOS_C1, ACOS_C2, ACOS_C3,  # Taylor coefficients of acos about COS_REF
+    INV_M1, INV_M2, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,  # reciprocals: the hot path multiplies
+    INV_TABLE_DROLL,
+    INV_PITCH1,
+    NPARAM,
+) = range(56)
+
+# Output channels, one row per recorded sample.
+(
+    OUT_FORCE,         # mesh force F_m (N); < 0 back-side contact, 0 separation
+    OUT_DTE,           # dynamic transmission error Delta (m)
+    OUT_STIFFNESS,     # effective mesh stiffness k~ (N/m)
+    OUT_BACKLASH,      # dynamic backlash b~ (m)
+    OUT_PRESSURE,      # dynamic pressure angle alpha (rad)
+    OUT_CENTER,        # dynamic centre distance L (m)
+    OUT_CASE,          # contact case: 0 none, +-1..5 drive / back side (MODEL.md §4)
+    OUT_DEFLECTION,    # elastic mesh deflection f(b~, Delta) (m)
+    NOUT,
+) = range(9)
+# Internal mesh values after the outputs, used by the stepper to locate mesh events.
+MESH_SHIFT = NOUT       # roll shift of the moving line of action, Phi - Phi_ref (rad)
+MESH_ROLL_START = NOUT + 1  # gear 1 roll at the start of action, current centre distance (rad)
+NMESH = NOUT + 2
+
+# Kernel status codes.
+STATUS_OK = 0
+STATUS_BLOWUP = 1

@@ -1,0 +1,130 @@
+"""Compiled mesh kernels: tooth pairs in contact, tip relief, load sharing.
+
+Plain functions over floats and small arrays; no allocation. Positions along the line of
+action are gear 1 roll angles (rad); see ``geometry``.
+"""
+
+import math
+
+from numba import njit
+
+from .layout import (
+    INV_TABLE_DROLL,
+    K_CONST,
+    PITCH1,
+    RB1,
+    RELIEF_AMT,
+    RELIEF_LEN,
+    ROLL_END,
+    TABLE_DROLL,
+    TABLE_ROLL0,
+)
+
+MAX_PAIRS = 4  # pairs j = -1..2 around the newest one are checked; at most 2 touch
+ZONE_NONE = 0
+ZONE_GEAR1 = 1  # contact point in gear 1's relief zone (near its tip, end of action)
+ZONE_GEAR2 = 2  # contact point in gear 2's relief zone (near its tip, start of action)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def table_stiffness(roll, P, table):
+    """Single-pair stiffness k_s (N/m) at gear 1 roll ``roll`` by linear interpolation."""
+    u = (roll - P[TABLE_ROLL0]) * P[INV_TABLE_DROLL]
+    n = table.shape[0]
+    if u <= 0.0:
+        return table[0]
+    if u >= n - 1:
+        return table[n - 1]
+    i = int(u)
+    w = u - i
+    return table[i] * (1.0 - w) + table[i + 1] * w
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone):
+    """Fill stiffness, relief and relief zone of each tooth pair in contact; return their count.
+
+    ``roll_newest`` is gear 1's roll of the pair that entered last (reference geometry),
+    ``roll_start`` the roll at the start of action for the current centre distance. The
+    relief grows linearly from 0 at ``RELIEF_LEN`` from a tip to ``RELIEF_AMT`` at the tip.
+    """
+    if P[K_CONST] > 0.0:
+        k[0] = P[K_CONST]
+        relief[0] = 0.0
+        zone[0] = ZONE_NONE
+        return 1
+    rb1 = P[RB1]
+    pitch = P[PITCH1]
+    roll_end = P[ROLL_END]
+    length = P[RELIEF_LEN]
+    amount = P[RELIEF_AMT]
+    n = 0
+    for j in range(-1, 3):
+        roll = roll_newest + j * pitch
+        if roll < roll_start or roll > roll_end:
+            continue
+        k[n] = table_stiffness(roll, P, table)
+        relief[n] = 0.0
+        zone[n] = ZONE_NONE
+        if length > 0.0:
+            from_tip1 = rb1 * (roll_end - roll)
+            from_tip2 = rb1 * (roll - roll_start)
+            if from_tip1 < length:
+                relief[n] += amount * (length - from_tip1) / length
+                zone[n] = float(int(zone[n]) | ZONE_GEAR1)
+            if from_tip2 < length:
+                relief[n] += amount * (length - from_tip2) / length
+                zone[n] = float(int(zone[n]) | ZONE_GEAR2)
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def load_sharing(deflection, k, relief, n):
+    """Mesh force (N) at elastic deflection ``deflection`` (m, >= 0) of the mesh.
+
+    Pair i carries ``k_i * max(0, deflection - relief_i)``: the MODEL.md §4 load sharing,
+    which gives all five stiffness cases at once.
+    """
+    force = 0.0
+    for i in range(n):
+        gap = deflection - relief[i]
+        if gap > 0.0:
+            force += k[i] * gap
+    return force
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def small_deflection_stiffness(k, relief, n):
+    """Stiffness (N/m) as the deflection tends to zero: the pairs with no relief in play."""
+    total = 0.0
+    for i in range(n):
+        if relief[i] <= 0.0:
+            total += k[i]
+    return total
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def contact_case(n, zone):
+    """MODEL.md §4 case number 1..5 from the pairs in contact and their relief zones."""
+    if n <= 1:
+        return 1
+    z = 0
+    for i in range(n):
+        z |= int(zone[i])
+    if z == ZONE_NONE:
+        return 2
+    if z == ZONE_GEAR1:
+        return 3
+    if z == ZONE_GEAR2:
+        return 4
+    return 5
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def wrap_positive(value, period, inv_period):
+    """value mod period in [0, period); inv_period = 1 / period (a multiply, not a divide)."""
+    r = value - period * math.floor(value * inv_period)
+    if r >= period:  # round-off at the top edge
+        r -= period
+    return r

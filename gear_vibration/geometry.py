@@ -1,0 +1,162 @@
+"""Involute spur gear pair geometry: radii, path of contact and the zones along it.
+
+Positions along the line of action are measured from T1, the point where the line of
+action touches gear 1's base circle; gear 1's roll angle of a contact point is that
+distance over rb1 (``s = rb1 * tan(alpha_m)``). All lengths in m, angles in rad.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+def involute(angle: float) -> float:
+    """inv(x) = tan x - x."""
+    return math.tan(angle) - angle
+
+
+@dataclass(frozen=True)
+class GearGeometry:
+    """Geometry of an unshifted standard spur gear pair.
+
+    The reference geometry (path of contact, zones, contact ratio) is that of the nominal
+    centre distance r1 + r2 with pressure angle alpha_t; the deviation e_a, eccentricity and
+    vibration move the centre distance, and the kernel follows them (MODEL.md §2).
+
+    Attributes (SI): ``z1, z2`` teeth; ``module`` m; ``pressure_angle`` alpha_t (rad);
+    pitch, base, tip and root radii ``r*, rb*, ra*, rf*`` (m); ``center_distance`` l (m,
+    nominal plus e_a); ``working_pressure_angle`` alpha_w at l (rad); ``base_pitch`` p_b (m);
+    ``line_of_action`` |T1T2| (m); ``start_of_action`` and ``end_of_action`` (m from T1);
+    ``contact_length`` (m); ``contact_ratio`` epsilon.
+    """
+
+    z1: int
+    z2: int
+    module: float
+    pressure_angle: float
+    addendum_coefficient: float = 1.0
+    dedendum_coefficient: float = 1.25
+    center_distance_deviation: float = 0.0
+
+    @classmethod
+    def from_config(cls, gp) -> "GearGeometry":
+        return cls(
+            z1=gp.teeth[0],
+            z2=gp.teeth[1],
+            module=gp.module,
+            pressure_angle=gp.pressure_angle,
+            addendum_coefficient=gp.addendum_coefficient,
+            dedendum_coefficient=gp.dedendum_coefficient,
+            center_distance_deviation=gp.center_distance_deviation,
+        )
+
+    # radii -----------------------------------------------------------------------------
+    @property
+    def r1(self) -> float:
+        return self.module * self.z1 / 2.0
+
+    @property
+    def r2(self) -> float:
+        return self.module * self.z2 / 2.0
+
+    @property
+    def rb1(self) -> float:
+        return self.r1 * math.cos(self.pressure_angle)
+
+    @property
+    def rb2(self) -> float:
+        return self.r2 * math.cos(self.pressure_angle)
+
+    @property
+    def ra1(self) -> float:
+        return self.r1 + self.addendum_coefficient * self.module
+
+    @property
+    def ra2(self) -> float:
+        return self.r2 + self.addendum_coefficient * self.module
+
+    @property
+    def rf1(self) -> float:
+        return self.r1 - self.dedendum_coefficient * self.module
+
+    @property
+    def rf2(self) -> float:
+        return self.r2 - self.dedendum_coefficient * self.module
+
+    # working geometry ------------------------------------------------------------------
+    @property
+    def nominal_center_distance(self) -> float:
+        return self.r1 + self.r2
+
+    @property
+    def center_distance(self) -> float:
+        return self.nominal_center_distance + self.center_distance_deviation
+
+    @property
+    def working_pressure_angle(self) -> float:
+        return math.acos((self.rb1 + self.rb2) / self.center_distance)
+
+    @property
+    def base_pitch(self) -> float:
+        return math.pi * self.module * math.cos(self.pressure_angle)
+
+    @property
+    def angular_pitch1(self) -> float:
+        """Gear 1's rotation per tooth, 2 pi / z1 (rad)."""
+        return 2.0 * math.pi / self.z1
+
+    def line_of_action_at(self, center_distance: float) -> float:
+        """|T1T2| (m) at a given centre distance."""
+        return math.sqrt(center_distance**2 - (self.rb1 + self.rb2) ** 2)
+
+    @property
+    def line_of_action(self) -> float:
+        """|T1T2| (m) at the nominal centre distance (the reference geometry)."""
+        return self.line_of_action_at(self.nominal_center_distance)
+
+    def start_of_action_at(self, center_distance: float) -> float:
+        """Distance from T1 (m) where gear 2's tip circle cuts the line of action."""
+        return self.line_of_action_at(center_distance) - math.sqrt(self.ra2**2 - self.rb2**2)
+
+    @property
+    def start_of_action(self) -> float:
+        """At the nominal centre distance; the kernel moves it with the dynamic one."""
+        return self.start_of_action_at(self.nominal_center_distance)
+
+    @property
+    def end_of_action(self) -> float:
+        """Distance from T1 (m) where gear 1's tip circle cuts the line of action."""
+        return math.sqrt(self.ra1**2 - self.rb1**2)
+
+    @property
+    def contact_length(self) -> float:
+        return self.end_of_action - self.start_of_action
+
+    @property
+    def contact_ratio(self) -> float:
+        return self.contact_length / self.base_pitch
+
+    @property
+    def roll_start(self) -> float:
+        """Gear 1's roll angle tan(a_s) at the start of action (rad)."""
+        return self.start_of_action / self.rb1
+
+    @property
+    def roll_end(self) -> float:
+        """Gear 1's roll angle at the end of action (rad)."""
+        return self.end_of_action / self.rb1
+
+    # zones along the path (positions in m from the start of action) --------------------
+    @property
+    def single_contact_zone(self) -> tuple[float, float]:
+        """Where one pair carries the load: between the two double-contact zones."""
+        return (self.contact_length - self.base_pitch, self.base_pitch)
+
+    def relief_zones(self, relief_length: float) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Gear 2's relief zone (near its tip, start of action) and gear 1's (end of action)."""
+        return (0.0, relief_length), (self.contact_length - relief_length, self.contact_length)
+
+    def roll2_from_roll1(self, roll1: float) -> float:
+        """Gear 2's roll angle at the contact point of gear 1's roll ``roll1`` (rad)."""
+        return (self.line_of_action - self.rb1 * roll1) / self.rb2

@@ -1,0 +1,291 @@
+"""The gear pair as the kernel sees it: configuration -> geometry, stiffness table, packed arrays.
+
+:class:`GearPair` is the one object everything above the kernel is built on: the node, the
+replay, the sweeps. It also knows the static equilibrium (a good initial state) and the
+linearized matrices of the 10-DOF system.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.optimize import brentq
+
+from .config import StudyConfig, load_config, parse_config
+from .core import layout as lay
+from .core.kernel import derivatives, nominal_rotation
+from .core.mesh import MAX_PAIRS
+from .geometry import GearGeometry, involute
+from .stiffness import StiffnessTable, tabulate_pair_stiffness
+
+GYRO_CODES = {"none": 0.0, "standard": 1.0, "study": 2.0}
+BLOWUP_LIMIT = 0.01  # m: a DTE or bearing displacement of 10 mm is no longer a gear mesh
+
+
+def with_changes(cfg: StudyConfig, changes: dict) -> StudyConfig:
+    """A re-validated copy of ``cfg`` with dotted-path changes, e.g. ``{"mesh.damping_ratio": 0}``."""
+    data = copy.deepcopy(cfg.model_dump())
+    for path, value in changes.items():
+        node = data
+        *parents, leaf = path.split(".")
+        for p in parents:
+            node = node[p]
+        if leaf not in node:
+            raise KeyError(f"no configuration field {path!r}")
+        node[leaf] = value
+    return parse_config(data)
+
+
+@lru_cache(maxsize=16)
+def _cached_table(gear_pair, points: int) -> StiffnessTable:
+    return tabulate_pair_stiffness(GearGeometry.from_config(gear_pair), gear_pair, points)
+
+
+@dataclass(frozen=True)
+class GearPair:
+    """A configured gear pair with one relief design, ready for the kernel.
+
+    ``params`` (layout.P*) and ``table`` (N/m over gear 1 roll) are what the kernel reads;
+    ``dt`` (s) is the default RK4 step.
+    """
+
+    config: StudyConfig
+    relief_name: str
+    geometry: GearGeometry
+    table: StiffnessTable
+    params: np.ndarray
+    dt: float
+
+    @classmethod
+    def from_config(
+        cls,
+        cfg: StudyConfig | None = None,
+        relief: str = "none",
+        *,
+        constant_stiffness: float | None = None,
+    ) -> "GearPair":
+        """Build from a configuration (default: config/gear_pair.yaml).
+
+        ``constant_stiffness`` (N/m) replaces the time-varying mesh stiffness by a constant
+        one (one pair, no relief): the linear system of the modal analysis.
+        """
+        cfg = cfg or load_config()
+        gp = cfg.gear_pair
+        geo = GearGeometry.from_config(gp)
+        table = _cached_table(gp, cfg.solver.stiffness_table_points)
+        rel = cfg.relief(relief)
+        params = _pack(cfg, geo, table, rel, constant_stiffness)
+        pair = cls(cfg, relief, geo, table, params, dt=0.0)
+        dt = cfg.solver.time_step if cfg.solver.time_step != "auto" else pair.auto_time_step()
+        object.__setattr__(pair, "dt", float(dt))
+        return pair
+
+    # -- characteristic figures ---------------------------------------------------------
+    def mesh_frequency(self, speed_rpm: float) -> float:
+        """f_mesh = z1 n1 / 60 (Hz) at gear 1 speed ``speed_rpm`` (r/min)."""
+        return self.geometry.z1 * abs(speed_rpm) / 60.0
+
+    @property
+    def is_eccentric(self) -> bool:
+        return any(e > 0.0 for e in self.config.gear_pair.eccentricity)
+
+    @property
+    def hunting_mesh_periods(self) -> int:
+        """Mesh periods after which the same teeth meet at the same shaft angles: lcm(z1, z2)."""
+        return math.lcm(self.geometry.z1, self.geometry.z2)
+
+    def mean_mesh_stiffness(self, samples: int = 4000) -> float:
+        """Mean of the sum of the pair stiffnesses in contact over one mesh period (N/m), unloaded."""
+        if self.params[lay.K_CONST] > 0.0:
+            return float(self.params[lay.K_CONST])
+        return float(np.mean(self.mesh_stiffness_curve(samples, periods=1.0)[1]))
+
+    def mesh_stiffness_curve(self, samples: int = 2000, periods: float = 2.0, load: float | None = None):
+        """Mesh stiffness over ``periods`` mesh periods of gear 1 rotation, static.
+
+        Returns (rotation of gear 1 (rad), stiffness (N/m)). With ``load`` (N along the line
+        of action) the relief is loaded by that force (load sharing); without it, the sum of
+        the pair stiffnesses in contact, as if unrelieved.
+        """
+        angles = np.linspace(0.0, periods * self.geometry.angular_pitch1, samples, endpoint=False)
+        out = np.empty(samples)
+        for i, a in enumerate(angles):
+            out[i] = self._static_mesh(a, load)
+        return angles, out
+
+    def _static_mesh(self, angle1: float, load: float | None) -> float:
+        """Mesh stiffness at rest at gear 1 nominal angle ``angle1`` (rad)."""
+        y = np.zeros(lay.NSTATE)
+        if load is None:
+            p = self.params.copy()
+            p[lay.RELIEF_LEN] = 0.0
+            mesh = _evaluate(y, angle1, 0.0, p, self.table.values)
+            return mesh[lay.OUT_STIFFNESS]
+        y = self.static_state(load * self.geometry.rb1, angle1)
+        mesh = _evaluate(y, angle1, load * self.geometry.rb1, self.params, self.table.values)
+        return mesh[lay.OUT_STIFFNESS]
+
+    def auto_time_step(self) -> float:
+        """RK4 step (s): the finer of two resolutions (README, choice of the time step).
+
+        ``steps_per_highest_period`` steps per period of the highest linearized natural
+        frequency, and ``steps_per_mesh_period`` steps per mesh period at ``max_speed``.
+        """
+        from .modal import modal_analysis  # modal builds on this module
+
+        s = self.config.solver
+        f_high = modal_analysis(self).frequencies.max()
+        mesh_period = 2.0 * math.pi / (s.max_speed * self.geometry.z1)
+        return min(1.0 / (f_high * s.steps_per_highest_period), mesh_period / s.steps_per_mesh_period)
+
+    # -- states ---------------------------------------------------------------------------
+    def static_state(self, torque1: float, angle1: float = 0.0) -> np.ndarray:
+        """Static equilibrium state (20,) under input torque ``torque1`` (N m) at ``angle1`` (rad).
+
+        Bearings and rocking supports carry the mesh force F = T1/rb1; the torsional
+        deflection is found on the kernel's own force law, so the kernel starts at rest.
+        """
+        p = self.params
+        geo = self.geometry
+        force = torque1 / geo.rb1
+        y = np.zeros(lay.NSTATE)
+        if force == 0.0:
+            return y
+        ca0, sa0 = math.cos(p[lay.ALPHA_T]), math.sin(p[lay.ALPHA_T])
+        tau = p[lay.TAU]
+        side = math.copysign(1.0, force)
+        sin_a = math.sin(geo.working_pressure_angle)
+        y[lay.X1] = -force * side * sin_a / p[lay.KB1]
+        y[lay.X2] = force * side * sin_a / p[lay.KB2]
+        y[lay.Y1] = -force * ca0 / p[lay.KB1]
+        y[lay.Y2] = force * ca0 / p[lay.KB2]
+        y[lay.TX1] = force * tau * ca0 / p[lay.KR1]
+        y[lay.TY1] = -force * tau * sa0 / p[lay.KR1]
+        y[lay.TX2] = -force * tau * ca0 / p[lay.KR2]
+        y[lay.TY2] = force * tau * sa0 / p[lay.KR2]
+        # Torsion shared so that the rigid-body mode is not excited: I1 thz1/rb1 = I2 thz2/rb2.
+        share1 = 1.0 / (geo.rb1 + geo.rb2 * (p[lay.IZ1] * geo.rb2) / (p[lay.IZ2] * geo.rb1))
+
+        def residual(torsion):
+            y[lay.TZ1] = torsion * share1
+            y[lay.TZ2] = (torsion - geo.rb1 * y[lay.TZ1]) / geo.rb2
+            return _evaluate(y, angle1, torque1, p, self.table.values)[lay.OUT_FORCE] - force
+
+        k_min = float(self.table.values.min()) if p[lay.K_CONST] <= 0 else p[lay.K_CONST]
+        reach = p[lay.BACKLASH] + 10.0 * abs(force) / k_min + 4.0 * p[lay.RELIEF_AMT] + 1e-4
+        lo, hi = (0.0, reach) if side > 0 else (-reach, 0.0)
+        torsion = brentq(residual, lo, hi, xtol=1e-15, rtol=1e-14, maxiter=200)
+        residual(torsion)
+        return y
+
+    # -- linearized system ----------------------------------------------------------------
+    def mesh_gradient(self) -> np.ndarray:
+        """df/dq (10,) of the drive-side mesh deflection at the nominal geometry (m/m, m/rad)."""
+        p = self.params
+        ca0, sa0 = math.cos(p[lay.ALPHA_T]), math.sin(p[lay.ALPHA_T])
+        sin_a = math.sin(self.geometry.working_pressure_angle)
+        tau = p[lay.TAU]
+        g = np.zeros(lay.NQ)
+        g[lay.X1], g[lay.X2] = sin_a, -sin_a
+        g[lay.Y1], g[lay.Y2] = ca0, -ca0
+        g[lay.TX1], g[lay.TX2] = -tau * ca0, tau * ca0
+        g[lay.TY1], g[lay.TY2] = tau * sa0, -tau * sa0
+        g[lay.TZ1], g[lay.TZ2] = self.geometry.rb1, self.geometry.rb2
+        return g
+
+    def linear_matrices(self, speed_rpm: float = 0.0, mesh_stiffness: float | None = None):
+        """Mass, damping, gyroscopic and stiffness matrices (10x10, SI) of the linearized system.
+
+        Linearized about the loaded mesh at ``mesh_stiffness`` (default: the mean), without
+        eccentricity; gyroscopic terms in the configured form at gear 1 speed ``speed_rpm``.
+        """
+        p = self.params
+        k_m = self.mean_mesh_stiffness() if mesh_stiffness is None else mesh_stiffness
+        g = self.mesh_gradient()
+        M = np.diag([p[lay.M1], p[lay.M1], p[lay.IR1], p[lay.IR1], p[lay.IZ1],
+                     p[lay.M2], p[lay.M2], p[lay.IR2], p[lay.IR2], p[lay.IZ2]])
+        K = np.diag([p[lay.KB1], p[lay.KB1], p[lay.KR1], p[lay.KR1], 0.0,
+                     p[lay.KB2], p[lay.KB2], p[lay.KR2], p[lay.KR2], 0.0]) + k_m * np.outer(g, g)
+        c_m = p[lay.MESH_XI] * math.sqrt(k_m * p[lay.MESH_MASS])
+        C = np.diag([p[lay.CB1], p[lay.CB1], p[lay.CR1], p[lay.CR1], 0.0,
+                     p[lay.CB2], p[lay.CB2], p[lay.CR2], p[lay.CR2], 0.0]) + c_m * np.outer(g, g)
+        G = np.zeros((lay.NQ, lay.NQ))
+        w1 = speed_rpm * math.pi / 30.0
+        for base, iz, spin in ((0, p[lay.IZ1], w1), (5, p[lay.IZ2], -w1 * p[lay.RATIO])):
+            tx, ty = base + 2, base + 3
+            if p[lay.GYRO] == 1.0:
+                G[tx, ty] += iz * spin
+                G[ty, tx] -= iz * spin
+            elif p[lay.GYRO] == 2.0:
+                G[tx, tx] += iz * abs(spin)
+                G[ty, ty] += iz * abs(spin)
+        return M, C, G, K
+
+
+def _evaluate(y, angle1, torque1, params, table) -> np.ndarray:
+    """Mesh outputs (layout.OUT_*) of state ``y`` at rest."""
+    k = np.empty(MAX_PAIRS)
+    relief = np.empty(MAX_PAIRS)
+    zone = np.empty(MAX_PAIRS, dtype=np.int64)
+    dydt = np.empty(lay.NSTATE)
+    mesh = np.empty(lay.NMESH)
+    rot = np.empty(4)
+    nominal_rotation(angle1, params, rot)
+    derivatives(y, angle1, rot, 0.0, 0.0, torque1, params, table, k, relief, zone, dydt, mesh)
+    return mesh
+
+
+def _pack(cfg: StudyConfig, geo: GearGeometry, table: StiffnessTable, relief, k_const) -> np.ndarray:
+    gp, sup, mesh = cfg.gear_pair, cfg.supports, cfg.mesh
+    m1, m2 = gp.mass
+    ir1, ir2 = gp.rocking_inertia
+    kb1, kb2 = sup.bearing_stiffness
+    kr1, kr2 = sup.rocking_stiffness
+    zeta = sup.damping_ratio
+    p = np.zeros(lay.NPARAM)
+    p[lay.M1], p[lay.M2] = m1, m2
+    p[lay.IR1], p[lay.IR2] = ir1, ir2
+    p[lay.IZ1], p[lay.IZ2] = gp.polar_inertia
+    p[lay.ECC1], p[lay.ECC2] = gp.eccentricity
+    p[lay.PSI1], p[lay.PSI2] = gp.eccentricity_phase
+    p[lay.RB1], p[lay.RB2] = geo.rb1, geo.rb2
+    p[lay.CD] = geo.center_distance
+    p[lay.ALPHA_T] = gp.pressure_angle
+    p[lay.INV_ALPHA_T] = involute(gp.pressure_angle)
+    p[lay.BACKLASH] = gp.backlash
+    p[lay.TAU] = gp.load_lever
+    p[lay.KB1], p[lay.KB2] = kb1, kb2
+    p[lay.KR1], p[lay.KR2] = kr1, kr2
+    # Support damping: zeta on each support mode, c = 2 zeta sqrt(k m).
+    p[lay.CB1], p[lay.CB2] = 2 * zeta * math.sqrt(kb1 * m1), 2 * zeta * math.sqrt(kb2 * m2)
+    p[lay.CR1], p[lay.CR2] = 2 * zeta * math.sqrt(kr1 * ir1), 2 * zeta * math.sqrt(kr2 * ir2)
+    p[lay.MESH_XI] = mesh.damping_ratio
+    p[lay.MESH_MASS] = m1 * m2 / (m1 + m2)
+    p[lay.GYRO] = GYRO_CODES[mesh.gyroscopic]
+    p[lay.RATIO] = geo.z1 / geo.z2
+    p[lay.PITCH1] = geo.angular_pitch1
+    p[lay.ROLL_REF] = geo.roll_start
+    p[lay.ROLL_END] = geo.roll_end
+    p[lay.TIP2_REACH] = math.sqrt(geo.ra2**2 - geo.rb2**2)
+    p[lay.RELIEF_LEN] = 0.0 if k_const else relief.length
+    p[lay.RELIEF_AMT] = 0.0 if k_const else relief.amount
+    p[lay.K_CONST] = k_const or 0.0
+    p[lay.TABLE_ROLL0] = table.roll_start
+    p[lay.TABLE_DROLL] = table.roll_step
+    p[lay.WRAP1] = 2.0 * math.pi * geo.z2 / math.gcd(geo.z1, geo.z2)
+    p[lay.BLOWUP] = BLOWUP_LIMIT
+    p[lay.COS_AT], p[lay.SIN_AT] = math.cos(gp.pressure_angle), math.sin(gp.pressure_angle)
+    p[lay.ALPHA_REF] = a_ref = geo.working_pressure_angle
+    c, sn = math.cos(a_ref), math.sin(a_ref)
+    p[lay.COS_REF] = (geo.rb1 + geo.rb2) / geo.center_distance
+    # acos(c_ref + d) = a_ref - d (C1 + d (C2 + d C3)) + O(d^4)
+    p[lay.ACOS_C1], p[lay.ACOS_C2], p[lay.ACOS_C3] = 1 / sn, c / (2 * sn**3), (1 + 2 * c * c) / (6 * sn**5)
+    for inv, val in ((lay.INV_M1, m1), (lay.INV_M2, m2), (lay.INV_IR1, ir1), (lay.INV_IR2, ir2),
+                     (lay.INV_IZ1, gp.polar_inertia[0]), (lay.INV_IZ2, gp.polar_inertia[1]),
+                     (lay.INV_TABLE_DROLL, table.roll_step), (lay.INV_PITCH1, geo.angular_pitch1)):
+        p[inv] = 1.0 / val
+    return p

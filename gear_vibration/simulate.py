@@ -1,0 +1,233 @@
+"""Simulation drivers: the kernel's block stepper run to steady state at an operating point.
+
+:func:`simulate` runs one operating point (constant speed and torque) from the static
+equilibrium until the response has settled, then records a whole number of mesh periods.
+:class:`Stepper` is the streaming form used by the node and the replay: it keeps the state
+between blocks and recovers from a numerical blow-up.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .core import layout as lay
+from .core.kernel import WORK_SIZE, run_block
+from .model import GearPair
+
+RPM = math.pi / 30.0  # rad/s per r/min
+
+
+@dataclass
+class BlockResult:
+    """Outputs of one kernel block: ``rows`` (n, layout.NOUT) sampled every ``sample_period`` s."""
+
+    rows: np.ndarray
+    sample_period: float
+    status: int
+    blown_up: bool = False
+
+
+class Stepper:
+    """Advances a gear pair block by block, keeping state and nominal rotation between calls.
+
+    Parameters
+    ----------
+    pair : GearPair
+    torque : float
+        Input torque (N m) of the initial static equilibrium.
+    dt : float, optional
+        RK4 step (s); default ``pair.dt``.
+    """
+
+    def __init__(self, pair: GearPair, torque: float = 0.0, dt: float | None = None):
+        self.pair = pair
+        self.dt = float(dt or pair.dt)
+        self.angle = 0.0
+        self.time = 0.0
+        self.blowups = 0
+        self.state = pair.static_state(torque, 0.0)
+        self._last_torque = torque
+        self._work = np.empty(WORK_SIZE)
+
+    def step(self, n_steps: int, speed, torque, stride: int = 1) -> BlockResult:
+        """Advance ``n_steps`` steps under gear 1 speed (rad/s) and input torque (N m).
+
+        ``speed`` and ``torque`` are scalars or arrays sampled uniformly over the block. On a
+        blow-up the state is reset to the static equilibrium at the current torque and the
+        block's remaining samples are filled with NaN: the caller sees and counts it.
+        """
+        speed = np.atleast_1d(np.asarray(speed, dtype=np.float64))
+        torque = np.atleast_1d(np.asarray(torque, dtype=np.float64))
+        rows = np.full((n_steps // stride, lay.NOUT), np.nan)
+        status, done, written, angle = run_block(
+            self.state, self.angle, speed, torque, self.dt, n_steps, stride, self.pair.params,
+            self.pair.table.values, rows, self._work,
+        )
+        self.angle = angle
+        self.time += n_steps * self.dt
+        self._last_torque = float(torque[-1])
+        blown = status == lay.STATUS_BLOWUP
+        if blown:
+            self.blowups += 1
+            self.state = self.pair.static_state(self._last_torque, self.angle)
+            # The remainder of the block is skipped in time, not replayed.
+            self.angle = (self.angle + float(np.mean(speed)) * (n_steps - done) * self.dt) % self.pair.params[lay.WRAP1]
+        return BlockResult(rows=rows, sample_period=self.dt * stride, status=int(status), blown_up=blown)
+
+
+@dataclass
+class SimulationResult:
+    """Time histories and summary of one operating point (SI units).
+
+    ``time`` (s) from the start of the record; ``force`` mesh force (N); ``dte`` (m);
+    ``stiffness`` effective mesh stiffness (N/m); ``backlash`` dynamic backlash (m);
+    ``pressure_angle`` (rad); ``center_distance`` (m); ``case`` contact case (MODEL.md §4,
+    sign = side, 0 = no contact); ``deflection`` elastic mesh deflection (m).
+    ``status`` is "ok" or "blowup"; ``steady`` says whether the settling criterion was met.
+    """
+
+    speed_rpm: float
+    torque: float
+    relief: str
+    dt: float
+    time: np.ndarray
+    force: np.ndarray
+    dte: np.ndarray
+    stiffness: np.ndarray
+    backlash: np.ndarray
+    pressure_angle: np.ndarray
+    center_distance: np.ndarray
+    case: np.ndarray
+    deflection: np.ndarray
+    mesh_frequency: float
+    status: str = "ok"
+    message: str = ""
+    steady: bool = True
+    settle_time: float = 0.0
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.status == "ok"
+
+    def table(self) -> np.ndarray:
+        """Columns: time, force, dte, stiffness, backlash, pressure angle, centre distance, case."""
+        return np.column_stack([self.time, self.force, self.dte, self.stiffness, self.backlash,
+                                self.pressure_angle, self.center_distance, self.case])
+
+    def save_csv(self, path) -> None:
+        header = "time_s,mesh_force_N,dte_m,mesh_stiffness_N_per_m,backlash_m,pressure_angle_rad,center_distance_m,contact_case"
+        np.savetxt(path, self.table(), delimiter=",", header=header, comments="")
+
+    def format_summary(self) -> str:
+        s = self.summary
+        lines = [
+            f"operating point: {self.speed_rpm:.0f} r/min, {self.torque:.0f} N m, relief {self.relief!r}",
+            f"status: {self.status}{' (' + self.message + ')' if self.message else ''}; "
+            f"steady: {'yes' if self.steady else 'NO'} after {self.settle_time * 1e3:.1f} ms",
+            f"time step: {self.dt * 1e6:.3f} us; mesh frequency: {self.mesh_frequency:.1f} Hz",
+        ]
+        if s:
+            lines += [
+                f"mean mesh force: {s['mean_force']:.1f} N (T1/rb1 = {s['nominal_force']:.1f} N)",
+                f"peak-to-peak mesh force: {s['p2p_force']:.1f} N",
+                f"DTE rms: {s['dte_rms'] * 1e6:.3f} um (about its mean {s['dte_mean'] * 1e6:.3f} um)",
+                f"mean mesh stiffness: {s['mean_stiffness']:.4g} N/m",
+                f"separation: {s['separation_fraction'] * 100:.2f} % of the time; "
+                f"back-side contact: {s['back_contact_fraction'] * 100:.2f} %",
+            ]
+        return "\n".join(lines)
+
+
+def summarize(force, dte, stiffness, case, nominal_force: float) -> dict:
+    """Mean and peak-to-peak mesh force (N), DTE rms about its mean (m), contact fractions."""
+    return {
+        "mean_force": float(np.mean(force)),
+        "nominal_force": float(nominal_force),
+        "p2p_force": float(np.ptp(force)),
+        "dte_mean": float(np.mean(dte)),
+        "dte_rms": float(np.std(dte)),
+        "mean_stiffness": float(np.mean(stiffness)),
+        "separation_fraction": float(np.mean(case == 0)),
+        "back_contact_fraction": float(np.mean(case < 0)),
+    }
+
+
+def simulate(
+    pair: GearPair,
+    speed_rpm: float,
+    torque: float,
+    *,
+    record_periods: int = 8,
+    settle_tolerance: float = 0.005,
+    min_settle: float = 0.02,
+    max_settle: float = 1.0,
+    dt: float | None = None,
+    stride: int = 1,
+) -> SimulationResult:
+    """Run one operating point to steady state and record ``record_periods`` mesh periods.
+
+    Settling: from the static equilibrium, the response is advanced in windows of
+    ``record_periods`` mesh periods (the hunting period, lcm(z1, z2) mesh periods, for an
+    eccentric pair; at least 2 ms); it has settled when, after
+    ``min_settle`` seconds, the peak-to-peak and the mean mesh force of two consecutive
+    windows differ by less than ``settle_tolerance`` of the mean force. A point that has not
+    settled after ``max_settle`` seconds (and at least four windows) is reported with
+    ``steady=False``.
+    """
+    speed = speed_rpm * RPM
+    stepper = Stepper(pair, torque, dt)
+    f_mesh = pair.mesh_frequency(speed_rpm)
+    if f_mesh > 0:
+        # Whole mesh periods per window, and a whole number of steps per mesh period; with
+        # eccentricity the response repeats only after the hunting period (lcm(z1, z2) mesh
+        # periods), so a window spans that.
+        periods = pair.hunting_mesh_periods if pair.is_eccentric else record_periods
+        periods = max(periods, math.ceil(0.002 * f_mesh))
+        steps_per_period = max(int(math.ceil(1.0 / (f_mesh * stepper.dt))), 4)
+        stepper.dt = 1.0 / (f_mesh * steps_per_period)
+        window_steps = periods * steps_per_period
+    else:
+        window_steps = max(int(0.002 / stepper.dt), 16)
+    nominal = torque / pair.geometry.rb1
+    scale = max(abs(nominal), 1.0)
+    previous = None
+    windows = 0
+    steady = False
+    block = None
+    while True:
+        block = stepper.step(window_steps, speed, torque, stride)
+        if block.blown_up:
+            break
+        force = block.rows[:, lay.OUT_FORCE]
+        now = (float(np.ptp(force)), float(np.mean(force)))
+        if previous is not None and stepper.time >= min_settle:
+            if abs(now[0] - previous[0]) < settle_tolerance * scale and abs(now[1] - previous[1]) < settle_tolerance * scale:
+                steady = True
+                break
+        windows += 1
+        if stepper.time >= max_settle and windows >= 4:
+            break
+        previous = now
+
+    rows = block.rows
+    n = rows.shape[0]
+    time = np.arange(n) * block.sample_period
+    result = SimulationResult(
+        speed_rpm=speed_rpm, torque=torque, relief=pair.relief_name, dt=stepper.dt, time=time,
+        force=rows[:, lay.OUT_FORCE], dte=rows[:, lay.OUT_DTE], stiffness=rows[:, lay.OUT_STIFFNESS],
+        backlash=rows[:, lay.OUT_BACKLASH], pressure_angle=rows[:, lay.OUT_PRESSURE],
+        center_distance=rows[:, lay.OUT_CENTER], case=rows[:, lay.OUT_CASE],
+        deflection=rows[:, lay.OUT_DEFLECTION], mesh_frequency=f_mesh, steady=steady,
+        settle_time=stepper.time - window_steps * stepper.dt,
+    )
+    if block.blown_up:
+        result.status = "blowup"
+        result.message = "the state diverged (non-finite or beyond the blow-up limit)"
+        result.steady = False
+    else:
+        result.summary = summarize(result.force, result.dte, result.stiffness, result.case, nominal)
+    return result
