@@ -142,6 +142,10 @@ class GearPair:
         mesh_period = 2.0 * math.pi / (s.max_speed * self.geometry.z1)
         return min(1.0 / (f_high * s.steps_per_highest_period), mesh_period / s.steps_per_mesh_period)
 
+    def mesh_outputs(self, state: np.ndarray, angle1: float = 0.0) -> np.ndarray:
+        """Mesh outputs (layout.OUT_*) of a state (20,) at gear 1 nominal angle ``angle1`` (rad), at rest."""
+        return _evaluate(np.asarray(state, dtype=np.float64), angle1, 0.0, self.params, self.table.values)[:lay.NOUT]
+
     # -- states ---------------------------------------------------------------------------
     def static_state(self, torque1: float, angle1: float = 0.0) -> np.ndarray:
         """Static equilibrium state (20,) under input torque ``torque1`` (N m) at ``angle1`` (rad).

@@ -165,6 +165,7 @@ def simulate(
     settle_tolerance: float = 0.005,
     min_settle: float = 0.02,
     max_settle: float = 1.0,
+    unsettled_windows: int = 4,
     dt: float | None = None,
     stride: int = 1,
 ) -> SimulationResult:
@@ -175,8 +176,10 @@ def simulate(
     eccentric pair; at least 2 ms); it has settled when, after
     ``min_settle`` seconds, the peak-to-peak and the mean mesh force of two consecutive
     windows differ by less than ``settle_tolerance`` of the mean force. A point that has not
-    settled after ``max_settle`` seconds (and at least four windows) is reported with
-    ``steady=False``.
+    settled after ``max_settle`` seconds (and ``unsettled_windows`` windows) is reported
+    with ``steady=False``, and summarised over its last ``unsettled_windows`` windows: for
+    an aperiodic response (tooth separation, impacts) the peak-to-peak force is the
+    envelope of a long record, which converges, not that of one window, which does not.
     """
     speed = speed_rpm * RPM
     stepper = Stepper(pair, torque, dt)
@@ -197,11 +200,13 @@ def simulate(
     previous = None
     windows = 0
     steady = False
+    recent = []  # the last windows: an aperiodic response is summarised over all of them
     block = None
     while True:
         block = stepper.step(window_steps, speed, torque, stride)
         if block.blown_up:
             break
+        recent = (recent + [block.rows])[-unsettled_windows:]
         force = block.rows[:, lay.OUT_FORCE]
         now = (float(np.ptp(force)), float(np.mean(force)))
         if previous is not None and stepper.time >= min_settle:
@@ -209,11 +214,11 @@ def simulate(
                 steady = True
                 break
         windows += 1
-        if stepper.time >= max_settle and windows >= 4:
+        if stepper.time >= max_settle and windows >= unsettled_windows:
             break
         previous = now
 
-    rows = block.rows
+    rows = block.rows if (steady or block.blown_up) else np.concatenate(recent)
     n = rows.shape[0]
     time = np.arange(n) * block.sample_period
     result = SimulationResult(
@@ -222,7 +227,7 @@ def simulate(
         backlash=rows[:, lay.OUT_BACKLASH], pressure_angle=rows[:, lay.OUT_PRESSURE],
         center_distance=rows[:, lay.OUT_CENTER], case=rows[:, lay.OUT_CASE],
         deflection=rows[:, lay.OUT_DEFLECTION], mesh_frequency=f_mesh, steady=steady,
-        settle_time=stepper.time - window_steps * stepper.dt,
+        settle_time=stepper.time - n * block.sample_period,
     )
     if block.blown_up:
         result.status = "blowup"

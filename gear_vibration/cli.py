@@ -1,0 +1,104 @@
+"""Command line: ``gear-vibration simulate | modes | stiffness``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .config import ConfigError, load_config
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None, help="gear pair YAML (default: config/gear_pair.yaml)")
+    p.add_argument("--relief", default="none", help="relief design defined in the config (default: none)")
+
+
+def _pair(args):
+    from .model import GearPair
+
+    return GearPair.from_config(load_config(args.config), args.relief)
+
+
+def cmd_simulate(args) -> int:
+    from .simulate import simulate
+
+    pair = _pair(args)
+    result = simulate(pair, args.speed, args.torque, dt=args.dt * 1e-6 if args.dt else None)
+    print(result.format_summary())
+    if args.output:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        result.save_csv(args.output)
+        print(f"time histories: {args.output} ({result.time.size} samples)")
+    return 0 if result.success else 3
+
+
+def cmd_modes(args) -> int:
+    from .modal import modal_analysis
+
+    pair = _pair(args)
+    modes = modal_analysis(pair, args.speed)
+    print(f"linearized at mean mesh stiffness {modes.mesh_stiffness:.4g} N/m, {args.speed:.0f} r/min")
+    print(modes.table())
+    print(f"lowest torsional mode: {modes.lowest_torsional():.1f} Hz")
+    print(f"default time step: {pair.dt * 1e6:.3f} us")
+    return 0
+
+
+def cmd_stiffness(args) -> int:
+    import numpy as np
+
+    pair = _pair(args)
+    geo = pair.geometry
+    rolls = pair.table.rolls
+    inside = (rolls >= geo.roll_start) & (rolls <= geo.roll_end)
+    angles, k_mesh = pair.mesh_stiffness_curve(samples=args.samples, periods=2.0, load=args.load)
+    print(f"single pair stiffness over the path of contact: {pair.table.values[inside].min():.4g} .. "
+          f"{pair.table.values[inside].max():.4g} N/m")
+    print(f"mesh stiffness over two mesh periods ({'load ' + str(args.load) + ' N' if args.load else 'unloaded'}): "
+          f"mean {np.mean(k_mesh):.4g} N/m, min {k_mesh.min():.4g}, max {k_mesh.max():.4g}")
+    if args.plot:
+        from .plots import plot_stiffness
+
+        plot_stiffness(pair, args.plot, load=args.load)
+        print(f"figure: {args.plot}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="one operating point to steady state; prints the summary")
+    _add_common(p)
+    p.add_argument("--speed", type=float, required=True, help="gear 1 (input) speed, r/min")
+    p.add_argument("--torque", type=float, required=True, help="input torque T1, N m")
+    p.add_argument("--dt", type=float, default=None, help="RK4 step in microseconds (default: from the config)")
+    p.add_argument("-o", "--output", type=Path, default=None, help="CSV file for the time histories")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("modes", help="natural frequencies of the linearized system")
+    _add_common(p)
+    p.add_argument("--speed", type=float, default=0.0, help="gear 1 speed for the gyroscopic terms, r/min")
+    p.set_defaults(func=cmd_modes)
+
+    p = sub.add_parser("stiffness", help="single pair and mesh stiffness; optional figure")
+    _add_common(p)
+    p.add_argument("--load", type=float, default=None, help="mesh force for the load sharing with relief, N")
+    p.add_argument("--samples", type=int, default=2000)
+    p.add_argument("--plot", type=Path, default=None, help="PNG file")
+    p.set_defaults(func=cmd_stiffness)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
