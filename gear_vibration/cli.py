@@ -1,4 +1,4 @@
-"""Command line: ``gear-vibration simulate | modes | stiffness``."""
+"""Command line: ``gear-vibration node | rig | demo | simulate | modes | stiffness``."""
 
 from __future__ import annotations
 
@@ -69,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
     sub = parser.add_subparsers(dest="command", required=True)
 
+    sub.add_parser("node", help="the ROS 2 digital twin node (takes --ros-args)", add_help=False)
+    sub.add_parser("rig", help="a simulated test rig publishing speed and torque", add_help=False)
+    sub.add_parser("demo", help="the main job: node against the simulated rig, MCAP and Rerun files", add_help=False)
+
     p = sub.add_parser("simulate", help="one operating point to steady state; prints the summary")
     _add_common(p)
     p.add_argument("--speed", type=float, required=True, help="gear 1 (input) speed, r/min")
@@ -92,6 +96,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # ROS programs parse their own arguments (--ros-args ...)
+    if argv and argv[0] == "node":
+        from .ros.node import main as node_main
+
+        return node_main(["gear-vibration-node"] + argv[1:])
+    if argv and argv[0] == "rig":
+        from .ros.rig import main as rig_main
+
+        return rig_main(argv[1:])
+    if argv and argv[0] == "demo":
+        from .demo import main as demo_main
+
+        return demo_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -1,0 +1,25 @@
+# Parameters of the gear_vibration node (ros__parameters layout). Units in the comments;
+# every parameter is declared with its description and range (ros2 param describe).
+/gear_vibration:
+  ros__parameters:
+    config_file: ""            # gear pair YAML; empty: config/gear_pair.yaml
+    relief: "short"            # relief design of the gear pair config: none | short | long
+    input_type: "float64"      # float64 (speed_topic, torque_topic) | joint_state (joint_topic)
+    speed_topic: "/rig/speed"
+    torque_topic: "/rig/torque"
+    joint_topic: "/joint_states"
+    joint_index: 0
+    speed_unit: "rpm"          # rpm | rad/s
+    max_speed: 6000.0          # r/min; above: rejected
+    max_torque: 10000.0        # N m; above: rejected (negative torque is rejected too)
+    stale_after: 0.5           # s
+    block_rate: 40.0           # Hz: prediction blocks per second
+    output_rate: 10000.0       # Hz: samples per second in the published arrays
+    summary_rate: 2.0          # Hz
+    summary_window: 0.5        # s
+    mesh_orders: 5
+    max_lag: 0.5               # s behind the clock before the twin skips ahead
+    mcap_path: ""              # e.g. results/twin.mcap
+    rrd_path: ""               # e.g. results/twin.rrd
+    rerun_connect: ""          # e.g. rerun+http://127.0.0.1:9876/proxy
+    inject_blowup_after: 0.0   # s; fault injection for tests, 0 = never

@@ -1,0 +1,1 @@
+"""Analysis of predicted time histories: spectra in mesh orders, sweeps' read-offs."""

@@ -1,0 +1,1 @@
+"""Files: rosbag2-structured MCAP (bag.py) and Rerun recordings (rerun_log.py)."""

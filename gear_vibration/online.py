@@ -1,0 +1,177 @@
+"""The digital twin without ROS: input validation, block stepping, summaries.
+
+The node (``ros/node.py``) and the replay feed this from topics or a recording; everything
+here is plain Python over the kernel, so it is tested and reused without a ROS graph.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .analysis.spectrum import mesh_order_amplitudes
+from .core import layout as lay
+from .model import GearPair
+from .simulate import Stepper
+
+REJECT_REASONS = ("nan", "inf", "negative", "out_of_range", "stale")
+
+
+@dataclass
+class InputGate:
+    """Accepts or rejects each measured value, counting the rejections by reason.
+
+    Speeds are gear 1 speed (rad/s) in [0, max_speed]; torques input torque (N m) in
+    [min_torque, max_torque]; a stamped value older than ``stale_after`` seconds is stale.
+    """
+
+    max_speed: float
+    max_torque: float
+    min_torque: float = 0.0
+    stale_after: float = 0.5
+    rejected: dict = field(default_factory=lambda: {r: 0 for r in REJECT_REASONS})
+    accepted: int = 0
+
+    def check(self, value: float, low: float, high: float, age: float | None = None) -> bool:
+        reason = None
+        if value is None or math.isnan(value):
+            reason = "nan"
+        elif math.isinf(value):
+            reason = "inf"
+        elif value < 0.0 and low >= 0.0:
+            reason = "negative"
+        elif value < low or value > high:
+            reason = "out_of_range"
+        elif age is not None and age > self.stale_after:
+            reason = "stale"
+        if reason:
+            self.rejected[reason] += 1
+            return False
+        self.accepted += 1
+        return True
+
+    def speed(self, value: float, age: float | None = None) -> bool:
+        return self.check(value, 0.0, self.max_speed, age)
+
+    def torque(self, value: float, age: float | None = None) -> bool:
+        return self.check(value, self.min_torque, self.max_torque, age)
+
+    @property
+    def total_rejected(self) -> int:
+        return sum(self.rejected.values())
+
+
+@dataclass
+class Block:
+    """One block of predictions, decimated to the output sample rate."""
+
+    start_time: float        # s of simulated time at the first sample
+    sample_period: float     # s
+    speed: float             # rad/s at the end of the block
+    torque: float            # N m at the end of the block
+    force: np.ndarray        # N
+    dte: np.ndarray          # m
+    stiffness: np.ndarray    # N/m
+    case: np.ndarray         # int8 contact case
+    blown_up: bool = False
+
+
+class OnlineTwin:
+    """Steps a gear pair in fixed blocks under measured speed and torque.
+
+    Inputs are held between measurements and ramped linearly over each block from the values
+    at its start to the latest accepted ones (first-order hold over one block), so that the
+    nominal rotation stays continuous and the speed's rate of change stays bounded.
+
+    Parameters
+    ----------
+    pair : GearPair
+    block_duration : s of simulated time per block (the node publishes one message each).
+    output_rate : Hz, samples per second in the published arrays (kernel steps are decimated).
+    summary_window : s of simulated time summarised.
+    n_orders : mesh orders in the summary.
+    """
+
+    def __init__(self, pair: GearPair, block_duration: float = 0.025, output_rate: float = 10000.0,
+                 summary_window: float = 0.5, n_orders: int = 5, initial_torque: float = 0.0):
+        self.pair = pair
+        self.dt = pair.dt
+        self.stride = max(1, int(round(1.0 / (output_rate * self.dt))))
+        self.steps = self.stride * max(1, int(round(block_duration / (self.stride * self.dt))))
+        self.block_duration = self.steps * self.dt
+        self.sample_period = self.stride * self.dt
+        self.stepper = Stepper(pair, initial_torque)
+        self.speed = 0.0
+        self.torque = initial_torque
+        self.time = 0.0
+        self.compute_time = 0.0
+        self.n_orders = n_orders
+        self._window = deque(maxlen=max(1, int(round(summary_window / self.block_duration))))
+        self._poison = False
+
+    def inject_blowup(self) -> None:
+        """Fault injection: poison the state before the next block (tests the recovery path)."""
+        self._poison = True
+
+    def advance(self, speed: float, torque: float) -> Block:
+        """Simulate the next block, ramping to ``speed`` (rad/s) and ``torque`` (N m)."""
+        if self._poison:
+            self.stepper.state[:] = np.nan
+            self._poison = False
+        t0 = time.perf_counter()
+        result = self.stepper.step(self.steps, np.array([self.speed, speed]), np.array([self.torque, torque]), self.stride)
+        self.compute_time += time.perf_counter() - t0
+        rows = result.rows
+        block = Block(
+            start_time=self.time + self.sample_period, sample_period=self.sample_period, speed=speed, torque=torque,
+            force=rows[:, lay.OUT_FORCE].copy(), dte=rows[:, lay.OUT_DTE].copy(),
+            stiffness=rows[:, lay.OUT_STIFFNESS].copy(),
+            case=np.nan_to_num(rows[:, lay.OUT_CASE]).astype(np.int8), blown_up=result.blown_up,
+        )
+        if result.blown_up:
+            # samples after the blow-up are NaN: report them as no prediction (0 force, no contact)
+            bad = ~np.isfinite(block.force)
+            block.force[bad] = 0.0
+            block.dte[bad] = 0.0
+            block.stiffness[bad] = 0.0
+            self._window.clear()
+        else:
+            self._window.append(block)
+        self.speed, self.torque = speed, torque
+        self.time += self.block_duration
+        return block
+
+    @property
+    def blowups(self) -> int:
+        return self.stepper.blowups
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per second of kernel computation."""
+        return self.time / self.compute_time if self.compute_time > 0 else float("inf")
+
+    def summary(self) -> dict:
+        """Statistics over the summary window (SI), empty before the first block."""
+        if not self._window:
+            return {}
+        force = np.concatenate([b.force for b in self._window])
+        dte = np.concatenate([b.dte for b in self._window])
+        case = np.concatenate([b.case for b in self._window])
+        speed = float(np.mean([b.speed for b in self._window]))
+        f_mesh = self.pair.geometry.z1 * speed / (2 * math.pi)
+        return {
+            "window": len(self._window) * self.block_duration,
+            "speed": speed,
+            "torque": float(np.mean([b.torque for b in self._window])),
+            "mesh_frequency": f_mesh,
+            "mean_force": float(force.mean()),
+            "p2p_force": float(np.ptp(force)),
+            "dte_rms": float(dte.std()),
+            "separation_fraction": float(np.mean(case == 0)),
+            "back_contact_fraction": float(np.mean(case < 0)),
+            "orders": mesh_order_amplitudes(force, self.sample_period, f_mesh, self.n_orders),
+        }
