@@ -112,6 +112,8 @@ class OnlineTwin:
         self.n_orders = n_orders
         self._window = deque(maxlen=max(1, int(round(summary_window / self.block_duration))))
         self._poison = False
+        # load (or compile) the kernel now, not on the first real-time block
+        Stepper(pair, initial_torque).step(self.stride, 0.0, initial_torque, self.stride)
 
     def inject_blowup(self) -> None:
         """Fault injection: poison the state before the next block (tests the recovery path)."""

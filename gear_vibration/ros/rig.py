@@ -81,6 +81,8 @@ def main(argv=None) -> int:
             else:
                 pub_speed.publish(Float64(data=float(speed)))
                 pub_torque.publish(Float64(data=float(torque)))
+            if k == 0:
+                print(f"rig: first sample at {time.time():.6f} (epoch s)", flush=True)
             k += 1
             time.sleep(max(0.0, t0 + k * period - time.monotonic()))
     except KeyboardInterrupt:

@@ -1,0 +1,123 @@
+"""Real ROS 2 graphs for the tests: node and rig processes, and an in-process listener.
+
+Each graph gets its own DDS domain and stays on the loopback interface.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def graph_env(domain: int) -> dict:
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_LOCALHOST_ONLY="1",
+               PYTHONUNBUFFERED="1")
+    return env
+
+
+def new_domain() -> int:
+    return random.randint(1, 200)
+
+
+def start(args: list[str], domain: int, log_path) -> subprocess.Popen:
+    log = open(log_path, "w")
+    return subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], cwd=ROOT, env=graph_env(domain),
+                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 20.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise
+
+
+def wait_for_log(path, text: str, timeout: float) -> bool:
+    """Wait until a process's log holds ``text`` (e.g. the node's start-up line)."""
+    end = time.time() + timeout
+    while time.time() < end:
+        if path.exists() and text in path.read_text():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+class Listener:
+    """An rclpy node in this process that records what arrives on the twin's topics."""
+
+    def __init__(self, domain: int):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("test_listener", context=self.context)
+        reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.blocks, self.summaries, self.diagnostics = [], [], []
+        self.received_at = []
+        self.node.create_subscription(MeshPredictionBlock, "/gear_vibration/prediction", self._on_block, reliable)
+        self.node.create_subscription(VibrationSummary, "/gear_vibration/summary", self.summaries.append, reliable)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 100)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._run = True
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _on_block(self, msg):
+        self.blocks.append(msg)
+        self.received_at.append(time.time())
+
+    def _spin(self):
+        while self._run and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def publisher(self, msg_type, topic, qos=None):
+        from rclpy.qos import qos_profile_sensor_data
+
+        return self.node.create_publisher(msg_type, topic, qos or qos_profile_sensor_data)
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        end = time.time() + timeout
+        while time.time() < end:
+            if predicate():
+                return True
+            time.sleep(0.05)
+        return predicate()
+
+    def last_diagnostic(self) -> dict:
+        if not self.diagnostics:
+            return {}
+        return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values}
+
+    def close(self):
+        self._run = False
+        self.thread.join(timeout=5)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@contextmanager
+def listener(domain: int):
+    ls = Listener(domain)
+    try:
+        yield ls
+    finally:
+        ls.close()
