@@ -254,6 +254,7 @@ def test_sim_time_clock_drives_the_twin(tmp_path):
         node = start(["node", "--ros-args", "-p", "use_sim_time:=true"], domain, tmp_path / "node.log")
         clock = ls.publisher(Clock, "/clock", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         speed, torque = ls.publisher(Float64, "/rig/speed"), ls.publisher(Float64, "/rig/torque")
+        assert wait_for_log(tmp_path / "node.log", "twin of", 60)
         sim0 = 1000.0  # a recording from long ago
         t0 = time.time()
         while time.time() - t0 < 5.0:
@@ -263,9 +264,23 @@ def test_sim_time_clock_drives_the_twin(tmp_path):
             torque.publish(Float64(data=TORQUE))
             time.sleep(0.005)
         assert stop(node) == 0
-        blocks = list(ls.blocks)
+        blocks, received = list(ls.blocks), np.array(ls.received_at)
     assert len(blocks) > 20, (tmp_path / "node.log").read_text()[-2000:]
     stamps = np.array([b.header.stamp.sec + b.header.stamp.nanosec * 1e-9 for b in blocks])
     assert sim0 <= stamps[0] and stamps[-1] <= sim0 + 2.6
-    # half speed: about 2.5 s of simulated time in 5 s
-    assert stamps[-1] - stamps[0] == pytest.approx(2.5, abs=0.8)
+    # played at half speed: the blocks' simulated time advances at half the wall time
+    assert stamps[-1] - stamps[0] == pytest.approx(0.5 * (received[-1] - received[0]), abs=0.3)
+
+
+def test_main_job_demo_writes_and_summarises_its_files(tmp_path):
+    import subprocess
+    import sys
+
+    from rosgraph import ROOT, graph_env
+
+    out = tmp_path / "demo"
+    run = subprocess.run([sys.executable, "-m", "gear_vibration", "demo", "--ramp", "4", "--hold", "1", "--out", str(out)],
+                         cwd=ROOT, env=graph_env(new_domain()), capture_output=True, text=True, timeout=180)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert (out / "twin.mcap").stat().st_size > 0 and (out / "twin.rrd").stat().st_size > 0
+    assert "speed band" in run.stdout and str(out / "twin.mcap") in run.stdout

@@ -1,0 +1,92 @@
+"""Node benchmark over real DDS: sustained real-time factor, input-to-prediction latency, CPU.
+
+Run: ``tools/run python benchmarks/bench_node.py [--seconds 60]``. Starts the node as its own
+process (MCAP and Rerun logging on, as in the main job), publishes 5000 r/min and 2500 N m
+from this process at 200 Hz, each torque sample carrying a unique marker (2500 + k * 1e-6 N m),
+and measures, from one run:
+
+* the node's real-time factor (simulated s per s of kernel work) and its overrun count;
+* latency from publishing an input to receiving the first prediction block whose
+  ``input_torque`` is that input's marker (median and 99th percentile);
+* the node process's CPU use (share of one core), from psutil.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+from rosgraph import listener, new_domain, start, wait_for_log  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=200.0)
+    args = ap.parse_args()
+    from std_msgs.msg import Float64
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_node_"))
+    domain = new_domain()
+    with listener(domain) as ls:
+        node = start(["node", "--ros-args", "-p", f"mcap_path:={tmp / 'b.mcap'}", "-p", f"rrd_path:={tmp / 'b.rrd'}",
+                      "-p", "relief:=long"], domain, tmp / "node.log")
+        assert wait_for_log(tmp / "node.log", "twin of", 120), (tmp / "node.log").read_text()
+        proc = psutil.Process(node.pid)
+        speed_pub, torque_pub = ls.publisher(Float64, "/rig/speed"), ls.publisher(Float64, "/rig/torque")
+        sent = {}
+        # warm-up: discovery and the twin's start
+        t_end = time.time() + 3.0
+        while time.time() < t_end:
+            speed_pub.publish(Float64(data=5000.0))
+            torque_pub.publish(Float64(data=2500.0))
+            time.sleep(1 / args.rate)
+        cpu0, wall0 = proc.cpu_times(), time.time()
+        n_blocks0 = len(ls.blocks)
+        k = 0
+        t0 = time.time()
+        while time.time() - t0 < args.seconds:
+            k += 1
+            marker = 2500.0 + k * 1e-6
+            speed_pub.publish(Float64(data=5000.0))
+            sent[round(marker, 9)] = time.time()
+            torque_pub.publish(Float64(data=marker))
+            time.sleep(max(0.0, t0 + k / args.rate - time.time()))
+        cpu1, wall1 = proc.cpu_times(), time.time()
+        time.sleep(1.0)
+        diag = ls.last_diagnostic()
+        summaries = list(ls.summaries)
+        blocks = list(ls.blocks[n_blocks0:])
+        received = list(ls.received_at[n_blocks0:])
+        node.send_signal(signal.SIGINT)
+        node.wait(timeout=30)
+
+    first_use = {}
+    for b, t in zip(blocks, received):
+        key = round(b.input_torque, 9)
+        if key in sent and key not in first_use:
+            first_use[key] = t - sent[key]
+    lat = np.array(list(first_use.values()))
+    cpu = ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)) / (wall1 - wall0)
+    sim = sum(len(b.mesh_force) * b.sample_period for b in blocks)
+    print(f"node at 5000 r/min, 2500 N m, relief long, {args.seconds:.0f} s, MCAP + Rerun on, this 2-core machine")
+    print(f"  blocks received        : {len(blocks)} ({sim:.1f} s simulated in {wall1 - wall0 + 1:.1f} s wall)")
+    print(f"  real-time factor       : {summaries[-1].real_time_factor:.1f} (simulated s per s of kernel work)")
+    print(f"  overruns               : {diag.get('overruns')} (skipped {diag.get('skipped_s')} s)")
+    print(f"  inputs used / sent     : {len(first_use)} / {len(sent)} (held inputs: one block uses the latest)")
+    print(f"  latency input -> block : median {np.median(lat) * 1e3:.1f} ms, p99 {np.percentile(lat, 99) * 1e3:.1f} ms")
+    print(f"  node CPU               : {cpu * 100:.0f} % of one core")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""The twin without ROS: input gate, block stepping, summaries."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gear_vibration.core import layout as lay
+from gear_vibration.online import InputGate, OnlineTwin
+from gear_vibration.simulate import RPM, Stepper
+
+
+def test_input_gate_rejects_and_counts_by_reason():
+    gate = InputGate(max_speed=6000 * RPM, max_torque=1e4, stale_after=0.5)
+    assert gate.speed(2500 * RPM) and gate.torque(2500.0)
+    assert not gate.speed(math.nan) and not gate.torque(math.inf)
+    assert not gate.speed(-1.0) and not gate.torque(-1.0)
+    assert not gate.speed(7000 * RPM) and not gate.torque(2e4)
+    assert not gate.speed(100.0, age=2.0)
+    assert gate.speed(100.0, age=0.1)
+    assert gate.rejected == {"nan": 1, "inf": 1, "negative": 2, "out_of_range": 2, "stale": 1}
+    assert gate.total_rejected == 7 and gate.accepted == 3
+
+
+def test_blocks_join_into_one_continuous_run(pair):
+    """Blocks at constant input equal one long kernel run sampled the same way."""
+    twin = OnlineTwin(pair, block_duration=0.01, output_rate=20000.0, initial_torque=2500.0)
+    twin.speed = 3000 * RPM  # start at the operating point: no ramp in the first block
+    blocks = [twin.advance(3000 * RPM, 2500.0) for _ in range(5)]
+    joined = np.concatenate([b.force for b in blocks])
+    ref = Stepper(pair, 2500.0)
+    rows = ref.step(5 * twin.steps, 3000 * RPM, 2500.0, twin.stride).rows
+    np.testing.assert_allclose(joined, rows[:, lay.OUT_FORCE], rtol=1e-9, atol=1e-6)
+    starts = np.array([b.start_time for b in blocks])
+    np.testing.assert_allclose(np.diff(starts), twin.block_duration, rtol=1e-12)
+
+
+def test_ramp_follows_the_inputs_and_summary_reports_them(pair):
+    twin = OnlineTwin(pair, block_duration=0.02, output_rate=10000.0, summary_window=0.2, initial_torque=2500.0)
+    for k in range(20):
+        twin.advance(2000 * RPM, 2500.0)
+    s = twin.summary()
+    assert s["speed"] == pytest.approx(2000 * RPM)
+    assert s["mesh_frequency"] == pytest.approx(35 * 2000 / 60)
+    assert s["mean_force"] == pytest.approx(2500 / pair.geometry.rb1, rel=0.01)
+    assert len(s["orders"]) == 5 and np.all(s["orders"] >= 0)
+
+
+def test_blowup_in_a_block_is_recovered(pair):
+    twin = OnlineTwin(pair, block_duration=0.01, initial_torque=2500.0)
+    twin.advance(1000 * RPM, 2500.0)
+    twin.inject_blowup()
+    bad = twin.advance(1000 * RPM, 2500.0)
+    assert bad.blown_up and twin.blowups == 1
+    assert np.all(np.isfinite(bad.force))
+    good = twin.advance(1000 * RPM, 2500.0)
+    assert not good.blown_up and np.all(np.isfinite(good.force))
+    assert good.force.mean() == pytest.approx(2500 / pair.geometry.rb1, rel=0.05)
