@@ -1,4 +1,4 @@
-"""Command line: ``gear-vibration node | rig | demo | simulate | modes | stiffness``."""
+"""Command line: ``gear-vibration node | rig | demo | simulate | sweep | report | modes | stiffness``."""
 
 from __future__ import annotations
 
@@ -65,6 +65,57 @@ def cmd_stiffness(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from .study.sweep import run_sweep, speed_points, torque_points
+
+    cfg = load_config(args.config)
+    reliefs = args.reliefs or list(cfg.reliefs)
+    for r in reliefs:
+        cfg.relief(r)  # a clear error for an unknown design
+    if args.kind == "speed":
+        points = speed_points(reliefs, args.start, args.stop if args.stop is not None else 5000.0,
+                              args.step or 50.0, args.torque if args.torque is not None else 2500.0)
+        x, label = "speed_rpm", "gear 1 speed (r/min)"
+    else:
+        points = torque_points(reliefs, args.start, args.stop if args.stop is not None else 5000.0,
+                               args.step or 100.0, args.speed if args.speed is not None else 2500.0)
+        x, label = "torque_nm", "input torque (N m)"
+    table = run_sweep(cfg, points, scheduler=args.scheduler, cache_dir=args.cache, workers=args.workers)
+    out = args.output or Path(f"results/sweep_{args.kind}.csv")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix == ".parquet":
+        table.to_parquet(out, index=False)
+    else:
+        table.to_csv(out, index=False)
+    print(f"{len(table)} points -> {out}; not settled: {int((~table['steady'].astype(bool)).sum())}")
+    if args.plot:
+        from .plots import plot_sweep
+
+        plot_sweep(table, x, args.plot, f"Peak-to-peak mesh force ({args.kind} sweep)", label)
+        print(f"figure: {args.plot}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .study.report import run_report
+
+    cfg = load_config(args.config)
+    findings = run_report(cfg, args.output, speed_step=args.speed_step, torque_step=args.torque_step,
+                          scheduler=args.scheduler, workers=args.workers)
+    print(f"report: {args.output / 'index.html'} ({findings['elapsed_s']} s)")
+    for c in findings["speed_crossings"]:
+        print(f"  speed {c['at']:.0f} r/min: {c['worse_beyond']} becomes worse than {c['better_beyond']}")
+    for c in findings["torque_crossings"]:
+        print(f"  torque {c['at']:.0f} N m: {c['worse_beyond']} becomes worse than {c['better_beyond']}")
+    for r, v in findings["optimal_torque"].items():
+        if v:
+            print(f"  optimal torque of {r}: {v['torque_nm']:.0f} N m (p2p/mean {v['p2p_over_mean']:.3f}, "
+                  f"p2p {v['p2p_force_n'] / 1e3:.1f} kN)")
+        else:
+            print(f"  optimal torque of {r}: none in the range (dynamic factor flat or lowest at an end)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -80,6 +131,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=None, help="RK4 step in microseconds (default: from the config)")
     p.add_argument("-o", "--output", type=Path, default=None, help="CSV file for the time histories")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("sweep", help="speed or torque sweep over relief designs (Dask; cached)")
+    p.add_argument("kind", choices=["speed", "torque"])
+    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("--reliefs", nargs="+", default=None, help="designs (default: all in the config)")
+    p.add_argument("--start", type=float, default=0.0, help="first speed (r/min) or torque (N m)")
+    p.add_argument("--stop", type=float, default=None, help="last speed (default 5000 r/min) or torque (5000 N m)")
+    p.add_argument("--step", type=float, default=None, help="step (default 50 r/min or 100 N m)")
+    p.add_argument("--torque", type=float, default=None, help="torque of a speed sweep, N m (default 2500)")
+    p.add_argument("--speed", type=float, default=None, help="speed of a torque sweep, r/min (default 2500)")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786 (default: local cores)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    p.add_argument("--cache", type=Path, default=Path("results/cache"), help="per-point cache folder (resume)")
+    p.add_argument("-o", "--output", type=Path, default=None, help="table, .csv or .parquet")
+    p.add_argument("--plot", type=Path, default=None, help="PNG of peak-to-peak force")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("report", help="the whole study of MODEL.md §6 into a folder with an index page")
+    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("-o", "--output", type=Path, default=Path("results/report"))
+    p.add_argument("--speed-step", type=float, default=50.0, help="r/min")
+    p.add_argument("--torque-step", type=float, default=100.0, help="N m")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address (default: local cores)")
+    p.add_argument("--workers", type=int, default=None)
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("modes", help="natural frequencies of the linearized system")
     _add_common(p)

@@ -104,6 +104,13 @@ class GearPair:
             return float(self.params[lay.K_CONST])
         return float(np.mean(self.mesh_stiffness_curve(samples, periods=1.0)[1]))
 
+    def mean_loaded_stiffness(self, torque: float, samples: int = 240) -> float:
+        """Mean effective mesh stiffness (N/m) over a mesh period under input torque (N m),
+        with the relief loaded (load sharing); the unloaded mean at zero torque."""
+        if torque <= 0 or self.params[lay.K_CONST] > 0.0:
+            return self.mean_mesh_stiffness()
+        return float(np.mean(self.mesh_stiffness_curve(samples, periods=1.0, load=torque / self.geometry.rb1)[1]))
+
     def mesh_stiffness_curve(self, samples: int = 2000, periods: float = 2.0, load: float | None = None):
         """Mesh stiffness over ``periods`` mesh periods of gear 1 rotation, static.
 

@@ -48,3 +48,107 @@ def plot_stiffness(pair, path, load: float | None = None) -> Path:
     ax2.legend()
     ax2.grid(alpha=0.3)
     return _save(fig, path)
+
+
+DESIGN_STYLE = {"none": ("tab:blue", "o"), "short": ("tab:orange", "s"), "long": ("tab:green", "^")}
+
+
+def _style(name):
+    return DESIGN_STYLE.get(name, (None, "."))
+
+
+def plot_sweep(table, x: str, path, title: str, xlabel: str, marks=None) -> Path:
+    """Peak-to-peak mesh force against ``x`` (a column of the sweep table) for every design.
+
+    ``marks``: optional list of (x, label) drawn as vertical lines (crossings, resonances).
+    Points that did not settle are drawn hollow.
+    """
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for relief, group in table.groupby("relief", sort=False):
+        colour, marker = _style(relief)
+        g = group.sort_values(x)
+        ax.plot(g[x], g["p2p_force_n"] / 1e3, color=colour, label=f"relief {relief}")
+        unsettled = g[~g["steady"].astype(bool)]
+        if len(unsettled):
+            ax.plot(unsettled[x], unsettled["p2p_force_n"] / 1e3, linestyle="none", marker=marker,
+                    markerfacecolor="none", color=colour, label=f"{relief}: not settled")
+    for xm, label in marks or []:
+        ax.axvline(xm, color="grey", linestyle=":", linewidth=1)
+        ax.text(xm, ax.get_ylim()[1], label, rotation=90, va="top", ha="right", fontsize=7, color="grey")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("peak-to-peak mesh force (kN)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_time_histories(results: dict, path, periods: int = 4) -> Path:
+    """Mesh force, DTE and mesh stiffness over ``periods`` mesh periods, one line per design."""
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for name, r in results.items():
+        colour, _ = _style(name)
+        n = int(round(periods / (r.mesh_frequency * (r.time[1] - r.time[0])))) if r.mesh_frequency > 0 else len(r.time)
+        t = r.time[:n] * r.mesh_frequency if r.mesh_frequency > 0 else r.time[:n] * 1e3
+        axes[0].plot(t, r.force[:n] / 1e3, color=colour, label=f"relief {name}")
+        axes[1].plot(t, r.dte[:n] * 1e6, color=colour)
+        axes[2].plot(t, r.stiffness[:n] / 1e6, color=colour)
+    any_r = next(iter(results.values()))
+    axes[0].set_ylabel("mesh force (kN)")
+    axes[1].set_ylabel("DTE (um)")
+    axes[2].set_ylabel("mesh stiffness (N/um)")
+    axes[2].set_xlabel("time (mesh periods)" if any_r.mesh_frequency > 0 else "time (ms)")
+    axes[0].set_title(f"{any_r.speed_rpm:.0f} r/min, {any_r.torque:.0f} N m: steady state")
+    axes[0].legend(fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_spectra(spectra: dict, path, title: str) -> Path:
+    """Mesh force amplitude per mesh order (bars side by side), one colour per design."""
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    names = list(spectra)
+    width = 0.8 / max(len(names), 1)
+    for j, name in enumerate(names):
+        amps = np.asarray(spectra[name])
+        orders = np.arange(1, amps.size + 1)
+        ax.bar(orders + (j - (len(names) - 1) / 2) * width, amps / 1e3, width, color=_style(name)[0],
+               label=f"relief {name}")
+    ax.set_xlabel("mesh order (multiple of z1 n1 / 60)")
+    ax.set_ylabel("mesh force amplitude (kN)")
+    ax.set_title(title)
+    ax.set_xticks(np.arange(1, len(np.asarray(spectra[names[0]])) + 1))
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_resonance_map(table, frequencies, z1: int, path, orders=(1, 2, 3, 4, 5)) -> Path:
+    """Campbell-style map: mesh harmonics k z1 n/60 against the natural frequencies, over speed,
+    with the speed sweep's order amplitudes as marker sizes."""
+    fig, ax = plt.subplots(figsize=(9, 6))
+    speeds = np.linspace(0, table["speed_rpm"].max(), 200)
+    fmax = max(frequencies) * 1.15
+    for k in orders:
+        ax.plot(speeds, k * z1 * speeds / 60, color="k", linewidth=0.8)
+        n_end = min(speeds[-1], fmax * 60 / (k * z1))
+        ax.text(n_end, k * z1 * n_end / 60, f" {k}x", fontsize=8, va="bottom")
+    for f in frequencies:
+        ax.axhline(f, color="tab:red", linewidth=0.8, linestyle="--")
+        ax.text(0, f, f"{f:.0f} Hz", fontsize=7, color="tab:red", va="bottom")
+    g = table[table["relief"] == table["relief"].iloc[0]].sort_values("speed_rpm")
+    scale = max(float(np.nanmax(g[[f"order{k}_n" for k in orders if f'order{k}_n' in g]].to_numpy())), 1.0)
+    for k in orders:
+        col = f"order{k}_n"
+        if col in g:
+            ax.scatter(g["speed_rpm"], k * z1 * g["speed_rpm"] / 60, s=200 * g[col] / scale, alpha=0.5,
+                       color="tab:blue")
+    ax.set_ylim(0, fmax)
+    ax.set_xlim(0, speeds[-1] * 1.05)
+    ax.set_xlabel("gear 1 speed (r/min)")
+    ax.set_ylabel("frequency (Hz)")
+    ax.set_title(f"Resonance map: mesh orders (lines), linearized natural frequencies (dashed); "
+                 f"markers: order amplitude, relief {g['relief'].iloc[0]}", fontsize=9)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)

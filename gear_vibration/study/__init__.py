@@ -1,0 +1,1 @@
+"""Design studies: sweeps over speed, torque and relief designs; the study report."""

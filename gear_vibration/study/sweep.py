@@ -1,0 +1,130 @@
+"""Speed and torque sweeps over relief designs: one steady-state simulation per point.
+
+Points run on a Dask cluster: a local one on all cores by default, or the scheduler at
+``--scheduler tcp://host:port``. Each finished point is cached as a small JSON file keyed by
+a hash of everything that determines it (configuration, relief, speed, torque, record
+length), so an interrupted sweep resumes where it stopped and a repeated one is free.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..analysis.spectrum import mesh_order_amplitudes
+
+N_ORDERS = 5
+COLUMNS = (["relief", "speed_rpm", "torque_nm", "mean_force_n", "p2p_force_n", "dte_rms_m", "separation_fraction",
+            "back_contact_fraction", "steady", "settle_time_s", "status"]
+           + [f"order{k}_n" for k in range(1, N_ORDERS + 1)])
+
+
+@dataclass(frozen=True)
+class Point:
+    """One operating point: relief design, gear 1 speed (r/min), input torque (N m)."""
+
+    relief: str
+    speed_rpm: float
+    torque_nm: float
+
+
+@lru_cache(maxsize=8)
+def _pair(config_json: str, relief: str):
+    from ..config import parse_config
+    from ..model import GearPair
+
+    return GearPair.from_config(parse_config(json.loads(config_json)), relief)
+
+
+def config_json(cfg) -> str:
+    """The configuration as canonical JSON (what a worker rebuilds the gear pair from)."""
+    return json.dumps(cfg.model_dump(mode="json"), sort_keys=True)
+
+
+def run_point(config: str, point: Point) -> dict:
+    """Steady-state figures of one operating point (SI; forces in N). Runs in a worker."""
+    from ..simulate import simulate
+
+    pair = _pair(config, point.relief)
+    r = simulate(pair, point.speed_rpm, point.torque_nm)
+    row = {"relief": point.relief, "speed_rpm": point.speed_rpm, "torque_nm": point.torque_nm,
+           "steady": bool(r.steady), "settle_time_s": r.settle_time, "status": r.status}
+    if r.success:
+        s = r.summary
+        orders = mesh_order_amplitudes(r.force, r.time[1] - r.time[0], r.mesh_frequency, N_ORDERS)
+        row.update(mean_force_n=s["mean_force"], p2p_force_n=s["p2p_force"], dte_rms_m=s["dte_rms"],
+                   separation_fraction=s["separation_fraction"], back_contact_fraction=s["back_contact_fraction"],
+                   **{f"order{k + 1}_n": float(a) for k, a in enumerate(orders)})
+    else:
+        row.update({c: float("nan") for c in COLUMNS if c not in row})
+    return row
+
+
+def _key(config: str, point: Point) -> str:
+    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v1").encode())
+    return h.hexdigest()[:24]
+
+
+def speed_points(reliefs, start: float, stop: float, step: float, torque: float) -> list[Point]:
+    speeds = np.round(np.arange(start, stop + 0.5 * step, step), 6)
+    return [Point(r, float(n), float(torque)) for r in reliefs for n in speeds]
+
+
+def torque_points(reliefs, start: float, stop: float, step: float, speed: float) -> list[Point]:
+    torques = np.round(np.arange(start, stop + 0.5 * step, step), 6)
+    return [Point(r, float(speed), float(t)) for r in reliefs for t in torques]
+
+
+def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_dir: Path | None = None,
+              workers: int | None = None, progress: bool = True) -> pd.DataFrame:
+    """Run ``points`` (cached ones are read back), return one row per point in their order.
+
+    ``scheduler``: address of a Dask scheduler; default: a local cluster with one
+    single-threaded worker process per core (numba's kernel is serial).
+    """
+    from dask.distributed import Client, LocalCluster, as_completed
+    from tqdm import tqdm
+
+    config = config_json(cfg)
+    cache = Path(cache_dir) if cache_dir else None
+    if cache:
+        cache.mkdir(parents=True, exist_ok=True)
+    rows: dict[int, dict] = {}
+    todo = []
+    for i, p in enumerate(points):
+        f = cache / f"{_key(config, p)}.json" if cache else None
+        if f is not None and f.exists():
+            rows[i] = json.loads(f.read_text())
+        else:
+            todo.append(i)
+    bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="pt", disable=not progress)
+    if todo:
+        cluster = None
+        if scheduler:
+            client = Client(scheduler)
+        else:
+            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                                   processes=True, dashboard_address=None)
+            client = Client(cluster)
+        try:
+            futures = {client.submit(run_point, config, points[i], pure=False): i for i in todo}
+            for fut in as_completed(futures):
+                i = futures[fut]
+                row = fut.result()
+                rows[i] = row
+                if cache:
+                    (cache / f"{_key(config, points[i])}.json").write_text(json.dumps(row))
+                bar.update(1)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    bar.close()
+    return pd.DataFrame([rows[i] for i in range(len(points))], columns=COLUMNS)
