@@ -32,11 +32,11 @@ def time_steps(n_steps: int, repeats: int, relief: str = "long") -> dict:
     stride = 20  # ~9 kHz output at the default step: what the node publishes
     out = np.empty((n_steps // stride + 1, lay.NOUT))
     work = np.empty(WORK_SIZE)
-    run_block(y, 0.0, speed, torque, pair.dt, 10, stride, pair.params, pair.table.values, out, work)  # compile/load
+    run_block(y, 0.0, speed, torque, pair.dt, 10, stride, pair.params, pair.table.values, out, work, 512)  # load
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        run_block(y, 0.0, speed, torque, pair.dt, n_steps, stride, pair.params, pair.table.values, out, work)
+        run_block(y, 0.0, speed, torque, pair.dt, n_steps, stride, pair.params, pair.table.values, out, work, 512)
         best = min(best, time.perf_counter() - t0)
     return {"dt": pair.dt, "n_steps": n_steps, "seconds": best, "ns_per_step": best / n_steps * 1e9}
 

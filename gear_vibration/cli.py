@@ -1,4 +1,4 @@
-"""Command line: ``gear-vibration node | rig | demo | simulate | sweep | report | modes | stiffness``."""
+"""Command line: ``gear-vibration node | rig | demo | replay | simulate | sweep | report | modes | stiffness``."""
 
 from __future__ import annotations
 
@@ -116,6 +116,30 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_replay(args) -> int:
+    from .io.bag import BagError
+    from .replay import Source, replay
+
+    try:
+        report = replay(args.input, args.output, speed=Source.parse(args.speed), torque=Source.parse(args.torque),
+                        speed_unit=args.speed_unit, torque_unit=args.torque_unit, rrd_path=args.rrd,
+                        config_path=args.config, relief=args.relief, block_rate=args.block_rate,
+                        output_rate=args.output_rate, max_gap=args.max_gap, gap=args.gap,
+                        max_speed_rpm=args.max_speed, max_torque=args.max_torque, progress=not args.quiet)
+    except (BagError, ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(report.format())
+    return 0
+
+
+REPLAY_HELP = """Recorded timeline: the messages' log (receive) time. Out-of-order samples are put in
+time order; a second sample on a topic at the same log time replaces the first; a gap of
+more than --max-gap seconds without input is held over (--gap hold, like the live node) or
+restarts the twin at the next input (--gap restart). All are counted in the summary.
+Values are taken through the node's input gate (NaN, inf, negative, out of range: rejected)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -156,6 +180,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (default: local cores)")
     p.add_argument("--workers", type=int, default=None)
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("replay", help="the node's predictions from a recorded rosbag2 MCAP, offline",
+                       description=REPLAY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", type=Path, help="rosbag2 .mcap with speed and torque")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output .mcap (rosbag2 structure)")
+    p.add_argument("--rrd", type=Path, default=None, help="also a Rerun recording")
+    p.add_argument("--speed", default="/rig/speed",
+                   help="TOPIC[:FIELD] of gear 1 speed, e.g. /rig/speed (field data) or /joint_states:velocity[0]")
+    p.add_argument("--torque", default="/rig/torque", help="TOPIC[:FIELD] of input torque, e.g. /joint_states:effort[0]")
+    p.add_argument("--speed-unit", default="rpm", choices=["rpm", "rad/s"])
+    p.add_argument("--torque-unit", default="N*m", choices=["N*m", "kN*m"])
+    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("--relief", default="short")
+    p.add_argument("--block-rate", type=float, default=40.0, help="blocks per second, Hz (as the node)")
+    p.add_argument("--output-rate", type=float, default=10000.0, help="samples per second, Hz (as the node)")
+    p.add_argument("--max-speed", type=float, default=6000.0, help="r/min; above: rejected")
+    p.add_argument("--max-torque", type=float, default=10000.0, help="N m; above: rejected")
+    p.add_argument("--max-gap", type=float, default=0.5, help="s without input that counts as a gap")
+    p.add_argument("--gap", choices=["hold", "restart"], default="hold")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("modes", help="natural frequencies of the linearized system")
     _add_common(p)

@@ -34,7 +34,8 @@ class ConfigError(ValueError):
 
 @lru_cache(maxsize=1)
 def _units() -> pint.UnitRegistry:
-    return pint.UnitRegistry()
+    # cache_folder: pint parses its definitions once per machine, not on every start (0.6 s)
+    return pint.UnitRegistry(cache_folder=":auto:")
 
 
 def _quantity(si_unit: str):

@@ -98,7 +98,7 @@ class GearPair:
         """Mesh periods after which the same teeth meet at the same shaft angles: lcm(z1, z2)."""
         return math.lcm(self.geometry.z1, self.geometry.z2)
 
-    def mean_mesh_stiffness(self, samples: int = 4000) -> float:
+    def mean_mesh_stiffness(self, samples: int = 1000) -> float:
         """Mean of the sum of the pair stiffnesses in contact over one mesh period (N/m), unloaded."""
         if self.params[lay.K_CONST] > 0.0:
             return float(self.params[lay.K_CONST])
@@ -299,4 +299,8 @@ def _pack(cfg: StudyConfig, geo: GearGeometry, table: StiffnessTable, relief, k_
                      (lay.INV_IZ1, gp.polar_inertia[0]), (lay.INV_IZ2, gp.polar_inertia[1]),
                      (lay.INV_TABLE_DROLL, table.roll_step), (lay.INV_PITCH1, geo.angular_pitch1)):
         p[inv] = 1.0 / val
+    iz1, iz2 = gp.polar_inertia
+    p[lay.RIGID_W1], p[lay.RIGID_W2] = iz1 / geo.rb1, iz2 / geo.rb2
+    p[lay.RIGID_INV_MASS] = 1.0 / (iz1 / geo.rb1**2 + iz2 / geo.rb2**2)
+    p[lay.INV_RB1], p[lay.INV_RB2] = 1.0 / geo.rb1, 1.0 / geo.rb2
     return p

@@ -110,10 +110,12 @@ class OnlineTwin:
         self.time = 0.0
         self.compute_time = 0.0
         self.n_orders = n_orders
-        self._window = deque(maxlen=max(1, int(round(summary_window / self.block_duration))))
+        self._window_blocks = max(1, int(round(summary_window / self.block_duration)))
+        # room for a batch of blocks beyond the window (advance_many, summary_at)
+        self._window = deque(maxlen=self._window_blocks + 256)
         self._poison = False
         # load (or compile) the kernel now, not on the first real-time block
-        Stepper(pair, initial_torque).step(self.stride, 0.0, initial_torque, self.stride)
+        Stepper(pair, initial_torque).step(self.stride, 0.0, initial_torque, self.stride, resync=self.steps)
 
     def inject_blowup(self) -> None:
         """Fault injection: poison the state before the next block (tests the recovery path)."""
@@ -121,31 +123,51 @@ class OnlineTwin:
 
     def advance(self, speed: float, torque: float) -> Block:
         """Simulate the next block, ramping to ``speed`` (rad/s) and ``torque`` (N m)."""
+        return self.advance_many([speed], [torque])[0]
+
+    def advance_many(self, speeds, torques) -> list[Block]:
+        """Simulate one block per (speed, torque) pair in one kernel call (offline replay).
+
+        Exactly what as many calls of :meth:`advance` compute; a blow-up inside falls back to
+        block-by-block stepping, so that it costs one block, as it does online.
+        """
+        k = len(speeds)
         if self._poison:
             self.stepper.state[:] = np.nan
             self._poison = False
+        saved = (self.stepper.state.copy(), self.stepper.angle, self.stepper.time, self.stepper.blowups)
+        knots_w = np.concatenate([[self.speed], np.asarray(speeds, dtype=np.float64)])
+        knots_t = np.concatenate([[self.torque], np.asarray(torques, dtype=np.float64)])
         t0 = time.perf_counter()
-        result = self.stepper.step(self.steps, np.array([self.speed, speed]), np.array([self.torque, torque]), self.stride)
+        result = self.stepper.step(self.steps * k, knots_w, knots_t, self.stride, resync=self.steps)
         self.compute_time += time.perf_counter() - t0
-        rows = result.rows
-        block = Block(
-            start_time=self.time + self.sample_period, sample_period=self.sample_period, speed=speed, torque=torque,
-            force=rows[:, lay.OUT_FORCE].copy(), dte=rows[:, lay.OUT_DTE].copy(),
-            stiffness=rows[:, lay.OUT_STIFFNESS].copy(),
-            case=np.nan_to_num(rows[:, lay.OUT_CASE]).astype(np.int8), blown_up=result.blown_up,
-        )
-        if result.blown_up:
-            # samples after the blow-up are NaN: report them as no prediction (0 force, no contact)
-            bad = ~np.isfinite(block.force)
-            block.force[bad] = 0.0
-            block.dte[bad] = 0.0
-            block.stiffness[bad] = 0.0
-            self._window.clear()
-        else:
-            self._window.append(block)
-        self.speed, self.torque = speed, torque
-        self.time += self.block_duration
-        return block
+        if result.blown_up and k > 1:
+            self.stepper.state, self.stepper.angle, self.stepper.time, self.stepper.blowups = saved
+            return [self.advance(w, t) for w, t in zip(speeds, torques)]
+        per = self.steps // self.stride
+        blocks = []
+        for j in range(k):
+            rows = result.rows[j * per:(j + 1) * per]
+            block = Block(
+                start_time=self.time + self.sample_period, sample_period=self.sample_period,
+                speed=float(knots_w[j + 1]), torque=float(knots_t[j + 1]),
+                force=rows[:, lay.OUT_FORCE].copy(), dte=rows[:, lay.OUT_DTE].copy(),
+                stiffness=rows[:, lay.OUT_STIFFNESS].copy(),
+                case=np.nan_to_num(rows[:, lay.OUT_CASE]).astype(np.int8), blown_up=result.blown_up,
+            )
+            if result.blown_up:
+                # samples after the blow-up are NaN: report them as no prediction (0 force, no contact)
+                bad = ~np.isfinite(block.force)
+                block.force[bad] = 0.0
+                block.dte[bad] = 0.0
+                block.stiffness[bad] = 0.0
+                self._window.clear()
+            else:
+                self._window.append(block)
+            self.time += self.block_duration
+            blocks.append(block)
+        self.speed, self.torque = float(knots_w[-1]), float(knots_t[-1])
+        return blocks
 
     @property
     def blowups(self) -> int:
@@ -158,17 +180,28 @@ class OnlineTwin:
 
     def summary(self) -> dict:
         """Statistics over the summary window (SI), empty before the first block."""
-        if not self._window:
+        return self._summarize(list(self._window)[-self._window_blocks:])
+
+    def summary_at(self, t: float) -> dict:
+        """The summary as it was when the block ending at simulated time ``t`` was the last.
+
+        (After :meth:`advance_many` the window holds later blocks too.)
+        """
+        blocks = [b for b in self._window if b.start_time - self.sample_period + self.block_duration <= t + 1e-12]
+        return self._summarize(blocks[-self._window_blocks:])
+
+    def _summarize(self, window) -> dict:
+        if not window:
             return {}
-        force = np.concatenate([b.force for b in self._window])
-        dte = np.concatenate([b.dte for b in self._window])
-        case = np.concatenate([b.case for b in self._window])
-        speed = float(np.mean([b.speed for b in self._window]))
+        force = np.concatenate([b.force for b in window])
+        dte = np.concatenate([b.dte for b in window])
+        case = np.concatenate([b.case for b in window])
+        speed = float(np.mean([b.speed for b in window]))
         f_mesh = self.pair.geometry.z1 * speed / (2 * math.pi)
         return {
-            "window": len(self._window) * self.block_duration,
+            "window": len(window) * self.block_duration,
             "speed": speed,
-            "torque": float(np.mean([b.torque for b in self._window])),
+            "torque": float(np.mean([b.torque for b in window])),
             "mesh_frequency": f_mesh,
             "mean_force": float(force.mean()),
             "p2p_force": float(np.ptp(force)),

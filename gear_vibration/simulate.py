@@ -52,19 +52,24 @@ class Stepper:
         self._last_torque = torque
         self._work = np.empty(WORK_SIZE)
 
-    def step(self, n_steps: int, speed, torque, stride: int = 1) -> BlockResult:
+    def step(self, n_steps: int, speed, torque, stride: int = 1, resync: int = 512) -> BlockResult:
         """Advance ``n_steps`` steps under gear 1 speed (rad/s) and input torque (N m).
 
-        ``speed`` and ``torque`` are scalars or arrays sampled uniformly over the block. On a
-        blow-up the state is reset to the static equilibrium at the current torque and the
-        block's remaining samples are filled with NaN: the caller sees and counts it.
+        ``speed`` and ``torque`` are scalars or arrays of knots spaced n_steps / (len - 1)
+        steps apart (a whole number). ``resync``: steps between exact re-evaluations of the
+        nominal rotation (see core.kernel.run_block). On a blow-up the state is reset to the
+        static equilibrium at the current torque and the block's remaining samples are NaN:
+        the caller sees and counts it.
         """
         speed = np.atleast_1d(np.asarray(speed, dtype=np.float64))
         torque = np.atleast_1d(np.asarray(torque, dtype=np.float64))
+        for knots in (speed, torque):
+            if knots.size > 1 and n_steps % (knots.size - 1):
+                raise ValueError(f"{knots.size} knots do not divide {n_steps} steps evenly")
         rows = np.full((n_steps // stride, lay.NOUT), np.nan)
         status, done, written, angle = run_block(
             self.state, self.angle, speed, torque, self.dt, n_steps, stride, self.pair.params,
-            self.pair.table.values, rows, self._work,
+            self.pair.table.values, rows, self._work, resync,
         )
         self.angle = angle
         self.time += n_steps * self.dt

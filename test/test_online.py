@@ -56,3 +56,19 @@ def test_blowup_in_a_block_is_recovered(pair):
     good = twin.advance(1000 * RPM, 2500.0)
     assert not good.blown_up and np.all(np.isfinite(good.force))
     assert good.force.mean() == pytest.approx(2500 / pair.geometry.rb1, rel=0.05)
+
+
+def test_many_blocks_in_one_call_equal_one_call_per_block(pair):
+    speeds = np.linspace(2000, 2600, 12) * RPM  # a ramp
+    torques = np.linspace(2500, 2300, 12)
+    one = OnlineTwin(pair, block_duration=0.01, initial_torque=2500.0)
+    many = OnlineTwin(pair, block_duration=0.01, initial_torque=2500.0)
+    a = [one.advance(w, t) for w, t in zip(speeds, torques)]
+    b = many.advance_many(speeds, torques)
+    for x, y in zip(a, b):
+        assert np.array_equal(x.force, y.force) and np.array_equal(x.dte, y.dte) and x.start_time == y.start_time
+    assert np.array_equal(one.stepper.state, many.stepper.state) and one.stepper.angle == many.stepper.angle
+    # a blow-up inside a batch costs one block, as online
+    many.inject_blowup()
+    c = many.advance_many(speeds[:4], torques[:4])
+    assert [blk.blown_up for blk in c] == [True, False, False, False] and many.blowups == 1

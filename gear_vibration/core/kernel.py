@@ -25,7 +25,7 @@ from numba import njit
 
 from .layout import (
     ACOS_C1, ACOS_C2, ACOS_C3, ALPHA_REF, ALPHA_T, COS_REF, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,
-    INV_M1, INV_M2, INV_PITCH1, K_CONST, BACKLASH, BLOWUP, CB1, CB2, CD, COS_AT, CR1, CR2, ECC1, ECC2, GYRO,
+    INV_M1, INV_M2, INV_PITCH1, INV_RB1, INV_RB2, K_CONST, RIGID_INV_MASS, RIGID_W1, RIGID_W2, BACKLASH, BLOWUP, CB1, CB2, CD, COS_AT, CR1, CR2, ECC1, ECC2, GYRO,
     INV_ALPHA_T, MESH_ROLL_START, MESH_SHIFT, NMESH, ROLL_END, SIN_AT,
     IR1, IR2, IZ1, IZ2, KB1, KB2, KR1, KR2, M1, M2, MESH_MASS, MESH_XI, NOUT, NSTATE,
     OUT_BACKLASH, OUT_CASE, OUT_CENTER, OUT_DEFLECTION, OUT_DTE, OUT_FORCE, OUT_PRESSURE,
@@ -239,17 +239,20 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zo
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _knot(values, frac):
-    """Linear interpolation of block inputs sampled uniformly over the block (frac in [0, 1])."""
+def _knot(values, step, spacing, inv_spacing):
+    """Input at ``step`` from knots every ``spacing`` steps, linear between them.
+
+    Integer positions make a call over several blocks interpolate exactly as one call per
+    block would; v0 + (v1 - v0) w returns v0 exactly when the knots are equal.
+    """
     m = values.shape[0]
     if m == 1:
         return values[0]
-    u = frac * (m - 1)
-    i = int(u)
+    i = step // spacing
     if i >= m - 1:
         return values[m - 1]
-    w = u - i
-    return values[i] * (1.0 - w) + values[i + 1] * w
+    w = (step - i * spacing) * inv_spacing
+    return values[i] + (values[i + 1] - values[i]) * w
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
@@ -261,13 +264,12 @@ def _remove_rigid_rotation(y, P):
     running from drifting.
     """
     # With w_i = I_i / rb_i, the rigid-body coordinate is r = (w1 thz1 - w2 thz2) / (w1/rb1 + w2/rb2).
-    rb1, rb2 = P[RB1], P[RB2]
-    w1, w2 = P[IZ1] / rb1, P[IZ2] / rb2
-    inv_modal = 1.0 / (w1 / rb1 + w2 / rb2)
+    w1, w2, inv_mass = P[RIGID_W1], P[RIGID_W2], P[RIGID_INV_MASS]
+    inv_rb1, inv_rb2 = P[INV_RB1], P[INV_RB2]
     for j in (4, 14):
-        r = (w1 * y[j] - w2 * y[j + 5]) * inv_modal
-        y[j] -= r / rb1
-        y[j + 5] += r / rb2
+        r = (w1 * y[j] - w2 * y[j + 5]) * inv_mass
+        y[j] -= r * inv_rb1
+        y[j + 5] += r * inv_rb2
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
@@ -337,17 +339,18 @@ def _time_to_angle(delta, w0, w1, h):
     return 2.0 * delta / (w0 + root)  # the stable form of (-w0 + root) / acc
 
 
-RESYNC_STEPS = 512  # steps between exact re-evaluations of the nominal rotation's sines
 WORK_SIZE = 3 * MAX_PAIRS + 6 * NSTATE + NMESH + 12  # float64 scratch run_block needs
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
-def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, table, out, work):
+def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, table, out, work, resync):
     """Advance the state ``y`` (in place) by ``n_steps`` RK4 steps of ``dt`` seconds.
 
-    speed_knots (rad/s) and torque_knots (N m) are gear 1's speed and input torque sampled
-    uniformly over the block (one value: constant); they are linear between knots, and the
-    nominal rotation is their exact integral. Every ``stride``-th step the mesh outputs of
+    speed_knots (rad/s) and torque_knots (N m) are gear 1's speed and input torque at
+    uniformly spaced steps, n_steps / (len - 1) apart (one value: constant); they are linear
+    between knots, and the nominal rotation is their exact integral. The sines of the
+    nominal rotation are re-evaluated exactly every ``resync`` steps (a block: one call of
+    several blocks then computes exactly what one call per block computes). Every ``stride``-th step the mesh outputs of
     the new state go into a row of ``out`` (shape (>= n_steps // stride, NOUT)); ``work``
     is float64 scratch of WORK_SIZE.
 
@@ -381,24 +384,30 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     inv_wrap = 1.0 / wrap
     pitch = P[PITCH1]
     inv_pitch = P[INV_PITCH1]
-    inv_steps = 1.0 / n_steps
+    n_knots = max(speed_knots.shape[0], torque_knots.shape[0])
+    spacing = n_steps // (n_knots - 1) if n_knots > 1 else n_steps
+    inv_spacing = 1.0 / spacing
     inv_dt = 1.0 / dt
     exit_phase = P[ROLL_END] - P[ROLL_REF] - pitch
     events = P[K_CONST] <= 0.0
     rb1, rb2 = P[RB1], P[RB2]
     rows = 0
+    pending = False
     nominal_rotation(angle1, P, rot)
     for step in range(n_steps):
-        f0 = step * inv_steps
-        f1 = (step + 1) * inv_steps
-        w_a = _knot(speed_knots, f0)
-        w_b = _knot(speed_knots, f1)
-        t_a = _knot(torque_knots, f0)
-        t_b = _knot(torque_knots, f1)
+        w_a = _knot(speed_knots, step, spacing, inv_spacing)
+        w_b = _knot(speed_knots, step + 1, spacing, inv_spacing)
+        t_a = _knot(torque_knots, step, spacing, inv_spacing)
+        t_b = _knot(torque_knots, step + 1, spacing, inv_spacing)
         for i in range(NSTATE):
             last[i] = y[i]
         acc = (w_b - w_a) * inv_dt
         derivatives(y, angle1, rot, w_a, acc, t_a, P, table, k, relief, zone, k1, mesh)
+        if pending:
+            for c in range(NOUT):
+                out[rows, c] = mesh[c]
+            rows += 1
+            pending = False
 
         split = math.nan
         if events:
@@ -439,12 +448,15 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             return STATUS_BLOWUP, step, rows, angle1
 
         angle1 = wrap_positive(angle, wrap, inv_wrap)
-        if (step + 1) % RESYNC_STEPS == 0 or angle1 != angle:
+        if (step + 1) % resync == 0 or angle1 != angle:
             nominal_rotation(angle1, P, rot)
 
-        if (step + 1) % stride == 0 and rows < out.shape[0]:
-            derivatives(y, angle1, rot, w_b, acc, t_b, P, table, k, relief, zone, tmp, mesh)
-            for c in range(NOUT):
-                out[rows, c] = mesh[c]
-            rows += 1
+        # A sample is due: the next step's first stage evaluates the mesh at this very state
+        # (outputs do not depend on the input rates), so it is written from there.
+        pending = (step + 1) % stride == 0 and rows < out.shape[0]
+    if pending:
+        derivatives(y, angle1, rot, speed_knots[-1], 0.0, torque_knots[-1], P, table, k, relief, zone, tmp, mesh)
+        for c in range(NOUT):
+            out[rows, c] = mesh[c]
+        rows += 1
     return STATUS_OK, n_steps, rows, angle1

@@ -52,8 +52,11 @@ NSTATE = 20
     INV_M1, INV_M2, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,  # reciprocals: the hot path multiplies
     INV_TABLE_DROLL,
     INV_PITCH1,
+    RIGID_W1, RIGID_W2,  # I1/rb1, I2/rb2: weights of the torsional rigid-body coordinate
+    RIGID_INV_MASS,      # 1 / (I1/rb1^2 + I2/rb2^2)
+    INV_RB1, INV_RB2,
     NPARAM,
-) = range(56)
+) = range(61)
 
 # Output channels, one row per recorded sample.
 (

@@ -123,6 +123,7 @@ class _Topic:
     type_name: str
     qos: str
     count: int = 0
+    hash_string: str = ""
 
 
 @dataclass
@@ -155,19 +156,22 @@ class Rosbag2McapWriter:
         self._last_ns = None
         self.closed = False
 
-    def add_topic(self, topic: str, type_name: str, qos: str = QOS_RELIABLE) -> None:
+    def add_topic(self, topic: str, type_name: str, qos: str = QOS_RELIABLE, definition: str | None = None,
+                  hash_string: str | None = None) -> None:
+        """Register a topic; ``definition`` and ``hash_string`` default to the installed type's."""
         with self._lock:
             if topic in self._topics:
                 return
             if type_name not in self._schemas:
-                self._schemas[type_name] = self._writer.register_schema(
-                    name=type_name, encoding="ros2msg", data=message_definition(type_name).encode()
-                )
+                text = definition if definition is not None else message_definition(type_name)
+                self._schemas[type_name] = self._writer.register_schema(name=type_name, encoding="ros2msg",
+                                                                        data=text.encode())
+            hash_string = hash_string or type_hash(type_name)
             cid = self._writer.register_channel(
                 topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
-                metadata={"offered_qos_profiles": qos, "topic_type_hash": type_hash(type_name)},
+                metadata={"offered_qos_profiles": qos, "topic_type_hash": hash_string},
             )
-            self._topics[topic] = _Topic(cid, type_name, qos)
+            self._topics[topic] = _Topic(cid, type_name, qos, hash_string=hash_string)
 
     def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Add one CDR-serialized message; ``log_time_ns`` is the receive/record time (ns)."""
@@ -220,7 +224,7 @@ class Rosbag2McapWriter:
                     {
                         "topic_metadata": {
                             "name": name, "type": t.type_name, "serialization_format": "cdr",
-                            "offered_qos_profiles": t.qos, "type_description_hash": type_hash(t.type_name),
+                            "offered_qos_profiles": t.qos, "type_description_hash": t.hash_string,
                         },
                         "message_count": t.count,
                     }
@@ -237,3 +241,112 @@ class Rosbag2McapWriter:
         }
         # rosbag2 stores the inner mapping (see ../shared/fixtures/rosbag2/only_topics.mcap)
         return yaml.safe_dump(info["rosbag2_bagfile_information"], sort_keys=False)
+
+
+# -- reading ---------------------------------------------------------------------------------
+class BagError(ValueError):
+    """A recording that cannot serve the request; the message says what it holds instead."""
+
+
+@dataclass(frozen=True)
+class RecordedTopic:
+    name: str
+    type_name: str
+    count: int
+    definition: str
+    hash_string: str
+    qos: str
+
+
+def recorded_topics(path) -> dict[str, RecordedTopic]:
+    """Topics of an MCAP file (also one whose writer was killed: then by a full scan)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        try:
+            summary = reader.get_summary()
+        except McapError:
+            summary = None
+        if summary is not None and summary.channels:
+            counts = summary.statistics.channel_message_counts if summary.statistics else {}
+            out = {}
+            for ch in summary.channels.values():
+                sc = summary.schemas.get(ch.schema_id)
+                out[ch.topic] = RecordedTopic(ch.topic, sc.name if sc else "", counts.get(ch.id, 0),
+                                              sc.data.decode() if sc else "", ch.metadata.get("topic_type_hash", ""),
+                                              ch.metadata.get("offered_qos_profiles", QOS_RELIABLE))
+            return out
+    return _scan_topics(path)
+
+
+def _scan_topics(path) -> dict[str, RecordedTopic]:
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas, channels, counts = {}, {}, {}
+    try:
+        for r in StreamReader(open(path, "rb")).records:
+            if isinstance(r, Schema):
+                schemas[r.id] = r
+            elif isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Message):
+                counts[r.channel_id] = counts.get(r.channel_id, 0) + 1
+    except Exception:  # a truncated tail
+        pass
+    out = {}
+    for ch in channels.values():
+        sc = schemas.get(ch.schema_id)
+        out[ch.topic] = RecordedTopic(ch.topic, sc.name if sc else "", counts.get(ch.id, 0),
+                                      sc.data.decode() if sc else "", ch.metadata.get("topic_type_hash", ""),
+                                      ch.metadata.get("offered_qos_profiles", QOS_RELIABLE))
+    return out
+
+
+def iter_decoded(path, topics):
+    """(topic, log_time_ns, decoded message, raw CDR) of ``topics`` in file order.
+
+    Decoding is driven by the ros2msg schemas in the file (mcap-ros2-support), so any
+    message type works without its package installed.
+    """
+    from mcap.reader import NonSeekingReader
+    from mcap_ros2.decoder import DecoderFactory
+
+    factory = DecoderFactory()
+    decoders = {}
+    with open(path, "rb") as f:
+        reader = NonSeekingReader(f)
+        try:
+            for schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
+                dec = decoders.get(channel.id)
+                if dec is None:
+                    dec = decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+                yield channel.topic, message.log_time, dec(message.data), message.data
+        except Exception as exc:
+            from mcap.exceptions import EndOfFile
+
+            if not isinstance(exc, EndOfFile):
+                raise
+
+
+def field_value(msg, path: str):
+    """Value of a field path such as ``data``, ``velocity[0]`` or ``twist.linear.x``."""
+    value = msg
+    for part in path.split("."):
+        m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)", part)
+        if not m:
+            raise BagError(f"cannot read field path {path!r}")
+        if not hasattr(value, m.group(1)):
+            fields = [k for k in dir(value) if not k.startswith("_") and not callable(getattr(value, k))]
+            raise BagError(f"no field {m.group(1)!r} in {path!r}; fields there: {', '.join(fields)}")
+        value = getattr(value, m.group(1))
+        for idx in re.findall(r"\[(\d+)\]", m.group(2)):
+            i = int(idx)
+            if i >= len(value):
+                raise IndexError(i)
+            value = value[i]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise BagError(f"field {path!r} is {type(value).__name__}, not a number")
+    return float(value)

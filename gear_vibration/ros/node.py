@@ -33,7 +33,8 @@ from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
 from ..config import ConfigError, load_config
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
 from ..model import GearPair
-from ..online import OnlineTwin
+from ..online import InputGate, OnlineTwin
+from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
 
 RPM = math.pi / 30.0
 DEFAULT_PARAMS = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
@@ -95,8 +96,6 @@ class TwinNode(Node):
         self.pair = GearPair.from_config(cfg, self.p["relief"])
         self.twin = OnlineTwin(self.pair, 1.0 / self.p["block_rate"], self.p["output_rate"],
                                self.p["summary_window"], self.p["mesh_orders"])
-        from ..online import InputGate
-
         self.gate = InputGate(self.p["max_speed"] * RPM, self.p["max_torque"], stale_after=self.p["stale_after"])
         self.speed_scale = RPM if self.p["speed_unit"] == "rpm" else 1.0
         self.frame = f"{self.pair.geometry.z1}x{self.pair.geometry.z2}/{self.pair.relief_name}"
@@ -127,8 +126,8 @@ class TwinNode(Node):
             "summary": self.pub_summary.topic_name,
         }
         if self.bag:
-            self.bag.add_topic(self.topics["prediction"], "gear_vibration_msgs/msg/MeshPredictionBlock", QOS_RELIABLE)
-            self.bag.add_topic(self.topics["summary"], "gear_vibration_msgs/msg/VibrationSummary", QOS_RELIABLE)
+            self.bag.add_topic(self.topics["prediction"], PREDICTION_TYPE, QOS_RELIABLE)
+            self.bag.add_topic(self.topics["summary"], SUMMARY_TYPE, QOS_RELIABLE)
             self.bag.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", QOS_RELIABLE)
 
         if self.p["input_type"] == "float64":
@@ -242,52 +241,21 @@ class TwinNode(Node):
                 self._publish_summary(start)
                 next_summary = twin.time + 1.0 / self.p["summary_rate"]
 
-    def _stamp(self, seconds: float):
-        from builtin_interfaces.msg import Time
-
-        ns = int(round(seconds * 1e9))
-        return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-
     def _publish(self, publisher, topic: str, msg) -> None:
         publisher.publish(msg)
         if self.bag:
             self.bag.write(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
 
     def _publish_block(self, b, start: float) -> None:
-        msg = MeshPredictionBlock()
-        msg.header.stamp = self._stamp(start + b.start_time)
-        msg.header.frame_id = self.frame
-        msg.sample_period = b.sample_period
-        msg.input_speed = float(b.speed)
-        msg.input_torque = float(b.torque)
-        msg.mesh_force = b.force.tolist()
-        msg.dte = b.dte.tolist()
-        msg.mesh_stiffness = b.stiffness.tolist()
-        msg.contact_state = b.case.tolist()
-        self._publish(self.pub_block, self.topics["prediction"], msg)
+        self._publish(self.pub_block, self.topics["prediction"], block_message(b, start, self.frame))
         self.published["prediction"] += 1
 
     def _publish_summary(self, start: float) -> None:
         s = self.twin.summary()
         if not s:
             return
-        msg = VibrationSummary()
-        msg.header.stamp = self._stamp(start + self.twin.time)
-        msg.header.frame_id = self.frame
-        msg.window = s["window"]
-        msg.input_speed = s["speed"]
-        msg.input_torque = s["torque"]
-        msg.mesh_frequency = s["mesh_frequency"]
-        msg.mesh_force_mean = s["mean_force"]
-        msg.mesh_force_peak_to_peak = s["p2p_force"]
-        msg.dte_rms = s["dte_rms"]
-        msg.separation_fraction = s["separation_fraction"]
-        msg.back_contact_fraction = s["back_contact_fraction"]
-        msg.mesh_order_amplitudes = [float(a) for a in s["orders"]]
-        msg.real_time_factor = min(self.twin.real_time_factor, 1e9)
-        msg.overruns = self.overruns
-        msg.rejected_inputs = self.gate.total_rejected
-        msg.blowups = self.twin.blowups
+        msg = summary_message(s, start + self.twin.time, self.frame, real_time_factor=self.twin.real_time_factor,
+                              overruns=self.overruns, rejected=self.gate.total_rejected, blowups=self.twin.blowups)
         self._publish(self.pub_summary, self.topics["summary"], msg)
         self.published["summary"] += 1
 

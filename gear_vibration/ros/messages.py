@@ -1,0 +1,53 @@
+"""The twin's ROS messages from its blocks and summaries (shared by the node and the replay)."""
+
+from __future__ import annotations
+
+from builtin_interfaces.msg import Time
+
+from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
+
+PREDICTION_TYPE = "gear_vibration_msgs/msg/MeshPredictionBlock"
+SUMMARY_TYPE = "gear_vibration_msgs/msg/VibrationSummary"
+
+
+def stamp(seconds: float) -> Time:
+    ns = int(round(seconds * 1e9))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def block_message(block, start: float, frame: str) -> MeshPredictionBlock:
+    """A MeshPredictionBlock of an online.Block whose twin started at ``start`` (s, clock time)."""
+    msg = MeshPredictionBlock()
+    msg.header.stamp = stamp(start + block.start_time)
+    msg.header.frame_id = frame
+    msg.sample_period = block.sample_period
+    msg.input_speed = float(block.speed)
+    msg.input_torque = float(block.torque)
+    msg.mesh_force = block.force.tolist()
+    msg.dte = block.dte.tolist()
+    msg.mesh_stiffness = block.stiffness.tolist()
+    msg.contact_state = block.case.tolist()
+    return msg
+
+
+def summary_message(s: dict, at: float, frame: str, *, real_time_factor: float, overruns: int, rejected: int,
+                    blowups: int) -> VibrationSummary:
+    """A VibrationSummary of OnlineTwin.summary() at clock time ``at`` (s)."""
+    msg = VibrationSummary()
+    msg.header.stamp = stamp(at)
+    msg.header.frame_id = frame
+    msg.window = s["window"]
+    msg.input_speed = s["speed"]
+    msg.input_torque = s["torque"]
+    msg.mesh_frequency = s["mesh_frequency"]
+    msg.mesh_force_mean = s["mean_force"]
+    msg.mesh_force_peak_to_peak = s["p2p_force"]
+    msg.dte_rms = s["dte_rms"]
+    msg.separation_fraction = s["separation_fraction"]
+    msg.back_contact_fraction = s["back_contact_fraction"]
+    msg.mesh_order_amplitudes = [float(a) for a in s["orders"]]
+    msg.real_time_factor = min(real_time_factor, 1e9)
+    msg.overruns = overruns
+    msg.rejected_inputs = rejected
+    msg.blowups = blowups
+    return msg
