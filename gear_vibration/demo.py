@@ -27,7 +27,8 @@ def _spawn(args, env, log):
                             stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def _wait_for(path: Path, text: str, timeout: float) -> bool:
+def wait_for_log(path: Path, text: str, timeout: float) -> bool:
+    """Wait until a process's log holds ``text`` (e.g. the node's start-up line)."""
     end = time.time() + timeout
     while time.time() < end:
         if path.exists() and text in path.read_text():
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
     node = _spawn(["node", "--ros-args", "-p", f"mcap_path:={mcap}", "-p", f"rrd_path:={rrd}",
                    "-p", f"relief:={args.relief}"], env, out / "node.log")
     try:
-        if not _wait_for(out / "node.log", "twin of", 120):
+        if not wait_for_log(out / "node.log", "twin of", 120):
             print((out / "node.log").read_text(), file=sys.stderr)
             return 1
         time.sleep(1.0)

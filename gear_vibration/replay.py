@@ -211,43 +211,45 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     switch = sys.getswitchinterval()
     sys.setswitchinterval(1e-4)
     thread.start()
-    twin = new_twin()
-    segments = plan_blocks(times, kinds, values, gate, twin.block_duration, max_gap, gap, report)
-    raw.sort(key=lambda r: r[1])
-    raw_i = 0
-    bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
-               bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
-    chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
-    for seg_index, (start, plan) in enumerate(segments):
-        if seg_index:
-            twin = new_twin()
-        next_summary = 0.0
-        for c0 in range(0, len(plan), chunk):
-            part = plan[c0:c0 + chunk]
-            results = twin.advance_many([p[0] for p in part], [p[1] for p in part])
-            t_block = twin.time - len(part) * twin.block_duration
-            for result, (w, t, rejected) in zip(results, part):
-                t_block += twin.block_duration
-                t_end = start + t_block
-                while raw_i < len(raw) and raw[raw_i][1] * 1e-9 <= t_end:
-                    out.put(("raw", raw[raw_i]))
-                    raw_i += 1
-                summary = None
-                if t_block >= next_summary:
-                    summary = twin.summary_at(t_block)
-                    next_summary = t_block + 1.0 / summary_rate
-                # Serializing and writing run on another thread while the kernel (GIL
-                # released) computes the next chunk.
-                out.put(("block", (result, start, t_block, summary, twin.real_time_factor, rejected,
-                                   twin.blowups, (w, t))))
-                report.blocks += 1
-                report.simulated += twin.block_duration
-                bar.update(twin.block_duration)
-            report.blowups = max(report.blowups, twin.blowups)
-    bar.close()
-    out.put(None)
-    thread.join()
-    sys.setswitchinterval(switch)
+    try:
+        twin = new_twin()
+        segments = plan_blocks(times, kinds, values, gate, twin.block_duration, max_gap, gap, report)
+        raw.sort(key=lambda r: r[1])
+        raw_i = 0
+        bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
+                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
+        chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
+        for seg_index, (start, plan) in enumerate(segments):
+            if seg_index:
+                twin = new_twin()
+            next_summary = 0.0
+            for c0 in range(0, len(plan), chunk):
+                part = plan[c0:c0 + chunk]
+                results = twin.advance_many([p[0] for p in part], [p[1] for p in part])
+                t_block = twin.time - len(part) * twin.block_duration
+                for result, (w, t, rejected) in zip(results, part):
+                    t_block += twin.block_duration
+                    t_end = start + t_block
+                    while raw_i < len(raw) and raw[raw_i][1] * 1e-9 <= t_end:
+                        out.put(("raw", raw[raw_i]))
+                        raw_i += 1
+                    summary = None
+                    if t_block >= next_summary:
+                        summary = twin.summary_at(t_block)
+                        next_summary = t_block + 1.0 / summary_rate
+                    # Serializing and writing run on another thread while the kernel (GIL
+                    # released) computes the next chunk.
+                    out.put(("block", (result, start, t_block, summary, twin.real_time_factor, rejected,
+                                       twin.blowups, (w, t))))
+                    report.blocks += 1
+                    report.simulated += twin.block_duration
+                    bar.update(twin.block_duration)
+                report.blowups = max(report.blowups, twin.blowups)
+        bar.close()
+    finally:
+        out.put(None)
+        thread.join()
+        sys.setswitchinterval(switch)
     bag.close()
     if rerun:
         rerun.close()

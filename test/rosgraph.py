@@ -18,6 +18,8 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
+from gear_vibration.demo import wait_for_log  # noqa: F401 (re-exported for the tests)
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -47,16 +49,6 @@ def stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 20.0) -> in
         proc.kill()
         proc.wait()
         raise
-
-
-def wait_for_log(path, text: str, timeout: float) -> bool:
-    """Wait until a process's log holds ``text`` (e.g. the node's start-up line)."""
-    end = time.time() + timeout
-    while time.time() < end:
-        if path.exists() and text in path.read_text():
-            return True
-        time.sleep(0.1)
-    return False
 
 
 class Listener:

@@ -39,15 +39,17 @@ def test_replay_of_live_telemetry_equals_what_the_node_published(tmp_path):
                 tmp_path / "rig.log")
     assert rig.wait(timeout=30) == 0
     assert stop(node) == 0
-    assert "overruns" not in (tmp_path / "node.log").read_text() or ", 0 overruns" in (tmp_path / "node.log").read_text()
+    log = (tmp_path / "node.log").read_text()
+    # a node that fell behind (start-up on a loaded machine) used later inputs for some blocks
+    assert ", 0 overruns" in log and "skipping" not in log, log[-1500:]
     out = tmp_path / "replayed.mcap"
     report = replay(live, out, speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"), progress=False)
     published, replayed = _blocks(live), _blocks(out)
     # the live node kept predicting on held inputs after the rig stopped; compare the rig's time
     n = min(len(published), len(replayed)) - 2
     assert n > 150
-    for a, b in zip(published[:n], replayed[:n]):
-        assert a.input_speed == b.input_speed and a.input_torque == b.input_torque
+    for k, (a, b) in enumerate(zip(published[:n], replayed[:n])):
+        assert (a.input_speed, a.input_torque) == (b.input_speed, b.input_torque), k
         assert list(a.mesh_force) == list(b.mesh_force)
         assert list(a.dte) == list(b.dte)
         assert list(a.contact_state) == list(b.contact_state)
