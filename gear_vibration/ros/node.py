@@ -314,6 +314,9 @@ def _with_default_params(args: list[str]) -> list[str]:
 
 def main(argv=None) -> int:
     args = _with_default_params(list(sys.argv if argv is None else argv))
+    # The twin's thread runs the kernel with the GIL released; let it take the GIL back
+    # quickly from the executor's callbacks instead of waiting out the 5 ms default.
+    sys.setswitchinterval(2e-4)
     rclpy.init(args=args)
     # Ctrl-C and SIGTERM end the spin loop; the files are then closed in order.
     stop = threading.Event()
