@@ -28,15 +28,17 @@ def _blocks(path, topic="/gear_vibration/prediction"):
 def test_replay_of_live_telemetry_equals_what_the_node_published(tmp_path):
     """The node records its inputs as it received them; replaying them gives its predictions.
 
-    Tolerance: none. At constant rig inputs every block of the live node and of the replay
-    sees the same inputs, so the same kernel produces the same numbers to the last bit.
+    Tolerance: none. The node takes, for each block, the inputs received up to the block's
+    end and logs each with its receive time; the replay takes the recorded inputs by the
+    same rule, so during a run-up too every block sees the same inputs and the same kernel
+    gives the same numbers to the last bit.
     """
     domain = new_domain()
     live = tmp_path / "live.mcap"
     node = start(["node", "--ros-args", "-p", f"mcap_path:={live}"], domain, tmp_path / "node.log")
     assert wait_for_log(tmp_path / "node.log", "twin of", 60)
-    rig = start(["rig", "--profile", "constant", "--speed", "3500", "--torque", "2000", "--duration", "5"], domain,
-                tmp_path / "rig.log")
+    rig = start(["rig", "--profile", "runup", "--start", "1000", "--speed", "4000", "--torque", "2000",
+                 "--ramp", "5", "--duration", "5"], domain, tmp_path / "rig.log")
     assert rig.wait(timeout=30) == 0
     assert stop(node) == 0
     log = (tmp_path / "node.log").read_text()
@@ -45,8 +47,8 @@ def test_replay_of_live_telemetry_equals_what_the_node_published(tmp_path):
     out = tmp_path / "replayed.mcap"
     report = replay(live, out, speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"), progress=False)
     published, replayed = _blocks(live), _blocks(out)
-    # the live node kept predicting on held inputs after the rig stopped; compare the rig's time
-    n = min(len(published), len(replayed)) - 2
+    # (the node went on predicting on held inputs after the rig stopped, until stopped itself)
+    n = min(len(published), len(replayed))
     assert n > 150
     for k, (a, b) in enumerate(zip(published[:n], replayed[:n])):
         assert (a.input_speed, a.input_torque) == (b.input_speed, b.input_torque), k

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import deque
 import signal
 import sys
 import threading
@@ -101,9 +102,7 @@ class TwinNode(Node):
         self.frame = f"{self.pair.geometry.z1}x{self.pair.geometry.z2}/{self.pair.relief_name}"
 
         self.lock = threading.Lock()
-        self.speed = None
-        self.torque = None
-        self.last_input = None  # node time (s) of the last accepted input
+        self.pending = deque()  # accepted inputs (receive time s, 0 speed / 1 torque, value)
         self.stale_periods = 0
         self.overruns = 0
         self.skipped = 0.0
@@ -153,40 +152,53 @@ class TwinNode(Node):
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _record(self, topic: str, msg) -> None:
+    def _record(self, topic: str, msg) -> float:
+        """Log a received input; return its receive time (s), the time the twin uses it by."""
+        ns = self.get_clock().now().nanoseconds
         if self.bag:
-            self.bag.write(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
+            self.bag.write(topic, serialize_message(msg), ns)
+        return ns * 1e-9
 
     def _on_speed(self, msg: Float64) -> None:
-        self._record(self.p["speed_topic"], msg)
-        self._accept_speed(msg.data * self.speed_scale if math.isfinite(msg.data) else msg.data, None)
+        t = self._record(self.p["speed_topic"], msg)
+        self._accept(0, msg.data * self.speed_scale if math.isfinite(msg.data) else msg.data, None, t)
 
     def _on_torque(self, msg: Float64) -> None:
-        self._record(self.p["torque_topic"], msg)
-        self._accept_torque(msg.data, None)
+        t = self._record(self.p["torque_topic"], msg)
+        self._accept(1, msg.data, None, t)
 
     def _on_joint_state(self, msg: JointState) -> None:
-        self._record(self.p["joint_topic"], msg)
+        t = self._record(self.p["joint_topic"], msg)
         i = self.p["joint_index"]
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-        age = self._now() - stamp if stamp > 0 else None
+        age = t - stamp if stamp > 0 else None
         if i < len(msg.velocity):
             v = msg.velocity[i]
-            self._accept_speed(v * self.speed_scale if math.isfinite(v) else v, age)
+            self._accept(0, v * self.speed_scale if math.isfinite(v) else v, age, t)
         if i < len(msg.effort):
-            self._accept_torque(msg.effort[i], age)
+            self._accept(1, msg.effort[i], age, t)
 
-    def _accept_speed(self, value: float, age) -> None:
+    def _accept(self, kind: int, value: float, age, t: float) -> None:
+        """Gate a speed (kind 0) or torque (kind 1) sample received at node time t (s)."""
         with self.lock:
-            if self.gate.speed(value, age):
-                self.speed = value
-                self.last_input = self._now()
+            ok = self.gate.speed(value, age) if kind == 0 else self.gate.torque(value, age)
+            if ok:
+                self.pending.append((t, kind, value))
 
-    def _accept_torque(self, value: float, age) -> None:
+    def _take_inputs(self, current: list, until: float | None, both: bool = False):
+        """Apply accepted inputs received up to ``until`` (s) to current = [speed, torque, t_last].
+
+        With ``both``, stop at the sample that makes speed and torque known (the twin starts
+        there). The replay takes the recorded inputs by the same rule, so it reproduces the
+        node's blocks.
+        """
         with self.lock:
-            if self.gate.torque(value, age):
-                self.torque = value
-                self.last_input = self._now()
+            while self.pending and (until is None or self.pending[0][0] <= until):
+                t, kind, value = self.pending.popleft()
+                current[kind] = value
+                current[2] = t
+                if both and current[0] is not None and current[1] is not None:
+                    break
 
     # -- the twin's thread ------------------------------------------------------------------
     def _run(self) -> None:
@@ -196,16 +208,17 @@ class TwinNode(Node):
         next_summary = 0.0
         injected = False
         stale = False
+        current = [None, None, None]  # speed (rad/s), torque (N m), receive time of the last (s)
         while self.running and rclpy.ok():
-            with self.lock:
-                speed, torque, last = self.speed, self.torque, self.last_input
             now = self._now()
-            if speed is None or torque is None:
-                time.sleep(0.005)
-                continue
             if start is None:
-                start = now - twin.time
+                self._take_inputs(current, None, both=True)
+                if current[0] is None or current[1] is None:
+                    time.sleep(0.005)
+                    continue
+                start = current[2] - twin.time
                 self.state = "running"
+            last = current[2]
             is_stale = now - last > self.p["stale_after"]
             if is_stale and not stale:
                 self.stale_periods += 1
@@ -228,6 +241,8 @@ class TwinNode(Node):
             if self.p["inject_blowup_after"] > 0 and not injected and twin.time >= self.p["inject_blowup_after"]:
                 twin.inject_blowup()
                 injected = True
+            self._take_inputs(current, target)
+            speed, torque = current[0], current[1]
             result = twin.advance(speed, torque)
             if result.blown_up:
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")

@@ -5,6 +5,8 @@ float64 sample_period        # s, between consecutive samples
 float64 input_speed          # rad/s, gear 1 (input) speed at the end of the block
 float64 input_torque         # N m, input torque T1 at the end of the block
 float64[] mesh_force         # N, mesh force F_m; < 0 back-side contact, 0 tooth separation
-float64[] dte                # m, dynamic transmission error along the line of action
+float64[] dte                # m, dynamic transmission error along the line of action, from the middle of
+                             #   the backlash gap: drive flanks touch when it exceeds the dynamic backlash
+                             #   (0.2 mm nominal), back flanks below minus it
 float64[] mesh_stiffness     # N/m, effective mesh stiffness (load sharing between pairs)
 int8[] contact_state         # 0 no contact; +1..+5 drive-side case of MODEL.md §4; -1..-5 back side
