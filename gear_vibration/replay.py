@@ -266,7 +266,7 @@ def plan_blocks(times, kinds, values, gate: InputGate, block: float, max_gap: fl
     segments = []
     current = [None, None]
     i, n = 0, len(times)
-    start, plan, k = None, [], 0
+    start, plan, elapsed = None, [], 0.0
     last_input_t = None
     gap_open = False
     while True:
@@ -277,9 +277,9 @@ def plan_blocks(times, kinds, values, gate: InputGate, block: float, max_gap: fl
                 i += 1
             if current[0] is None or current[1] is None:
                 break
-            start, plan, k = last_input_t, [], 0
+            start, plan, elapsed = last_input_t, [], 0.0
             segments.append((start, plan))
-        t_end = start + (k + 1) * block
+        t_end = start + elapsed + block  # the very floating-point sum the node forms
         if i >= n and t_end > times[-1] * 1e-9 + block:
             break
         if i < n and times[i] * 1e-9 - last_input_t > max_gap and t_end - last_input_t > max_gap:
@@ -296,7 +296,7 @@ def plan_blocks(times, kinds, values, gate: InputGate, block: float, max_gap: fl
             gap_open = False
             i += 1
         plan.append((current[0], current[1], gate.total_rejected))
-        k += 1
+        elapsed += block
     return segments
 
 

@@ -152,38 +152,41 @@ class TwinNode(Node):
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _record(self, topic: str, msg) -> float:
-        """Log a received input; return its receive time (s), the time the twin uses it by."""
-        ns = self.get_clock().now().nanoseconds
-        if self.bag:
-            self.bag.write(topic, serialize_message(msg), ns)
-        return ns * 1e-9
-
     def _on_speed(self, msg: Float64) -> None:
-        t = self._record(self.p["speed_topic"], msg)
-        self._accept(0, msg.data * self.speed_scale if math.isfinite(msg.data) else msg.data, None, t)
+        value = msg.data * self.speed_scale if math.isfinite(msg.data) else msg.data
+        self._receive(self.p["speed_topic"], msg, [(0, value)], None)
 
     def _on_torque(self, msg: Float64) -> None:
-        t = self._record(self.p["torque_topic"], msg)
-        self._accept(1, msg.data, None, t)
+        self._receive(self.p["torque_topic"], msg, [(1, msg.data)], None)
 
     def _on_joint_state(self, msg: JointState) -> None:
-        t = self._record(self.p["joint_topic"], msg)
         i = self.p["joint_index"]
-        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-        age = t - stamp if stamp > 0 else None
+        samples = []
         if i < len(msg.velocity):
             v = msg.velocity[i]
-            self._accept(0, v * self.speed_scale if math.isfinite(v) else v, age, t)
+            samples.append((0, v * self.speed_scale if math.isfinite(v) else v))
         if i < len(msg.effort):
-            self._accept(1, msg.effort[i], age, t)
+            samples.append((1, msg.effort[i]))
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        self._receive(self.p["joint_topic"], msg, samples, stamp if stamp > 0 else None)
 
-    def _accept(self, kind: int, value: float, age, t: float) -> None:
-        """Gate a speed (kind 0) or torque (kind 1) sample received at node time t (s)."""
+    def _receive(self, topic: str, msg, samples, stamp) -> None:
+        """Gate speed (kind 0) and torque (kind 1) samples of a message and queue the good ones.
+
+        The receive time is read and the samples queued under the lock the twin's thread
+        takes them by, so a block gets exactly the inputs received up to its end; the MCAP
+        gets the same receive time, which is what makes a replay reproduce the node.
+        """
         with self.lock:
-            ok = self.gate.speed(value, age) if kind == 0 else self.gate.torque(value, age)
-            if ok:
-                self.pending.append((t, kind, value))
+            ns = self.get_clock().now().nanoseconds
+            t = ns * 1e-9
+            age = t - stamp if stamp is not None else None
+            for kind, value in samples:
+                ok = self.gate.speed(value, age) if kind == 0 else self.gate.torque(value, age)
+                if ok:
+                    self.pending.append((t, kind, value))
+        if self.bag:
+            self.bag.write(topic, serialize_message(msg), ns)
 
     def _take_inputs(self, current: list, until: float | None, both: bool = False):
         """Apply accepted inputs received up to ``until`` (s) to current = [speed, torque, t_last].
