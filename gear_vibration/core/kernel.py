@@ -239,8 +239,8 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zo
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _knot(values, step, spacing, inv_spacing):
-    """Input at ``step`` from knots every ``spacing`` steps, linear between them.
+def _knot(values, segment, position, inv_spacing):
+    """Input ``position`` steps into knot interval ``segment``, linear between the knots.
 
     Integer positions make a call over several blocks interpolate exactly as one call per
     block would; v0 + (v1 - v0) w returns v0 exactly when the knots are equal.
@@ -248,11 +248,9 @@ def _knot(values, step, spacing, inv_spacing):
     m = values.shape[0]
     if m == 1:
         return values[0]
-    i = step // spacing
-    if i >= m - 1:
+    if segment >= m - 1:
         return values[m - 1]
-    w = (step - i * spacing) * inv_spacing
-    return values[i] + (values[i + 1] - values[i]) * w
+    return values[segment] + (values[segment + 1] - values[segment]) * (position * inv_spacing)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
@@ -394,11 +392,14 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     rows = 0
     pending = False
     nominal_rotation(angle1, P, rot)
+    seg_a, pos_a = 0, 0  # knot interval and steps into it, kept without integer division
     for step in range(n_steps):
-        w_a = _knot(speed_knots, step, spacing, inv_spacing)
-        w_b = _knot(speed_knots, step + 1, spacing, inv_spacing)
-        t_a = _knot(torque_knots, step, spacing, inv_spacing)
-        t_b = _knot(torque_knots, step + 1, spacing, inv_spacing)
+        seg_b, pos_b = (seg_a, pos_a + 1) if pos_a + 1 < spacing else (seg_a + 1, 0)
+        w_a = _knot(speed_knots, seg_a, pos_a, inv_spacing)
+        w_b = _knot(speed_knots, seg_b, pos_b, inv_spacing)
+        t_a = _knot(torque_knots, seg_a, pos_a, inv_spacing)
+        t_b = _knot(torque_knots, seg_b, pos_b, inv_spacing)
+        seg_a, pos_a = seg_b, pos_b
         for i in range(NSTATE):
             last[i] = y[i]
         acc = (w_b - w_a) * inv_dt
@@ -433,10 +434,10 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             angle = _rk4(y, angle, rot, w_s, w_b, t_s, t_b, dt - split, k1, P, table, ws)
         _remove_rigid_rotation(y, P)
 
-        bad = False
+        total = 0.0
         for i in range(NSTATE):
-            if not math.isfinite(y[i]):
-                bad = True
+            total += y[i]
+        bad = not math.isfinite(total)  # a NaN or inf anywhere makes the sum non-finite
         torsion = rb1 * y[4] + rb2 * y[9]
         if abs(torsion) > limit or abs(y[0]) > limit or abs(y[1]) > limit:
             bad = True
