@@ -190,7 +190,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 return
             kind, item = item
             if kind == "raw":
-                bag.write(item[0], item[2], item[1])
+                for topic, t_ns, data in item:
+                    bag.write(topic, data, t_ns)
                 continue
             result, t_start, t_now, summary, rtf, rejected, blowups, inputs = item
             msg = block_message(result, t_start, frame)
@@ -230,9 +231,11 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 for result, (w, t, rejected) in zip(results, part):
                     t_block += twin.block_duration
                     t_end = start + t_block
+                    first = raw_i
                     while raw_i < len(raw) and raw[raw_i][1] * 1e-9 <= t_end:
-                        out.put(("raw", raw[raw_i]))
                         raw_i += 1
+                    if raw_i > first:
+                        out.put(("raw", raw[first:raw_i]))
                     summary = None
                     if t_block >= next_summary:
                         summary = twin.summary_at(t_block)
