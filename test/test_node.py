@@ -2,6 +2,7 @@
 
 import math
 import re
+import signal
 import time
 
 import numpy as np
@@ -250,8 +251,10 @@ def test_sim_time_clock_drives_the_twin(tmp_path):
     from builtin_interfaces.msg import Time
 
     domain = new_domain()
+    mcap = tmp_path / "sim.mcap"
     with listener(domain) as ls:
-        node = start(["node", "--ros-args", "-p", "use_sim_time:=true"], domain, tmp_path / "node.log")
+        node = start(["node", "--ros-args", "-p", "use_sim_time:=true", "-p", f"mcap_path:={mcap}"], domain,
+                     tmp_path / "node.log")
         clock = ls.publisher(Clock, "/clock", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         speed, torque = ls.publisher(Float64, "/rig/speed"), ls.publisher(Float64, "/rig/torque")
         assert wait_for_log(tmp_path / "node.log", "twin of", 60)
@@ -263,8 +266,11 @@ def test_sim_time_clock_drives_the_twin(tmp_path):
             speed.publish(Float64(data=1500.0))
             torque.publish(Float64(data=TORQUE))
             time.sleep(0.005)
-        assert stop(node) == 0
+        assert stop(node, sig=signal.SIGTERM) == 0  # SIGTERM too closes the files cleanly
         blocks, received = list(ls.blocks), np.array(ls.received_at)
+    with open(mcap, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None and {m.name for m in reader.iter_metadata()} == {"rosbag2"}
     assert len(blocks) > 20, (tmp_path / "node.log").read_text()[-2000:]
     stamps = np.array([b.header.stamp.sec + b.header.stamp.nanosec * 1e-9 for b in blocks])
     assert sim0 <= stamps[0] and stamps[-1] <= sim0 + 2.6
