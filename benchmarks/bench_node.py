@@ -14,9 +14,7 @@ and measures, from one run:
 from __future__ import annotations
 
 import argparse
-import os
 import signal
-import subprocess
 import sys
 import tempfile
 import time

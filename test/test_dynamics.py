@@ -1,7 +1,6 @@
 """The 10-DOF dynamics: balance laws, linearization, free vibration, energy, convergence."""
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest

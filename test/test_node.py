@@ -173,6 +173,9 @@ def test_sigkill_leaves_every_completed_chunk_readable(tmp_path):
                     blocks.append(deserialize_message(message.data, MeshPredictionBlock))
         except Exception as exc:  # the unfinished file ends without summary and footer
             error = exc
+    from mcap.exceptions import EndOfFile
+
+    assert error is None or isinstance(error, EndOfFile), error  # a cut-off tail, nothing corrupt
     # Chunks are flushed at least every second: all blocks but those of the last second or
     # so before the kill were in completed chunks, and all of them read back, in order.
     stamps = np.array([b.header.stamp.sec + b.header.stamp.nanosec * 1e-9 for b in blocks])

@@ -1,7 +1,5 @@
 """Offline replay of rosbag2 MCAP telemetry."""
 
-import re
-import time
 
 import numpy as np
 import pytest
@@ -14,7 +12,7 @@ from gear_vibration.io.bag import QOS_BEST_EFFORT, BagError, Rosbag2McapWriter
 from gear_vibration.io.rerun_log import read_series
 from gear_vibration.replay import Source, replay
 from gear_vibration.ros.telemetry import write_rig_bag
-from rosgraph import listener, new_domain, start, stop, wait_for_log
+from rosgraph import new_domain, start, stop, wait_for_log
 
 
 def _blocks(path, topic="/gear_vibration/prediction"):

@@ -1,7 +1,6 @@
 """Mesh-order spectra recover known harmonics exactly."""
 
 import numpy as np
-import pytest
 
 from gear_vibration.analysis.spectrum import mesh_order_amplitudes
 

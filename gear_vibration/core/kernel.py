@@ -14,23 +14,22 @@ gradient, Q_k = -F_m df/dq_k (MODEL.md §5, "Signs"):
   the centre-line motion twice and pull the centres together in back-side contact, so it
   is left out here (README, model section).
 
-The kernel imports nothing but numba, numpy and math, allocates nothing in its step loop
+The kernel imports nothing but numba and math, allocates nothing in its step loop
 and is driven through :func:`run_block`.
 """
 
 import math
 
-import numpy as np
 from numba import njit
 
 from .layout import (
-    ACOS_C1, ACOS_C2, ACOS_C3, ALPHA_REF, ALPHA_T, COS_REF, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,
-    INV_M1, INV_M2, INV_PITCH1, INV_RB1, INV_RB2, K_CONST, RIGID_INV_MASS, RIGID_W1, RIGID_W2, BACKLASH, BLOWUP, CB1, CB2, CD, COS_AT, CR1, CR2, ECC1, ECC2, GYRO,
-    INV_ALPHA_T, MESH_ROLL_START, MESH_SHIFT, NMESH, ROLL_END, SIN_AT,
-    IR1, IR2, IZ1, IZ2, KB1, KB2, KR1, KR2, M1, M2, MESH_MASS, MESH_XI, NOUT, NSTATE,
-    OUT_BACKLASH, OUT_CASE, OUT_CENTER, OUT_DEFLECTION, OUT_DTE, OUT_FORCE, OUT_PRESSURE,
-    OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2, ROLL_REF, STATUS_BLOWUP, STATUS_OK,
-    TAU, TIP2_REACH, WRAP1,
+    ACOS_C1, ACOS_C2, ACOS_C3, ALPHA_REF, ALPHA_T, BACKLASH, BLOWUP, CB1, CB2, CD, COS_AT, COS_REF,
+    CR1, CR2, ECC1, ECC2, GYRO, INV_ALPHA_T, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2, INV_M1, INV_M2,
+    INV_PITCH1, INV_RB1, INV_RB2, IZ1, IZ2, KB1, KB2, KR1, KR2, K_CONST, MESH_MASS, MESH_ROLL_START,
+    MESH_SHIFT, MESH_XI, NMESH, NOUT, NSTATE, OUT_BACKLASH, OUT_CASE, OUT_CENTER, OUT_DEFLECTION,
+    OUT_DTE, OUT_FORCE, OUT_PRESSURE, OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2,
+    RIGID_INV_MASS, RIGID_W1, RIGID_W2, ROLL_END, ROLL_REF, SIN_AT, STATUS_BLOWUP, STATUS_OK, TAU,
+    TIP2_REACH, WRAP1,
 )
 from .mesh import (
     MAX_PAIRS, contact_case, load_sharing, pairs_in_contact, small_deflection_stiffness,

@@ -16,7 +16,6 @@ from .layout import (
     RELIEF_AMT,
     RELIEF_LEN,
     ROLL_END,
-    TABLE_DROLL,
     TABLE_ROLL0,
 )
 

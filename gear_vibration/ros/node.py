@@ -11,7 +11,6 @@ Run: ``gear-vibration node [--ros-args -p name:=value ...]``; parameters default
 from __future__ import annotations
 
 import math
-import os
 from collections import deque
 import signal
 import sys
