@@ -117,6 +117,12 @@ class OnlineTwin:
         # load (or compile) the kernel now, not on the first real-time block
         Stepper(pair, initial_torque).step(self.stride, 0.0, initial_torque, self.stride, resync=self.steps)
 
+    def start(self, speed: float, torque: float) -> None:
+        """Join a machine already running at ``speed`` (rad/s) and ``torque`` (N m): static
+        equilibrium under that torque and no ramp from standstill in the first block."""
+        self.stepper.state = self.pair.static_state(torque, self.stepper.angle)
+        self.speed, self.torque = float(speed), float(torque)
+
     def inject_blowup(self) -> None:
         """Fault injection: poison the state before the next block (tests the recovery path)."""
         self._poison = True

@@ -220,9 +220,10 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
         bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
         chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
-        for seg_index, (start, plan) in enumerate(segments):
+        for seg_index, (start, initial, plan) in enumerate(segments):
             if seg_index:
                 twin = new_twin()
+            twin.start(*initial)  # as the node: join the machine at its first inputs
             next_summary = 0.0
             for c0 in range(0, len(plan), chunk):
                 part = plan[c0:c0 + chunk]
@@ -262,10 +263,10 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
 
 
 def plan_blocks(times, kinds, values, gate: InputGate, block: float, max_gap: float, gap: str,
-                report: ReplayReport) -> list[tuple[float, list[tuple[float, float]]]]:
-    """The node's view of the timeline: per segment, its start time (s) and the (speed,
-    torque, inputs rejected so far) each block ends with, taking every input up to the
-    block's end through ``gate``."""
+                report: ReplayReport) -> list[tuple[float, tuple[float, float], list[tuple[float, float, int]]]]:
+    """The node's view of the timeline: per segment, its start time (s), the (speed, torque)
+    it starts from, and the (speed, torque, inputs rejected so far) each block ends with,
+    taking every input up to the block's end through ``gate``."""
     segments = []
     current = [None, None]
     i, n = 0, len(times)
@@ -281,7 +282,7 @@ def plan_blocks(times, kinds, values, gate: InputGate, block: float, max_gap: fl
             if current[0] is None or current[1] is None:
                 break
             start, plan, elapsed = last_input_t, [], 0.0
-            segments.append((start, plan))
+            segments.append((start, (current[0], current[1]), plan))
         t_end = start + elapsed + block  # the very floating-point sum the node forms
         if i >= n and t_end > times[-1] * 1e-9 + block:
             break

@@ -25,7 +25,7 @@ def test_input_gate_rejects_and_counts_by_reason():
 def test_blocks_join_into_one_continuous_run(pair):
     """Blocks at constant input equal one long kernel run sampled the same way."""
     twin = OnlineTwin(pair, block_duration=0.01, output_rate=20000.0, initial_torque=2500.0)
-    twin.speed = 3000 * RPM  # start at the operating point: no ramp in the first block
+    twin.start(3000 * RPM, 2500.0)  # join at the operating point: no ramp in the first block
     blocks = [twin.advance(3000 * RPM, 2500.0) for _ in range(5)]
     joined = np.concatenate([b.force for b in blocks])
     ref = Stepper(pair, 2500.0)

@@ -219,6 +219,7 @@ class TwinNode(Node):
                     time.sleep(0.005)
                     continue
                 start = current[2] - twin.time
+                twin.start(current[0], current[1])
                 self.state = "running"
             last = current[2]
             is_stale = now - last > self.p["stale_after"]
