@@ -59,7 +59,10 @@ def test_prediction_blocks_arrive_with_consistent_stamps(steady_run):
     assert steady_run["t_rig"] - 0.05 <= stamps[0] <= steady_run["t_rig"] + 2.0  # DDS discovery: ~1 s
     ends = stamps + n * period
     lag = np.array(steady_run["received"]) - ends
-    assert np.median(lag) < 0.05 and lag.max() < 0.5
+    assert np.median(lag) < 0.05 and np.percentile(lag, 95) < 0.1
+    # and never later than the node's promise: it skips ahead beyond max_lag (0.5 s), so a
+    # block is out by then plus its own length and delivery, even on a loaded CI machine
+    assert lag.max() < 0.5 + 2 * 0.025 + 0.1
     for b in blocks:
         assert len(b.dte) == len(b.mesh_stiffness) == len(b.contact_state) == len(b.mesh_force)
 
