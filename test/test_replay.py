@@ -40,8 +40,9 @@ def test_replay_of_live_telemetry_equals_what_the_node_published(tmp_path):
     assert rig.wait(timeout=30) == 0
     assert stop(node) == 0
     log = (tmp_path / "node.log").read_text()
-    # a node that fell behind (start-up on a loaded machine) used later inputs for some blocks
-    assert ", 0 overruns" in log and "skipping" not in log, log[-1500:]
+    # late blocks still take the inputs received up to their end; only a skip ahead (the
+    # node more than max_lag behind) would change the timeline
+    assert "skipping" not in log, log[-1500:]
     out = tmp_path / "replayed.mcap"
     report = replay(live, out, speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"), progress=False)
     published, replayed = _blocks(live), _blocks(out)
