@@ -141,7 +141,7 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zo
     # Phi - Phi_ref with Phi = alpha - gamma.
     shift = (alpha - P[ALPHA_T]) - gamma
     roll_newest = P[ROLL_REF] + wrap_positive(angle1 + shift, P[PITCH1], P[INV_PITCH1])
-    roll_start = (L * sin_a - P[TIP2_REACH]) / rb1
+    roll_start = (L * sin_a - P[TIP2_REACH]) * P[INV_RB1]
     n = pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone)
 
     # Dead-zone force law with load sharing (MODEL.md §4).
@@ -157,15 +157,15 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zo
         f = dte + backlash
         df = ddte + dbacklash
     force = 0.0
-    stiffness = small_deflection_stiffness(k, relief, n)
     case = 0.0
-    if side != 0.0:
-        elastic = side * load_sharing(side * f, k, relief, n)
-        if elastic != 0.0:
-            stiffness = elastic / f
-            damping = P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
-            force = elastic + damping * df
-            case = side * contact_case(n, zone)
+    elastic = side * load_sharing(side * f, k, relief, n) if side != 0.0 else 0.0
+    if elastic != 0.0:
+        stiffness = elastic / f
+        damping = P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
+        force = elastic + damping * df
+        case = side * contact_case(n, zone)
+    else:  # no contact: report the stiffness the mesh would have at first touch
+        stiffness = small_deflection_stiffness(k, relief, n)
 
     mesh[OUT_FORCE] = force
     mesh[OUT_DTE] = dte

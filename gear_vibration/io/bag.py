@@ -271,14 +271,18 @@ def recorded_topics(path) -> dict[str, RecordedTopic]:
             summary = None
         if summary is not None and summary.channels:
             counts = summary.statistics.channel_message_counts if summary.statistics else {}
-            out = {}
-            for ch in summary.channels.values():
-                sc = summary.schemas.get(ch.schema_id)
-                out[ch.topic] = RecordedTopic(ch.topic, sc.name if sc else "", counts.get(ch.id, 0),
-                                              sc.data.decode() if sc else "", ch.metadata.get("topic_type_hash", ""),
-                                              ch.metadata.get("offered_qos_profiles", QOS_RELIABLE))
-            return out
+            return _topics(summary.channels, summary.schemas, counts)
     return _scan_topics(path)
+
+
+def _topics(channels: dict, schemas: dict, counts: dict) -> dict[str, RecordedTopic]:
+    out = {}
+    for ch in channels.values():
+        sc = schemas.get(ch.schema_id)
+        out[ch.topic] = RecordedTopic(ch.topic, sc.name if sc else "", counts.get(ch.id, 0),
+                                      sc.data.decode() if sc else "", ch.metadata.get("topic_type_hash", ""),
+                                      ch.metadata.get("offered_qos_profiles", QOS_RELIABLE))
+    return out
 
 
 def _scan_topics(path) -> dict[str, RecordedTopic]:
@@ -296,13 +300,7 @@ def _scan_topics(path) -> dict[str, RecordedTopic]:
                 counts[r.channel_id] = counts.get(r.channel_id, 0) + 1
     except Exception:  # a truncated tail
         pass
-    out = {}
-    for ch in channels.values():
-        sc = schemas.get(ch.schema_id)
-        out[ch.topic] = RecordedTopic(ch.topic, sc.name if sc else "", counts.get(ch.id, 0),
-                                      sc.data.decode() if sc else "", ch.metadata.get("topic_type_hash", ""),
-                                      ch.metadata.get("offered_qos_profiles", QOS_RELIABLE))
-    return out
+    return _topics(channels, schemas, counts)
 
 
 def iter_decoded(path, topics):
