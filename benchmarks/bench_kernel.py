@@ -23,7 +23,7 @@ TORQUE = 2500.0
 def time_steps(n_steps: int, repeats: int, relief: str = "long") -> dict:
     from gear_vibration.core import layout as lay
     from gear_vibration.core.kernel import WORK_SIZE, run_block
-    from gear_vibration.model import GearPair
+    from gear_vibration.model.gear_pair import GearPair
 
     pair = GearPair.from_config(relief=relief)
     y = pair.static_state(TORQUE)

@@ -8,12 +8,15 @@ stiffness table, kernel load, reading the inputs).
 """
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from gear_vibration.replay import Source, replay
-from gear_vibration.ros.telemetry import write_rig_bag
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # the test-only bag writer
+
+from gear_vibration.ros.replay import Source, replay  # noqa: E402
+from support.telemetry import write_rig_bag  # noqa: E402
 
 
 def main() -> None:
@@ -33,8 +36,8 @@ def main() -> None:
     # the twin alone (no MCAP, no decoding), the same blocks, in the same run: the ceiling
     import numpy as np
 
-    from gear_vibration.model import GearPair
-    from gear_vibration.online import OnlineTwin
+    from gear_vibration.model.gear_pair import GearPair
+    from gear_vibration.twin.twin import OnlineTwin
 
     twin = OnlineTwin(GearPair.from_config(relief="short"), 1 / 40, 10000.0)
     t0 = time.perf_counter()

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from .config import ConfigError, load_config
+from .units import RPM
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -15,16 +16,16 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def _pair(args):
-    from .model import GearPair
+    from .model.gear_pair import GearPair
 
     return GearPair.from_config(load_config(args.config), args.relief)
 
 
 def cmd_simulate(args) -> int:
-    from .simulate import simulate
+    from .simulation.steady_state import simulate
 
     pair = _pair(args)
-    result = simulate(pair, args.speed, args.torque, dt=args.dt * 1e-6 if args.dt else None)
+    result = simulate(pair, args.speed * RPM, args.torque, dt=args.dt * 1e-6 if args.dt else None)
     print(result.format_summary())
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)
@@ -34,10 +35,10 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_modes(args) -> int:
-    from .modal import modal_analysis
+    from .model.modal import modal_analysis
 
     pair = _pair(args)
-    modes = modal_analysis(pair, args.speed)
+    modes = modal_analysis(pair, args.speed * RPM)
     print(f"linearized at mean mesh stiffness {modes.mesh_stiffness:.4g} N/m, {args.speed:.0f} r/min")
     print(modes.table())
     print(f"lowest torsional mode: {modes.lowest_torsional():.1f} Hz")
@@ -58,7 +59,7 @@ def cmd_stiffness(args) -> int:
     print(f"mesh stiffness over two mesh periods ({'load ' + str(args.load) + ' N' if args.load else 'unloaded'}): "
           f"mean {np.mean(k_mesh):.4g} N/m, min {k_mesh.min():.4g}, max {k_mesh.max():.4g}")
     if args.plot:
-        from .plots import plot_stiffness
+        from .study.plots import plot_stiffness
 
         plot_stiffness(pair, args.plot, load=args.load)
         print(f"figure: {args.plot}")
@@ -89,7 +90,7 @@ def cmd_sweep(args) -> int:
         table.to_csv(out, index=False)
     print(f"{len(table)} points -> {out}; not settled: {int((~table['steady'].astype(bool)).sum())}")
     if args.plot:
-        from .plots import plot_sweep
+        from .study.plots import plot_sweep
 
         plot_sweep(table, x, args.plot, f"Peak-to-peak mesh force ({args.kind} sweep)", label)
         print(f"figure: {args.plot}")
@@ -118,7 +119,7 @@ def cmd_report(args) -> int:
 
 def cmd_replay(args) -> int:
     from .io.bag import BagError
-    from .replay import Source, replay
+    from .ros.replay import Source, replay
 
     try:
         report = replay(args.input, args.output, speed=Source.parse(args.speed), torque=Source.parse(args.torque),
@@ -228,7 +229,7 @@ def main(argv=None) -> int:
 
         return rig_main(argv[1:])
     if argv and argv[0] == "demo":
-        from .demo import main as demo_main
+        from .ros.demo import main as demo_main
 
         return demo_main(argv[1:])
     args = build_parser().parse_args(argv)

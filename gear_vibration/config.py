@@ -107,7 +107,7 @@ class GearPairConfig(_Strict):
     @model_validator(mode="after")
     def _contact_ratio(self):
         # Imported here: geometry depends on this module's types only through plain floats.
-        from .geometry import GearGeometry
+        from .model.geometry import GearGeometry
 
         geo = GearGeometry.from_config(self)
         if not 1.0 < geo.contact_ratio < 2.0:

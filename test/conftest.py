@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from gear_vibration.config import load_config
-from gear_vibration.model import GearPair, with_changes
+from gear_vibration.model.gear_pair import GearPair, with_changes
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared"

@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from gear_vibration.config import DEFAULT_CONFIG, ConfigError, load_config, parse_config
-from gear_vibration.model import GearPair
+from gear_vibration.model.gear_pair import GearPair
 
 
 def _raw():

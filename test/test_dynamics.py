@@ -7,9 +7,11 @@ import pytest
 
 from gear_vibration.core import layout as lay
 from gear_vibration.core.kernel import derivatives, nominal_rotation
-from gear_vibration.modal import modal_analysis
-from gear_vibration.model import GearPair, with_changes
-from gear_vibration.simulate import RPM, Stepper, simulate
+from gear_vibration.model.modal import modal_analysis
+from gear_vibration.model.gear_pair import GearPair, with_changes
+from gear_vibration.simulation.steady_state import simulate
+from gear_vibration.simulation.stepper import Stepper
+from gear_vibration.units import RPM
 
 TORQUE = 2500.0
 
@@ -49,7 +51,7 @@ def test_quasi_static_force_and_deflection(no_ecc, relief):
     """At 1 r/min the mean mesh force is T1/rb1, and the deflection is F/k~ (Hooke)."""
     pair = GearPair.from_config(no_ecc, relief)
     stepper = Stepper(pair, TORQUE)
-    n = int(round(1.0 / (pair.mesh_frequency(1.0) * pair.dt)))  # one mesh period
+    n = int(round(1.0 / (pair.mesh_frequency(1.0 * RPM) * pair.dt)))  # one mesh period
     rows = stepper.step(n, 1.0 * RPM, TORQUE).rows
     F, f, k = rows[:, lay.OUT_FORCE], rows[:, lay.OUT_DEFLECTION], rows[:, lay.OUT_STIFFNESS]
     nominal = TORQUE / pair.geometry.rb1
@@ -110,7 +112,7 @@ def test_kernel_jacobian_matches_the_linear_matrices(no_ecc):
     y0 = pair.static_state(TORQUE)
     J = _jacobian(pair, y0, 0.0, 2500 * RPM, TORQUE)
     kernel = np.linalg.eigvals(J)
-    analytic = modal_analysis(pair, 2500).eigenvalues
+    analytic = modal_analysis(pair, 2500 * RPM).eigenvalues
     kernel = np.sort_complex(kernel[np.abs(kernel) > 0.5])  # without the rigid-body pair
     analytic = np.sort_complex(analytic[np.abs(analytic) > 0.5])
     # The rest differ by the geometric stiffness of the loaded mesh (F/L ~ 1e5 N/m against
@@ -196,8 +198,8 @@ def test_undamped_constant_stiffness_run_conserves_energy(conservative_pair):
 def test_step_halving_changes_peak_to_peak_force_by_under_one_percent(config, relief):
     pair = GearPair.from_config(config, relief)
     for speed in (1000.0, 2500.0, 5000.0):
-        coarse = simulate(pair, speed, TORQUE)
-        fine = simulate(pair, speed, TORQUE, dt=pair.dt / 2)
+        coarse = simulate(pair, speed * RPM, TORQUE)
+        fine = simulate(pair, speed * RPM, TORQUE, dt=pair.dt / 2)
         assert coarse.success and fine.success
         assert fine.dt < 0.51 * coarse.dt
         change = abs(coarse.summary["p2p_force"] / fine.summary["p2p_force"] - 1)

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from gear_vibration.geometry import GearGeometry
+from gear_vibration.model.geometry import GearGeometry
 
 # MODEL.md §1, "Derived" (mm)
 RB1, RB2 = 98.668e-3, 126.859e-3

@@ -17,7 +17,7 @@ import pytest
 
 from gear_vibration.core import layout as lay
 from gear_vibration.core.kernel import derivatives, nominal_rotation
-from gear_vibration.model import GearPair, with_changes
+from gear_vibration.model.gear_pair import GearPair, with_changes
 
 
 def closed_form(F, k, P):

@@ -11,8 +11,8 @@ import yaml
 from mcap.reader import make_reader
 from rclpy.serialization import deserialize_message
 
-from gear_vibration.io.rerun_log import read_series
-from gear_vibration.model import GearPair
+from support.rerun_read import read_series
+from gear_vibration.model.gear_pair import GearPair
 from rosgraph import listener, new_domain, start, stop, wait_for_log
 
 TORQUE = 2500.0

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from gear_vibration.core import layout as lay
-from gear_vibration.online import InputGate, OnlineTwin
-from gear_vibration.simulate import RPM, Stepper
+from gear_vibration.twin.twin import InputGate, OnlineTwin
+from gear_vibration.simulation.steady_state import RPM, Stepper
 
 
 def test_input_gate_rejects_and_counts_by_reason():

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from gear_vibration.geometry import GearGeometry
-from gear_vibration.model import GearPair
-from gear_vibration.stiffness import hertz_stiffness, pair_stiffness, tooth_compliance
+from gear_vibration.model.geometry import GearGeometry
+from gear_vibration.model.gear_pair import GearPair
+from gear_vibration.model.stiffness import hertz_stiffness, pair_stiffness, tooth_compliance
 
 
 def iso_6336_mesh_stiffness(z1, z2, module, face_width, pressure_angle, contact_ratio, hfp_over_m=1.25):

@@ -7,8 +7,8 @@ import pandas as pd
 import pytest
 
 from gear_vibration.analysis.curves import resonance_speeds
-from gear_vibration.modal import modal_analysis
-from gear_vibration.model import GearPair
+from gear_vibration.model.modal import modal_analysis
+from gear_vibration.model.gear_pair import GearPair
 from gear_vibration.study.sweep import Point, run_sweep, speed_points
 
 

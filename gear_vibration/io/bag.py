@@ -303,6 +303,15 @@ def _scan_topics(path) -> dict[str, RecordedTopic]:
     return _topics(channels, schemas, counts)
 
 
+def iter_raw(path, topics):
+    """(topic, log_time_ns, raw CDR bytes) of ``topics`` in log time order (a finished bag)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=list(topics)):
+            yield channel.topic, message.log_time, message.data
+
+
 def iter_decoded(path, topics):
     """(topic, log_time_ns, decoded message, raw CDR) of ``topics`` in file order.
 

@@ -1,6 +1,6 @@
 """ROS 2 node: the gear pair's digital twin, fed by measured shaft speed and input torque.
 
-A thin adapter: topics and parameters in, :class:`~gear_vibration.online.OnlineTwin` in the
+A thin adapter: topics and parameters in, :class:`~gear_vibration.twin.twin.OnlineTwin` in the
 middle, prediction blocks, summaries, /diagnostics, MCAP and Rerun out. The twin runs on its
 own thread in fixed blocks against the node's clock (ROS time: /clock with use_sim_time).
 
@@ -32,8 +32,8 @@ from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
 
 from ..config import ConfigError, load_config
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
-from ..model import GearPair
-from ..online import InputGate, OnlineTwin
+from ..model.gear_pair import GearPair
+from ..twin.twin import InputGate, OnlineTwin
 from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
 
 RPM = math.pi / 30.0

@@ -12,9 +12,10 @@ import numpy as np
 
 from ..analysis.curves import crossings, optimum, peaks, resonance_speeds
 from ..analysis.spectrum import mesh_order_amplitudes
-from ..modal import modal_analysis
-from ..model import GearPair
-from ..simulate import simulate
+from ..model.modal import modal_analysis
+from ..model.gear_pair import GearPair
+from ..simulation.steady_state import simulate
+from ..units import RPM
 from .sweep import run_sweep, speed_points, torque_points
 
 SWEEP_TORQUE = 2500.0   # N m, speed sweep
@@ -74,12 +75,12 @@ def analyse(cfg, speed_table, torque_table) -> dict:
 
 def _operating_points(cfg, out: Path) -> dict:
     """Time histories and spectra at the study's chosen points, every design."""
-    from .. import plots
+    from . import plots
 
     figures = {}
     points = [(n, SWEEP_TORQUE) for n in SPEEDS] + [(SWEEP_SPEED, t) for t in TORQUES]
     for speed, torque in points:
-        results = {r: simulate(GearPair.from_config(cfg, r), speed, torque) for r in cfg.reliefs}
+        results = {r: simulate(GearPair.from_config(cfg, r), speed * RPM, torque) for r in cfg.reliefs}
         tag = f"{speed:.0f}rpm_{torque:.0f}Nm"
         figures[f"time_{tag}"] = plots.plot_time_histories(results, out / f"time_{tag}.png")
         spectra = {r: mesh_order_amplitudes(res.force, res.time[1] - res.time[0], res.mesh_frequency, 10)
@@ -96,7 +97,7 @@ def _operating_points(cfg, out: Path) -> dict:
 def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float = 100.0, scheduler=None,
                workers=None, progress: bool = True) -> dict:
     """Run the whole study into ``out``; return the findings (also in findings.json)."""
-    from .. import plots
+    from . import plots
 
     t0 = time.perf_counter()
     out = Path(out)

@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from ..analysis.spectrum import mesh_order_amplitudes
+from ..units import RPM
 
 N_ORDERS = 5
 COLUMNS = (["relief", "speed_rpm", "torque_nm", "mean_force_n", "p2p_force_n", "dte_rms_m", "separation_fraction",
@@ -38,7 +39,7 @@ class Point:
 @lru_cache(maxsize=8)
 def _pair(config_json: str, relief: str):
     from ..config import parse_config
-    from ..model import GearPair
+    from ..model.gear_pair import GearPair
 
     return GearPair.from_config(parse_config(json.loads(config_json)), relief)
 
@@ -50,10 +51,10 @@ def config_json(cfg) -> str:
 
 def run_point(config: str, point: Point) -> dict:
     """Steady-state figures of one operating point (SI; forces in N). Runs in a worker."""
-    from ..simulate import simulate
+    from ..simulation.steady_state import simulate
 
     pair = _pair(config, point.relief)
-    r = simulate(pair, point.speed_rpm, point.torque_nm)
+    r = simulate(pair, point.speed_rpm * RPM, point.torque_nm)
     row = {"relief": point.relief, "speed_rpm": point.speed_rpm, "torque_nm": point.torque_nm,
            "steady": bool(r.steady), "settle_time_s": r.settle_time, "status": r.status}
     if r.success:

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..units import RPM
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -39,23 +41,19 @@ def wait_for_log(path: Path, text: str, timeout: float) -> bool:
 
 def summarize_mcap(path: Path, bins_rpm: float = 500.0) -> str:
     """Peak-to-peak mesh force per speed band, read back from the twin's MCAP."""
-    from mcap.reader import make_reader
     from rclpy.serialization import deserialize_message
 
     from gear_vibration_msgs.msg import MeshPredictionBlock
 
-    speed, p2p, mean, n_blocks, counts = [], [], [], 0, {}
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        stats = reader.get_summary().statistics
-        for ch in reader.get_summary().channels.values():
-            counts[ch.topic] = stats.channel_message_counts.get(ch.id, 0)
-        for _, channel, message in reader.iter_messages(topics=["/gear_vibration/prediction"]):
-            msg = deserialize_message(message.data, MeshPredictionBlock)
-            n_blocks += 1
-            speed.append(msg.input_speed * 30 / np.pi)
-            p2p.append(np.ptp(msg.mesh_force))
-            mean.append(np.mean(msg.mesh_force))
+    from ..io.bag import iter_raw, recorded_topics
+
+    counts = {t.name: t.count for t in recorded_topics(path).values()}
+    speed, p2p, mean = [], [], []
+    for _, _, data in iter_raw(path, ["/gear_vibration/prediction"]):
+        msg = deserialize_message(data, MeshPredictionBlock)
+        speed.append(msg.input_speed / RPM)
+        p2p.append(np.ptp(msg.mesh_force))
+        mean.append(np.mean(msg.mesh_force))
     speed, p2p, mean = map(np.asarray, (speed, p2p, mean))
     lines = ["messages: " + ", ".join(f"{t} {c}" for t, c in sorted(counts.items()))]
     lines.append(f"{'speed band (r/min)':>20}  {'mean force (kN)':>15}  {'max p2p in a block (kN)':>24}")

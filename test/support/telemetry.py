@@ -12,7 +12,7 @@ from pathlib import Path
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, String
 
-from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
+from gear_vibration.io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
 
 
 def write_rig_bag(path, speed_rpm, torque_nm, duration: float, rate: float = 200.0, start_ns: int = 1_700_000_000 * 10**9,

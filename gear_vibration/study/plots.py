@@ -10,6 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..units import RPM  # noqa: E402
+
 
 def _save(fig, path) -> Path:
     path = Path(path)
@@ -25,7 +27,7 @@ def plot_stiffness(pair, path, load: float | None = None) -> Path:
 
     ``load`` (N) loads the relief (load sharing); default: the force of 2500 N m input.
     """
-    from .model import GearPair
+    from ..model.gear_pair import GearPair
 
     geo = pair.geometry
     load = load if load is not None else 2500.0 / geo.rb1
@@ -98,7 +100,7 @@ def plot_time_histories(results: dict, path, periods: int = 4) -> Path:
     axes[1].set_ylabel("DTE (um)")
     axes[2].set_ylabel("mesh stiffness (N/um)")
     axes[2].set_xlabel("time (mesh periods)" if any_r.mesh_frequency > 0 else "time (ms)")
-    axes[0].set_title(f"{any_r.speed_rpm:.0f} r/min, {any_r.torque:.0f} N m: steady state")
+    axes[0].set_title(f"{any_r.speed / RPM:.0f} r/min, {any_r.torque:.0f} N m: steady state")
     axes[0].legend(fontsize=8)
     for ax in axes:
         ax.grid(alpha=0.3)

@@ -15,10 +15,10 @@ from functools import lru_cache
 import numpy as np
 from scipy.optimize import brentq
 
-from .config import StudyConfig, load_config, parse_config
-from .core import layout as lay
-from .core.kernel import derivatives, nominal_rotation
-from .core.mesh import MAX_PAIRS
+from ..config import StudyConfig, load_config, parse_config
+from ..core import layout as lay
+from ..core.kernel import derivatives, nominal_rotation
+from ..core.mesh import MAX_PAIRS
 from .geometry import GearGeometry, involute
 from .stiffness import StiffnessTable, tabulate_pair_stiffness
 
@@ -85,9 +85,9 @@ class GearPair:
         return pair
 
     # -- characteristic figures ---------------------------------------------------------
-    def mesh_frequency(self, speed_rpm: float) -> float:
-        """f_mesh = z1 n1 / 60 (Hz) at gear 1 speed ``speed_rpm`` (r/min)."""
-        return self.geometry.z1 * abs(speed_rpm) / 60.0
+    def mesh_frequency(self, speed: float) -> float:
+        """f_mesh = z1 Omega1 / (2 pi) (Hz) at gear 1 speed ``speed`` (rad/s)."""
+        return self.geometry.z1 * abs(speed) / (2.0 * math.pi)
 
     @property
     def is_eccentric(self) -> bool:
@@ -208,11 +208,11 @@ class GearPair:
         g[lay.TZ1], g[lay.TZ2] = self.geometry.rb1, self.geometry.rb2
         return g
 
-    def linear_matrices(self, speed_rpm: float = 0.0, mesh_stiffness: float | None = None):
+    def linear_matrices(self, speed: float = 0.0, mesh_stiffness: float | None = None):
         """Mass, damping, gyroscopic and stiffness matrices (10x10, SI) of the linearized system.
 
         Linearized about the loaded mesh at ``mesh_stiffness`` (default: the mean), without
-        eccentricity; gyroscopic terms in the configured form at gear 1 speed ``speed_rpm``.
+        eccentricity; gyroscopic terms in the configured form at gear 1 speed ``speed`` (rad/s).
         """
         p = self.params
         k_m = self.mean_mesh_stiffness() if mesh_stiffness is None else mesh_stiffness
@@ -225,7 +225,7 @@ class GearPair:
         C = np.diag([p[lay.CB1], p[lay.CB1], p[lay.CR1], p[lay.CR1], 0.0,
                      p[lay.CB2], p[lay.CB2], p[lay.CR2], p[lay.CR2], 0.0]) + c_m * np.outer(g, g)
         G = np.zeros((lay.NQ, lay.NQ))
-        w1 = speed_rpm * math.pi / 30.0
+        w1 = speed
         for base, iz, spin in ((0, p[lay.IZ1], w1), (5, p[lay.IZ2], -w1 * p[lay.RATIO])):
             tx, ty = base + 2, base + 3
             if p[lay.GYRO] == 1.0:

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import load_config
-from .io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, iter_decoded, recorded_topics
-from .model import GearPair
-from .online import InputGate, OnlineTwin
+from ..config import load_config
+from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, iter_decoded, recorded_topics
+from ..model.gear_pair import GearPair
+from ..twin.twin import InputGate, OnlineTwin
 
 SPEED_UNITS = {"rpm": math.pi / 30.0, "rad/s": 1.0}
 TORQUE_UNITS = {"N*m": 1.0, "kN*m": 1000.0}
@@ -147,7 +147,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
 
     from tqdm import tqdm
 
-    from .ros.messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
+    from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
 
     if speed_unit not in SPEED_UNITS:
         raise ValueError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
@@ -174,7 +174,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
         bag.add_topic(t, rt.type_name, rt.qos, definition=rt.definition, hash_string=rt.hash_string or "unknown")
     rerun = None
     if rrd_path:
-        from .io.rerun_log import RerunLog
+        from ..io.rerun_log import RerunLog
 
         rerun = RerunLog("gear_vibration_replay", rrd_path)
 

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .analysis.spectrum import mesh_order_amplitudes
-from .core import layout as lay
-from .model import GearPair
-from .simulate import Stepper
+from ..analysis.spectrum import mesh_order_amplitudes
+from ..core import layout as lay
+from ..model.gear_pair import GearPair
+from ..simulation.stepper import Stepper
 
 REJECT_REASONS = ("nan", "inf", "negative", "out_of_range", "stale")
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from .core import layout as lay
+from ..core import layout as lay
 
 DOF_NAMES = ("x1", "y1", "thx1", "thy1", "thz1", "x2", "y2", "thx2", "thy2", "thz2")
 _TORSION = (lay.TZ1, lay.TZ2)
@@ -20,7 +20,7 @@ class ModalResult:
     ``shapes[:, i]`` is mass-normalised; ``torsional_fraction[i]`` is the share of the
     mode's kinetic energy in thz1 and thz2; ``mesh_fraction[i]`` the share of its strain
     energy in the mesh spring. ``eigenvalues`` (1/s) are those of the damped, gyroscopic
-    first-order system at ``speed_rpm``.
+    first-order system at gear 1 speed ``speed`` (rad/s).
     """
 
     frequencies: np.ndarray
@@ -29,7 +29,7 @@ class ModalResult:
     mesh_fraction: np.ndarray
     eigenvalues: np.ndarray
     mesh_stiffness: float
-    speed_rpm: float
+    speed: float
 
     def lowest_torsional(self, threshold: float = 0.5) -> float:
         """Lowest frequency (Hz) of a mode whose kinetic energy is mostly torsional."""
@@ -44,9 +44,9 @@ class ModalResult:
         return "\n".join(lines)
 
 
-def modal_analysis(pair, speed_rpm: float = 0.0, mesh_stiffness: float | None = None) -> ModalResult:
+def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None) -> ModalResult:
     """Natural frequencies and modes of ``pair`` linearized at ``mesh_stiffness`` (N/m)."""
-    M, C, G, K = pair.linear_matrices(speed_rpm, mesh_stiffness)
+    M, C, G, K = pair.linear_matrices(speed, mesh_stiffness)
     k_m = pair.mean_mesh_stiffness() if mesh_stiffness is None else mesh_stiffness
     w2, shapes = scipy.linalg.eigh(K, M)
     order = np.argsort(w2)
@@ -72,5 +72,5 @@ def modal_analysis(pair, speed_rpm: float = 0.0, mesh_stiffness: float | None = 
         mesh_fraction=mesh_energy,
         eigenvalues=np.linalg.eigvals(A),
         mesh_stiffness=k_m,
-        speed_rpm=speed_rpm,
+        speed=speed,
     )

@@ -1,9 +1,7 @@
-"""Simulation drivers: the kernel's block stepper run to steady state at an operating point.
+"""Steady state at an operating point: the block stepper run until the response has settled.
 
 :func:`simulate` runs one operating point (constant speed and torque) from the static
 equilibrium until the response has settled, then records a whole number of mesh periods.
-:class:`Stepper` is the streaming form used by the node and the replay: it keeps the state
-between blocks and recovers from a numerical blow-up.
 """
 
 from __future__ import annotations
@@ -13,74 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core import layout as lay
-from .core.kernel import WORK_SIZE, run_block
-from .model import GearPair
+from ..core import layout as lay
+from ..model.gear_pair import GearPair
+from ..units import RPM
+from .stepper import Stepper
 
-RPM = math.pi / 30.0  # rad/s per r/min
-
-
-@dataclass
-class BlockResult:
-    """Outputs of one kernel block: ``rows`` (n, layout.NOUT) sampled every ``sample_period`` s."""
-
-    rows: np.ndarray
-    sample_period: float
-    status: int
-    blown_up: bool = False
-
-
-class Stepper:
-    """Advances a gear pair block by block, keeping state and nominal rotation between calls.
-
-    Parameters
-    ----------
-    pair : GearPair
-    torque : float
-        Input torque (N m) of the initial static equilibrium.
-    dt : float, optional
-        RK4 step (s); default ``pair.dt``.
-    """
-
-    def __init__(self, pair: GearPair, torque: float = 0.0, dt: float | None = None):
-        self.pair = pair
-        self.dt = float(dt or pair.dt)
-        self.angle = 0.0
-        self.time = 0.0
-        self.blowups = 0
-        self.state = pair.static_state(torque, 0.0)
-        self._last_torque = torque
-        self._work = np.empty(WORK_SIZE)
-
-    def step(self, n_steps: int, speed, torque, stride: int = 1, resync: int = 512) -> BlockResult:
-        """Advance ``n_steps`` steps under gear 1 speed (rad/s) and input torque (N m).
-
-        ``speed`` and ``torque`` are scalars or arrays of knots spaced n_steps / (len - 1)
-        steps apart (a whole number). ``resync``: steps between exact re-evaluations of the
-        nominal rotation (see core.kernel.run_block). On a blow-up the state is reset to the
-        static equilibrium at the current torque and the block's remaining samples are NaN:
-        the caller sees and counts it.
-        """
-        speed = np.atleast_1d(np.asarray(speed, dtype=np.float64))
-        torque = np.atleast_1d(np.asarray(torque, dtype=np.float64))
-        for knots in (speed, torque):
-            if knots.size > 1 and n_steps % (knots.size - 1):
-                raise ValueError(f"{knots.size} knots do not divide {n_steps} steps evenly")
-        rows = np.full((n_steps // stride, lay.NOUT), np.nan)
-        status, done, written, angle = run_block(
-            self.state, self.angle, speed, torque, self.dt, n_steps, stride, self.pair.params,
-            self.pair.table.values, rows, self._work, resync,
-        )
-        self.angle = angle
-        self.time += n_steps * self.dt
-        self._last_torque = float(torque[-1])
-        blown = status == lay.STATUS_BLOWUP
-        if blown:
-            self.blowups += 1
-            self.state = self.pair.static_state(self._last_torque, self.angle)
-            # The remainder of the block is skipped in time, not replayed.
-            self.angle = (self.angle + float(np.mean(speed)) * (n_steps - done) * self.dt) % self.pair.params[lay.WRAP1]
-        return BlockResult(rows=rows, sample_period=self.dt * stride, status=int(status), blown_up=blown)
 
 
 @dataclass
@@ -91,10 +26,11 @@ class SimulationResult:
     ``stiffness`` effective mesh stiffness (N/m); ``backlash`` dynamic backlash (m);
     ``pressure_angle`` (rad); ``center_distance`` (m); ``case`` contact case (MODEL.md §4,
     sign = side, 0 = no contact); ``deflection`` elastic mesh deflection (m).
+    ``speed`` is gear 1 speed (rad/s), ``torque`` the input torque (N m).
     ``status`` is "ok" or "blowup"; ``steady`` says whether the settling criterion was met.
     """
 
-    speed_rpm: float
+    speed: float
     torque: float
     relief: str
     dt: float
@@ -130,7 +66,7 @@ class SimulationResult:
     def format_summary(self) -> str:
         s = self.summary
         lines = [
-            f"operating point: {self.speed_rpm:.0f} r/min, {self.torque:.0f} N m, relief {self.relief!r}",
+            f"operating point: {self.speed / RPM:.0f} r/min, {self.torque:.0f} N m, relief {self.relief!r}",
             f"status: {self.status}{' (' + self.message + ')' if self.message else ''}; "
             f"steady: {'yes' if self.steady else 'NO'} after {self.settle_time * 1e3:.1f} ms",
             f"time step: {self.dt * 1e6:.3f} us; mesh frequency: {self.mesh_frequency:.1f} Hz",
@@ -163,7 +99,7 @@ def summarize(force, dte, stiffness, case, nominal_force: float) -> dict:
 
 def simulate(
     pair: GearPair,
-    speed_rpm: float,
+    speed: float,
     torque: float,
     *,
     record_periods: int = 8,
@@ -174,7 +110,8 @@ def simulate(
     dt: float | None = None,
     stride: int = 1,
 ) -> SimulationResult:
-    """Run one operating point to steady state and record ``record_periods`` mesh periods.
+    """Run one operating point, gear 1 speed ``speed`` (rad/s) and input torque ``torque``
+    (N m), to steady state and record ``record_periods`` mesh periods.
 
     Settling: from the static equilibrium, the response is advanced in windows of
     ``record_periods`` mesh periods (the hunting period, lcm(z1, z2) mesh periods, for an
@@ -186,9 +123,8 @@ def simulate(
     an aperiodic response (tooth separation, impacts) the peak-to-peak force is the
     envelope of a long record, which converges, not that of one window, which does not.
     """
-    speed = speed_rpm * RPM
     stepper = Stepper(pair, torque, dt)
-    f_mesh = pair.mesh_frequency(speed_rpm)
+    f_mesh = pair.mesh_frequency(speed)
     if f_mesh > 0:
         # Whole mesh periods per window, and a whole number of steps per mesh period; with
         # eccentricity the response repeats only after the hunting period (lcm(z1, z2) mesh
@@ -227,7 +163,7 @@ def simulate(
     n = rows.shape[0]
     time = np.arange(n) * block.sample_period
     result = SimulationResult(
-        speed_rpm=speed_rpm, torque=torque, relief=pair.relief_name, dt=stepper.dt, time=time,
+        speed=speed, torque=torque, relief=pair.relief_name, dt=stepper.dt, time=time,
         force=rows[:, lay.OUT_FORCE], dte=rows[:, lay.OUT_DTE], stiffness=rows[:, lay.OUT_STIFFNESS],
         backlash=rows[:, lay.OUT_BACKLASH], pressure_angle=rows[:, lay.OUT_PRESSURE],
         center_distance=rows[:, lay.OUT_CENTER], case=rows[:, lay.OUT_CASE],
