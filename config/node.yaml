@@ -2,7 +2,7 @@
 # every parameter is declared with its description and range (ros2 param describe).
 /gear_vibration:
   ros__parameters:
-    config_file: ""            # gear pair YAML; empty: config/gear_pair.yaml
+    config_file: ""            # gear pair YAML; empty: the package's config/gear_pair.yaml
     relief: "short"            # relief design of the gear pair config: none | short | long
     input_type: "float64"      # float64 (speed_topic, torque_topic) | joint_state (joint_topic)
     speed_topic: "/rig/speed"
@@ -19,6 +19,8 @@
     summary_window: 0.5        # s
     mesh_orders: 5
     max_lag: 0.5               # s behind the clock before the twin skips ahead
+    gap: "hold"                # silence longer than max_gap: hold the last inputs | restart at the next ones
+    max_gap: 0.5               # s of silence that make a gap
     mcap_path: ""              # e.g. results/twin.mcap
     rrd_path: ""               # e.g. results/twin.rrd
     rerun_connect: ""          # e.g. rerun+http://127.0.0.1:9876/proxy

@@ -10,9 +10,10 @@ from .config import ConfigError, load_config
 from .units import RPM
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
+def _add_common(p: argparse.ArgumentParser, defaults: dict) -> None:
     p.add_argument("--config", type=Path, default=None, help="gear pair YAML (default: config/gear_pair.yaml)")
-    p.add_argument("--relief", default="none", help="relief design defined in the config (default: none)")
+    p.add_argument("--relief", default=defaults["relief"],
+                   help=f"relief design defined in the config (default, from config/node.yaml: {defaults['relief']})")
 
 
 def _pair(args):
@@ -126,7 +127,7 @@ def cmd_replay(args) -> int:
                         speed_unit=args.speed_unit, torque_unit=args.torque_unit, rrd_path=args.rrd,
                         config_path=args.config, relief=args.relief, block_rate=args.block_rate,
                         output_rate=args.output_rate, max_gap=args.max_gap, gap=args.gap,
-                        max_speed_rpm=args.max_speed, max_torque=args.max_torque, progress=not args.quiet)
+                        max_speed=args.max_speed * RPM, max_torque=args.max_torque, progress=not args.quiet)
     except (BagError, ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -142,6 +143,9 @@ Values are taken through the node's input gate (NaN, inf, negative, out of range
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .twin.settings import node_parameters
+
+    defaults = node_parameters()
     parser = argparse.ArgumentParser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -150,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("demo", help="the main job: node against the simulated rig, MCAP and Rerun files", add_help=False)
 
     p = sub.add_parser("simulate", help="one operating point to steady state; prints the summary")
-    _add_common(p)
+    _add_common(p, defaults)
     p.add_argument("--speed", type=float, required=True, help="gear 1 (input) speed, r/min")
     p.add_argument("--torque", type=float, required=True, help="input torque T1, N m")
     p.add_argument("--dt", type=float, default=None, help="RK4 step in microseconds (default: from the config)")
@@ -192,24 +196,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--torque", default="/rig/torque", help="TOPIC[:FIELD] of input torque, e.g. /joint_states:effort[0]")
     p.add_argument("--speed-unit", default="rpm", choices=["rpm", "rad/s"])
     p.add_argument("--torque-unit", default="N*m", choices=["N*m", "kN*m"])
-    p.add_argument("--config", type=Path, default=None)
-    p.add_argument("--relief", default="short")
-    p.add_argument("--block-rate", type=float, default=40.0, help="blocks per second, Hz (as the node)")
-    p.add_argument("--output-rate", type=float, default=10000.0, help="samples per second, Hz (as the node)")
-    p.add_argument("--max-speed", type=float, default=6000.0, help="r/min; above: rejected")
-    p.add_argument("--max-torque", type=float, default=10000.0, help="N m; above: rejected")
-    p.add_argument("--max-gap", type=float, default=0.5, help="s without input that counts as a gap")
-    p.add_argument("--gap", choices=["hold", "restart"], default="hold")
+    _add_common(p, defaults)
+    # the node's settings, with the node's defaults (config/node.yaml)
+    p.add_argument("--block-rate", type=float, default=defaults["block_rate"], help="blocks per second, Hz")
+    p.add_argument("--output-rate", type=float, default=defaults["output_rate"], help="samples per second, Hz")
+    p.add_argument("--max-speed", type=float, default=defaults["max_speed"], help="r/min; above: rejected")
+    p.add_argument("--max-torque", type=float, default=defaults["max_torque"], help="N m; above: rejected")
+    p.add_argument("--max-gap", type=float, default=defaults["max_gap"], help="s without input that counts as a gap")
+    p.add_argument("--gap", choices=["hold", "restart"], default=defaults["gap"])
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("modes", help="natural frequencies of the linearized system")
-    _add_common(p)
+    _add_common(p, defaults)
     p.add_argument("--speed", type=float, default=0.0, help="gear 1 speed for the gyroscopic terms, r/min")
     p.set_defaults(func=cmd_modes)
 
     p = sub.add_parser("stiffness", help="single pair and mesh stiffness; optional figure")
-    _add_common(p)
+    _add_common(p, defaults)
     p.add_argument("--load", type=float, default=None, help="mesh force for the load sharing with relief, N")
     p.add_argument("--samples", type=int, default=2000)
     p.add_argument("--plot", type=Path, default=None, help="PNG file")

@@ -26,6 +26,8 @@ from pydantic import (
 )
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "gear_pair.yaml"
+# The node's parameters, the one place the twin's defaults live (twin/settings.py).
+DEFAULT_NODE_PARAMS = DEFAULT_CONFIG.parent / "node.yaml"
 
 
 class ConfigError(ValueError):

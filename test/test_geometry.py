@@ -37,18 +37,6 @@ def test_roll_angles_span_the_path(geo):
     assert geo.roll2_from_roll1(geo.roll_start) == pytest.approx(math.sqrt(geo.ra2**2 - geo.rb2**2) / geo.rb2, rel=1e-12)
 
 
-def test_zones_follow_from_the_contact_ratio(geo):
-    lo, hi = geo.single_contact_zone
-    eps = geo.contact_ratio
-    assert hi - lo == pytest.approx((2 - eps) * geo.base_pitch, rel=1e-12)  # ~0.29 p_b alone
-    assert lo == pytest.approx((eps - 1) * geo.base_pitch, rel=1e-12)  # ~0.71 p_b double
-    (g2a, g2b), (g1a, g1b) = geo.relief_zones(6e-3)
-    assert (g2a, g2b) == (0.0, 6e-3)
-    assert g1b == pytest.approx(geo.contact_length) and g1b - g1a == pytest.approx(6e-3)
-    # the study's long relief (6 mm) stays inside the double-contact zones
-    assert g2b < lo and g1a > hi
-
-
 def test_center_distance_deviation_moves_the_working_pressure_angle(geo):
     nominal = GearGeometry(geo.z1, geo.z2, geo.module, geo.pressure_angle)
     assert nominal.working_pressure_angle == pytest.approx(geo.pressure_angle, abs=1e-12)

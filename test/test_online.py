@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from gear_vibration.core import layout as lay
-from gear_vibration.twin.twin import InputGate, OnlineTwin
-from gear_vibration.simulation.steady_state import RPM, Stepper
+from gear_vibration.simulation.stepper import Stepper
+from gear_vibration.twin.gate import InputGate
+from gear_vibration.twin.twin import OnlineTwin
+from gear_vibration.units import RPM
 
 
 def test_input_gate_rejects_and_counts_by_reason():
@@ -43,7 +45,12 @@ def test_ramp_follows_the_inputs_and_summary_reports_them(pair):
     assert s["speed"] == pytest.approx(2000 * RPM)
     assert s["mesh_frequency"] == pytest.approx(35 * 2000 / 60)
     assert s["mean_force"] == pytest.approx(2500 / pair.geometry.rb1, rel=0.01)
-    assert len(s["orders"]) == 5 and np.all(s["orders"] >= 0)
+    # Amplitudes of the mesh orders: the first dominates (the stiffness varies at the mesh
+    # frequency), and none exceeds (2/pi) p2p, the bound of any harmonic of a signal of that
+    # range (a square wave of the same range reaches it).
+    orders = s["orders"]
+    assert len(orders) == 5 and np.argmax(orders) == 0 and orders[0] > 0.1 * s["p2p_force"]
+    assert np.all(orders <= 2 / np.pi * s["p2p_force"])
 
 
 def test_blowup_in_a_block_is_recovered(pair):

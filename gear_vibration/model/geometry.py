@@ -147,16 +147,6 @@ class GearGeometry:
         """Gear 1's roll angle at the end of action (rad)."""
         return self.end_of_action / self.rb1
 
-    # zones along the path (positions in m from the start of action) --------------------
-    @property
-    def single_contact_zone(self) -> tuple[float, float]:
-        """Where one pair carries the load: between the two double-contact zones."""
-        return (self.contact_length - self.base_pitch, self.base_pitch)
-
-    def relief_zones(self, relief_length: float) -> tuple[tuple[float, float], tuple[float, float]]:
-        """Gear 2's relief zone (near its tip, start of action) and gear 1's (end of action)."""
-        return (0.0, relief_length), (self.contact_length - relief_length, self.contact_length)
-
     def roll2_from_roll1(self, roll1: float) -> float:
         """Gear 2's roll angle at the contact point of gear 1's roll ``roll1`` (rad)."""
         return (self.line_of_action - self.rb1 * roll1) / self.rb2

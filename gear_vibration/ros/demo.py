@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..twin.settings import node_parameters
 from ..units import RPM
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _spawn(args, env, log):
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
     p.add_argument("--torque", type=float, default=2500.0, help="rig torque, N m")
     p.add_argument("--ramp", type=float, default=30.0, help="run-up time, s")
     p.add_argument("--hold", type=float, default=5.0, help="time at the final speed, s")
-    p.add_argument("--relief", default="short")
+    p.add_argument("--relief", default=node_parameters()["relief"], help="relief design (default from config/node.yaml)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default results/demo-<time>)")
     args = p.parse_args(argv)
 
@@ -102,7 +103,8 @@ def main(argv=None) -> int:
         if node.poll() is None:
             node.send_signal(signal.SIGINT)
         rc = node.wait(timeout=30)
-    print((out / "node.log").read_text().strip().splitlines()[-2])
+    closing = [line for line in (out / "node.log").read_text().splitlines() if "closed:" in line]
+    print(closing[-1] if closing else "the node did not report its close")
     print(f"node exit code {rc}")
     print(f"MCAP (ros2 bag info / Foxglove): {mcap}")
     print(f"Rerun recording (rerun {rrd}): {rrd}")

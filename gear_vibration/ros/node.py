@@ -1,8 +1,8 @@
 """ROS 2 node: the gear pair's digital twin, fed by measured shaft speed and input torque.
 
-A thin adapter: topics and parameters in, :class:`~gear_vibration.twin.twin.OnlineTwin` in the
-middle, prediction blocks, summaries, /diagnostics, MCAP and Rerun out. The twin runs on its
-own thread in fixed blocks against the node's clock (ROS time: /clock with use_sim_time).
+A thin adapter: topics and parameters in; the twin's timeline and :class:`~gear_vibration.twin.twin.OnlineTwin`
+in the middle; prediction blocks, summaries, /diagnostics, MCAP and Rerun out. The twin runs
+on its own thread against the node's clock (ROS time: /clock with use_sim_time).
 
 Run: ``gear-vibration node [--ros-args -p name:=value ...]``; parameters default from
 ``config/node.yaml``.
@@ -10,8 +10,6 @@ Run: ``gear-vibration node [--ros-args -p name:=value ...]``; parameters default
 
 from __future__ import annotations
 
-import math
-from collections import deque
 import signal
 import sys
 import threading
@@ -30,48 +28,22 @@ from std_msgs.msg import Float64
 
 from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
 
-from ..config import ConfigError, load_config
+from ..config import DEFAULT_NODE_PARAMS, ConfigError, load_config
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
 from ..model.gear_pair import GearPair
-from ..twin.twin import InputGate, OnlineTwin
+from ..twin.settings import CHOICES, NODE_NAME, PARAMETERS, Parameter, TwinSettings, node_parameters
+from ..twin.timeline import SPEED, TORQUE, TimelineState
+from ..twin.twin import build_twin
+from ..units import RPM
 from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
 
-RPM = math.pi / 30.0
-DEFAULT_PARAMS = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
-
-# name: (default, description, (min, max) or None)
-PARAMETERS = {
-    "config_file": ("", "gear pair YAML; empty: the package's config/gear_pair.yaml", None),
-    "relief": ("none", "relief design defined in the gear pair config", None),
-    "input_type": ("float64", "float64: std_msgs/Float64 on speed_topic and torque_topic; "
-                   "joint_state: sensor_msgs/JointState velocity/effort on joint_topic", None),
-    "speed_topic": ("/rig/speed", "gear 1 speed topic (std_msgs/Float64)", None),
-    "torque_topic": ("/rig/torque", "input torque topic (std_msgs/Float64), N m", None),
-    "joint_topic": ("/joint_states", "sensor_msgs/JointState topic (input_type joint_state)", None),
-    "joint_index": (0, "index of gear 1's shaft in the JointState arrays", (0, 1000)),
-    "speed_unit": ("rpm", "unit of the speed values: rpm or rad/s", None),
-    "max_speed": (6000.0, "speeds above this are rejected, r/min", (1.0, 30000.0)),
-    "max_torque": (10000.0, "torques above this are rejected, N m", (1.0, 1.0e6)),
-    "stale_after": (0.5, "stamped inputs older than this are rejected; silence longer than this is reported, s",
-                    (0.01, 60.0)),
-    "block_rate": (40.0, "prediction blocks per second of node time, Hz", (5.0, 200.0)),
-    "output_rate": (10000.0, "samples per second in the published arrays, Hz", (100.0, 200000.0)),
-    "summary_rate": (2.0, "summaries per second, Hz", (0.1, 50.0)),
-    "summary_window": (0.5, "simulated time summarised, s", (0.05, 60.0)),
-    "mesh_orders": (5, "mesh orders whose amplitudes the summary carries", (1, 50)),
-    "max_lag": (0.5, "when the twin falls this far behind the clock it skips ahead, s", (0.05, 60.0)),
-    "mcap_path": ("", "MCAP file for inputs and predictions; empty: no MCAP", None),
-    "rrd_path": ("", "Rerun recording file (.rrd); empty: none (unless rerun_connect)", None),
-    "rerun_connect": ("", "gRPC URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy", None),
-    "inject_blowup_after": (0.0, "fault injection for tests: poison the state once after this much "
-                            "simulated time, s (0: never)", (0.0, 1.0e6)),
-}
+DEFAULT_PARAMS = DEFAULT_NODE_PARAMS
 
 
-def _descriptor(name: str, description: str, limits) -> ParameterDescriptor:
-    d = ParameterDescriptor(name=name, description=description)
-    if limits is not None:
-        lo, hi = limits
+def _descriptor(name: str, param: Parameter) -> ParameterDescriptor:
+    d = ParameterDescriptor(name=name, description=param.description)
+    if param.limits is not None:
+        lo, hi = param.limits
         if isinstance(lo, int) and isinstance(hi, int):
             d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
         else:
@@ -80,33 +52,33 @@ def _descriptor(name: str, description: str, limits) -> ParameterDescriptor:
 
 
 class TwinNode(Node):
-    """Subscribes to speed and torque, publishes predictions, summaries and diagnostics."""
+    """Subscribes to speed and torque, publishes predictions, summaries and diagnostics.
+
+    The callbacks feed the twin's :class:`~gear_vibration.twin.timeline.Timeline`; the twin's
+    thread asks it for the blocks that are due on the node's clock and publishes them. Every
+    rule of when a block runs and with which inputs lives in the timeline, none here.
+    """
 
     def __init__(self):
-        super().__init__("gear_vibration")
+        super().__init__(NODE_NAME)
+        defaults = node_parameters()
         self.p = {}
-        for name, (default, description, limits) in PARAMETERS.items():
-            self.declare_parameter(name, default, _descriptor(name, description, limits))
+        for name, param in PARAMETERS.items():
+            self.declare_parameter(name, defaults[name], _descriptor(name, param))
             self.p[name] = self.get_parameter(name).value
-        if self.p["input_type"] not in ("float64", "joint_state"):
-            raise ValueError(f"parameter input_type = {self.p['input_type']!r}: allowed float64 or joint_state")
-        if self.p["speed_unit"] not in ("rpm", "rad/s"):
-            raise ValueError(f"parameter speed_unit = {self.p['speed_unit']!r}: allowed rpm or rad/s")
+        for name, allowed in CHOICES.items():
+            if self.p[name] not in allowed:
+                raise ValueError(f"parameter {name} = {self.p[name]!r}: allowed {' or '.join(allowed)}")
+        settings = TwinSettings.from_parameters(self.p)
         cfg = load_config(self.p["config_file"] or None)
-        self.pair = GearPair.from_config(cfg, self.p["relief"])
-        self.twin = OnlineTwin(self.pair, 1.0 / self.p["block_rate"], self.p["output_rate"],
-                               self.p["summary_window"], self.p["mesh_orders"])
-        self.gate = InputGate(self.p["max_speed"] * RPM, self.p["max_torque"], stale_after=self.p["stale_after"])
+        self.pair = GearPair.from_config(cfg, settings.relief)
+        self.twin, self.timeline = build_twin(self.pair, settings)
         self.speed_scale = RPM if self.p["speed_unit"] == "rpm" else 1.0
         self.frame = f"{self.pair.geometry.z1}x{self.pair.geometry.z2}/{self.pair.relief_name}"
-
+        # One lock around reading the clock and feeding the timeline, and around asking it:
+        # a block then gets exactly the inputs received up to its end, as the replay sees them.
         self.lock = threading.Lock()
-        self.pending = deque()  # accepted inputs (receive time s, 0 speed / 1 torque, value)
-        self.stale_periods = 0
-        self.overruns = 0
-        self.skipped = 0.0
         self.published = {"prediction": 0, "summary": 0}
-        self.state = "waiting for input"
 
         self.bag = Rosbag2McapWriter(Path(self.p["mcap_path"])) if self.p["mcap_path"] else None
         self.rerun = None
@@ -148,155 +120,91 @@ class TwinNode(Node):
             f"{1 / self.twin.sample_period:.0f} samples/s; inputs {[t for t, _ in inputs]}")
 
     # -- inputs -----------------------------------------------------------------------------
-    def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
-
     def _on_speed(self, msg: Float64) -> None:
-        value = msg.data * self.speed_scale if math.isfinite(msg.data) else msg.data
-        self._receive(self.p["speed_topic"], msg, [(0, value)], None)
+        self._receive(self.p["speed_topic"], msg, [(SPEED, msg.data * self.speed_scale)], None)
 
     def _on_torque(self, msg: Float64) -> None:
-        self._receive(self.p["torque_topic"], msg, [(1, msg.data)], None)
+        self._receive(self.p["torque_topic"], msg, [(TORQUE, msg.data)], None)
 
     def _on_joint_state(self, msg: JointState) -> None:
         i = self.p["joint_index"]
         samples = []
         if i < len(msg.velocity):
-            v = msg.velocity[i]
-            samples.append((0, v * self.speed_scale if math.isfinite(v) else v))
+            samples.append((SPEED, msg.velocity[i] * self.speed_scale))
         if i < len(msg.effort):
-            samples.append((1, msg.effort[i]))
+            samples.append((TORQUE, msg.effort[i]))
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         self._receive(self.p["joint_topic"], msg, samples, stamp if stamp > 0 else None)
 
     def _receive(self, topic: str, msg, samples, stamp) -> None:
-        """Gate speed (kind 0) and torque (kind 1) samples of a message and queue the good ones.
-
-        The receive time is read and the samples queued under the lock the twin's thread
-        takes them by, so a block gets exactly the inputs received up to its end; the MCAP
-        gets the same receive time, which is what makes a replay reproduce the node.
-        """
+        """Feed a message's speed and torque samples to the timeline at their receive time; the
+        MCAP gets the same receive time, which is what makes a replay reproduce the node."""
         with self.lock:
             ns = self.get_clock().now().nanoseconds
             t = ns * 1e-9
             age = t - stamp if stamp is not None else None
             for kind, value in samples:
-                ok = self.gate.speed(value, age) if kind == 0 else self.gate.torque(value, age)
-                if ok:
-                    self.pending.append((t, kind, value))
+                self.timeline.feed(kind, t, value, age)
         if self.bag:
             self.bag.write(topic, serialize_message(msg), ns)
 
-    def _take_inputs(self, current: list, until: float | None, both: bool = False):
-        """Apply accepted inputs received up to ``until`` (s) to current = [speed, torque, t_last].
-
-        With ``both``, stop at the sample that makes speed and torque known (the twin starts
-        there). The replay takes the recorded inputs by the same rule, so it reproduces the
-        node's blocks.
-        """
-        with self.lock:
-            while self.pending and (until is None or self.pending[0][0] <= until):
-                t, kind, value = self.pending.popleft()
-                current[kind] = value
-                current[2] = t
-                if both and current[0] is not None and current[1] is not None:
-                    break
-
     # -- the twin's thread ------------------------------------------------------------------
     def _run(self) -> None:
-        twin = self.twin
-        block = twin.block_duration
-        start = None  # node time of the twin's t = 0
-        next_summary = 0.0
-        injected = False
-        stale = False
-        current = [None, None, None]  # speed (rad/s), torque (N m), receive time of the last (s)
+        skips = 0
         while self.running and rclpy.ok():
-            now = self._now()
-            if start is None:
-                self._take_inputs(current, None, both=True)
-                if current[0] is None or current[1] is None:
-                    time.sleep(0.005)
-                    continue
-                start = current[2] - twin.time
-                twin.start(current[0], current[1])
-                self.state = "running"
-            last = current[2]
-            is_stale = now - last > self.p["stale_after"]
-            if is_stale and not stale:
-                self.stale_periods += 1
-            stale = is_stale
-            self.state = "input stale: holding the last values" if stale else "running"
-            target = start + twin.time + block  # node time at which this block ends
-            if now < target:
-                if now < start + twin.time - 1.0:  # the clock went back (a bag replayed again)
-                    start = now - twin.time
-                time.sleep(min(target - now, 0.005))
+            with self.lock:
+                now = self.get_clock().now().nanoseconds * 1e-9
+                plan = self.timeline.next_block(now)
+                wait = None if plan else self.timeline.seconds_until_due(now)
+            if plan is None:
+                time.sleep(min(max(wait, 0.0), 0.005) if wait is not None else 0.005)
                 continue
-            lag = now - target
-            if lag > self.p["max_lag"]:
-                skip = math.floor(lag / block) * block
-                start += skip  # drop simulated time rather than fall further behind
-                self.skipped += skip
-                self.get_logger().warn(f"twin {lag:.3f} s behind the clock: skipping {skip:.3f} s")
-            elif lag > block:
-                self.overruns += 1
-            if self.p["inject_blowup_after"] > 0 and not injected and twin.time >= self.p["inject_blowup_after"]:
-                twin.inject_blowup()
-                injected = True
-            self._take_inputs(current, target)
-            speed, torque = current[0], current[1]
-            result = twin.advance(speed, torque)
-            if result.blown_up:
+            if self.timeline.counters.skips > skips:
+                skips = self.timeline.counters.skips
+                self.get_logger().warn(f"twin too far behind the clock: skipping ahead "
+                                       f"({self.timeline.counters.skipped:.3f} s skipped in all)")
+            [(block, summary)] = self.twin.run([plan])
+            if block.blown_up:
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
-            self._publish_block(result, start)
+            self._publish(self.pub_block, self.topics["prediction"], block_message(block, plan.origin, self.frame))
+            self.published["prediction"] += 1
             if self.rerun:
-                stamp = int((start + twin.time) * 1e9)
-                self.rerun.log_block(int((start + result.start_time) * 1e9), result.sample_period,
-                                     result.force, result.dte, result.stiffness)
-                self.rerun.log_inputs([stamp], [speed], [torque])
-            if twin.time >= next_summary:
-                self._publish_summary(start)
-                next_summary = twin.time + 1.0 / self.p["summary_rate"]
+                self.rerun.log_block(int((plan.origin + block.start_time) * 1e9), block.sample_period,
+                                     block.force, block.dte, block.stiffness)
+                self.rerun.log_inputs([int((plan.origin + block.end_time) * 1e9)], [plan.speed], [plan.torque])
+            if summary:
+                msg = summary_message(summary, plan.origin + block.end_time, self.frame,
+                                      real_time_factor=self.twin.real_time_factor,
+                                      overruns=self.timeline.counters.overruns, rejected=plan.rejected,
+                                      blowups=self.twin.blowups)
+                self._publish(self.pub_summary, self.topics["summary"], msg)
+                self.published["summary"] += 1
 
     def _publish(self, publisher, topic: str, msg) -> None:
         publisher.publish(msg)
         if self.bag:
             self.bag.write(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
 
-    def _publish_block(self, b, start: float) -> None:
-        self._publish(self.pub_block, self.topics["prediction"], block_message(b, start, self.frame))
-        self.published["prediction"] += 1
-
-    def _publish_summary(self, start: float) -> None:
-        s = self.twin.summary()
-        if not s:
-            return
-        msg = summary_message(s, start + self.twin.time, self.frame, real_time_factor=self.twin.real_time_factor,
-                              overruns=self.overruns, rejected=self.gate.total_rejected, blowups=self.twin.blowups)
-        self._publish(self.pub_summary, self.topics["summary"], msg)
-        self.published["summary"] += 1
-
     def _publish_diagnostics(self) -> None:
+        timeline, gate, counters = self.timeline, self.timeline.gate, self.timeline.counters
         status = DiagnosticStatus(name="gear_vibration: twin", hardware_id=self.frame)
-        if self.twin.blowups or self.overruns:
-            status.level = DiagnosticStatus.WARN
-        else:
-            status.level = DiagnosticStatus.OK
-        if self.state.startswith("input stale") or self.state.startswith("waiting"):
-            status.level = DiagnosticStatus.WARN
-        status.message = self.state
+        healthy = timeline.state is TimelineState.RUNNING and not (self.twin.blowups or counters.overruns)
+        status.level = DiagnosticStatus.OK if healthy else DiagnosticStatus.WARN
+        status.message = timeline.state.value
         values = {
-            "state": self.state,
+            "state": timeline.state.value,
             "real_time_factor": f"{min(self.twin.real_time_factor, 1e9):.2f}",
-            "simulated_time_s": f"{self.twin.time:.3f}",
-            "overruns": str(self.overruns),
-            "skipped_s": f"{self.skipped:.3f}",
+            "simulated_time_s": f"{self.twin.simulated:.3f}",
+            "overruns": str(counters.overruns),
+            "skipped_s": f"{counters.skipped:.3f}",
+            "clock_jumps": str(counters.clock_jumps),
+            "gaps": str(counters.gaps),
+            "restarts": str(counters.restarts),
             "blowups": str(self.twin.blowups),
-            "accepted_inputs": str(self.gate.accepted),
-            "rejected_inputs": str(self.gate.total_rejected),
-            "stale_periods": str(self.stale_periods),
-            **{f"rejected_{k}": str(v) for k, v in self.gate.rejected.items()},
+            "accepted_inputs": str(gate.accepted),
+            "rejected_inputs": str(gate.total_rejected),
+            "stale_periods": str(counters.stale_periods),
+            **{f"rejected_{k}": str(v) for k, v in gate.rejected.items()},
             "published_predictions": str(self.published["prediction"]),
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
@@ -314,10 +222,9 @@ class TwinNode(Node):
         if self.rerun:
             self.rerun.close()
         self.get_logger().info(
-            f"closed: {self.published['prediction']} prediction blocks, {self.published['summary']} summaries, "
-            f"{self.gate.total_rejected} inputs rejected, {self.overruns} overruns, {self.twin.blowups} blow-ups")
-        print(f"published prediction={self.published['prediction']} summary={self.published['summary']} "
-              f"rejected={self.gate.total_rejected}", flush=True)
+            f"closed: published prediction={self.published['prediction']} summary={self.published['summary']}; "
+            f"{self.timeline.gate.total_rejected} inputs rejected, {self.timeline.counters.overruns} overruns, "
+            f"{self.twin.blowups} blow-ups")
 
 
 def _with_default_params(args: list[str]) -> list[str]:

@@ -30,9 +30,13 @@ import numpy as np
 from ..config import load_config
 from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, iter_decoded, recorded_topics
 from ..model.gear_pair import GearPair
-from ..twin.twin import InputGate, OnlineTwin
+from ..units import RPM
+from ..twin.settings import TwinSettings
+from ..twin.timeline import SPEED, Timeline
+from ..twin.twin import build_twin
+from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
 
-SPEED_UNITS = {"rpm": math.pi / 30.0, "rad/s": 1.0}
+SPEED_UNITS = {"rpm": RPM, "rad/s": 1.0}
 TORQUE_UNITS = {"N*m": 1.0, "kN*m": 1000.0}
 
 
@@ -137,34 +141,35 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
 
 
 def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit: str = "rpm",
-           torque_unit: str = "N*m", rrd_path=None, config_path=None, relief: str = "short",
-           block_rate: float = 40.0, output_rate: float = 10000.0, summary_rate: float = 2.0,
-           summary_window: float = 0.5, mesh_orders: int = 5, max_speed_rpm: float = 6000.0,
-           max_torque: float = 10000.0, stale_after: float = 0.5, max_gap: float = 0.5, gap: str = "hold",
-           progress: bool = True) -> ReplayReport:
-    """Replay ``input_path`` into ``output_path`` (rosbag2 MCAP); returns the counts."""
+           torque_unit: str = "N*m", rrd_path=None, config_path=None, progress: bool = True,
+           **settings) -> ReplayReport:
+    """Replay ``input_path`` into ``output_path`` (rosbag2 MCAP); returns the counts.
+
+    ``settings``: any field of :class:`~gear_vibration.twin.settings.TwinSettings` in SI
+    (``relief``, ``block_rate``, ``gap``, ``max_gap``, ``max_speed`` in rad/s, ...); the rest
+    default from ``config/node.yaml``, as for the node.
+    """
     import time as _time
 
+    from rclpy.serialization import serialize_message
     from tqdm import tqdm
-
-    from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
 
     if speed_unit not in SPEED_UNITS:
         raise ValueError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
     if torque_unit not in TORQUE_UNITS:
         raise ValueError(f"torque unit {torque_unit!r}: allowed {', '.join(TORQUE_UNITS)}")
-    if gap not in ("hold", "restart"):
-        raise ValueError(f"gap {gap!r}: allowed hold or restart")
-    from rclpy.serialization import serialize_message
+    settings = TwinSettings.defaults(**settings)
+    if settings.gap not in ("hold", "restart"):
+        raise ValueError(f"gap {settings.gap!r}: allowed hold or restart")
 
     wall0 = _time.perf_counter()
     report = ReplayReport(output=str(output_path))
     topics = _check_sources(input_path, {"speed": speed, "torque": torque})
     times, kinds, values, raw = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
                                             TORQUE_UNITS[torque_unit], report)
-    pair = GearPair.from_config(load_config(config_path), relief)
-    frame = f"{pair.geometry.z1}x{pair.geometry.z2}/{relief}"
-    gate = InputGate(max_speed_rpm * math.pi / 30, max_torque, stale_after=stale_after)
+    pair = GearPair.from_config(load_config(config_path), settings.relief)
+    frame = f"{pair.geometry.z1}x{pair.geometry.z2}/{settings.relief}"
+    twin, timeline = build_twin(pair, settings)
     bag = Rosbag2McapWriter(Path(output_path))
     pred_topic, summ_topic = "/gear_vibration/prediction", "/gear_vibration/summary"
     bag.add_topic(pred_topic, PREDICTION_TYPE, QOS_RELIABLE)
@@ -178,9 +183,6 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
 
         rerun = RerunLog("gear_vibration_replay", rrd_path)
 
-    def new_twin():
-        return OnlineTwin(pair, 1.0 / block_rate, output_rate, summary_window, mesh_orders)
-
     out: queue.Queue = queue.Queue(maxsize=256)
 
     def writer():
@@ -193,17 +195,18 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 for topic, t_ns, data in item:
                     bag.write(topic, data, t_ns)
                 continue
-            result, t_start, t_now, summary, rtf, rejected, blowups, inputs = item
-            msg = block_message(result, t_start, frame)
-            bag.write(pred_topic, serialize_message(msg), int(round((t_start + t_now) * 1e9)))
+            plan, block, summary, rtf, blowups = item
+            log_ns = int(round(plan.end * 1e9))
+            msg = block_message(block, plan.origin, frame)
+            bag.write(pred_topic, serialize_message(msg), log_ns)
             if rerun:
-                rerun.log_block(int(round((t_start + result.start_time) * 1e9)), result.sample_period, result.force,
-                                result.dte, result.stiffness)
-                rerun.log_inputs([int(round((t_start + t_now) * 1e9))], [inputs[0]], [inputs[1]])
+                rerun.log_block(int(round((plan.origin + block.start_time) * 1e9)), block.sample_period, block.force,
+                                block.dte, block.stiffness)
+                rerun.log_inputs([int(round((plan.origin + block.end_time) * 1e9))], [plan.speed], [plan.torque])
             if summary:
-                sm = summary_message(summary, t_start + t_now, frame, real_time_factor=rtf, overruns=0,
-                                     rejected=rejected, blowups=blowups)
-                bag.write(summ_topic, serialize_message(sm), int(round((t_start + t_now) * 1e9)))
+                sm = summary_message(summary, plan.origin + block.end_time, frame, real_time_factor=rtf, overruns=0,
+                                     rejected=plan.rejected, blowups=blowups)
+                bag.write(summ_topic, serialize_message(sm), log_ns)
                 report.summaries += 1
 
     thread = threading.Thread(target=writer, name="replay_writer", daemon=True)
@@ -213,42 +216,25 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     sys.setswitchinterval(1e-4)
     thread.start()
     try:
-        twin = new_twin()
-        segments = plan_blocks(times, kinds, values, gate, twin.block_duration, max_gap, gap, report)
         raw.sort(key=lambda r: r[1])
         raw_i = 0
         bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
         chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
-        for seg_index, (start, initial, plan) in enumerate(segments):
-            if seg_index:
-                twin = new_twin()
-            twin.start(*initial)  # as the node: join the machine at its first inputs
-            next_summary = 0.0
-            for c0 in range(0, len(plan), chunk):
-                part = plan[c0:c0 + chunk]
-                results = twin.advance_many([p[0] for p in part], [p[1] for p in part])
-                t_block = twin.time - len(part) * twin.block_duration
-                for result, (w, t, rejected) in zip(results, part):
-                    t_block += twin.block_duration
-                    t_end = start + t_block
-                    first = raw_i
-                    while raw_i < len(raw) and raw[raw_i][1] * 1e-9 <= t_end:
-                        raw_i += 1
-                    if raw_i > first:
-                        out.put(("raw", raw[first:raw_i]))
-                    summary = None
-                    if t_block >= next_summary:
-                        summary = twin.summary_at(t_block)
-                        next_summary = t_block + 1.0 / summary_rate
-                    # Serializing and writing run on another thread while the kernel (GIL
-                    # released) computes the next chunk.
-                    out.put(("block", (result, start, t_block, summary, twin.real_time_factor, rejected,
-                                       twin.blowups, (w, t))))
-                    report.blocks += 1
-                    report.simulated += twin.block_duration
-                    bar.update(twin.block_duration)
-                report.blowups = max(report.blowups, twin.blowups)
+        for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report):
+            results = twin.run(plans)
+            for plan, (block, summary) in zip(plans, results):
+                first = raw_i
+                while raw_i < len(raw) and raw[raw_i][1] * 1e-9 <= plan.end:
+                    raw_i += 1
+                if raw_i > first:
+                    out.put(("raw", raw[first:raw_i]))
+                # Serializing and writing run on another thread while the kernel (GIL
+                # released) computes the next chunk.
+                out.put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups)))
+                report.blocks += 1
+                report.simulated += twin.block_duration
+                bar.update(twin.block_duration)
         bar.close()
     finally:
         out.put(None)
@@ -257,59 +243,39 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     bag.close()
     if rerun:
         rerun.close()
-    report.rejected = dict(gate.rejected)
+    report.rejected = dict(timeline.gate.rejected)
+    report.gaps, report.restarts = timeline.counters.gaps, timeline.counters.restarts
+    report.blowups = twin.blowups
     report.wall = _time.perf_counter() - wall0
     return report
 
 
-def plan_blocks(times, kinds, values, gate: InputGate, block: float, max_gap: float, gap: str,
-                report: ReplayReport) -> list[tuple[float, tuple[float, float], list[tuple[float, float, int]]]]:
-    """The node's view of the timeline: per segment, its start time (s), the (speed, torque)
-    it starts from, and the (speed, torque, inputs rejected so far) each block ends with,
-    taking every input up to the block's end through ``gate``."""
-    segments = []
-    current = [None, None]
-    i, n = 0, len(times)
-    start, plan, elapsed = None, [], 0.0
-    last_input_t = None
-    gap_open = False
-    while True:
-        if start is None:
-            while i < n and (current[0] is None or current[1] is None):
-                _take(gate, kinds[i], values[i], current, report)
-                last_input_t = times[i] * 1e-9
-                i += 1
-            if current[0] is None or current[1] is None:
+def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, report: ReplayReport):
+    """The timeline driven by the recording: the clock stands at each block's end in turn (a
+    replay is never late), and every input recorded up to that end has been fed. Yields the
+    planned blocks in lists of ``chunk``, up to one block past the last input."""
+    plans = []
+    block = timeline.rules.block_duration
+    for t_ns, kind, value in zip(times.tolist(), kinds.tolist(), values.tolist()):
+        t = t_ns * 1e-9
+        while (end := timeline.next_end()) is not None and end < t:
+            plan = timeline.next_block(end)
+            if plan is None:  # a gap ended the segment: the next inputs start a new one
                 break
-            start, plan, elapsed = last_input_t, [], 0.0
-            segments.append((start, (current[0], current[1]), plan))
-        t_end = start + elapsed + block  # the very floating-point sum the node forms
-        if i >= n and t_end > times[-1] * 1e-9 + block:
+            plans.append(plan)
+            if len(plans) == chunk:
+                yield plans
+                plans = []
+        report.inputs["speed" if kind == SPEED else "torque"] += 1
+        timeline.feed(kind, t, value)
+    t_last = times[-1] * 1e-9
+    while (end := timeline.next_end()) is not None and end <= t_last + block:
+        plan = timeline.next_block(end)
+        if plan is None:
             break
-        if i < n and times[i] * 1e-9 - last_input_t > max_gap and t_end - last_input_t > max_gap:
-            if not gap_open:
-                report.gaps += 1
-                gap_open = True
-            if gap == "restart":
-                report.restarts += 1
-                start, current = None, [None, None]
-                continue
-        while i < n and times[i] * 1e-9 <= t_end:
-            _take(gate, kinds[i], values[i], current, report)
-            last_input_t = times[i] * 1e-9
-            gap_open = False
-            i += 1
-        plan.append((current[0], current[1], gate.total_rejected))
-        elapsed += block
-    return segments
-
-
-def _take(gate: InputGate, kind: int, value: float, current: list, report: ReplayReport) -> None:
-    if kind == 0:
-        report.inputs["speed"] += 1
-        if gate.speed(value):
-            current[0] = value
-    else:
-        report.inputs["torque"] += 1
-        if gate.torque(value):
-            current[1] = value
+        plans.append(plan)
+        if len(plans) == chunk:
+            yield plans
+            plans = []
+    if plans:
+        yield plans

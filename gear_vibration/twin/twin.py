@@ -1,7 +1,8 @@
-"""The digital twin without ROS: input validation, block stepping, summaries.
+"""The twin: a gear pair stepped in fixed blocks under measured speed and torque, and its summaries.
 
-The node (``ros/node.py``) and the replay feed this from topics or a recording; everything
-here is plain Python over the kernel, so it is tested and reused without a ROS graph.
+The timeline (:mod:`.timeline`) decides when a block runs and with which inputs;
+:meth:`OnlineTwin.run` computes the blocks it planned. The node and the replay are adapters
+around the two; everything here is plain Python over the kernel, tested without a ROS graph.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,53 +18,9 @@ from ..analysis.spectrum import mesh_order_amplitudes
 from ..core import layout as lay
 from ..model.gear_pair import GearPair
 from ..simulation.stepper import Stepper
-
-REJECT_REASONS = ("nan", "inf", "negative", "out_of_range", "stale")
-
-
-@dataclass
-class InputGate:
-    """Accepts or rejects each measured value, counting the rejections by reason.
-
-    Speeds are gear 1 speed (rad/s) in [0, max_speed]; torques input torque (N m) in
-    [min_torque, max_torque]; a stamped value older than ``stale_after`` seconds is stale.
-    """
-
-    max_speed: float
-    max_torque: float
-    min_torque: float = 0.0
-    stale_after: float = 0.5
-    rejected: dict = field(default_factory=lambda: {r: 0 for r in REJECT_REASONS})
-    accepted: int = 0
-
-    def check(self, value: float, low: float, high: float, age: float | None = None) -> bool:
-        reason = None
-        if value is None or math.isnan(value):
-            reason = "nan"
-        elif math.isinf(value):
-            reason = "inf"
-        elif value < 0.0 and low >= 0.0:
-            reason = "negative"
-        elif value < low or value > high:
-            reason = "out_of_range"
-        elif age is not None and age > self.stale_after:
-            reason = "stale"
-        if reason:
-            self.rejected[reason] += 1
-            return False
-        self.accepted += 1
-        return True
-
-    def speed(self, value: float, age: float | None = None) -> bool:
-        return self.check(value, 0.0, self.max_speed, age)
-
-    def torque(self, value: float, age: float | None = None) -> bool:
-        return self.check(value, self.min_torque, self.max_torque, age)
-
-    @property
-    def total_rejected(self) -> int:
-        return sum(self.rejected.values())
-
+from .gate import InputGate
+from .settings import TwinSettings
+from .timeline import BlockPlan, Timeline, TimelineRules
 
 @dataclass
 class Block:
@@ -78,6 +35,7 @@ class Block:
     stiffness: np.ndarray    # N/m
     case: np.ndarray         # int8 contact case
     blown_up: bool = False
+    end_time: float = 0.0    # s of simulated time at the block's end
 
 
 class OnlineTwin:
@@ -104,11 +62,14 @@ class OnlineTwin:
         self.steps = self.stride * max(1, int(round(block_duration / (self.stride * self.dt))))
         self.block_duration = self.steps * self.dt
         self.sample_period = self.stride * self.dt
+        self.initial_torque = initial_torque
         self.stepper = Stepper(pair, initial_torque)
         self.speed = 0.0
         self.torque = initial_torque
-        self.time = 0.0
-        self.compute_time = 0.0
+        self.time = 0.0             # s of simulated time in the current segment
+        self.simulated = 0.0        # s of simulated time in all segments
+        self.compute_time = 0.0     # s of wall time in the kernel
+        self._earlier_blowups = 0   # blow-ups in earlier segments
         self.n_orders = n_orders
         self._window_blocks = max(1, int(round(summary_window / self.block_duration)))
         # room for a batch of blocks beyond the window (advance_many, summary_at)
@@ -119,9 +80,42 @@ class OnlineTwin:
 
     def start(self, speed: float, torque: float) -> None:
         """Join a machine already running at ``speed`` (rad/s) and ``torque`` (N m): static
-        equilibrium under that torque and no ramp from standstill in the first block."""
+        equilibrium under that torque and no ramp from standstill in the first block.
+
+        A twin that has run before starts a new segment: simulated time, nominal rotation and
+        the summary window start afresh, as in a new twin.
+        """
+        if self.time > 0.0:
+            self._earlier_blowups += self.stepper.blowups
+            self.stepper = Stepper(self.pair, self.initial_torque)
+            self.time = 0.0
+            self._window.clear()
         self.stepper.state = self.pair.static_state(torque, self.stepper.angle)
         self.speed, self.torque = float(speed), float(torque)
+
+    def run(self, plans: list[BlockPlan]) -> list[tuple[Block, dict | None]]:
+        """Compute the blocks the timeline planned, with the summary after each where one is due.
+
+        Consecutive blocks go to the kernel in one call; a block that joins the machine or
+        injects a fault starts a new call. The node runs one plan at a time, the replay many:
+        the numbers are the same.
+        """
+        out = []
+        i = 0
+        while i < len(plans):
+            if plans[i].join is not None:
+                self.start(*plans[i].join)
+            if plans[i].inject_blowup:
+                self.inject_blowup()
+            j = i + 1
+            while j < len(plans) and plans[j].join is None and not plans[j].inject_blowup:
+                j += 1
+            batch = plans[i:j]
+            blocks = self.advance_many([p.speed for p in batch], [p.torque for p in batch])
+            for plan, block in zip(batch, blocks):
+                out.append((block, self.summary_at(block.end_time) if plan.summary else None))
+            i = j
+        return out
 
     def inject_blowup(self) -> None:
         """Fault injection: poison the state before the next block (tests the recovery path)."""
@@ -171,18 +165,20 @@ class OnlineTwin:
             else:
                 self._window.append(block)
             self.time += self.block_duration
+            self.simulated += self.block_duration
+            block.end_time = self.time
             blocks.append(block)
         self.speed, self.torque = float(knots_w[-1]), float(knots_t[-1])
         return blocks
 
     @property
     def blowups(self) -> int:
-        return self.stepper.blowups
+        return self._earlier_blowups + self.stepper.blowups
 
     @property
     def real_time_factor(self) -> float:
         """Simulated seconds per second of kernel computation."""
-        return self.time / self.compute_time if self.compute_time > 0 else float("inf")
+        return self.simulated / self.compute_time if self.compute_time > 0 else float("inf")
 
     def summary(self) -> dict:
         """Statistics over the summary window (SI), empty before the first block."""
@@ -193,7 +189,7 @@ class OnlineTwin:
 
         (After :meth:`advance_many` the window holds later blocks too.)
         """
-        blocks = [b for b in self._window if b.start_time - self.sample_period + self.block_duration <= t + 1e-12]
+        blocks = [b for b in self._window if b.end_time <= t]
         return self._summarize(blocks[-self._window_blocks:])
 
     def _summarize(self, window) -> dict:
@@ -216,3 +212,16 @@ class OnlineTwin:
             "back_contact_fraction": float(np.mean(case < 0)),
             "orders": mesh_order_amplitudes(force, self.sample_period, f_mesh, self.n_orders),
         }
+
+
+def build_twin(pair: GearPair, settings: TwinSettings) -> tuple[OnlineTwin, Timeline]:
+    """The twin of ``pair`` and its timeline, as ``settings`` (the node's parameters) ask."""
+    twin = OnlineTwin(pair, 1.0 / settings.block_rate, settings.output_rate, settings.summary_window,
+                      settings.mesh_orders)
+    rules = TimelineRules(
+        block_duration=twin.block_duration, summary_period=1.0 / settings.summary_rate,
+        stale_after=settings.stale_after, max_lag=settings.max_lag, max_gap=settings.max_gap, gap=settings.gap,
+        inject_blowup_after=settings.inject_blowup_after,
+    )
+    gate = InputGate(settings.max_speed, settings.max_torque, stale_after=settings.stale_after)
+    return twin, Timeline(rules, gate)

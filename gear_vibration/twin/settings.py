@@ -1,0 +1,113 @@
+"""The twin's settings: one schema, with defaults read from ``config/node.yaml`` only.
+
+``config/node.yaml`` (the ``/gear_vibration: ros__parameters:`` layout) is the one place the
+twin's defaults live. The node declares its ROS parameters from :data:`PARAMETERS` with those
+defaults; the replay, the demo and the command line read the same file, so a relief design or
+a block rate means the same thing everywhere. Values in the file and in ROS parameters are in
+the units a person types (r/min for speeds); :class:`TwinSettings` holds them in SI.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from ..config import DEFAULT_NODE_PARAMS, ConfigError
+from ..units import RPM
+
+NODE_NAME = "gear_vibration"
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A node parameter: what it means, its unit, and the range it must lie in (None: any)."""
+
+    description: str
+    limits: tuple | None = None
+
+
+PARAMETERS = {
+    "config_file": Parameter("gear pair YAML; empty: the package's config/gear_pair.yaml"),
+    "relief": Parameter("relief design defined in the gear pair config"),
+    "input_type": Parameter("float64: std_msgs/Float64 on speed_topic and torque_topic; "
+                            "joint_state: sensor_msgs/JointState velocity/effort on joint_topic"),
+    "speed_topic": Parameter("gear 1 speed topic (std_msgs/Float64)"),
+    "torque_topic": Parameter("input torque topic (std_msgs/Float64), N m"),
+    "joint_topic": Parameter("sensor_msgs/JointState topic (input_type joint_state)"),
+    "joint_index": Parameter("index of gear 1's shaft in the JointState arrays", (0, 1000)),
+    "speed_unit": Parameter("unit of the speed values: rpm or rad/s"),
+    "max_speed": Parameter("speeds above this are rejected, r/min", (1.0, 30000.0)),
+    "max_torque": Parameter("torques above this are rejected, N m", (1.0, 1.0e6)),
+    "stale_after": Parameter("stamped inputs older than this are rejected; silence longer than this "
+                             "is reported as stale, s", (0.01, 60.0)),
+    "block_rate": Parameter("prediction blocks per second of node time, Hz", (5.0, 200.0)),
+    "output_rate": Parameter("samples per second in the published arrays, Hz", (100.0, 200000.0)),
+    "summary_rate": Parameter("summaries per second, Hz", (0.1, 50.0)),
+    "summary_window": Parameter("simulated time summarised, s", (0.05, 60.0)),
+    "mesh_orders": Parameter("mesh orders whose amplitudes the summary carries", (1, 50)),
+    "max_lag": Parameter("when the twin falls this far behind the clock it skips ahead, s", (0.05, 60.0)),
+    "gap": Parameter("silence longer than max_gap: hold (go on with the last inputs) or restart "
+                     "(wait, then restart from static equilibrium at the next inputs)"),
+    "max_gap": Parameter("silence longer than this is a gap, s", (0.01, 3600.0)),
+    "mcap_path": Parameter("MCAP file for inputs and predictions; empty: no MCAP"),
+    "rrd_path": Parameter("Rerun recording file (.rrd); empty: none (unless rerun_connect)"),
+    "rerun_connect": Parameter("gRPC URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy"),
+    "inject_blowup_after": Parameter("fault injection for tests: poison the state once after this much "
+                                     "simulated time, s (0: never)", (0.0, 1.0e6)),
+}
+
+CHOICES = {
+    "input_type": ("float64", "joint_state"),
+    "speed_unit": ("rpm", "rad/s"),
+    "gap": ("hold", "restart"),
+}
+
+
+def node_parameters(path: str | Path | None = None) -> dict:
+    """The ``ros__parameters`` of ``config/node.yaml`` (or ``path``): every parameter's default."""
+    path = Path(path) if path is not None else DEFAULT_NODE_PARAMS
+    try:
+        data = yaml.safe_load(path.read_text())
+        params = data[f"/{NODE_NAME}"]["ros__parameters"]
+    except FileNotFoundError:
+        raise ConfigError(f"node parameter file {path} does not exist") from None
+    except (yaml.YAMLError, KeyError, TypeError):
+        raise ConfigError(f"{path} must hold /{NODE_NAME}: ros__parameters: with the node's parameters") from None
+    unknown = set(params) - set(PARAMETERS)
+    missing = set(PARAMETERS) - set(params)
+    if unknown or missing:
+        raise ConfigError(f"{path}: unknown parameters {sorted(unknown)}, missing {sorted(missing)}")
+    return params
+
+
+@dataclass(frozen=True)
+class TwinSettings:
+    """What the twin and its timeline need, in SI (rad/s, N m, s, Hz)."""
+
+    relief: str
+    block_rate: float           # Hz
+    output_rate: float          # Hz
+    summary_rate: float         # Hz
+    summary_window: float       # s
+    mesh_orders: int
+    max_speed: float            # rad/s
+    max_torque: float           # N m
+    stale_after: float          # s
+    max_lag: float              # s
+    gap: str                    # hold | restart
+    max_gap: float              # s
+    inject_blowup_after: float  # s
+
+    @classmethod
+    def from_parameters(cls, params: dict, **overrides) -> "TwinSettings":
+        """From node parameters (r/min for max_speed), with ``overrides`` already in SI."""
+        values = {name: params[name] for name in cls.__dataclass_fields__}
+        values["max_speed"] = params["max_speed"] * RPM
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**values)
+
+    @classmethod
+    def defaults(cls, **overrides) -> "TwinSettings":
+        return cls.from_parameters(node_parameters(), **overrides)
