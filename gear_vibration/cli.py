@@ -16,6 +16,23 @@ def _add_common(p: argparse.ArgumentParser, defaults: dict) -> None:
                    help=f"relief design defined in the config (default, from config/node.yaml: {defaults['relief']})")
 
 
+def add_cluster_options(p: argparse.ArgumentParser) -> None:
+    """Where the work runs (gear_vibration.cluster): local cores, or a tcp:// / tls:// scheduler."""
+    p.add_argument("--scheduler", default=None,
+                   help="Dask scheduler, tcp://host:8786 or tls://host:8786 (default: local worker processes)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    p.add_argument("--tls-ca-file", type=Path, default=None, help="tls://: the CA that signed the scheduler's certificate")
+    p.add_argument("--tls-cert", type=Path, default=None, help="tls://: this client's certificate (PEM)")
+    p.add_argument("--tls-key", type=Path, default=None, help="tls://: this client's private key (PEM)")
+
+
+def cluster_options(args):
+    from .cluster import ClusterOptions
+
+    return ClusterOptions(scheduler=args.scheduler, workers=args.workers, tls_ca_file=args.tls_ca_file,
+                          tls_cert=args.tls_cert, tls_key=args.tls_key)
+
+
 def _pair(args):
     from .model.gear_pair import GearPair
 
@@ -82,7 +99,7 @@ def cmd_sweep(args) -> int:
         points = torque_points(reliefs, args.start, args.stop if args.stop is not None else 5000.0,
                                args.step or 100.0, args.speed if args.speed is not None else 2500.0)
         x, label = "torque_nm", "input torque (N m)"
-    table = run_sweep(cfg, points, scheduler=args.scheduler, cache_dir=args.cache, workers=args.workers)
+    table = run_sweep(cfg, points, cache_dir=args.cache, cluster=cluster_options(args))
     out = args.output or Path(f"results/sweep_{args.kind}.csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix == ".parquet":
@@ -103,7 +120,7 @@ def cmd_report(args) -> int:
 
     cfg = load_config(args.config)
     findings = run_report(cfg, args.output, speed_step=args.speed_step, torque_step=args.torque_step,
-                          scheduler=args.scheduler, workers=args.workers)
+                          cluster=cluster_options(args))
     print(f"report: {args.output / 'index.html'} ({findings['elapsed_s']} s)")
     for c in findings["speed_crossings"]:
         print(f"  speed {c['at']:.0f} r/min: {c['worse_beyond']} becomes worse than {c['better_beyond']}")
@@ -170,8 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step", type=float, default=None, help="step (default 50 r/min or 100 N m)")
     p.add_argument("--torque", type=float, default=None, help="torque of a speed sweep, N m (default 2500)")
     p.add_argument("--speed", type=float, default=None, help="speed of a torque sweep, r/min (default 2500)")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786 (default: local cores)")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    add_cluster_options(p)
     p.add_argument("--cache", type=Path, default=Path("results/cache"), help="per-point cache folder (resume)")
     p.add_argument("-o", "--output", type=Path, default=None, help="table, .csv or .parquet")
     p.add_argument("--plot", type=Path, default=None, help="PNG of peak-to-peak force")
@@ -182,8 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", type=Path, default=Path("results/report"))
     p.add_argument("--speed-step", type=float, default=50.0, help="r/min")
     p.add_argument("--torque-step", type=float, default=100.0, help="N m")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address (default: local cores)")
-    p.add_argument("--workers", type=int, default=None)
+    add_cluster_options(p)
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("replay", help="the node's predictions from a recorded rosbag2 MCAP, offline",
@@ -236,10 +251,12 @@ def main(argv=None) -> int:
         from .ros.demo import main as demo_main
 
         return demo_main(argv[1:])
+    from .cluster import ClusterError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ConfigError as exc:
+    except (ConfigError, ClusterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

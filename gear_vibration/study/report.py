@@ -95,7 +95,7 @@ def _operating_points(cfg, out: Path) -> dict:
 
 
 def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float = 100.0, scheduler=None,
-               workers=None, progress: bool = True) -> dict:
+               workers=None, progress: bool = True, cluster=None) -> dict:
     """Run the whole study into ``out``; return the findings (also in findings.json)."""
     from . import plots
 
@@ -104,9 +104,9 @@ def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float =
     out.mkdir(parents=True, exist_ok=True)
     reliefs = list(cfg.reliefs)
     speed_table = run_sweep(cfg, speed_points(reliefs, 0.0, 5000.0, speed_step, SWEEP_TORQUE), scheduler=scheduler,
-                            cache_dir=out / "cache", workers=workers, progress=progress)
+                            cache_dir=out / "cache", workers=workers, progress=progress, cluster=cluster)
     torque_table = run_sweep(cfg, torque_points(reliefs, 0.0, 5000.0, torque_step, SWEEP_SPEED), scheduler=scheduler,
-                             cache_dir=out / "cache", workers=workers, progress=progress)
+                             cache_dir=out / "cache", workers=workers, progress=progress, cluster=cluster)
     speed_table.to_csv(out / "speed_sweep.csv", index=False)
     torque_table.to_csv(out / "torque_sweep.csv", index=False)
     findings = analyse(cfg, speed_table, torque_table)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from ..analysis.spectrum import mesh_order_amplitudes
+from ..cluster import ClusterOptions, dask_client
 from ..units import RPM
 
 N_ORDERS = 5
@@ -84,13 +84,15 @@ def torque_points(reliefs, start: float, stop: float, step: float, speed: float)
 
 
 def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_dir: Path | None = None,
-              workers: int | None = None, progress: bool = True) -> pd.DataFrame:
+              workers: int | None = None, progress: bool = True, cluster: ClusterOptions | None = None) -> pd.DataFrame:
     """Run ``points`` (cached ones are read back), return one row per point in their order.
 
-    ``scheduler``: address of a Dask scheduler; default: a local cluster with one
-    single-threaded worker process per core (numba's kernel is serial).
+    Where: ``cluster`` (see :mod:`gear_vibration.cluster`: local, tcp:// or tls:// with
+    certificates), or just a ``scheduler`` address; default: a local cluster of ``workers``
+    single-threaded worker processes, one per core (numba's kernel is serial).
     """
-    from dask.distributed import Client, LocalCluster, as_completed
+    cluster = cluster or ClusterOptions(scheduler=scheduler, workers=workers)
+    from dask.distributed import as_completed
     from tqdm import tqdm
 
     config = config_json(cfg)
@@ -107,14 +109,7 @@ def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_d
             todo.append(i)
     bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="pt", disable=not progress)
     if todo:
-        cluster = None
-        if scheduler:
-            client = Client(scheduler)
-        else:
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                                   processes=True, dashboard_address=None)
-            client = Client(cluster)
-        try:
+        with dask_client(cluster) as client:
             futures = {client.submit(run_point, config, points[i], pure=False): i for i in todo}
             for fut in as_completed(futures):
                 i = futures[fut]
@@ -123,9 +118,5 @@ def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_d
                 if cache:
                     (cache / f"{_key(config, points[i])}.json").write_text(json.dumps(row))
                 bar.update(1)
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
     bar.close()
     return pd.DataFrame([rows[i] for i in range(len(points))], columns=COLUMNS)

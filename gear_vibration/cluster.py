@@ -1,0 +1,81 @@
+"""Dask clusters for the studies, calibration and fleet replay: local by default, remote on request.
+
+Every command that spreads work (``sweep``, ``report``, ``calibrate``, ``replay`` of many bags)
+takes the same options and connects through :func:`dask_client`:
+
+* no scheduler: a local cluster of single-threaded worker processes, one per core (the
+  kernel is serial, so a process per core is what scales);
+* ``tcp://host:8786``: a scheduler on a trusted network;
+* ``tls://host:8786``: a scheduler that demands TLS with client certificates. The
+  certificates come from :class:`ClusterOptions` (``--tls-ca-file``, ``--tls-cert``,
+  ``--tls-key``) or, when those are not given, from Dask's own configuration
+  (``distributed.comm.tls.ca-file``, ``...tls.client.cert``, ``...tls.client.key`` in a YAML
+  under ``~/.config/dask/`` or the file named by ``DASK_CONFIG``). Encryption is then
+  required: a client without a certificate the scheduler's CA signed is refused.
+"""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class ClusterError(RuntimeError):
+    """The scheduler could not be reached or refused us; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class ClusterOptions:
+    scheduler: str | None = None   # address (tcp:// or tls://); None: a local cluster
+    workers: int | None = None     # local worker processes (default: one per core)
+    tls_ca_file: Path | None = None
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    timeout: float = 20.0          # s to reach the scheduler
+
+    def security(self):
+        """Dask Security for a tls:// scheduler (None for tcp:// and local clusters)."""
+        if not (self.scheduler or "").startswith("tls://"):
+            return None
+        from distributed.security import Security
+
+        if self.tls_cert or self.tls_ca_file or self.tls_key:
+            for name in ("tls_ca_file", "tls_cert", "tls_key"):
+                path = getattr(self, name)
+                if path is None or not Path(path).is_file():
+                    raise ClusterError(f"--{name.replace('_', '-')} = {path}: a tls:// scheduler needs the CA file, "
+                                       "the client certificate and its key, each an existing file")
+            return Security(tls_ca_file=str(self.tls_ca_file), tls_client_cert=str(self.tls_cert),
+                            tls_client_key=str(self.tls_key), require_encryption=True)
+        security = Security()  # from Dask's configuration
+        if not security.tls_ca_file:
+            raise ClusterError(f"scheduler {self.scheduler}: tls:// needs certificates: --tls-ca-file, --tls-cert and "
+                               "--tls-key, or distributed.comm.tls.* in Dask's configuration")
+        return security
+
+
+@contextmanager
+def dask_client(options: ClusterOptions | None = None):
+    """A connected ``distributed.Client`` for the duration of the block; a local cluster is
+    started and stopped with it."""
+    from distributed import Client, LocalCluster
+
+    options = options or ClusterOptions()
+    cluster = None
+    if options.scheduler:
+        try:
+            client = Client(options.scheduler, security=options.security(), timeout=options.timeout)
+        except (OSError, TimeoutError) as exc:
+            raise ClusterError(f"scheduler {options.scheduler}: cannot connect ({exc})") from None
+    else:
+        cluster = LocalCluster(n_workers=options.workers or os.cpu_count() or 1, threads_per_worker=1,
+                               processes=True, dashboard_address=None)
+        client = Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
