@@ -139,16 +139,46 @@ def cmd_replay(args) -> int:
     from .io.bag import BagError
     from .ros.replay import Source, replay
 
+    kwargs = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque), speed_unit=args.speed_unit,
+                  torque_unit=args.torque_unit, config_path=args.config, relief=args.relief,
+                  block_rate=args.block_rate, output_rate=args.output_rate, max_gap=args.max_gap, gap=args.gap,
+                  max_speed=args.max_speed * RPM, max_torque=args.max_torque)
     try:
-        report = replay(args.input, args.output, speed=Source.parse(args.speed), torque=Source.parse(args.torque),
-                        speed_unit=args.speed_unit, torque_unit=args.torque_unit, rrd_path=args.rrd,
-                        config_path=args.config, relief=args.relief, block_rate=args.block_rate,
-                        output_rate=args.output_rate, max_gap=args.max_gap, gap=args.gap,
-                        max_speed=args.max_speed * RPM, max_torque=args.max_torque, progress=not args.quiet)
+        if args.segments or len(args.input) > 1 or any(_is_collection(p) for p in args.input):
+            return _replay_at_scale(args, kwargs)
+        report = replay(args.input[0], args.output, rrd_path=args.rrd, progress=not args.quiet, **kwargs)
     except (BagError, ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(report.format())
+    return 0
+
+
+def _is_collection(path: Path) -> bool:
+    """A glob pattern or a folder of recordings (a rosbag2 bag folder is one recording)."""
+    import glob
+
+    return glob.has_magic(str(path)) or (path.is_dir() and not (path / "metadata.yaml").exists())
+
+
+def _replay_at_scale(args, kwargs) -> int:
+    from .ros.fleet import replay_many, replay_segments
+
+    if args.rrd:
+        raise ValueError("--rrd: one Rerun recording per replay; not with several inputs or --segments")
+    if args.segments:
+        if len(args.input) != 1 or _is_collection(args.input[0]):
+            raise ValueError(f"--segments {args.segments}: splits one recording; got {len(args.input)} inputs")
+        table = replay_segments(args.input[0], args.output, args.segments, warmup=args.warmup,
+                                cluster=cluster_options(args), progress=not args.quiet, **kwargs)
+        summary = args.output / "segments.csv"
+    else:
+        table = replay_many(args.input, args.output, cluster=cluster_options(args), progress=not args.quiet, **kwargs)
+        summary = args.output / "fleet.csv"
+    rate = table["simulated_s"].sum() / max(table["wall_s"].max(), 1e-9)
+    print(f"replayed {len(table)} {'segments' if args.segments else 'recordings'}: {table['simulated_s'].sum():.1f} s "
+          f"of telemetry, {table['blocks'].sum()} blocks ({rate:.1f} simulated s per wall s of the slowest task) "
+          f"-> {summary}")
     return 0
 
 
@@ -203,8 +233,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="the node's predictions from a recorded rosbag2 MCAP, offline",
                        description=REPLAY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("input", type=Path, help="rosbag2 .mcap with speed and torque")
-    p.add_argument("-o", "--output", type=Path, required=True, help="output .mcap (rosbag2 structure)")
+    p.add_argument("input", type=Path, nargs="+",
+                   help="rosbag2 recording(s) with speed and torque: .mcap files, bag folders, folders of them, globs")
+    p.add_argument("-o", "--output", type=Path, required=True,
+                   help="output .mcap (rosbag2 structure); with several inputs or --segments, a folder")
+    p.add_argument("--segments", type=int, default=None,
+                   help="split one long recording into this many time segments replayed in parallel (Dask)")
+    p.add_argument("--warmup", type=float, default=None,
+                   help="s of simulation before each segment (default: from the damped modes, see README)")
+    add_cluster_options(p)
     p.add_argument("--rrd", type=Path, default=None, help="also a Rerun recording")
     p.add_argument("--speed", default="/rig/speed",
                    help="TOPIC[:FIELD] of gear 1 speed, e.g. /rig/speed (field data) or /joint_states:velocity[0]")

@@ -275,6 +275,39 @@ def recorded_topics(path) -> dict[str, RecordedTopic]:
     return _scan_topics(path)
 
 
+def recorded_time_range(path) -> tuple[float, float]:
+    """First and last log time (s) of the messages in an MCAP file."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        try:
+            stats = make_reader(f).get_summary().statistics
+        except (McapError, AttributeError):
+            stats = None
+    if stats is not None and stats.message_count:
+        return stats.message_start_time * 1e-9, stats.message_end_time * 1e-9
+    times = [t for _, t, _ in iter_raw_unordered(path)]
+    if not times:
+        raise BagError(f"{path}: holds no messages")
+    return min(times) * 1e-9, max(times) * 1e-9
+
+
+def iter_raw_unordered(path):
+    """(topic, log_time_ns, raw bytes) of every message in file order, up to any damage."""
+    from mcap.reader import NonSeekingReader
+
+    with open(path, "rb") as f:
+        try:
+            for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                yield channel.topic, message.log_time, message.data
+        except Exception as exc:
+            from mcap.exceptions import EndOfFile
+
+            if not isinstance(exc, EndOfFile):
+                raise
+
+
 def _topics(channels: dict, schemas: dict, counts: dict) -> dict[str, RecordedTopic]:
     out = {}
     for ch in channels.values():

@@ -68,6 +68,21 @@ class ReplayReport:
     blowups: int = 0
     missing_field: int = 0
     output: str = ""
+    mean_force: float = 0.0       # N: mean mesh force over all blocks written
+    max_p2p_force: float = 0.0    # N: the largest peak-to-peak mesh force of a block
+
+    def add_block(self, block) -> None:
+        n = self.blocks  # this block already counted
+        self.mean_force += (float(block.force.mean()) - self.mean_force) / max(n, 1)
+        self.max_p2p_force = max(self.max_p2p_force, float(np.ptp(block.force)))
+
+    def as_row(self) -> dict:
+        """One line of a fleet table: what was replayed, how fast, what it found."""
+        return {"output": self.output, "blocks": self.blocks, "simulated_s": round(self.simulated, 6),
+                "wall_s": round(self.wall, 3), "speed_samples": self.inputs["speed"],
+                "torque_samples": self.inputs["torque"], "rejected": sum(self.rejected.values()),
+                "gaps": self.gaps, "restarts": self.restarts, "blowups": self.blowups,
+                "mean_force_n": round(self.mean_force, 3), "max_p2p_force_n": round(self.max_p2p_force, 3)}
 
     def format(self) -> str:
         rate = self.simulated / self.wall if self.wall > 0 else float("inf")
@@ -142,8 +157,15 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
 
 def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit: str = "rpm",
            torque_unit: str = "N*m", rrd_path=None, config_path=None, progress: bool = True,
+           window: tuple[float, float] | None = None, warmup: float | None = None,
            **settings) -> ReplayReport:
     """Replay ``input_path`` into ``output_path`` (rosbag2 MCAP); returns the counts.
+
+    ``window`` (t0, t1), log times in s: replay only the blocks that end in (t0, t1], a segment
+    of a long recording. The timeline still runs from the recording's start (without the
+    kernel, so the blocks and the mesh phase are the serial replay's); the kernel starts
+    ``warmup`` s before t0 (default :func:`default_warmup`) from static equilibrium, and the
+    blocks of the warm-up are not written.
 
     ``settings``: any field of :class:`~gear_vibration.twin.settings.TwinSettings` in SI
     (``relief``, ``block_rate``, ``gap``, ``max_gap``, ``max_speed`` in rad/s, ...); the rest
@@ -221,12 +243,30 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
         bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
         chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
+        t0, t1 = window if window is not None else (-math.inf, math.inf)
+        warm_from = t0 - (warmup if warmup is not None else default_warmup(pair))
+        computing = window is None
         for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report):
+            if plans[0].end > t1:
+                break
+            plans = [p for p in plans if p.end <= t1]
+            if not computing:
+                # a segment of a longer recording: follow the timeline without the kernel up to
+                # the warm-up, then start from static equilibrium at the serial run's phase
+                coasting = [p for p in plans if p.end <= warm_from]
+                twin.coast(coasting)
+                plans = plans[len(coasting):]
+                if not plans:
+                    continue
+                twin.resume()
+                computing = True
             results = twin.run(plans)
             for plan, (block, summary) in zip(plans, results):
                 first = raw_i
                 while raw_i < len(raw) and raw[raw_i][1] * 1e-9 <= plan.end:
                     raw_i += 1
+                if plan.end <= t0:  # warm-up: computed, not written
+                    continue
                 if raw_i > first:
                     out.put(("raw", raw[first:raw_i]))
                 # Serializing and writing run on another thread while the kernel (GIL
@@ -234,6 +274,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 out.put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups)))
                 report.blocks += 1
                 report.simulated += twin.block_duration
+                report.add_block(block)
                 bar.update(twin.block_duration)
         bar.close()
     finally:
@@ -248,6 +289,25 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     report.blowups = twin.blowups
     report.wall = _time.perf_counter() - wall0
     return report
+
+
+def default_warmup(pair, tolerance: float = 1e-3) -> float:
+    """Warm-up (s) before a segment of a recording replayed on its own: the time for every
+    linearized mode to decay to ``tolerance`` of its start.
+
+    A segment starts from static equilibrium instead of the serial run's state; the
+    difference is a free vibration of the linearized system, which decays as exp(-sigma t)
+    in each mode, sigma = -Re(lambda) of its damped eigenvalue. The slowest non-rigid mode
+    sets the warm-up: ln(1/tolerance)/sigma_min. The starting difference is at most of the
+    order of the vibration itself (the peak-to-peak force), so 1e-3 (6.9 time constants)
+    leaves a residue well under the 0.5 % to which segments must match the serial replay.
+    For the study pair the slowest mode decays at sigma = 127 /s: 54 ms, about two blocks.
+    """
+    from ..model.modal import modal_analysis
+
+    sigma = -modal_analysis(pair).eigenvalues.real
+    sigma = sigma[sigma > 1e-6 * sigma.max()]  # without the torsional rigid-body pair
+    return float(math.log(1.0 / tolerance) / sigma.min())
 
 
 def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, report: ReplayReport):

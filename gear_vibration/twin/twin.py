@@ -117,6 +117,27 @@ class OnlineTwin:
             i = j
         return out
 
+    def coast(self, plans: list[BlockPlan]) -> None:
+        """Follow planned blocks without computing them: simulated time and the nominal rotation
+        move on (the angle of a linear speed ramp, exactly), the state is not stepped.
+
+        A segment of a long recording replayed on its own coasts up to its warm-up, then
+        :meth:`resume` s: the mesh and eccentricity phases are then those of the serial replay.
+        """
+        wrap = self.pair.params[lay.WRAP1]
+        for plan in plans:
+            if plan.join is not None:
+                self.start(*plan.join)
+            self.stepper.angle = (self.stepper.angle + 0.5 * (self.speed + plan.speed) * self.block_duration) % wrap
+            self.speed, self.torque = plan.speed, plan.torque
+            self.time += self.block_duration
+            self.stepper.time += self.block_duration
+        self._window.clear()
+
+    def resume(self) -> None:
+        """After :meth:`coast`: the static equilibrium at the current torque and nominal angle."""
+        self.stepper.state = self.pair.static_state(self.torque, self.stepper.angle)
+
     def inject_blowup(self) -> None:
         """Fault injection: poison the state before the next block (tests the recovery path)."""
         self._poison = True

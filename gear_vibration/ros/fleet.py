@@ -1,0 +1,114 @@
+"""Replay at fleet scale: many recordings, or one long recording in time segments, on Dask.
+
+* :func:`replay_many`: one task per recording (files, rosbag2 bag folders, globs), each
+  writing its own outputs into one folder, and a table summarising all of them.
+* :func:`replay_segments`: one long recording cut into time segments replayed in parallel.
+  Each segment runs the timeline from the recording's start without the kernel (so its
+  blocks, inputs and mesh phase are those of the serial replay), starts the kernel a warm-up
+  before the segment (:func:`~gear_vibration.ros.replay.default_warmup`, from the damped
+  modes) and writes the segment's blocks only.
+
+Tasks run on the cluster of :mod:`gear_vibration.cluster` (local worker processes by default,
+``--scheduler tcp://`` or ``tls://`` to scale out); each worker needs the package and its
+messages, as for the sweeps.
+"""
+
+from __future__ import annotations
+
+import glob
+from pathlib import Path
+
+import pandas as pd
+
+from ..cluster import ClusterOptions, dask_client
+from ..io.bag import BagError, recorded_time_range
+
+
+def expand_inputs(specs) -> list[Path]:
+    """Recordings named by ``specs``: files, bag folders (metadata.yaml inside), folders of
+    recordings and glob patterns; sorted, each once."""
+    found = []
+    for spec in map(str, specs):
+        matches = sorted(glob.glob(spec)) if glob.has_magic(spec) else [spec]
+        if not matches:
+            raise BagError(f"input {spec}: matches no file")
+        for m in map(Path, matches):
+            if m.is_dir() and not (m / "metadata.yaml").exists():
+                inner = sorted(p for p in m.iterdir() if p.suffix == ".mcap" or (p / "metadata.yaml").exists())
+                if not inner:
+                    raise BagError(f"input folder {m}: holds no .mcap file and no bag folder")
+                found += inner
+            elif m.exists():
+                found.append(m)
+            else:
+                raise BagError(f"input {m}: no such file or folder")
+    unique = list(dict.fromkeys(p.resolve() for p in found))
+    names = [p.stem for p in unique]
+    if len(set(names)) != len(names):
+        raise BagError("inputs: two recordings of the same name would write the same output; rename one")
+    return unique
+
+
+def _replay_one(path: str, output: str, kwargs: dict) -> dict:
+    """One task: a replay into ``output`` (runs on a worker)."""
+    from .replay import replay
+
+    report = replay(path, output, progress=False, **kwargs)
+    return {"input": path, **report.as_row()}
+
+
+def replay_many(inputs, out_dir, *, cluster: ClusterOptions | None = None, progress: bool = True,
+                **replay_kwargs) -> pd.DataFrame:
+    """Replay every recording of ``inputs`` into ``out_dir/<name>.mcap``, one Dask task each;
+    returns (and writes as ``out_dir/fleet.csv``) one row per recording."""
+    from dask.distributed import as_completed
+    from tqdm import tqdm
+
+    paths = expand_inputs(inputs)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with dask_client(cluster) as client:
+        futures = [client.submit(_replay_one, str(p), str(out_dir / f"{p.stem}.mcap"), replay_kwargs, pure=False)
+                   for p in paths]
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="replay", unit="bag", disable=not progress):
+            rows.append(fut.result())
+    table = pd.DataFrame(rows).sort_values("input").reset_index(drop=True)
+    table.to_csv(out_dir / "fleet.csv", index=False)
+    return table
+
+
+def segment_windows(path, segments: int) -> list[tuple[float, float]]:
+    """``segments`` windows (t0, t1] of equal length (log time, s) covering the recording."""
+    start, stop = recorded_time_range(path)
+    # the serial replay ends one block after the last input: the last window is open-ended
+    edges = [start + (stop - start) * k / segments for k in range(segments + 1)]
+    windows = list(zip(edges[:-1], edges[1:]))
+    windows[0] = (float("-inf"), windows[0][1])
+    windows[-1] = (windows[-1][0], float("inf"))
+    return windows
+
+
+def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None,
+                    cluster: ClusterOptions | None = None, progress: bool = True, **replay_kwargs) -> pd.DataFrame:
+    """Replay one recording in ``segments`` time segments in parallel, into
+    ``out_dir/<name>.segNN.mcap``; returns (and writes as ``out_dir/segments.csv``) a row each."""
+    from dask.distributed import as_completed
+    from tqdm import tqdm
+
+    path = Path(path)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with dask_client(cluster) as client:
+        futures = {}
+        for k, window in enumerate(segment_windows(path, segments)):
+            kwargs = {**replay_kwargs, "window": window, "warmup": warmup}
+            out = out_dir / f"{path.stem}.seg{k:02d}.mcap"
+            futures[client.submit(_replay_one, str(path), str(out), kwargs, pure=False)] = (k, window)
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="segments", unit="seg", disable=not progress):
+            k, (t0, t1) = futures[fut]
+            rows.append({"segment": k, "from_s": t0, "to_s": t1, **fut.result()})
+    table = pd.DataFrame(rows).sort_values("segment").reset_index(drop=True)
+    table.to_csv(out_dir / "segments.csv", index=False)
+    return table

@@ -1,0 +1,99 @@
+"""Replay at scale: time segments of one recording in parallel, many recordings on Dask."""
+
+import numpy as np
+import pandas as pd
+import pytest
+from rclpy.serialization import deserialize_message
+
+from gear_vibration.cluster import ClusterOptions
+from gear_vibration.io.bag import iter_raw
+from gear_vibration.model.gear_pair import GearPair
+from gear_vibration.ros.fleet import expand_inputs, replay_many, replay_segments, segment_windows
+from gear_vibration.ros.replay import Source, default_warmup, replay
+from support.telemetry import write_rig_bag
+
+SOURCES = dict(speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"))
+
+
+def _blocks(path) -> dict:
+    from gear_vibration_msgs.msg import MeshPredictionBlock
+
+    out = {}
+    for _, _, data in iter_raw(path, ["/gear_vibration/prediction"]):
+        msg = deserialize_message(data, MeshPredictionBlock)
+        out[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = np.asarray(msg.mesh_force)
+    return out
+
+
+def _runup(tmp_path, name="runup.mcap", duration=3.0, start_ns=1_700_000_000 * 10**9):
+    # a run-up through resonances with a torque step: the hardest case for a cold start
+    return write_rig_bag(tmp_path / name, lambda t: 1500.0 + 1000.0 * t, lambda t: 2000.0 if t < 1.7 else 2600.0,
+                         duration, start_ns=start_ns)
+
+
+def test_warmup_follows_from_the_slowest_damped_mode():
+    pair = GearPair.from_config(relief="short")
+    from gear_vibration.model.modal import modal_analysis
+
+    sigma = np.sort(-modal_analysis(pair).eigenvalues.real)
+    slowest = sigma[sigma > 1.0][0]  # the torsional rigid-body pair sits at ~0
+    assert default_warmup(pair) == pytest.approx(np.log(1e3) / slowest, rel=1e-12)
+    assert 0.01 < default_warmup(pair) < 0.5  # tens of milliseconds: a few blocks, not seconds
+
+
+def test_segments_equal_the_serial_replay_after_their_warm_up(tmp_path):
+    """Each segment starts cold (static equilibrium) a warm-up before its window; after it,
+    every block's mean and peak-to-peak force match the serial replay within 0.5 %."""
+    bag = _runup(tmp_path)
+    serial = _blocks(replay(bag, tmp_path / "serial.mcap", progress=False, **SOURCES).output)
+    windows = segment_windows(bag, 3)
+    seen = {}
+    for k, window in enumerate(windows):
+        report = replay(bag, tmp_path / f"seg{k}.mcap", window=window, progress=False, **SOURCES)
+        seen.update(_blocks(report.output))
+    assert seen.keys() == serial.keys()  # the same blocks, on the same timeline, none twice or missing
+    worst_mean = worst_p2p = 0.0
+    for stamp, force in seen.items():
+        ref = serial[stamp]
+        worst_mean = max(worst_mean, abs(force.mean() / ref.mean() - 1))
+        worst_p2p = max(worst_p2p, abs(np.ptp(force) / np.ptp(ref) - 1))
+    assert worst_mean < 0.005 and worst_p2p < 0.005, (worst_mean, worst_p2p)
+    # and the warm-up matters: without it a segment's first blocks are off by more than that
+    cold = _blocks(replay(bag, tmp_path / "cold.mcap", window=windows[1], warmup=0.0, progress=False,
+                          **SOURCES).output)
+    first = min(cold)
+    assert abs(np.ptp(cold[first]) / np.ptp(serial[first]) - 1) > 0.005
+
+
+@pytest.mark.slow
+def test_segments_and_many_recordings_on_a_dask_scheduler_equal_local_replays(tmp_path):
+    from dask.distributed import LocalCluster
+
+    (tmp_path / "in").mkdir()
+    bags = [_runup(tmp_path / "in", f"rig{k}.mcap", duration=1.5, start_ns=(1_700_000_000 + 10 * k) * 10**9)
+            for k in range(3)]
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        options = ClusterOptions(scheduler=cluster.scheduler_address)
+        table = replay_many([tmp_path / "in"], tmp_path / "fleet", cluster=options, progress=False, **SOURCES)
+        segs = replay_segments(bags[0], tmp_path / "segs", 2, cluster=options, progress=False, **SOURCES)
+    assert len(table) == 3 and (tmp_path / "fleet" / "fleet.csv").exists()
+    assert pd.read_csv(tmp_path / "fleet" / "fleet.csv")["blocks"].tolist() == table["blocks"].tolist()
+    for bag in bags:  # a replay on the scheduler is the local replay, to the last bit
+        local = _blocks(replay(bag, tmp_path / f"local-{bag.stem}.mcap", progress=False, **SOURCES).output)
+        remote = _blocks(tmp_path / "fleet" / f"{bag.stem}.mcap")
+        assert local.keys() == remote.keys()
+        assert all(np.array_equal(local[k], remote[k]) for k in local)
+    assert segs["blocks"].sum() == len(_blocks(tmp_path / "fleet" / "rig0.mcap"))
+
+
+def test_inputs_expand_from_folders_and_globs_and_refuse_clashes(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for name in ("a/x.mcap", "a/y.mcap", "b/x.mcap"):
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in expand_inputs([tmp_path / "a"])] == ["x.mcap", "y.mcap"]
+    assert len(expand_inputs([str(tmp_path / "a" / "*.mcap"), tmp_path / "a" / "x.mcap"])) == 2  # each once
+    with pytest.raises(ValueError, match="the same name"):
+        expand_inputs([tmp_path / "a", tmp_path / "b"])
+    with pytest.raises(ValueError, match="matches no file"):
+        expand_inputs([str(tmp_path / "none*.mcap")])
