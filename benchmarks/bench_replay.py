@@ -1,10 +1,12 @@
-"""Replay throughput: simulated seconds per wall second at 5000 r/min.
+"""Replay throughput: simulated seconds per wall second at 5000 r/min, serial and on Dask.
 
-Run: ``tools/run python benchmarks/bench_replay.py [--seconds 60]``. Writes a synthetic
-rig bag (Float64 speed and torque at 200 Hz, plus unrelated topics), replays it with the
-node's settings (40 blocks/s, 10 kHz output, relief short) into MCAP, and prints the
-throughput of the whole command and of its stepping loop alone (without start-up: config,
-stiffness table, kernel load, reading the inputs).
+Run: ``tools/run python benchmarks/bench_replay.py [--seconds 60] [--fleet 10]``. Writes a
+synthetic rig bag (Float64 speed and torque at 200 Hz, plus unrelated topics), replays it with
+the node's settings (40 blocks/s, 10 kHz output, relief short) into MCAP, and prints, from
+this one run: the throughput of the whole command and of its stepping loop alone (without
+start-up: config, stiffness table, kernel load, reading the inputs); the twin alone; the same
+bag in two time segments on two local Dask workers; and a folder of ``--fleet`` bags on two
+local workers.
 """
 
 import argparse
@@ -22,6 +24,7 @@ from support.telemetry import write_rig_bag  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--fleet", type=int, default=10, help="bags in the fleet folder (each --seconds / 5 long)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_replay_"))
     bag = write_rig_bag(tmp / "rig.mcap", lambda t: 5000.0, lambda t: 2500.0, args.seconds)
@@ -50,6 +53,27 @@ def main() -> None:
           f"(start-up {startup:.2f} s)")
     print(f"  twin alone    : {alone:.1f} simulated s per wall s (same blocks, no files): the loop runs at "
           f"{report.simulated / max(wall - startup, 1e-9) / alone:.2f} of it")
+
+    from gear_vibration.cluster import ClusterOptions
+    from gear_vibration.ros.fleet import replay_many, replay_segments
+
+    two = ClusterOptions(workers=2)
+    del src["progress"]
+    t0 = time.perf_counter()
+    segs = replay_segments(bag, tmp / "segments", 2, cluster=two, progress=False, **src)
+    wall2 = time.perf_counter() - t0
+    print(f"  two segments on two local workers: {segs['simulated_s'].sum() / wall2:.1f} simulated s per wall s "
+          f"({wall2:.2f} s wall, cluster start-up included): {wall / wall2:.2f} x the serial command")
+    folder = tmp / "fleet"
+    folder.mkdir()
+    for k in range(args.fleet):
+        write_rig_bag(folder / f"rig{k:02d}.mcap", lambda t: 5000.0, lambda t: 2500.0, args.seconds / 5,
+                      start_ns=(1_700_000_000 + 1000 * k) * 10**9)
+    t0 = time.perf_counter()
+    table = replay_many([folder], tmp / "fleet_out", cluster=two, progress=False, **src)
+    wall3 = time.perf_counter() - t0
+    print(f"  {args.fleet} bags ({table['simulated_s'].sum():.0f} s of telemetry) on two local workers: {wall3:.1f} s wall, "
+          f"{table['simulated_s'].sum() / wall3:.1f} simulated s per wall s")
 
 
 if __name__ == "__main__":
