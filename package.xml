@@ -10,19 +10,35 @@
   <maintainer email="gear.vibration@example.com">gear_vibration developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- colcon's ament_python build runs setup.py -->
+  <buildtool_depend>python3-setuptools</buildtool_depend>
+
+  <!-- ROS 2 packages (msg/ in this repository holds gear_vibration_msgs) -->
   <exec_depend>gear_vibration_msgs</exec_depend>
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <!-- launch/twin.launch.py only -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+
+  <!-- Python libraries with rosdep keys (rosdistro rosdep/python.yaml) -->
   <exec_depend>python3-numpy</exec_depend>
-  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-pydantic</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <exec_depend>python3-pydantic</exec_depend>
-  <!-- From PyPI (no rosdep keys): numba, pint, mcap, rerun-sdk, dask[distributed]; see requirements.txt -->
+  <exec_depend>python3-pandas</exec_depend>
+  <exec_depend>python3-psutil</exec_depend>
+  <exec_depend>mcap-ros2-support</exec_depend>  <!-- a pip key -->
+  <!-- No rosdep key (install them with pip; versions in requirements.txt): Pint, mcap,
+       rerun-sdk, pyarrow, dask, distributed, zstandard, lz4. pydantic must be 2.x. -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -25,7 +25,9 @@ from pydantic import (
     model_validator,
 )
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "gear_pair.yaml"
+from .resources import share_file
+
+DEFAULT_CONFIG = share_file("config/gear_pair.yaml")
 
 
 class ConfigError(ValueError):

@@ -14,13 +14,10 @@ fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
 echo "environment ready: $ROOT/.venv"
 
-# ROS 2 messages (msg/, package gear_vibration_msgs), built by colcon (../shared/ROS_ENV.md). The PyPI wheels'
-# CMake exports point at the interpreter they were built with: point that at this venv.
-PYINC=$(.venv/bin/python -c 'import sysconfig;print(sysconfig.get_paths()["include"])')
-PYLIB=$(.venv/bin/python -c 'import sysconfig;print(sysconfig.get_paths()["purelib"])')
-mkdir -p /opt/python/cp311-cp311/include /opt/python/cp311-cp311/lib/python3.11
-ln -sfn "$PYINC" /opt/python/cp311-cp311/include/python3.11
-ln -sfn "$PYLIB" /opt/python/cp311-cp311/lib/python3.11/site-packages
+# ROS 2 messages (msg/, package gear_vibration_msgs), built by colcon (../shared/ROS_ENV.md).
+# Everything stays inside this checkout: the PyPI wheels' CMake exports name their build
+# image's interpreter (/opt/python/cp311-cp311/...), and msg/CMakeLists.txt points those
+# paths at the interpreter given here, so no machine-wide link is made or read.
 stamp=install/.msg-stamp
 if [ ! -f "$stamp" ] || [ -n "$(find msg -newer "$stamp" 2>/dev/null)" ]; then
   mkdir -p build

@@ -33,11 +33,12 @@ from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
 from ..config import ConfigError, load_config
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
 from ..model.gear_pair import GearPair
+from ..resources import share_file
 from ..twin.twin import InputGate, OnlineTwin
 from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
 
 RPM = math.pi / 30.0
-DEFAULT_PARAMS = Path(__file__).resolve().parents[2] / "config" / "node.yaml"
+DEFAULT_PARAMS = share_file("config/node.yaml")
 
 # name: (default, description, (min, max) or None)
 PARAMETERS = {
