@@ -25,9 +25,11 @@ from pydantic import (
     model_validator,
 )
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "gear_pair.yaml"
+from .resources import share_file
+
+DEFAULT_CONFIG = share_file("config/gear_pair.yaml")
 # The node's parameters, the one place the twin's defaults live (twin/settings.py).
-DEFAULT_NODE_PARAMS = DEFAULT_CONFIG.parent / "node.yaml"
+DEFAULT_NODE_PARAMS = share_file("config/node.yaml")
 
 
 class ConfigError(ValueError):
