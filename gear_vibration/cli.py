@@ -184,8 +184,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="the node's predictions from a recorded rosbag2 MCAP, offline",
                        description=REPLAY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("input", type=Path, help="rosbag2 .mcap with speed and torque")
-    p.add_argument("-o", "--output", type=Path, required=True, help="output .mcap (rosbag2 structure)")
+    p.add_argument("input", type=Path, help="rosbag2 bag (folder or .mcap file) with speed and torque")
+    p.add_argument("-o", "--output", type=Path, required=True,
+                   help="output: PATH.mcap writes one MCAP file; any other path a new rosbag2 bag folder "
+                        "(metadata.yaml beside <name>_0.mcap, as ros2 bag record -s mcap)")
     p.add_argument("--rrd", type=Path, default=None, help="also a Rerun recording")
     p.add_argument("--speed", default="/rig/speed",
                    help="TOPIC[:FIELD] of gear 1 speed, e.g. /rig/speed (field data) or /joint_states:velocity[0]")

@@ -1,5 +1,12 @@
 """MCAP files with the structure rosbag2 writes (../shared/ROS_ENV.md), so ``ros2 bag`` and
-Foxglove open them.
+Foxglove open them, alone or in a rosbag2 bag folder.
+
+Two output forms, chosen by the path (:func:`bag_layout`): a path ending in ``.mcap`` is one
+file; any other path is a bag folder as ``ros2 bag record -s mcap -o NAME`` makes it:
+``NAME/metadata.yaml`` beside ``NAME/NAME_0.mcap``. The folder must not exist yet or be
+empty (rosbag2 refuses an existing one too); metadata.yaml is written at close, in the
+format of Jazzy's rosbag2 (version 8), so a killed writer leaves the .mcap but no
+metadata.yaml (``ros2 bag reindex`` rebuilds it).
 
 Header profile ``ros2``; one schema per type, named ``pkg/msg/Type``, encoding ``ros2msg``
 (the .msg text followed by its dependencies, separated as rosbag2 does); message encoding
@@ -117,6 +124,27 @@ def type_hash(type_name: str) -> str:
     raise KeyError(f"no type hash for {type_name}")
 
 
+METADATA_VERSION = 8  # rosbag2_storage::BagMetadata::version in Jazzy (0.26)
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written as asked; the message names path and rule."""
+
+
+def bag_layout(path) -> tuple[Path, Path | None]:
+    """(the .mcap file to write, the bag folder or None) for an output ``path``.
+
+    ``X.mcap``: the single file X.mcap. Anything else: the bag folder X holding X_0.mcap.
+    """
+    path = Path(path)
+    if path.suffix == ".mcap":
+        return path, None
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise OutputError(f"bag folder {path} already exists and is not empty: name a new folder "
+                          f"(or a path ending in .mcap for a single file)")
+    return path / f"{path.name}_0.mcap", path
+
+
 @dataclass
 class _Topic:
     channel_id: int
@@ -128,11 +156,13 @@ class _Topic:
 
 @dataclass
 class Rosbag2McapWriter:
-    """Write CDR messages into a rosbag2-structured MCAP file. Thread-safe.
+    """Write CDR messages into a rosbag2-structured MCAP file or bag folder. Thread-safe.
 
     Parameters
     ----------
-    path : output .mcap file (its folder is created).
+    path : output; ``*.mcap``: that file (its folder is created); otherwise a new bag folder
+        (see :func:`bag_layout`). After construction ``path`` is the .mcap file and
+        ``folder`` the bag folder (None for the single-file form).
     chunk_size : bytes of messages per chunk.
     flush_interval : seconds after which a partly filled chunk is written out anyway.
     """
@@ -144,7 +174,7 @@ class Rosbag2McapWriter:
     _schemas: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        self.path = Path(self.path)
+        self.path, self.folder = bag_layout(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
@@ -205,42 +235,46 @@ class Rosbag2McapWriter:
             if self.closed:
                 return
             self.closed = True
-            self._writer.add_metadata("rosbag2", {"serialized_metadata": self._metadata_yaml()})
+            info = self._metadata()
+            # rosbag2 stores the inner mapping in the file (see ../shared/fixtures/rosbag2/only_topics.mcap)
+            self._writer.add_metadata("rosbag2", {"serialized_metadata": yaml.safe_dump(info, sort_keys=False)})
             self._writer.finish()
             self._file.close()
+            if self.folder is not None:
+                text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False)
+                tmp = self.folder / "metadata.yaml.tmp"
+                tmp.write_text(text)
+                tmp.replace(self.folder / "metadata.yaml")  # whole or not at all
 
-    def _metadata_yaml(self) -> str:
+    def _metadata(self) -> dict:
+        """The bag's metadata as rosbag2 (Jazzy) encodes it, keys in its order."""
         start = self._first_ns or 0
         duration = (self._last_ns or 0) - start
         total = sum(t.count for t in self._topics.values())
-        info = {
-            "rosbag2_bagfile_information": {
-                "version": 8,
-                "storage_identifier": "mcap",
-                "duration": {"nanoseconds": duration},
-                "starting_time": {"nanoseconds_since_epoch": start},
-                "message_count": total,
-                "topics_with_message_count": [
-                    {
-                        "topic_metadata": {
-                            "name": name, "type": t.type_name, "serialization_format": "cdr",
-                            "offered_qos_profiles": t.qos, "type_description_hash": t.hash_string,
-                        },
-                        "message_count": t.count,
-                    }
-                    for name, t in self._topics.items()
-                ],
-                "compression_format": "",
-                "compression_mode": "",
-                "relative_file_paths": [self.path.name],
-                "files": [{"path": self.path.name, "starting_time": {"nanoseconds_since_epoch": start},
-                           "duration": {"nanoseconds": duration}, "message_count": total}],
-                "custom_data": {"writer": "gear_vibration"},
-                "ros_distro": os.environ.get("ROS_DISTRO", "kilted"),
-            }
+        return {
+            "version": METADATA_VERSION,
+            "storage_identifier": "mcap",
+            "duration": {"nanoseconds": duration},
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": total,
+            "topics_with_message_count": [
+                {
+                    "topic_metadata": {
+                        "name": name, "type": t.type_name, "serialization_format": "cdr",
+                        "offered_qos_profiles": t.qos, "type_description_hash": t.hash_string,
+                    },
+                    "message_count": t.count,
+                }
+                for name, t in self._topics.items()
+            ],
+            "compression_format": "",
+            "compression_mode": "",
+            "relative_file_paths": [self.path.name],
+            "files": [{"path": self.path.name, "starting_time": {"nanoseconds_since_epoch": start},
+                       "duration": {"nanoseconds": duration}, "message_count": total}],
+            "custom_data": {"writer": "gear_vibration"},
+            "ros_distro": os.environ.get("ROS_DISTRO", "jazzy"),
         }
-        # rosbag2 stores the inner mapping (see ../shared/fixtures/rosbag2/only_topics.mcap)
-        return yaml.safe_dump(info["rosbag2_bagfile_information"], sort_keys=False)
 
 
 # -- reading ---------------------------------------------------------------------------------
@@ -258,8 +292,36 @@ class RecordedTopic:
     qos: str
 
 
+def mcap_files(path) -> list[Path]:
+    """The .mcap files of a recording: ``path`` itself, or a bag folder's files in order
+    (its metadata.yaml's ``relative_file_paths``; without one, its .mcap files by name)."""
+    path = Path(path)
+    if not path.is_dir():
+        return [path]
+    meta = path / "metadata.yaml"
+    if meta.exists():
+        info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+        if info.get("storage_identifier") != "mcap":
+            raise BagError(f"{path}: storage {info.get('storage_identifier')!r}; only mcap bags are read")
+        return [path / name for name in info["relative_file_paths"]]
+    files = sorted(path.glob("*.mcap"))
+    if not files:
+        raise BagError(f"{path} is a folder without metadata.yaml or .mcap files, not a rosbag2 bag")
+    return files
+
+
 def recorded_topics(path) -> dict[str, RecordedTopic]:
-    """Topics of an MCAP file (also one whose writer was killed: then by a full scan)."""
+    """Topics of an MCAP file or bag folder (also one whose writer was killed: then by a full scan)."""
+    merged: dict[str, RecordedTopic] = {}
+    for file in mcap_files(path):
+        for name, topic in _file_topics(file).items():
+            if name in merged:
+                topic = RecordedTopic(**{**topic.__dict__, "count": merged[name].count + topic.count})
+            merged[name] = topic
+    return merged
+
+
+def _file_topics(path) -> dict[str, RecordedTopic]:
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
@@ -304,12 +366,14 @@ def _scan_topics(path) -> dict[str, RecordedTopic]:
 
 
 def iter_raw(path, topics):
-    """(topic, log_time_ns, raw CDR bytes) of ``topics`` in log time order (a finished bag)."""
+    """(topic, log_time_ns, raw CDR bytes) of ``topics`` in log time order (a finished bag;
+    a bag folder's files one after the other, as rosbag2 splits them in time)."""
     from mcap.reader import make_reader
 
-    with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(topics=list(topics)):
-            yield channel.topic, message.log_time, message.data
+    for file in mcap_files(path):
+        with open(file, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(topics=list(topics)):
+                yield channel.topic, message.log_time, message.data
 
 
 def iter_decoded(path, topics):
@@ -322,20 +386,21 @@ def iter_decoded(path, topics):
     from mcap_ros2.decoder import DecoderFactory
 
     factory = DecoderFactory()
-    decoders = {}
-    with open(path, "rb") as f:
-        reader = NonSeekingReader(f)
-        try:
-            for schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
-                dec = decoders.get(channel.id)
-                if dec is None:
-                    dec = decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
-                yield channel.topic, message.log_time, dec(message.data), message.data
-        except Exception as exc:
-            from mcap.exceptions import EndOfFile
+    for file in mcap_files(path):
+        decoders = {}
+        with open(file, "rb") as f:
+            reader = NonSeekingReader(f)
+            try:
+                for schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
+                    dec = decoders.get(channel.id)
+                    if dec is None:
+                        dec = decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+                    yield channel.topic, message.log_time, dec(message.data), message.data
+            except Exception as exc:
+                from mcap.exceptions import EndOfFile
 
-            if not isinstance(exc, EndOfFile):
-                raise
+                if not isinstance(exc, EndOfFile):
+                    raise
 
 
 def field_value(msg, path: str):

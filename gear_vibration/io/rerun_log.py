@@ -1,71 +1,437 @@
-"""Rerun recordings of inputs and predictions, batched per block, with a default layout."""
+"""Rerun recordings of the twin: inputs, predictions, mesh orders and the gear pair in 2D.
+
+What an engineer inspecting a run looks for, on one timeline (``time``, the node's clock):
+
+* ``inputs/*``: shaft speed (r/min) and input torque (N m), one row per block;
+* ``mesh/*``: mesh force (kN), DTE (um) and stiffness (N/um) at the output rate, drawn as
+  min/max envelopes when zoomed out (a 10 kHz stiffness swinging every mesh period must not
+  average into a flat band);
+* ``contact/*``: the contact case per sample (0 separated, 1..5 drive side, -1..-5 back side,
+  MODEL.md §4) and, per summary, the fractions of the window separated and in back contact;
+* ``orders/*``: per summary, each mesh order's force amplitude over time, the latest window
+  as bars, and a waterfall (order against time, colour = log amplitude) for run-ups;
+* ``gear/*`` (with a gear pair): base, pitch and tip circles, the line of action with its
+  active path, both gears' teeth turned to the twin's nominal angle at each block end, and
+  the tooth pairs in contact with their share of the load.
+
+Samples are buffered here and sent with ``send_columns`` once they span about a second of
+recording time (``flush_span``), so the file holds about one chunk per series per second
+(what the viewer's compaction aims for) and memory stays flat: nothing is kept once sent.
+Sending runs on a thread of its own, so the caller's loop only appends to buffers.
+A clean :meth:`RerunLog.close` writes the RRD footer (``rerun rrd verify`` checks it); a
+killed process leaves the chunks written so far, readable without the footer.
+"""
 
 from __future__ import annotations
 
+import math
+import queue
+import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from ..core import layout as lay
+from ..core.mesh import MAX_PAIRS, pairs_in_contact
+
 TIMELINE = "time"  # the node's clock, as a timestamp (ns since the epoch)
+RPM_PER_RAD_S = 30.0 / math.pi
 
+# entity path: (label, colour, aggregation when zoomed out)
 SERIES = {
-    # entity path: (label, colour)
-    "inputs/speed_rpm": ("input speed (r/min)", [31, 119, 180]),
-    "inputs/torque_nm": ("input torque (N m)", [255, 127, 14]),
-    "mesh/force_kN": ("mesh force (kN)", [214, 39, 40]),
-    "mesh/dte_um": ("DTE (um)", [44, 160, 44]),
-    "mesh/stiffness_N_per_um": ("mesh stiffness (N/um)", [148, 103, 189]),
+    "inputs/speed_rpm": ("input speed (r/min)", [31, 119, 180], "Average"),
+    "inputs/torque_nm": ("input torque (N m)", [255, 127, 14], "Average"),
+    "mesh/force_kN": ("mesh force (kN)", [214, 39, 40], "MinMax"),
+    "mesh/dte_um": ("DTE (um)", [44, 160, 44], "MinMax"),
+    "mesh/stiffness_N_per_um": ("mesh stiffness (N/um)", [148, 103, 189], "MinMax"),
+    "contact/case": ("contact case (0 separated, <0 back side)", [90, 90, 90], "MinMax"),
+    "contact/separated_pct": ("separated, % of the summary window", [214, 39, 40], "Average"),
+    "contact/back_contact_pct": ("back-side contact, % of the window", [23, 190, 207], "Average"),
 }
+ORDER_COLOURS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                 [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]]
+# the waterfall's colour scale: log10 of the amplitude in N, dark violet (100 N) to yellow (10 kN)
+WATERFALL_LOG10_RANGE = (2.0, 4.0)
+_VIRIDIS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], float)
+WATERFALL_ORDER_HEIGHT = 2.0  # drawn height of one mesh order, in seconds of the time axis
 
 
-def blueprint() -> rrb.Blueprint:
-    """Inputs on top, then mesh force, DTE and stiffness, one time series view each."""
+def blueprint(pair=None) -> rrb.Blueprint:
+    """Time series on the left; the gear pair (whole and its mesh zone), the mesh orders and
+    their waterfall on the right."""
+    gear_views = [rrb.Spatial2DView(origin="/gear", name="Gear pair at the time cursor (mm)",
+                                    overrides={"gear/contacts": rr.Points2D.from_fields(show_labels=False)})]
+    if pair is not None:
+        g = pair.geometry
+        x, half = g.r1 * 1e3, 2.5 * g.module * 1e3  # around the pitch point
+        gear_views.append(rrb.Spatial2DView(
+            origin="/gear", name="Mesh zone: pairs in contact, share of the load",
+            visual_bounds=rrb.VisualBounds2D(x_range=[x - half, x + half], y_range=[-half, half])))
+    everything = rrb.VisibleTimeRange(TIMELINE, start=rrb.TimeRangeBoundary.infinite(),
+                                      end=rrb.TimeRangeBoundary.cursor_relative())
     return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.TimeSeriesView(origin="/inputs", name="Inputs: speed and torque"),
-            rrb.TimeSeriesView(origin="/mesh/force_kN", name="Mesh force"),
-            rrb.TimeSeriesView(origin="/mesh/dte_um", name="Dynamic transmission error"),
-            rrb.TimeSeriesView(origin="/mesh/stiffness_N_per_um", name="Mesh stiffness"),
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/inputs", name="Inputs: speed (r/min) and torque (N m)"),
+                rrb.TimeSeriesView(origin="/mesh/force_kN", name="Mesh force (kN), min/max envelope"),
+                rrb.TimeSeriesView(origin="/mesh/dte_um", name="Dynamic transmission error (um)"),
+                rrb.TimeSeriesView(origin="/mesh/stiffness_N_per_um", name="Mesh stiffness (N/um)"),
+                rrb.TimeSeriesView(origin="/contact", name="Contact: case, separated and back-side %",
+                                   plot_legend=rrb.PlotLegend(corner="RightTop")),
+            ),
+            rrb.Vertical(
+                rrb.Horizontal(*gear_views),
+                rrb.Horizontal(
+                    rrb.BarChartView(origin="/orders/latest", name="Orders, latest window (kN)",
+                                     plot_legend=rrb.PlotLegend(visible=False)),
+                    rrb.TimeSeriesView(origin="/orders/amplitude_kN", name="Mesh order amplitudes (kN)"),
+                ),
+                rrb.Spatial2DView(origin="/orders/waterfall", time_ranges=[everything],
+                                  name="Waterfall: order (up) against time (s), colour log amplitude"),
+                row_shares=[5, 3, 3],
+            ),
+            column_shares=[3, 2],
         ),
         collapse_panels=True,
     )
 
 
+def contact_pairs(pair, angle: float, force: float):
+    """The tooth pairs in contact at gear 1 nominal angle ``angle`` (rad) under mesh force
+    ``force`` (N), in the reference geometry.
+
+    Returns (positions along the line of action from T1 (m), share of the force of each).
+    The pairs are the kernel's own (core.mesh.pairs_in_contact: stiffness and tip relief of
+    each); the force is split by the kernel's load-sharing law, pair i carrying
+    k_i max(0, d - relief_i) at the mesh deflection d that makes them sum to ``force``.
+    The dynamic shift of the line of action (microradians) is left out of the drawing.
+    """
+    P = pair.params
+    k, relief, zone = np.empty(MAX_PAIRS), np.empty(MAX_PAIRS), np.empty(MAX_PAIRS)
+    roll_newest = P[lay.ROLL_REF] + (angle % P[lay.PITCH1])
+    n = pairs_in_contact(roll_newest, P[lay.ROLL_REF], P, pair.table.values, k, relief, zone)
+    rolls = [roll_newest + j * P[lay.PITCH1] for j in range(-1, 3)]
+    rolls = [r for r in rolls if P[lay.ROLL_REF] <= r <= P[lay.ROLL_END]] if P[lay.K_CONST] <= 0 else [roll_newest]
+    k, relief = k[:n], relief[:n]
+    positions = np.array(rolls[:n]) * P[lay.RB1]
+    if force <= 0.0 or n == 0:
+        return positions, np.zeros(n)
+    # deflection d: sum k_i max(0, d - r_i) = force is piecewise linear in d; walk up the reliefs
+    order = np.argsort(relief)
+    d = math.inf
+    for m in range(1, n + 1):
+        active = order[:m]
+        d_m = (force + float(np.sum(k[active] * relief[active]))) / float(np.sum(k[active]))
+        if m == n or d_m <= relief[order[m]]:
+            d = d_m
+            break
+    loads = k * np.maximum(0.0, d - relief)
+    return positions, loads / loads.sum()
+
+
+def tooth_outline(z: int, rb: float, ra: float, rf: float, pressure_angle: float, loaded_flank_base: float,
+                  samples: int = 10) -> np.ndarray:
+    """Closed outline (x, y in m, gear frame) of a standard involute spur gear of ``z`` teeth.
+
+    ``loaded_flank_base``: polar angle (rad) at which tooth 0's loaded flank leaves the base
+    circle; that involute winds clockwise as it goes out (the contact point runs out along
+    the line of action), the tooth's other flank mirrors it a base thickness
+    pi/z + 2 inv(alpha) clockwise (half the pitch at the pitch circle: a standard gear).
+    Below the base circle the flanks run radially to the root circle.
+    """
+    t = np.linspace(0.0, math.sqrt(max((ra / rb) ** 2 - 1.0, 0.0)), samples)  # roll along a flank
+    polar = t - np.arctan(t)                                                    # inv(alpha_r)
+    radius = rb * np.sqrt(1.0 + t * t)
+    base_thickness = math.pi / z + 2.0 * (math.tan(pressure_angle) - pressure_angle)
+    root = min(rf, rb)
+    r, a = [], []
+    for j in range(z):
+        loaded = loaded_flank_base + j * 2.0 * math.pi / z
+        other = loaded - base_thickness
+        r += [root, *radius, *radius[::-1], root]
+        a += [other, *(other + polar), *(loaded - polar[::-1]), loaded]
+    r, a = np.array(r + r[:1]), np.array(a + a[:1])
+    return np.column_stack([r * np.cos(a), r * np.sin(a)])
+
+
+def _mm(xy) -> np.ndarray:
+    """Model coordinates (m; x along the centre line, y = z cross x) to the 2D view's (mm,
+    y pointing down on screen): gear 1 turns counter-clockwise on screen as in the model."""
+    xy = np.asarray(xy, dtype=np.float64)
+    return np.column_stack([xy[..., 0] * 1e3, -xy[..., 1] * 1e3]) if xy.ndim > 1 else np.array([xy[0] * 1e3, -xy[1] * 1e3])
+
+
+def _circle(centre, radius: float, n: int = 181) -> np.ndarray:
+    a = np.linspace(0.0, 2.0 * math.pi, n)
+    return np.column_stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a)])
+
+
+def _viridis(u) -> np.ndarray:
+    u = np.clip(np.asarray(u, dtype=np.float64), 0.0, 1.0) * (len(_VIRIDIS) - 1)
+    i = np.minimum(u.astype(int), len(_VIRIDIS) - 2)
+    w = (u - i)[..., None]
+    return (_VIRIDIS[i] * (1 - w) + _VIRIDIS[i + 1] * w).astype(np.uint8)
+
+
+class _Buffer:
+    """Rows of one entity waiting to be sent: stamps (ns) and per-row component values."""
+
+    def __init__(self):
+        self.stamps: list[np.ndarray] = []
+        self.rows: dict[str, list] = {}
+
+    def add(self, stamps_ns, **components) -> None:
+        self.stamps.append(np.atleast_1d(np.asarray(stamps_ns, dtype=np.int64)))
+        for name, value in components.items():
+            self.rows.setdefault(name, []).append(value)
+
+    def take(self):
+        stamps, rows = np.concatenate(self.stamps), self.rows
+        self.stamps, self.rows = [], {}
+        return stamps, rows
+
+
 class RerunLog:
-    """One recording, saved to ``path`` (.rrd) or streamed to a viewer at ``connect`` (gRPC URL)."""
+    """One recording, saved to ``path`` (.rrd) and/or streamed to a viewer at ``connect``
+    (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy).
 
-    def __init__(self, application_id: str, path: str | Path | None = None, connect: str | None = None):
+    Parameters
+    ----------
+    application_id : Rerun application id.
+    path, connect : where the recording goes (either or both).
+    pair : the GearPair, for the 2D drawing of the mesh (None: no drawing).
+    n_orders : mesh orders in the summaries.
+    flush_span : s of recording time buffered before the rows are sent, one chunk per entity.
+    """
+
+    def __init__(self, application_id: str, path: str | Path | None = None, connect: str | None = None,
+                 pair=None, n_orders: int = 5, flush_span: float = 1.0):
         self.rec = rr.RecordingStream(application_id)
-        if connect:
-            self.rec.connect_grpc(connect, default_blueprint=blueprint())
-        elif path is not None:
+        self.pair = pair
+        self.flush_span_ns = int(flush_span * 1e9)
+        self._buffers: dict[str, _Buffer] = {}
+        self._first_buffered = None
+        self._waterfall_t0 = None
+        self._last_summary_ns = None
+        self._waterfall_ticks = 0
+        self.closed = False
+        self._outbox: queue.Queue = queue.Queue(maxsize=4)  # a faster producer (the replay) waits
+        self._sender = threading.Thread(target=self._send_loop, name="rerun_sender", daemon=True)
+        self._sender.start()
+        sinks = []
+        if path is not None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-            # no footer: memory stays flat on long runs and a killed run stays readable
-            self.rec.save(path, default_blueprint=blueprint(), write_footer=False)
-        for entity, (label, colour) in SERIES.items():
-            self.rec.log(entity, rr.SeriesLines(names=label, colors=[colour]), static=True)
+            sinks.append(rr.FileSink(str(path)))  # with the footer on close: an index of the chunks
+        if connect:
+            sinks.append(rr.GrpcSink(connect))
+        if sinks:
+            self.rec.set_sinks(*sinks, default_blueprint=blueprint(pair))
+        for entity, (label, colour, aggregation) in SERIES.items():
+            self.rec.log(entity, rr.SeriesLines(names=label, colors=[colour], aggregation_policy=aggregation),
+                         static=True)
+        for k in range(1, n_orders + 1):
+            self.rec.log(f"orders/amplitude_kN/{k}", rr.SeriesLines(names=f"order {k}",
+                         colors=[ORDER_COLOURS[(k - 1) % len(ORDER_COLOURS)]]), static=True)
+        self.rec.log("orders/waterfall/orders", rr.Points2D(
+            [[-1.5, -k * WATERFALL_ORDER_HEIGHT] for k in range(1, n_orders + 1)], radii=0.05,
+            labels=[f"order {k}" for k in range(1, n_orders + 1)]), static=True)
+        if pair is not None:
+            self._log_gear_pair()
 
-    def _send(self, entity: str, stamps_ns: np.ndarray, values: np.ndarray) -> None:
-        self.rec.send_columns(
-            entity,
-            indexes=[rr.TimeColumn(TIMELINE, timestamp=np.asarray(stamps_ns, dtype="datetime64[ns]"))],
-            columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
-        )
+    # -- what the twin produces ---------------------------------------------------------------
+    def log_block(self, block, start_ns: int) -> None:
+        """One twin Block (twin.twin.Block: SI arrays); ``start_ns`` is the clock time (ns since
+        the epoch) of the twin's t = 0, so sample i is at start_ns + (start_time + i dt) s."""
+        n = len(block.force)
+        first = start_ns + int(round(block.start_time * 1e9))
+        stamps = first + np.round(np.arange(n) * block.sample_period * 1e9).astype(np.int64)
+        end = stamps[-1]
+        self._add("mesh/force_kN", stamps, scalars=np.asarray(block.force) / 1e3)
+        self._add("mesh/dte_um", stamps, scalars=np.asarray(block.dte) * 1e6)
+        self._add("mesh/stiffness_N_per_um", stamps, scalars=np.asarray(block.stiffness) / 1e6)
+        self._add("contact/case", stamps, scalars=np.asarray(block.case, dtype=np.float64))
+        self._add("inputs/speed_rpm", end, scalars=np.array([block.speed * RPM_PER_RAD_S]))
+        self._add("inputs/torque_nm", end, scalars=np.array([block.torque]))
+        if self.pair is not None:
+            self._add_gear_state(end, block.angle, float(block.force[-1]))
+        self._maybe_flush(end)
 
-    def log_block(self, start_ns: int, sample_period: float, force, dte, stiffness) -> None:
-        """One prediction block: arrays in N, m, N/m starting at ``start_ns``."""
-        stamps = start_ns + np.round(np.arange(len(force)) * sample_period * 1e9).astype(np.int64)
-        self._send("mesh/force_kN", stamps, np.asarray(force) / 1e3)
-        self._send("mesh/dte_um", stamps, np.asarray(dte) * 1e6)
-        self._send("mesh/stiffness_N_per_um", stamps, np.asarray(stiffness) / 1e6)
-
-    def log_inputs(self, stamps_ns, speed_rad_s, torque_nm) -> None:
-        self._send("inputs/speed_rpm", stamps_ns, np.asarray(speed_rad_s) * 30.0 / np.pi)
-        self._send("inputs/torque_nm", stamps_ns, torque_nm)
+    def log_summary(self, summary: dict, stamp_ns: int) -> None:
+        """One twin summary (OnlineTwin.summary(): SI) at clock time ``stamp_ns`` (ns)."""
+        if not summary:
+            return
+        stamp_ns = int(stamp_ns)
+        amplitudes = np.asarray(summary["orders"], dtype=np.float64)
+        for k, a in enumerate(amplitudes, start=1):
+            self._add(f"orders/amplitude_kN/{k}", stamp_ns, scalars=np.array([a / 1e3]))
+        self._add("orders/latest", stamp_ns, values=amplitudes / 1e3)
+        self._add("contact/separated_pct", stamp_ns, scalars=np.array([100.0 * summary["separation_fraction"]]))
+        self._add("contact/back_contact_pct", stamp_ns, scalars=np.array([100.0 * summary["back_contact_fraction"]]))
+        # waterfall: one column of boxes per summary, as wide as the time since the last one
+        if self._waterfall_t0 is None:
+            self._waterfall_t0 = stamp_ns - int(summary["window"] * 1e9)
+        previous = self._last_summary_ns if self._last_summary_ns is not None else stamp_ns - int(summary["window"] * 1e9)
+        self._last_summary_ns = stamp_ns
+        x0, x1 = (previous - self._waterfall_t0) * 1e-9, (stamp_ns - self._waterfall_t0) * 1e-9
+        orders = np.arange(1, len(amplitudes) + 1)
+        lo, hi = WATERFALL_LOG10_RANGE
+        level = (np.log10(np.maximum(amplitudes, 1e-12)) - lo) / (hi - lo)
+        # one cell per order; Boxes2D draws outlines, so a box shrunk by the outline's radius r
+        # with r at least half its smaller side draws as the filled cell
+        # (a fifth of the smaller side larger than the cell, so that the outlines' rounded
+        # corners close the grid)
+        hx, hy = 0.5 * (x1 - x0), 0.5 * WATERFALL_ORDER_HEIGHT
+        r = 0.65 * min(hx, hy)
+        centres = np.column_stack([np.full(len(orders), 0.5 * (x0 + x1)), -orders * WATERFALL_ORDER_HEIGHT])
+        half = np.tile([max(hx - 0.7 * r, 0.0), max(hy - 0.7 * r, 0.0)], (len(orders), 1))
+        self._add("orders/waterfall/cells", stamp_ns, centers=centres, half_sizes=half, colors=_viridis(level),
+                  radii=np.full(len(orders), r))
+        tick = 5.0  # s: a time label under the waterfall every 5 s
+        if math.floor(x1 / tick) > math.floor(x0 / tick) or self._waterfall_ticks == 0:
+            at = math.floor(x1 / tick) * tick
+            self._add("orders/waterfall/time", stamp_ns, positions=np.array([[at, 0.1 * WATERFALL_ORDER_HEIGHT]]),
+                      labels=[f"{at:.0f} s"], radii=np.array([0.15]))
+            self._waterfall_ticks += 1
+        self._maybe_flush(stamp_ns)
 
     def close(self) -> None:
+        """Send what is buffered, then flush and close the sinks (the file gets its footer)."""
+        if self.closed:
+            return
+        self.closed = True
+        self.flush()
+        self._outbox.put(None)
+        self._sender.join()
         self.rec.flush()
         self.rec.disconnect()
 
+    # -- buffering ------------------------------------------------------------------------------
+    def _add(self, entity: str, stamps_ns, **components) -> None:
+        """Buffer rows at ``stamps_ns`` (ns, ascending) of ``entity``."""
+        buf = self._buffers.get(entity)
+        if buf is None:
+            buf = self._buffers[entity] = _Buffer()
+        buf.add(stamps_ns, **components)
+        if self._first_buffered is None:
+            self._first_buffered = int(np.ravel(stamps_ns)[0])
+
+    def _maybe_flush(self, newest_ns: int) -> None:
+        if self._first_buffered is not None and newest_ns - self._first_buffered >= self.flush_span_ns:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand every buffered row to the sender thread: one chunk per entity.
+
+        The caller (the node's twin thread) only swaps the buffers; converting and sending
+        (some 20 ms a second) happen on the sender, in order."""
+        batch = [(entity, *buf.take()) for entity, buf in self._buffers.items() if buf.stamps]
+        self._first_buffered = None
+        if batch:
+            self._outbox.put(batch)
+
+    def _send_loop(self) -> None:
+        while True:
+            batch = self._outbox.get()
+            if batch is None:
+                return
+            try:
+                self._send(batch)
+            except Exception as exc:  # a recording must never stop the twin
+                warnings.warn(f"Rerun: could not send {len(batch)} series: {exc}", RuntimeWarning)
+
+    def _send(self, batch) -> None:
+        for entity, stamps, rows in batch:
+            if "values" in rows:
+                # bar charts (a tensor per row) have no column form: logged row by row at once,
+                # the SDK's batcher puts them in one chunk
+                for t, values in zip(stamps, rows["values"]):
+                    self.rec.set_time(TIMELINE, timestamp=np.datetime64(int(t), "ns"))
+                    self.rec.log(entity, rr.BarChart(values, abscissa=np.arange(1, len(values) + 1)))
+                self.rec.reset_time()
+                continue
+            index = [rr.TimeColumn(TIMELINE, timestamp=stamps.astype("datetime64[ns]"))]
+            self.rec.send_columns(entity, indexes=index, columns=self._columns(entity, rows))
+
+    @staticmethod
+    def _columns(entity: str, rows: dict):
+        if "scalars" in rows:
+            return rr.Scalars.columns(scalars=np.concatenate(rows["scalars"]))
+        if "centers" in rows:
+            lengths = [len(c) for c in rows["centers"]]
+            return rr.Boxes2D.columns(centers=np.concatenate(rows["centers"]),
+                                      half_sizes=np.concatenate(rows["half_sizes"]),
+                                      colors=np.concatenate(rows["colors"]),
+                                      radii=np.concatenate(rows["radii"])).partition(lengths)
+        if "rotation" in rows:
+            return rr.Transform3D.columns(rotation_axis_angle=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=a)
+                                                               for a in rows["rotation"]])
+        if "positions" in rows:
+            lengths = [len(p) for p in rows["positions"]]
+            cols = dict(positions=np.concatenate(rows["positions"]).reshape(-1, 2),
+                        labels=sum(rows["labels"], []))
+            if "vectors" in rows:
+                return rr.Arrows2D.columns(origins=cols["positions"],
+                                           vectors=np.concatenate(rows["vectors"]).reshape(-1, 2),
+                                           labels=cols["labels"]).partition(lengths)
+            return rr.Points2D.columns(positions=cols["positions"], labels=cols["labels"],
+                                       radii=np.concatenate(rows["radii"])).partition(lengths)
+        raise KeyError(entity)
+
+    # -- the gear pair ------------------------------------------------------------------------
+    def _log_gear_pair(self) -> None:
+        """The static drawing: circles, line of action, active path and zones, tooth outlines."""
+        g = self.pair.geometry
+        a = g.pressure_angle
+        o1, o2 = np.array([0.0, 0.0]), np.array([g.nominal_center_distance, 0.0])
+        self._u = np.array([math.sin(a), math.cos(a)])  # along the line of action, T1 -> T2
+        self._t1 = g.rb1 * np.array([math.cos(a), -math.sin(a)])
+        t2 = o2 + g.rb2 * np.array([-math.cos(a), math.sin(a)])
+        grey, light = [150, 150, 150], [200, 200, 200]
+        circles = [(o1, g.rb1, grey), (o1, g.r1, light), (o1, g.ra1, light), (o2, g.rb2, grey), (o2, g.r2, light),
+                   (o2, g.ra2, light)]
+        self.rec.log("gear/circles", rr.LineStrips2D([_mm(_circle(c, r)) for c, r, _ in circles],
+                                                    colors=[col for *_, col in circles], radii=0.08), static=True)
+        at = lambda s: self._t1 + s * self._u  # noqa: E731 (a point s m from T1)
+        start, end = g.start_of_action, g.end_of_action
+        single = [start + z for z in g.single_contact_zone]
+        self.rec.log("gear/line_of_action", rr.LineStrips2D(
+            [_mm([self._t1, t2]), _mm([at(start), at(end)]), _mm([at(single[0]), at(single[1])])],
+            colors=[light, [120, 120, 120], [60, 60, 60]], radii=[0.1, 0.35, 0.6]), static=True)
+        self.rec.log("gear/centres", rr.Points2D(_mm(np.array([o1, o2, self._t1, t2])), radii=0.6,
+                                                 labels=["O1", "O2", "T1", "T2"], colors=grey), static=True)
+        # tooth outlines in each gear's frame; each frame turns with the nominal angle
+        self._loaded1 = -a + g.roll_start        # gear 1's loaded flank at angle 0 leaves its base circle here
+        roll2 = g.roll2_from_roll1(g.roll_start)
+        self._loaded2 = math.pi - a + roll2      # and gear 2's, about O2
+        self.rec.log("gear/pinion", rr.Transform3D(translation=[0.0, 0.0, 0.0]), static=True)
+        self.rec.log("gear/wheel", rr.Transform3D(translation=[*_mm(o2), 0.0]), static=True)
+        for name, z, rb, ra, rf, base, col in (
+                ("pinion", g.z1, g.rb1, g.ra1, g.rf1, self._loaded1, [31, 119, 180]),
+                ("wheel", g.z2, g.rb2, g.ra2, g.rf2, self._loaded2, [255, 127, 14])):
+            outline = tooth_outline(z, rb, ra, rf, a, base)
+            # gear/<name> places the gear (static), gear/<name>/turn turns it (per block)
+            self.rec.log(f"gear/{name}/turn/teeth", rr.LineStrips2D([_mm(outline)], colors=[col], radii=0.12),
+                         static=True)
+            self.rec.log(f"gear/{name}/turn/mark", rr.LineStrips2D([_mm([[0.0, 0.0], [rf * 0.9, 0.0]])],
+                                                                   colors=[col], radii=0.4), static=True)
+
+    def _add_gear_state(self, stamp_ns: int, angle: float, force: float) -> None:
+        """The gears turned to ``angle`` (gear 1, rad) and the pairs in contact under ``force`` (N)."""
+        g = self.pair.geometry
+        # the view's y points down, so a counter-clockwise model rotation is negative there
+        self._add("gear/pinion/turn", stamp_ns, rotation=-angle)
+        self._add("gear/wheel/turn", stamp_ns, rotation=angle * g.z1 / g.z2)
+        positions, shares = contact_pairs(self.pair, angle, force)
+        points = _mm(np.array([self._t1 + s * self._u for s in positions]).reshape(-1, 2))
+        if force > 0:
+            labels = [f"{100 * sh:.0f} % of {force / 1e3:.1f} kN" for sh in shares]
+        else:
+            state = "separated" if force == 0 else f"back-side contact, {force / 1e3:.1f} kN"
+            labels = [state] * len(positions)
+        # the load on gear 2's tooth, along the line of action, 10 mm for the whole mesh force
+        vectors = np.array([_mm(self._u * 0.010 * sh) for sh in shares]).reshape(-1, 2)
+        self._add("gear/contacts", stamp_ns, positions=points, labels=labels, radii=0.3 + 1.2 * shares)
+        self._add("gear/loads", stamp_ns, positions=points, vectors=vectors, labels=[""] * len(points))

@@ -60,8 +60,9 @@ PARAMETERS = {
     "summary_window": (0.5, "simulated time summarised, s", (0.05, 60.0)),
     "mesh_orders": (5, "mesh orders whose amplitudes the summary carries", (1, 50)),
     "max_lag": (0.5, "when the twin falls this far behind the clock it skips ahead, s", (0.05, 60.0)),
-    "mcap_path": ("", "MCAP file for inputs and predictions; empty: no MCAP", None),
-    "rrd_path": ("", "Rerun recording file (.rrd); empty: none (unless rerun_connect)", None),
+    "mcap_path": ("", "rosbag2 output for inputs and predictions: a path ending in .mcap is one MCAP file, "
+                  "any other a new bag folder (metadata.yaml + <name>_0.mcap); empty: none", None),
+    "rrd_path": ("", "Rerun recording file (.rrd); empty: none (rerun_connect may be set as well)", None),
     "rerun_connect": ("", "gRPC URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy", None),
     "inject_blowup_after": (0.0, "fault injection for tests: poison the state once after this much "
                             "simulated time, s (0: never)", (0.0, 1.0e6)),
@@ -113,7 +114,8 @@ class TwinNode(Node):
         if self.p["rrd_path"] or self.p["rerun_connect"]:
             from ..io.rerun_log import RerunLog
 
-            self.rerun = RerunLog("gear_vibration", self.p["rrd_path"] or None, self.p["rerun_connect"] or None)
+            self.rerun = RerunLog("gear_vibration", self.p["rrd_path"] or None, self.p["rerun_connect"] or None,
+                                  pair=self.pair, n_orders=self.p["mesh_orders"])
 
         reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_block = self.create_publisher(MeshPredictionBlock, "~/prediction", reliable)
@@ -251,10 +253,7 @@ class TwinNode(Node):
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
             self._publish_block(result, start)
             if self.rerun:
-                stamp = int((start + twin.time) * 1e9)
-                self.rerun.log_block(int((start + result.start_time) * 1e9), result.sample_period,
-                                     result.force, result.dte, result.stiffness)
-                self.rerun.log_inputs([stamp], [speed], [torque])
+                self.rerun.log_block(result, int(round(start * 1e9)))
             if twin.time >= next_summary:
                 self._publish_summary(start)
                 next_summary = twin.time + 1.0 / self.p["summary_rate"]
@@ -276,6 +275,8 @@ class TwinNode(Node):
                               overruns=self.overruns, rejected=self.gate.total_rejected, blowups=self.twin.blowups)
         self._publish(self.pub_summary, self.topics["summary"], msg)
         self.published["summary"] += 1
+        if self.rerun:
+            self.rerun.log_summary(s, int(round((start + self.twin.time) * 1e9)))
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name="gear_vibration: twin", hardware_id=self.frame)

@@ -142,7 +142,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
            summary_window: float = 0.5, mesh_orders: int = 5, max_speed_rpm: float = 6000.0,
            max_torque: float = 10000.0, stale_after: float = 0.5, max_gap: float = 0.5, gap: str = "hold",
            progress: bool = True) -> ReplayReport:
-    """Replay ``input_path`` into ``output_path`` (rosbag2 MCAP); returns the counts."""
+    """Replay ``input_path`` (rosbag2 .mcap or bag folder) into ``output_path`` (``*.mcap``: one
+    file; any other path: a new bag folder, see io.bag.bag_layout); returns the counts."""
     import time as _time
 
     from tqdm import tqdm
@@ -176,7 +177,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     if rrd_path:
         from ..io.rerun_log import RerunLog
 
-        rerun = RerunLog("gear_vibration_replay", rrd_path)
+        rerun = RerunLog("gear_vibration_replay", rrd_path, pair=pair, n_orders=mesh_orders)
 
     def new_twin():
         return OnlineTwin(pair, 1.0 / block_rate, output_rate, summary_window, mesh_orders)
@@ -197,14 +198,14 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
             msg = block_message(result, t_start, frame)
             bag.write(pred_topic, serialize_message(msg), int(round((t_start + t_now) * 1e9)))
             if rerun:
-                rerun.log_block(int(round((t_start + result.start_time) * 1e9)), result.sample_period, result.force,
-                                result.dte, result.stiffness)
-                rerun.log_inputs([int(round((t_start + t_now) * 1e9))], [inputs[0]], [inputs[1]])
+                rerun.log_block(result, int(round(t_start * 1e9)))
             if summary:
                 sm = summary_message(summary, t_start + t_now, frame, real_time_factor=rtf, overruns=0,
                                      rejected=rejected, blowups=blowups)
                 bag.write(summ_topic, serialize_message(sm), int(round((t_start + t_now) * 1e9)))
                 report.summaries += 1
+                if rerun:
+                    rerun.log_summary(summary, int(round((t_start + t_now) * 1e9)))
 
     thread = threading.Thread(target=writer, name="replay_writer", daemon=True)
     # The kernel releases the GIL; hand it back and forth quickly so that neither thread

@@ -78,6 +78,7 @@ class Block:
     stiffness: np.ndarray    # N/m
     case: np.ndarray         # int8 contact case
     blown_up: bool = False
+    angle: float = 0.0       # rad, gear 1's nominal angle at the last sample (mod the pair's repeat period)
 
 
 class OnlineTwin:
@@ -151,6 +152,8 @@ class OnlineTwin:
             self.stepper.state, self.stepper.angle, self.stepper.time, self.stepper.blowups = saved
             return [self.advance(w, t) for w, t in zip(speeds, torques)]
         per = self.steps // self.stride
+        # nominal angle at each block's end: the kernel's speed ramps linearly over a block
+        angles = (saved[1] + np.cumsum(knots_w[:-1] + knots_w[1:]) * 0.5 * self.block_duration) % self.pair.params[lay.WRAP1]
         blocks = []
         for j in range(k):
             rows = result.rows[j * per:(j + 1) * per]
@@ -160,6 +163,7 @@ class OnlineTwin:
                 force=rows[:, lay.OUT_FORCE].copy(), dte=rows[:, lay.OUT_DTE].copy(),
                 stiffness=rows[:, lay.OUT_STIFFNESS].copy(),
                 case=np.nan_to_num(rows[:, lay.OUT_CASE]).astype(np.int8), blown_up=result.blown_up,
+                angle=float(angles[j]),
             )
             if result.blown_up:
                 # samples after the blow-up are NaN: report them as no prediction (0 force, no contact)

@@ -1,0 +1,238 @@
+"""Rerun recordings: complete files that `rerun rrd verify` accepts, about one chunk per series
+per second, flat memory, a live gRPC viewer connection, and a gear pair drawing that is right."""
+
+import math
+import re
+import time
+
+import numpy as np
+import psutil
+import pytest
+import rerun as rr
+
+from gear_vibration.core import layout as lay
+from gear_vibration.io.rerun_log import RerunLog, contact_pairs, tooth_outline
+from gear_vibration.model.gear_pair import GearPair
+from gear_vibration.twin.twin import Block, OnlineTwin
+from rosgraph import new_domain, start, stop, wait_for_log
+from support.rerun_read import grpc_server, read_component, read_series, temporal_chunks, verify
+
+START_NS = 1_700_000_000 * 10**9
+RPM = math.pi / 30
+
+
+@pytest.fixture(scope="module")
+def short_pair():
+    return GearPair.from_config(relief="short")
+
+
+def _runup(pair, seconds: float, log: RerunLog):
+    """The twin over a 1000 -> 4000 r/min run-up at 2500 N m, logged as the node logs it."""
+    twin = OnlineTwin(pair)
+    twin.start(1000 * RPM, 2500.0)
+    blocks, summaries, next_summary = [], [], 0.0
+    n = int(round(seconds / twin.block_duration))
+    for k in range(n):
+        block = twin.advance((1000 + 3000 * k / n) * RPM, 2500.0)
+        log.log_block(block, START_NS)
+        blocks.append(block)
+        if twin.time >= next_summary:
+            s = twin.summary()
+            log.log_summary(s, START_NS + int(round(twin.time * 1e9)))
+            summaries.append(s)
+            next_summary = twin.time + 0.5
+    log.close()
+    return twin, blocks, summaries
+
+
+def test_recording_verifies_reads_back_exactly_in_about_one_chunk_per_series_per_second(tmp_path, short_pair):
+    path = tmp_path / "runup.rrd"
+    twin, blocks, summaries = _runup(short_pair, 8.0, RerunLog("test", path, pair=short_pair))
+    run = verify(path)
+    assert run.returncode == 0, run.stdout + run.stderr  # footer and all: a complete file
+
+    # the samples, read back by rerun's reader, are the twin's, at the twin's times
+    stamps, force = read_component(path, "/mesh/force_kN", "Scalars:scalars")
+    stamps, force = stamps[stamps >= 0], np.concatenate([v for t, v in zip(stamps, force) if t >= 0])
+    expected = np.concatenate([b.force for b in blocks]) / 1e3
+    np.testing.assert_array_equal(force, expected)
+    first = START_NS + round(blocks[0].start_time * 1e9)
+    last = START_NS + round(twin.time * 1e9)
+    assert stamps[0] == first and abs(stamps[-1] - last) <= 1 and np.all(np.diff(stamps) > 0)
+    # inputs once per block, orders and contact fractions once per summary
+    rows = read_series(path)
+    assert rows["/inputs/speed_rpm"] == len(blocks) + 1  # + the static style
+    assert rows["/orders/amplitude_kN/3"] == len(summaries) + 1
+    assert rows["/orders/latest"] == len(summaries)
+    _, bars = read_component(path, "/orders/latest", "BarChart:values")
+    assert len(bars) == len(summaries)
+    _, sep = read_component(path, "/contact/separated_pct", "Scalars:scalars")
+    np.testing.assert_allclose([v[0] for v in sep], [100 * s["separation_fraction"] for s in summaries])
+
+    # chunks: about one per entity per second of recording (the SDK would otherwise send one
+    # per block and series: 40 per second)
+    seconds = (last - first) * 1e-9
+    chunks = temporal_chunks(path)
+    assert "/mesh/force_kN" in chunks and "/gear/contacts" in chunks and "/orders/waterfall/cells" in chunks
+    for entity, count in chunks.items():
+        assert count <= math.ceil(seconds) + 1, (entity, count, seconds)
+
+    # zoomed out, the 10 kHz series are drawn as min/max envelopes, not averages
+    _, policy = read_component(path, "/mesh/stiffness_N_per_um", "SeriesLines:aggregation_policy")
+    assert policy == [[rr.components.AggregationPolicy.MinMax.value]]
+
+
+def test_memory_stays_flat_on_a_long_recording(tmp_path):
+    """Six minutes at 10 kHz (about 150 MB of samples) after a warm-up: the process grows by
+    far less than the data, because nothing is kept once a second's chunks are sent."""
+    log = RerunLog("memory", tmp_path / "long.rrd")
+    rng = np.random.default_rng(1)
+    n, dt = 250, 1e-4
+
+    def run(seconds, k0):
+        for k in range(k0, k0 + int(seconds / 0.025)):
+            block = Block(start_time=k * n * dt + dt, sample_period=dt, speed=300.0, torque=2500.0,
+                          force=rng.normal(3e4, 1e3, n), dte=rng.normal(3e-5, 1e-6, n),
+                          stiffness=rng.normal(4e8, 5e7, n), case=np.full(n, 2, np.int8))
+            log.log_block(block, START_NS)
+        return k0 + int(seconds / 0.025)
+
+    proc = psutil.Process()
+    k = run(60.0, 0)
+    before = proc.memory_info().rss
+    run(360.0, k)
+    grown = proc.memory_info().rss - before
+    log.close()
+    data = 360.0 * 1e4 * 4 * 16  # samples x (value + stamp) bytes, four 10 kHz series
+    assert grown < 0.15 * data, f"grew {grown / 1e6:.0f} MB while logging {data / 1e6:.0f} MB"
+    assert verify(tmp_path / "long.rrd").returncode == 0
+
+
+def test_contact_pairs_lie_on_both_gears_flanks_and_match_the_contact_ratio(short_pair):
+    """The drawn pairs are where the drawn teeth touch, and two pairs are in contact for the
+    fraction epsilon - 1 of each mesh period (the path of contact over the base pitch)."""
+    g = short_pair.geometry
+    a = g.pressure_angle
+    u = np.array([math.sin(a), math.cos(a)])
+    t1 = g.rb1 * np.array([math.cos(a), -math.sin(a)])
+    o2 = np.array([g.nominal_center_distance, 0.0])
+    pinion = tooth_outline(g.z1, g.rb1, g.ra1, g.rf1, a, -a + g.roll_start, samples=600)
+    wheel = tooth_outline(g.z2, g.rb2, g.ra2, g.rf2, a, math.pi - a + g.roll2_from_roll1(g.roll_start), samples=600)
+
+    def rotate(xy, angle):
+        c, s = math.cos(angle), math.sin(angle)
+        return xy @ np.array([[c, s], [-s, c]])
+
+    def distance(points, curve):
+        """Distance of each point from the polyline ``curve`` (its segments, not its vertices)."""
+        a, b = curve[:-1][None], curve[1:][None]
+        p = points[:, None, :]
+        ab = b - a
+        w = np.clip(np.sum((p - a) * ab, axis=2) / np.maximum(np.sum(ab * ab, axis=2), 1e-30), 0.0, 1.0)
+        return np.min(np.linalg.norm(p - (a + w[..., None] * ab), axis=2), axis=1)
+
+    pitch = short_pair.params[lay.PITCH1]
+    angles = np.linspace(0.0, 3 * pitch, 90, endpoint=False) + 0.1234
+    pairs = []
+    for angle in angles:
+        positions, shares = contact_pairs(short_pair, angle, 31e3)
+        pairs.append(len(positions))
+        assert g.start_of_action - 1e-12 <= positions.min() and positions.max() <= g.end_of_action + 1e-12
+        points = t1 + positions[:, None] * u
+        # on gear 1's turned flanks and on gear 2's, turned the other way by the ratio
+        # (tolerance: chords of about 60 um on flanks of some 30 mm curvature radius sag < 0.01 um)
+        assert distance(points, rotate(pinion, angle)).max() < 2e-7
+        assert distance(points, o2 + rotate(wheel, -angle * g.z1 / g.z2)).max() < 2e-7
+        # and not if gear 2 lagged a quarter of a pitch (the test can fail)
+        assert distance(points, o2 + rotate(wheel, -(angle - pitch / 4) * g.z1 / g.z2)).max() > 1e-3
+        assert shares.sum() == pytest.approx(1.0)
+    two = np.mean(np.array(pairs) == 2)
+    assert set(pairs) <= {1, 2}
+    assert two == pytest.approx(g.contact_ratio - 1, abs=1.5 / 30)  # 30 angles per mesh period
+
+
+def test_load_shares_are_the_kernels_at_static_equilibrium(short_pair):
+    """The kernel's static equilibrium (solved on the whole model) puts the mesh at some
+    deflection; the pair loads it implies are the shares the drawing labels."""
+    from gear_vibration.core.mesh import MAX_PAIRS, pairs_in_contact
+
+    P = short_pair.params
+    torque = 2500.0
+    force = torque / short_pair.geometry.rb1
+    for angle in np.linspace(0.0, P[lay.PITCH1], 13, endpoint=False) + 0.01:
+        state = short_pair.static_state(torque, angle)
+        mesh = short_pair.mesh_outputs(state, angle)
+        f = mesh[lay.OUT_DEFLECTION]
+        k, relief, zone = np.empty(MAX_PAIRS), np.empty(MAX_PAIRS), np.empty(MAX_PAIRS)
+        n = pairs_in_contact(P[lay.ROLL_REF] + angle % P[lay.PITCH1], P[lay.ROLL_REF], P, short_pair.table.values,
+                             k, relief, zone)
+        loads = k[:n] * np.maximum(0.0, f - relief[:n])
+        # (the kernel's pairs sit a few microradians further along: the supports' deflection
+        # turns the line of action; the drawing leaves that out: loads move < 1 %, shares < 0.1 %)
+        assert loads.sum() == pytest.approx(mesh[lay.OUT_FORCE], rel=0.01)
+        _, shares = contact_pairs(short_pair, angle, mesh[lay.OUT_FORCE])
+        np.testing.assert_allclose(shares, loads / loads.sum(), atol=2e-3)
+        assert mesh[lay.OUT_FORCE] == pytest.approx(force, rel=1e-3)
+
+
+def test_block_carries_the_steppers_nominal_angle(short_pair):
+    twin = OnlineTwin(short_pair)
+    twin.start(2000 * RPM, 1000.0)
+    one = twin.advance(2100 * RPM, 1000.0)
+    assert one.angle == pytest.approx(twin.stepper.angle, abs=1e-9)
+    many = twin.advance_many([2200 * RPM, 2300 * RPM, 2400 * RPM], [1000.0] * 3)
+    assert many[-1].angle == pytest.approx(twin.stepper.angle, abs=1e-9)
+    # ramp: the middle block turned by the mean of its end speeds times its duration
+    turned = (many[1].angle - many[0].angle) % short_pair.params[lay.WRAP1]
+    assert turned == pytest.approx(2250 * RPM * twin.block_duration, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_node_rrd_verifies_streams_live_and_a_killed_node_leaves_a_readable_file(tmp_path):
+    """The node with rrd_path and rerun_connect to a real Rerun gRPC server, fed by the rig,
+    stopped with SIGINT: its file verifies, with about one chunk per series per second, and
+    the server received the same rows. A second node is SIGKILLed: its file still loads."""
+    domain = new_domain()
+    rrd, live = tmp_path / "node.rrd", tmp_path / "live.rrd"
+    with grpc_server(live) as url:
+        node = start(["node", "--ros-args", "-p", f"rrd_path:={rrd}", "-p", f"rerun_connect:={url}"], domain,
+                     tmp_path / "node.log")
+        assert wait_for_log(tmp_path / "node.log", "twin of", 60), (tmp_path / "node.log").read_text()
+        rig = start(["rig", "--profile", "constant", "--speed", "2500", "--torque", "2500", "--duration", "6"],
+                    domain, tmp_path / "rig.log")
+        assert rig.wait(timeout=30) == 0
+        assert stop(node) == 0
+    log = (tmp_path / "node.log").read_text()
+    published = int(re.search(r"prediction=(\d+)", log).group(1))
+    run = verify(rrd)
+    assert run.returncode == 0, run.stdout + run.stderr
+    rows = read_series(rrd)
+    assert rows["/inputs/speed_rpm"] == published + 1
+    stamps, _ = read_component(rrd, "/inputs/speed_rpm", "Scalars:scalars")
+    seconds = (stamps[-1] - stamps[stamps >= 0][0]) * 1e-9
+    for entity, count in temporal_chunks(rrd).items():
+        assert count <= math.ceil(seconds) + 2, (entity, count, seconds)
+    received = read_series(live)
+    for entity in ("/mesh/force_kN", "/inputs/speed_rpm", "/gear/contacts", "/orders/latest"):
+        assert received[entity] == rows[entity], entity
+
+    killed = tmp_path / "killed.rrd"
+    node = start(["node", "--ros-args", "-p", f"rrd_path:={killed}"], domain, tmp_path / "killed.log")
+    assert wait_for_log(tmp_path / "killed.log", "twin of", 60)
+    rig = start(["rig", "--profile", "constant", "--speed", "2500", "--duration", "30"], domain, tmp_path / "rig2.log")
+    try:
+        deadline = time.time() + 30
+        while time.time() < deadline and read_series_safe(killed).get("/mesh/force_kN", 0) < 3 * 10**4:
+            time.sleep(0.5)
+        stop(node, sig=9)
+    finally:
+        stop(rig)
+    assert read_series(killed)["/mesh/force_kN"] >= 3 * 10**4  # seconds of samples, read by rerun
+    assert verify(killed, check_footers=False).returncode == 0  # loads; only the footer is missing
+
+
+def read_series_safe(path):
+    try:
+        return read_series(path)
+    except Exception:  # not there yet, or a chunk half written
+        return {}
