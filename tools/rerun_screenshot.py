@@ -4,7 +4,7 @@
 
 Without REC.rrd it first records a run-up of the study pair (1000 -> 4500 r/min at 2500 N m
 over 10 s, the twin offline, as the replay would) into a temporary .rrd. Then it serves the
-recording with ``rerun --serve-web``, opens the viewer in Debian's chromium (SwiftShader) via
+recording over HTTP to the web viewer that ``rerun --serve-web`` hosts, opens it in Debian's chromium (SwiftShader) via
 puppeteer-core (npm, installed into a scratch folder on first use; it downloads no browser),
 waits for the data to stream in and saves the PNG (../shared/ROS_ENV.md has the recipe).
 Needs: ``apt-get install chromium``, node and npm.
@@ -13,6 +13,8 @@ Needs: ``apt-get install chromium``, node and npm.
 from __future__ import annotations
 
 import argparse
+import functools
+import http.server
 import math
 import os
 import shutil
@@ -21,7 +23,9 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+import urllib.parse
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,14 +87,29 @@ def ensure_puppeteer() -> Path:
     return SCRATCH / "shot.js"
 
 
+class _Files(http.server.SimpleHTTPRequestHandler):
+    """Static files with the CORS header the viewer (another origin) needs to fetch them."""
+
+    def end_headers(self):
+        self.send_header("Access-Control-Allow-Origin", "*")
+        super().end_headers()
+
+    def log_message(self, *args):
+        pass
+
+
 def screenshot(rrd: Path, out: Path, width: int = 1600, height: int = 1000, wait: float = 25.0) -> None:
     if not Path(os.environ.get("CHROMIUM", "/usr/bin/chromium")).exists():
         sys.exit("error: chromium not found (apt-get install chromium, or set CHROMIUM=path)")
     script = ensure_puppeteer()
     web, grpc = free_port(), free_port()
     rerun = shutil.which("rerun") or sys.exit("error: rerun (rerun-sdk) not on PATH")
-    # its own process group: `rerun` is a launcher whose child is the viewer binary
-    server = subprocess.Popen([rerun, "--serve-web", str(rrd), "--bind", "127.0.0.1", "--web-viewer-port", str(web),
+    # The viewer loads the file whole over HTTP (streamed through the gRPC proxy it would be
+    # played in as it arrives, and a busy machine shows only part of it). `rerun` is a
+    # launcher whose child is the viewer server: its own process group, stopped as one.
+    files = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_Files, directory=str(rrd.parent)))
+    threading.Thread(target=files.serve_forever, daemon=True).start()
+    server = subprocess.Popen([rerun, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
                                "--port", str(grpc)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)
     try:
@@ -101,11 +120,13 @@ def screenshot(rrd: Path, out: Path, width: int = 1600, height: int = 1000, wait
                 break
             except OSError:
                 time.sleep(0.5)
-        url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        file_url = f"http://127.0.0.1:{files.server_address[1]}/{rrd.name}"
+        url = f"http://127.0.0.1:{web}/?url={urllib.parse.quote(file_url, safe='')}"
         out.parent.mkdir(parents=True, exist_ok=True)
         subprocess.run(["node", str(script), url, str(out.resolve()), str(width), str(height), str(wait)],
-                       cwd=SCRATCH, check=True, timeout=300)
+                       cwd=SCRATCH, check=True, timeout=300 + wait)
     finally:
+        files.shutdown()
         os.killpg(server.pid, signal.SIGTERM)
         try:
             server.wait(timeout=10)
@@ -119,7 +140,7 @@ def main(argv=None) -> int:
     parser.add_argument("-o", "--output", type=Path, default=ROOT / "docs" / "rerun.png")
     parser.add_argument("--width", type=int, default=1600)
     parser.add_argument("--height", type=int, default=1000)
-    parser.add_argument("--wait", type=float, default=120.0,
+    parser.add_argument("--wait", type=float, default=40.0,
                         help="s to let the data stream in (the viewer follows it to the end)")
     args = parser.parse_args(argv)
     if args.rrd is not None and not args.rrd.exists():

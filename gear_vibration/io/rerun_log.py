@@ -36,9 +36,9 @@ import rerun.blueprint as rrb
 
 from ..core import layout as lay
 from ..core.mesh import MAX_PAIRS, pairs_in_contact
+from ..units import RPM
 
 TIMELINE = "time"  # the node's clock, as a timestamp (ns since the epoch)
-RPM_PER_RAD_S = 30.0 / math.pi
 
 # entity path: (label, colour, aggregation when zoomed out)
 SERIES = {
@@ -95,7 +95,10 @@ def blueprint(pair=None) -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
-        collapse_panels=True,
+        # panels folded away; the time cursor follows the data, so a finished file opens at its end
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE, play_state="following"),
     )
 
 
@@ -253,7 +256,7 @@ class RerunLog:
         self._add("mesh/dte_um", stamps, scalars=np.asarray(block.dte) * 1e6)
         self._add("mesh/stiffness_N_per_um", stamps, scalars=np.asarray(block.stiffness) / 1e6)
         self._add("contact/case", stamps, scalars=np.asarray(block.case, dtype=np.float64))
-        self._add("inputs/speed_rpm", end, scalars=np.array([block.speed * RPM_PER_RAD_S]))
+        self._add("inputs/speed_rpm", end, scalars=np.array([block.speed / RPM]))
         self._add("inputs/torque_nm", end, scalars=np.array([block.torque]))
         if self.pair is not None:
             self._add_gear_state(end, block.angle, float(block.force[-1]))
