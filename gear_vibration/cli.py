@@ -234,9 +234,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="the node's predictions from a recorded rosbag2 MCAP, offline",
                        description=REPLAY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, nargs="+",
-                   help="rosbag2 recording(s) with speed and torque: .mcap files, bag folders, folders of them, globs")
+                   help="rosbag2 recording(s) with speed and torque: bag folders or .mcap files, folders of them, globs")
     p.add_argument("-o", "--output", type=Path, required=True,
-                   help="output .mcap (rosbag2 structure); with several inputs or --segments, a folder")
+                   help="one input: PATH.mcap writes one MCAP file, any other path a new rosbag2 bag folder "
+                        "(metadata.yaml beside <name>_0.mcap, as ros2 bag record -s mcap); several inputs or "
+                        "--segments: a folder for the outputs and their summary table")
     p.add_argument("--segments", type=int, default=None,
                    help="split one long recording into this many time segments replayed in parallel (Dask)")
     p.add_argument("--warmup", type=float, default=None,

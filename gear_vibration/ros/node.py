@@ -85,7 +85,8 @@ class TwinNode(Node):
         if self.p["rrd_path"] or self.p["rerun_connect"]:
             from ..io.rerun_log import RerunLog
 
-            self.rerun = RerunLog("gear_vibration", self.p["rrd_path"] or None, self.p["rerun_connect"] or None)
+            self.rerun = RerunLog("gear_vibration", self.p["rrd_path"] or None, self.p["rerun_connect"] or None,
+                                  pair=self.pair, n_orders=self.p["mesh_orders"])
 
         reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_block = self.create_publisher(MeshPredictionBlock, "~/prediction", reliable)
@@ -169,16 +170,16 @@ class TwinNode(Node):
             self._publish(self.pub_block, self.topics["prediction"], block_message(block, plan.origin, self.frame))
             self.published["prediction"] += 1
             if self.rerun:
-                self.rerun.log_block(int((plan.origin + block.start_time) * 1e9), block.sample_period,
-                                     block.force, block.dte, block.stiffness)
-                self.rerun.log_inputs([int((plan.origin + block.end_time) * 1e9)], [plan.speed], [plan.torque])
+                self.rerun.log_block(block, int(round(plan.origin * 1e9)))
             if summary:
-                msg = summary_message(summary, plan.origin + block.end_time, self.frame,
-                                      real_time_factor=self.twin.real_time_factor,
+                stamp = plan.origin + block.end_time
+                msg = summary_message(summary, stamp, self.frame, real_time_factor=self.twin.real_time_factor,
                                       overruns=self.timeline.counters.overruns, rejected=plan.rejected,
                                       blowups=self.twin.blowups)
                 self._publish(self.pub_summary, self.topics["summary"], msg)
                 self.published["summary"] += 1
+                if self.rerun:
+                    self.rerun.log_summary(summary, int(round(stamp * 1e9)))
 
     def _publish(self, publisher, topic: str, msg) -> None:
         publisher.publish(msg)

@@ -159,7 +159,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
            torque_unit: str = "N*m", rrd_path=None, config_path=None, progress: bool = True,
            window: tuple[float, float] | None = None, warmup: float | None = None,
            **settings) -> ReplayReport:
-    """Replay ``input_path`` into ``output_path`` (rosbag2 MCAP); returns the counts.
+    """Replay ``input_path`` (rosbag2 .mcap or bag folder) into ``output_path`` (``*.mcap``: one
+    file; any other path: a new bag folder, see io.bag.bag_layout); returns the counts.
 
     ``window`` (t0, t1), log times in s: replay only the blocks that end in (t0, t1], a segment
     of a long recording. The timeline still runs from the recording's start (without the
@@ -203,7 +204,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     if rrd_path:
         from ..io.rerun_log import RerunLog
 
-        rerun = RerunLog("gear_vibration_replay", rrd_path)
+        rerun = RerunLog("gear_vibration_replay", rrd_path, pair=pair, n_orders=settings.mesh_orders)
 
     out: queue.Queue = queue.Queue(maxsize=256)
 
@@ -222,14 +223,14 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
             msg = block_message(block, plan.origin, frame)
             bag.write(pred_topic, serialize_message(msg), log_ns)
             if rerun:
-                rerun.log_block(int(round((plan.origin + block.start_time) * 1e9)), block.sample_period, block.force,
-                                block.dte, block.stiffness)
-                rerun.log_inputs([int(round((plan.origin + block.end_time) * 1e9))], [plan.speed], [plan.torque])
+                rerun.log_block(block, int(round(plan.origin * 1e9)))
             if summary:
                 sm = summary_message(summary, plan.origin + block.end_time, frame, real_time_factor=rtf, overruns=0,
                                      rejected=plan.rejected, blowups=blowups)
                 bag.write(summ_topic, serialize_message(sm), log_ns)
                 report.summaries += 1
+                if rerun:
+                    rerun.log_summary(summary, int(round((plan.origin + block.end_time) * 1e9)))
 
     thread = threading.Thread(target=writer, name="replay_writer", daemon=True)
     # The kernel releases the GIL; hand it back and forth quickly so that neither thread

@@ -51,8 +51,9 @@ PARAMETERS = {
     "gap": Parameter("silence longer than max_gap: hold (go on with the last inputs) or restart "
                      "(wait, then restart from static equilibrium at the next inputs)"),
     "max_gap": Parameter("silence longer than this is a gap, s", (0.01, 3600.0)),
-    "mcap_path": Parameter("MCAP file for inputs and predictions; empty: no MCAP"),
-    "rrd_path": Parameter("Rerun recording file (.rrd); empty: none (unless rerun_connect)"),
+    "mcap_path": Parameter("rosbag2 output for inputs and predictions: a path ending in .mcap is one MCAP "
+                           "file, any other a new bag folder (metadata.yaml + <name>_0.mcap); empty: none"),
+    "rrd_path": Parameter("Rerun recording file (.rrd); empty: none (rerun_connect may be set as well)"),
     "rerun_connect": Parameter("gRPC URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy"),
     "inject_blowup_after": Parameter("fault injection for tests: poison the state once after this much "
                                      "simulated time, s (0: never)", (0.0, 1.0e6)),
