@@ -37,6 +37,13 @@ def test_roll_angles_span_the_path(geo):
     assert geo.roll2_from_roll1(geo.roll_start) == pytest.approx(math.sqrt(geo.ra2**2 - geo.rb2**2) / geo.rb2, rel=1e-12)
 
 
+def test_single_contact_zone_follows_from_the_contact_ratio(geo):
+    lo, hi = geo.single_contact_zone
+    eps = geo.contact_ratio
+    assert hi - lo == pytest.approx((2 - eps) * geo.base_pitch, rel=1e-12)  # ~0.29 p_b alone
+    assert lo == pytest.approx((eps - 1) * geo.base_pitch, rel=1e-12)  # ~0.71 p_b double
+
+
 def test_center_distance_deviation_moves_the_working_pressure_angle(geo):
     nominal = GearGeometry(geo.z1, geo.z2, geo.module, geo.pressure_angle)
     assert nominal.working_pressure_angle == pytest.approx(geo.pressure_angle, abs=1e-12)

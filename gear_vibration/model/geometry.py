@@ -147,6 +147,12 @@ class GearGeometry:
         """Gear 1's roll angle at the end of action (rad)."""
         return self.end_of_action / self.rb1
 
+    @property
+    def single_contact_zone(self) -> tuple[float, float]:
+        """Where one pair carries the load, in m from the start of action: between the two
+        double-contact zones (drawn by the Rerun log)."""
+        return (self.contact_length - self.base_pitch, self.base_pitch)
+
     def roll2_from_roll1(self, roll1: float) -> float:
         """Gear 2's roll angle at the contact point of gear 1's roll ``roll1`` (rad)."""
         return (self.line_of_action - self.rb1 * roll1) / self.rb2
