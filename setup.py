@@ -11,7 +11,7 @@ setup(
     python_requires=">=3.11",
     install_requires=[
         "numpy", "numba", "scipy", "PyYAML", "pydantic>=2", "Pint", "matplotlib", "tqdm",
-        "pandas", "pyarrow", "dask", "distributed", "mcap", "mcap-ros2-support", "rerun-sdk", "psutil",
+        "pandas", "pyarrow", "dask", "distributed", "mcap", "mcap-ros2-support", "rosbags", "rerun-sdk", "psutil",
     ],
     entry_points={"console_scripts": ["gear-vibration = gear_vibration.cli:main"]},
 )

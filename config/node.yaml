@@ -21,6 +21,7 @@
     max_lag: 0.5               # s behind the clock before the twin skips ahead
     gap: "hold"                # silence longer than max_gap: hold the last inputs | restart at the next ones
     max_gap: 0.5               # s of silence that make a gap
+    max_hold: 5.0              # s; silence longer than this ends the segment even under gap hold
     mcap_path: ""              # e.g. results/twin.mcap
     rrd_path: ""               # e.g. results/twin.rrd
     rerun_connect: ""          # e.g. rerun+http://127.0.0.1:9876/proxy

@@ -9,6 +9,7 @@ the field, the value and what is allowed.
 from __future__ import annotations
 
 import math
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
@@ -25,13 +26,70 @@ from pydantic import (
     model_validator,
 )
 
+from .errors import UserError
+
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "gear_pair.yaml"
 # The node's parameters, the one place the twin's defaults live (twin/settings.py).
 DEFAULT_NODE_PARAMS = DEFAULT_CONFIG.parent / "node.yaml"
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A configuration that cannot be used; the message names every bad field."""
+
+
+class YamlLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, made stricter and less surprising for hand-written files.
+
+    * Numbers in any spelling people write: YAML 1.1 (PyYAML) reads ``6e-3`` and ``1e9`` as
+      strings (it wants a dot and a signed exponent); here they are floats, as in YAML 1.2.
+    * A key given twice in one mapping is an error naming the key and both lines (PyYAML
+      silently keeps the last one).
+    """
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    first = seen.get(key)
+                except TypeError:  # an unhashable key: PyYAML's own error follows
+                    continue
+                line = key_node.start_mark.line + 1
+                if first is not None:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {key!r} at line {line} (first given at line {first})",
+                        key_node.start_mark)
+                seen[key] = line
+        return super().construct_mapping(node, deep=deep)
+
+
+# YAML 1.2's float syntax (1e9, 6e-3, .5, 1_000.0 is not included: not YAML 1.2 either)
+YamlLoader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+YamlLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def load_yaml(path: Path, what: str):
+    """The YAML document of ``path`` read with :class:`YamlLoader`; :class:`ConfigError`
+    naming the file (and line) for a missing, unreadable or malformed one."""
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {path} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{what} {path} is a folder, not a YAML file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what} {path} cannot be read: {exc}") from None
+    try:
+        return yaml.load(text, Loader=YamlLoader)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path} is not valid YAML: {' '.join(str(exc).split())}") from None
 
 
 @lru_cache(maxsize=1)
@@ -50,6 +108,10 @@ def _quantity(si_unit: str):
             return float(value)
         if not isinstance(value, str):
             raise ValueError(f"expected a quantity in {si_unit} (e.g. '1 {si_unit}'), got {value!r}")
+        try:
+            return float(value)  # a bare number in any spelling ("6e-3"): SI
+        except ValueError:
+            pass
         ureg = _units()
         try:
             q = ureg.Quantity(value)
@@ -117,6 +179,22 @@ class GearPairConfig(_Strict):
                 f"transverse contact ratio {geo.contact_ratio:.3f} is outside (1, 2): the mesh "
                 "model handles one or two tooth pairs in contact"
             )
+        # Undercut: a rack-generated standard gear with fewer than 2 h_a / sin^2(alpha) teeth
+        # has its root cut away below the base circle.
+        z_min = 2.0 * self.addendum_coefficient / math.sin(self.pressure_angle) ** 2
+        for i, z in enumerate(self.teeth):
+            if z < z_min:
+                raise ValueError(
+                    f"gear {i + 1} with {z} teeth is undercut: a standard gear with addendum coefficient "
+                    f"{self.addendum_coefficient:g} at {math.degrees(self.pressure_angle):.1f} deg needs at "
+                    f"least {math.ceil(z_min)} teeth")
+        # Interference: contact must lie between the tangency points T1 and T2 of the line of
+        # action, i.e. on the involutes, not inside a base circle.
+        if geo.start_of_action <= 0.0 or geo.end_of_action >= geo.line_of_action:
+            raise ValueError(
+                f"the teeth interfere: the path of contact ({geo.start_of_action * 1e3:.2f} .. "
+                f"{geo.end_of_action * 1e3:.2f} mm from T1) leaves the line of action between the base "
+                f"circles (0 .. {geo.line_of_action * 1e3:.2f} mm)")
         return self
 
 
@@ -166,6 +244,18 @@ class StudyConfig(_Strict):
             raise ValueError("at least one relief design is required")
         return value
 
+    @model_validator(mode="after")
+    def _reliefs_fit_the_path_of_contact(self):
+        from .model.geometry import GearGeometry
+
+        contact = GearGeometry.from_config(self.gear_pair).contact_length
+        for name, r in self.reliefs.items():
+            if r.length >= contact:
+                raise ValueError(
+                    f"reliefs.{name}.length = {r.length * 1e3:g} mm is not shorter than the path of contact "
+                    f"({contact * 1e3:.3f} mm): the relief would take the whole flank out of contact")
+        return self
+
     def relief(self, name: str) -> ReliefConfig:
         try:
             return self.reliefs[name]
@@ -176,16 +266,20 @@ class StudyConfig(_Strict):
 
 
 def _describe(error: ValidationError) -> str:
-    lines = []
+    """One line: every bad field with its value and what is allowed."""
+    parts = []
     for e in error.errors():
-        field = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        field = ".".join(str(p) for p in e["loc"])
         value = e.get("input")
-        msg = e["msg"]
+        msg = e["msg"].removeprefix("Value error, ")
         ctx = e.get("ctx") or {}
         allowed = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("ge", "gt", "le", "lt"))
-        shown = repr(value) if not isinstance(value, dict) else "{...}"
-        lines.append(f"  {field} = {shown}: {msg}" + (f" (allowed: {allowed}, SI units)" if allowed else ""))
-    return "invalid gear pair configuration:\n" + "\n".join(lines)
+        if isinstance(value, dict):  # a whole section (a rule across its fields)
+            part = f"{field}: {msg}" if field else msg
+        else:
+            part = f"{field} = {value!r}: {msg}"
+        parts.append(part + (f" (allowed: {allowed}, SI units)" if allowed else ""))
+    return "invalid gear pair configuration: " + "; ".join(parts)
 
 
 def parse_config(data: dict) -> StudyConfig:
@@ -199,12 +293,7 @@ def parse_config(data: dict) -> StudyConfig:
 def load_config(path: str | Path | None = None) -> StudyConfig:
     """Load and validate a YAML configuration (default: ``config/gear_pair.yaml``)."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"configuration file {path} does not exist") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path} is not valid YAML: {exc}") from None
+    data = load_yaml(path, "configuration file")
     if not isinstance(data, dict):
         raise ConfigError(f"{path} must hold a mapping with gear_pair, supports, mesh, reliefs, solver")
     return parse_config(data)

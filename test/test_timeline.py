@@ -169,3 +169,23 @@ def test_rejected_inputs_are_counted_by_the_gate_and_never_reach_a_block():
 def test_rules_refuse_an_unknown_gap_policy():
     with pytest.raises(ValueError, match="gap 'wait': allowed hold or restart"):
         TimelineRules(block_duration=B, summary_period=0.5, gap="wait")
+
+
+def test_a_hold_never_outlasts_max_hold_and_the_next_inputs_restart():
+    tl = _timeline(max_gap=0.2, max_hold=1.01)
+    _feed_both(tl, 0.0, speed=150.0)
+    held = _run_until(tl, 86400.0)  # a day of silence
+    # held up to max_hold after the last input, not a block more
+    assert len(held) == 40 and held[-1].end == pytest.approx(1.0)
+    assert tl.state is TimelineState.WAITING
+    assert (tl.counters.gaps, tl.counters.hold_limits, tl.counters.restarts) == (1, 1, 1)
+    _feed_both(tl, 86400.0, speed=90.0)
+    after = _run_until(tl, 86400.0 + B)
+    assert after[0].origin == 86400.0 and after[0].join == (90.0, 500.0)
+    # an input within max_hold keeps the hold going
+    tl = _timeline(max_gap=0.2, max_hold=1.01)
+    _feed_both(tl, 0.0)
+    _run_until(tl, 0.9)
+    _feed_both(tl, 0.95)
+    later = _run_until(tl, 1.9)  # 0.95 s after the last input: still held
+    assert later[-1].end == pytest.approx(1.9, abs=B) and tl.counters.hold_limits == 0

@@ -22,6 +22,8 @@ from pathlib import Path
 import yaml
 from mcap.writer import CompressionType, Writer
 
+from ..errors import UserError
+
 SEPARATOR = "=" * 80
 PRIMITIVES = {
     "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32",
@@ -244,7 +246,14 @@ class Rosbag2McapWriter:
 
 
 # -- reading ---------------------------------------------------------------------------------
-class BagError(ValueError):
+# One entry point, :func:`open_bag`, for every recording a user may hand us: a single MCAP
+# file (ours or rosbag2's, finished, killed or damaged), a rosbag2 bag folder (metadata.yaml
+# and one or several split files, MCAP or sqlite3 storage) or a lone sqlite3 ``.db3`` file.
+# Folders and .db3 are read with the ``rosbags`` package; MCAP files with ``mcap``'s stream
+# reader, which reads a damaged file up to the damage.
+
+
+class BagError(UserError):
     """A recording that cannot serve the request; the message says what it holds instead."""
 
 
@@ -258,21 +267,266 @@ class RecordedTopic:
     qos: str
 
 
-def recorded_topics(path) -> dict[str, RecordedTopic]:
-    """Topics of an MCAP file (also one whose writer was killed: then by a full scan)."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
+def _mcap_failure(exc: BaseException) -> bool:
+    """Exceptions that mean "the bytes are damaged or cut", as opposed to a bug of ours."""
+    import struct
+    import zlib
 
-    with open(path, "rb") as f:
-        reader = make_reader(f)
+    import zstandard
+    from mcap.exceptions import McapError
+    from mcap.stream_reader import CRCValidationError
+
+    lz4_error = RuntimeError  # lz4.frame raises RuntimeError on a corrupt frame
+    return isinstance(exc, (McapError, CRCValidationError, struct.error, EOFError, zstandard.ZstdError,
+                            zlib.error, lz4_error, UnicodeDecodeError, ValueError, KeyError, MemoryError))
+
+
+class BagReader:
+    """Topics and messages of one recording (see :func:`open_bag`).
+
+    After :meth:`messages` has run to its end, ``damage`` says where and how a damaged or
+    cut-off MCAP stopped being readable (None: read whole) and ``recovered`` counts the
+    messages read before it; ``undecodable`` counts messages whose bytes did not decode.
+    """
+
+    kind = "mcap"
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.damage: str | None = None
+        self.recovered = 0
+        self.undecodable = 0
+
+    @property
+    def topics(self) -> dict[str, RecordedTopic]:
+        raise NotImplementedError
+
+    def messages(self, topics):
+        """(topic, log_time_ns, decoded message, raw CDR bytes) of ``topics``, in file order."""
+        raise NotImplementedError
+
+    def warning(self) -> str | None:
+        """One line for the user when the recording was not read whole, else None."""
+        if self.damage is None:
+            return None
+        return (f"warning: {self.path}: {self.damage}; recovered {self.recovered} messages before it "
+                "(gear-vibration bag recover rewrites the file whole)")
+
+
+class McapBagReader(BagReader):
+    """A single MCAP file, read as a stream so that a killed or damaged file reads up to the damage."""
+
+    def __init__(self, path: Path):
+        super().__init__(path)
+        from mcap.stream_reader import read_magic
+        from mcap.data_stream import ReadDataStream
+
+        self.size = self.path.stat().st_size
+        if self.size == 0:
+            raise BagError(f"{self.path} is empty (0 bytes): allowed an MCAP file, a .db3 file or a rosbag2 bag folder")
+        with open(self.path, "rb") as f:
+            try:
+                read_magic(ReadDataStream(f))
+            except Exception as exc:
+                if not _mcap_failure(exc):
+                    raise
+                raise BagError(f"{self.path} is not an MCAP file (no MCAP magic at its start): allowed an MCAP "
+                               "file, a .db3 file or a rosbag2 bag folder") from None
+        self._topics = None
+
+    def _records(self):
+        """Every record in file order, inner chunk records included, up to the damage."""
+        from mcap.stream_reader import StreamReader
+
+        with open(self.path, "rb") as f:
+            reader = StreamReader(f, validate_crcs=True)
+            try:
+                yield from reader.records
+            except Exception as exc:
+                if not _mcap_failure(exc):
+                    raise
+                at = f.tell()
+                what = "ends before its footer" if at >= self.size else f"is damaged near byte {at} of {self.size}"
+                self.damage = f"{what} ({type(exc).__name__}{': ' + str(exc) if str(exc) else ''})"
+
+    @property
+    def topics(self) -> dict[str, RecordedTopic]:
+        if self._topics is None:
+            self._topics = self._summary_topics()
+            if self._topics is None:
+                self._topics = self._scan_topics()
+        return self._topics
+
+    def _summary_topics(self):
+        from mcap.reader import make_reader
+
         try:
-            summary = reader.get_summary()
-        except McapError:
-            summary = None
-        if summary is not None and summary.channels:
-            counts = summary.statistics.channel_message_counts if summary.statistics else {}
-            return _topics(summary.channels, summary.schemas, counts)
-    return _scan_topics(path)
+            with open(self.path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except Exception as exc:
+            if not _mcap_failure(exc):
+                raise
+            return None  # no footer or summary (a killed writer): scan
+        if summary is None or not summary.channels:
+            return None
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        return _topics(summary.channels, summary.schemas, counts)
+
+    def _scan_topics(self):
+        from mcap.records import Channel, Message, Schema
+
+        schemas, channels, counts = {}, {}, {}
+        damage = self.damage
+        for r in self._records():
+            if isinstance(r, Schema):
+                schemas[r.id] = r
+            elif isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Message):
+                counts[r.channel_id] = counts.get(r.channel_id, 0) + 1
+        self.damage = damage  # reported when the messages are read
+        return _topics(channels, schemas, counts)
+
+    def messages(self, topics):
+        from mcap.records import Channel, Message, Schema
+        from mcap_ros2.decoder import DecoderFactory
+
+        wanted = set(topics)
+        factory = DecoderFactory()
+        schemas, channels, decoders = {}, {}, {}
+        self.damage, self.recovered, self.undecodable = None, 0, 0
+        for r in self._records():
+            if isinstance(r, Schema):
+                schemas[r.id] = r
+            elif isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Message):
+                self.recovered += 1
+                channel = channels.get(r.channel_id)
+                if channel is None or channel.topic not in wanted:
+                    continue
+                dec = decoders.get(channel.id)
+                if dec is None:
+                    dec = decoders[channel.id] = factory.decoder_for(channel.message_encoding,
+                                                                     schemas.get(channel.schema_id))
+                try:
+                    msg = dec(r.data)
+                except Exception:  # bytes that do not match their schema: counted, skipped
+                    self.undecodable += 1
+                    continue
+                yield channel.topic, r.log_time, msg, r.data
+
+
+def _qos_yaml(profiles) -> str:
+    """Our rosbag2 QoS YAML for a rosbags connection's offered profiles (reliable unless best effort)."""
+    if isinstance(profiles, str):
+        return profiles or QOS_RELIABLE
+    best_effort = any(getattr(getattr(q, "reliability", None), "name", "") == "BEST_EFFORT" for q in profiles or [])
+    return QOS_BEST_EFFORT if best_effort else QOS_RELIABLE
+
+
+class Rosbag2BagReader(BagReader):
+    """A rosbag2 bag folder (any storage ``rosbags`` reads: MCAP, sqlite3) or a lone .db3 file.
+
+    Messages are decoded from the bag's own message definitions; a bag without them (older
+    sqlite3 bags) falls back to the ROS 2 Jazzy definitions that ``rosbags`` ships.
+    """
+
+    kind = "rosbag2"
+
+    def __init__(self, path: Path):
+        super().__init__(path)
+        from rosbags.rosbag2 import Reader, ReaderError
+
+        if self.path.is_dir() and not (self.path / "metadata.yaml").exists():
+            raise BagError(f"{self.path} is a folder without metadata.yaml, not a rosbag2 bag: allowed an MCAP file, "
+                           "a .db3 file or a rosbag2 bag folder")
+        try:
+            self._reader = Reader(self.path)
+            self._reader.open()
+        except (ReaderError, OSError, ValueError, KeyError) as exc:
+            raise BagError(f"{self.path} cannot be read as a rosbag2 bag: {exc}") from None
+        self._store = self._typestore()
+
+    def _typestore(self):
+        from rosbags.interfaces import MessageDefinitionFormat
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        types = {}
+        for c in self._reader.connections:
+            if c.msgdef.format == MessageDefinitionFormat.MSG and c.msgdef.data:
+                try:
+                    types.update(get_types_from_msg(c.msgdef.data, c.msgtype))
+                except Exception:  # a definition rosbags cannot parse: the shipped one below
+                    pass
+        fallback = get_typestore(Stores.ROS2_JAZZY)
+        store = get_typestore(Stores.EMPTY)
+        store.register({**{k: v for k, v in fallback.fielddefs.items()}, **types})
+        return store
+
+    @property
+    def topics(self) -> dict[str, RecordedTopic]:
+        from rosbags.interfaces import MessageDefinitionFormat
+
+        out = {}
+        for c in self._reader.connections:
+            definition = c.msgdef.data if c.msgdef.format == MessageDefinitionFormat.MSG else ""
+            if not definition:
+                try:
+                    definition = message_definition(c.msgtype)
+                except (FileNotFoundError, ValueError):
+                    definition = ""
+            count = out[c.topic].count + c.msgcount if c.topic in out else c.msgcount
+            out[c.topic] = RecordedTopic(c.topic, c.msgtype, count, definition, c.digest or "",
+                                         _qos_yaml(getattr(c.ext, "offered_qos_profiles", None)))
+        return out
+
+    def messages(self, topics):
+        wanted = set(topics)
+        conns = [c for c in self._reader.connections if c.topic in wanted]
+        self.damage, self.recovered, self.undecodable = None, 0, 0
+        if not conns:
+            return
+        try:
+            for conn, t_ns, raw in self._reader.messages(connections=conns):
+                self.recovered += 1
+                try:
+                    msg = self._store.deserialize_cdr(raw, conn.msgtype)
+                except Exception:
+                    self.undecodable += 1
+                    continue
+                yield conn.topic, t_ns, msg, bytes(raw)
+        except Exception as exc:
+            if not _mcap_failure(exc) and type(exc).__module__.split(".")[0] not in ("rosbags", "sqlite3"):
+                raise
+            self.damage = f"is damaged ({type(exc).__name__}: {exc})"
+
+    def close(self) -> None:
+        self._reader.close()
+
+
+def open_bag(path) -> BagReader:
+    """A reader for ``path``: an MCAP file, a rosbag2 bag folder, or a sqlite3 .db3 file.
+
+    Raises :class:`BagError` (one line, naming the path) for anything else: a missing path, an
+    empty or non-MCAP file, a folder that is not a bag.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f"{path} does not exist: allowed an MCAP file, a .db3 file or a rosbag2 bag folder")
+    if path.is_dir() or path.suffix == ".db3":
+        return Rosbag2BagReader(path)
+    if not path.is_file():
+        raise BagError(f"{path} is not a regular file: allowed an MCAP file, a .db3 file or a rosbag2 bag folder")
+    try:
+        return McapBagReader(path)
+    except PermissionError:
+        raise BagError(f"{path} cannot be read (permission denied)") from None
+
+
+def recorded_topics(path) -> dict[str, RecordedTopic]:
+    """Topics of a recording (also of a killed writer's MCAP: then by a full scan)."""
+    return open_bag(path).topics
 
 
 def _topics(channels: dict, schemas: dict, counts: dict) -> dict[str, RecordedTopic]:
@@ -285,24 +539,6 @@ def _topics(channels: dict, schemas: dict, counts: dict) -> dict[str, RecordedTo
     return out
 
 
-def _scan_topics(path) -> dict[str, RecordedTopic]:
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
-
-    schemas, channels, counts = {}, {}, {}
-    try:
-        for r in StreamReader(open(path, "rb")).records:
-            if isinstance(r, Schema):
-                schemas[r.id] = r
-            elif isinstance(r, Channel):
-                channels[r.id] = r
-            elif isinstance(r, Message):
-                counts[r.channel_id] = counts.get(r.channel_id, 0) + 1
-    except Exception:  # a truncated tail
-        pass
-    return _topics(channels, schemas, counts)
-
-
 def iter_raw(path, topics):
     """(topic, log_time_ns, raw CDR bytes) of ``topics`` in log time order (a finished bag)."""
     from mcap.reader import make_reader
@@ -313,47 +549,68 @@ def iter_raw(path, topics):
 
 
 def iter_decoded(path, topics):
-    """(topic, log_time_ns, decoded message, raw CDR) of ``topics`` in file order.
+    """(topic, log_time_ns, decoded message, raw CDR) of ``topics`` in file order, of any
+    recording :func:`open_bag` reads; decoded from the recording's own definitions, so any
+    message type works without its package installed."""
+    yield from open_bag(path).messages(topics)
 
-    Decoding is driven by the ros2msg schemas in the file (mcap-ros2-support), so any
-    message type works without its package installed.
-    """
-    from mcap.reader import NonSeekingReader
-    from mcap_ros2.decoder import DecoderFactory
 
-    factory = DecoderFactory()
-    decoders = {}
-    with open(path, "rb") as f:
-        reader = NonSeekingReader(f)
-        try:
-            for schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
-                dec = decoders.get(channel.id)
-                if dec is None:
-                    dec = decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
-                yield channel.topic, message.log_time, dec(message.data), message.data
-        except Exception as exc:
-            from mcap.exceptions import EndOfFile
+def recover_mcap(src, dst) -> BagReader:
+    """Rewrite the MCAP ``src`` (a killed writer's, or one damaged or cut off) into ``dst``
+    with everything it holds up to the damage, plus the summary, index and rosbag2 metadata
+    it lacks, so that every standard reader reads all of it. Returns the reader (its
+    ``recovered`` and ``damage``)."""
+    from mcap.records import Channel, Message, Schema
 
-            if not isinstance(exc, EndOfFile):
-                raise
+    reader = open_bag(src)
+    if not isinstance(reader, McapBagReader):
+        raise BagError(f"{src} is a {reader.kind} bag, not an MCAP file: bag recover rewrites MCAP files")
+    schemas, channels = {}, {}
+    out = Rosbag2McapWriter(Path(dst))
+    try:
+        for r in reader._records():
+            if isinstance(r, Schema):
+                schemas[r.id] = r
+            elif isinstance(r, Channel):
+                channels[r.id] = r
+                sc = schemas.get(r.schema_id)
+                if sc is None or sc.encoding != "ros2msg" or r.message_encoding != "cdr":
+                    raise BagError(f"{src}: topic {r.topic} is not a ROS 2 topic (schema "
+                                   f"{sc.encoding if sc else 'none'}, messages {r.message_encoding}): "
+                                   "bag recover rewrites rosbag2 MCAP files")
+                out.add_topic(r.topic, sc.name, r.metadata.get("offered_qos_profiles", QOS_RELIABLE),
+                              definition=sc.data.decode(), hash_string=r.metadata.get("topic_type_hash") or "unknown")
+            elif isinstance(r, Message):
+                reader.recovered += 1
+                ch = channels.get(r.channel_id)
+                if ch is not None:
+                    out.write(ch.topic, r.data, r.log_time, r.publish_time)
+    finally:
+        out.close()
+    return reader
 
 
 def field_value(msg, path: str):
     """Value of a field path such as ``data``, ``velocity[0]`` or ``twist.linear.x``."""
+    import numbers
+
     value = msg
     for part in path.split("."):
         m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)", part)
         if not m:
-            raise BagError(f"cannot read field path {path!r}")
+            raise BagError(f"cannot read field path {path!r}: allowed names and indexes, e.g. data or velocity[0]")
         if not hasattr(value, m.group(1)):
             fields = [k for k in dir(value) if not k.startswith("_") and not callable(getattr(value, k))]
             raise BagError(f"no field {m.group(1)!r} in {path!r}; fields there: {', '.join(fields)}")
         value = getattr(value, m.group(1))
         for idx in re.findall(r"\[(\d+)\]", m.group(2)):
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+                raise BagError(f"field {m.group(1)!r} in {path!r} is a {type(value).__name__}, not an array: "
+                               f"no index [{idx}]")
             i = int(idx)
             if i >= len(value):
                 raise IndexError(i)
             value = value[i]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if isinstance(value, bool) or type(value).__name__ == "bool_" or not isinstance(value, numbers.Real):
         raise BagError(f"field {path!r} is {type(value).__name__}, not a number")
     return float(value)

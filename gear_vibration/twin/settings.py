@@ -9,12 +9,11 @@ the units a person types (r/min for speeds); :class:`TwinSettings` holds them in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
-
-from ..config import DEFAULT_NODE_PARAMS, ConfigError
+from ..config import DEFAULT_NODE_PARAMS, ConfigError, load_yaml
 from ..units import RPM
 
 NODE_NAME = "gear_vibration"
@@ -51,6 +50,8 @@ PARAMETERS = {
     "gap": Parameter("silence longer than max_gap: hold (go on with the last inputs) or restart "
                      "(wait, then restart from static equilibrium at the next inputs)"),
     "max_gap": Parameter("silence longer than this is a gap, s", (0.01, 3600.0)),
+    "max_hold": Parameter("silence longer than this ends the segment under either gap policy (the "
+                          "next inputs restart the twin): a hold never simulates more, s", (0.01, 3600.0)),
     "mcap_path": Parameter("MCAP file for inputs and predictions; empty: no MCAP"),
     "rrd_path": Parameter("Rerun recording file (.rrd); empty: none (unless rerun_connect)"),
     "rerun_connect": Parameter("gRPC URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy"),
@@ -68,18 +69,55 @@ CHOICES = {
 def node_parameters(path: str | Path | None = None) -> dict:
     """The ``ros__parameters`` of ``config/node.yaml`` (or ``path``): every parameter's default."""
     path = Path(path) if path is not None else DEFAULT_NODE_PARAMS
+    data = load_yaml(path, "node parameter file")
     try:
-        data = yaml.safe_load(path.read_text())
         params = data[f"/{NODE_NAME}"]["ros__parameters"]
-    except FileNotFoundError:
-        raise ConfigError(f"node parameter file {path} does not exist") from None
-    except (yaml.YAMLError, KeyError, TypeError):
+    except (KeyError, TypeError):
         raise ConfigError(f"{path} must hold /{NODE_NAME}: ros__parameters: with the node's parameters") from None
     unknown = set(params) - set(PARAMETERS)
     missing = set(PARAMETERS) - set(params)
     if unknown or missing:
         raise ConfigError(f"{path}: unknown parameters {sorted(unknown)}, missing {sorted(missing)}")
-    return params
+    try:
+        return check_parameters(params)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def check_parameter(name: str, value):
+    """``value`` of parameter ``name`` in the parameter's type, or :class:`ConfigError` naming
+    the parameter, the value and what is allowed. (Ranged parameters are numbers of the type
+    of their limits; the others are strings.)
+
+    An integer is accepted for a real-valued parameter (``block_rate:=100``); a real number
+    is accepted for an integer one only when it is whole. Booleans are never numbers.
+    """
+    param = PARAMETERS[name]
+    kind = type(param.limits[0]) if param.limits is not None else str
+    allowed = None
+    if kind is str:
+        if not isinstance(value, str):
+            allowed = "a string"
+        elif name in CHOICES and value not in CHOICES[name]:
+            allowed = " or ".join(CHOICES[name])
+    elif isinstance(value, bool) or not isinstance(value, (int, float)):
+        allowed = "a number"
+    elif not math.isfinite(value):
+        allowed = "a finite number"
+    elif kind is int and not float(value).is_integer():
+        allowed = "a whole number"
+    else:
+        value = kind(value)
+    if allowed is None and param.limits is not None and not param.limits[0] <= value <= param.limits[1]:
+        allowed = f"{param.limits[0]} .. {param.limits[1]}"
+    if allowed is not None:
+        raise ConfigError(f"parameter {name} = {value!r}: allowed {allowed} ({param.description})")
+    return value
+
+
+def check_parameters(params: dict) -> dict:
+    """Every parameter through :func:`check_parameter`; the checked values."""
+    return {name: check_parameter(name, value) for name, value in params.items()}
 
 
 @dataclass(frozen=True)
@@ -98,14 +136,22 @@ class TwinSettings:
     max_lag: float              # s
     gap: str                    # hold | restart
     max_gap: float              # s
+    max_hold: float             # s
     inject_blowup_after: float  # s
 
     @classmethod
     def from_parameters(cls, params: dict, **overrides) -> "TwinSettings":
         """From node parameters (r/min for max_speed), with ``overrides`` already in SI."""
-        values = {name: params[name] for name in cls.__dataclass_fields__}
-        values["max_speed"] = params["max_speed"] * RPM
-        values.update({k: v for k, v in overrides.items() if v is not None})
+        values = check_parameters({name: params[name] for name in cls.__dataclass_fields__})
+        values["max_speed"] *= RPM
+        for name, value in overrides.items():
+            if value is None:
+                continue
+            if name not in values:
+                raise TypeError(f"unknown twin setting {name!r}")
+            # the same ranges as the node's parameters (max_speed: given in rad/s here)
+            checked = check_parameter(name, value / RPM if name == "max_speed" else value)
+            values[name] = checked * RPM if name == "max_speed" else checked
         return cls(**values)
 
     @classmethod

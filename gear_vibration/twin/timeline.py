@@ -13,6 +13,10 @@ bit for bit) and so that each rule can be tested with a simulated clock:
 * **Gaps.** Silence longer than ``max_gap``: counted once; under ``gap="hold"`` the twin goes
   on with the last values, under ``gap="restart"`` the segment ends and the next inputs start
   a new one from static equilibrium.
+* **Hold limit.** A hold never outlasts ``max_hold``: a block that would end more than
+  ``max_hold`` seconds after the last input, with no input to take, ends the segment under
+  either policy (counted as a restart); the next inputs start a new one. A day's silence in
+  a bag costs nothing, not a day of simulation.
 * **Clock jumps.** A clock more than ``clock_jump`` seconds before the current block's start
   (a bag played again) re-anchors the timeline at the clock's time.
 * **Lag.** A block is due once the clock has passed its end. One that is computed more than a
@@ -55,12 +59,15 @@ class TimelineRules:
     max_lag: float = 0.5             # s behind the clock before skipping ahead
     max_gap: float = 0.5             # s of silence that make a gap
     gap: str = "hold"                # hold | restart
+    max_hold: float = 5.0            # s of silence the twin holds the last inputs over, at most
     inject_blowup_after: float = 0.0  # s of simulated time; 0: never
     clock_jump: float = 1.0          # s the clock may go back before the timeline re-anchors
 
     def __post_init__(self):
         if self.gap not in ("hold", "restart"):
             raise ValueError(f"gap {self.gap!r}: allowed hold or restart")
+        if not self.max_hold > 0.0:
+            raise ValueError(f"max_hold {self.max_hold!r}: allowed a positive number of seconds")
 
 
 @dataclass(frozen=True)
@@ -87,6 +94,7 @@ class TimelineCounters:
     stale_periods: int = 0
     gaps: int = 0
     restarts: int = 0
+    hold_limits: int = 0      # holds ended by max_hold (also counted as restarts)
 
 
 class Timeline:
@@ -173,6 +181,11 @@ class Timeline:
                 self._end_segment()
                 self.counters.restarts += 1
                 return None
+        if self._beyond_hold(end):
+            self.counters.hold_limits += 1
+            self._end_segment()
+            self.counters.restarts += 1
+            return None
         inject = (rules.inject_blowup_after > 0 and not self._injected
                   and self._elapsed >= rules.inject_blowup_after)
         self._injected |= inject
@@ -201,6 +214,12 @@ class Timeline:
         if end - last <= reach:
             return False
         return not self._pending or self._pending[0][0] - last > reach
+
+    def _beyond_hold(self, end: float) -> bool:
+        """The block would end more than max_hold after the last input, and takes none."""
+        if end - self._last_input <= self.rules.max_hold:
+            return False
+        return not self._pending or self._pending[0][0] > end
 
     def _track_stale(self, now: float) -> None:
         stale = now - self._last_input > self.rules.stale_after

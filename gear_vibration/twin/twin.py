@@ -221,6 +221,7 @@ def build_twin(pair: GearPair, settings: TwinSettings) -> tuple[OnlineTwin, Time
     rules = TimelineRules(
         block_duration=twin.block_duration, summary_period=1.0 / settings.summary_rate,
         stale_after=settings.stale_after, max_lag=settings.max_lag, max_gap=settings.max_gap, gap=settings.gap,
+        max_hold=settings.max_hold,
         inject_blowup_after=settings.inject_blowup_after,
     )
     gate = InputGate(settings.max_speed, settings.max_torque, stale_after=settings.stale_after)
