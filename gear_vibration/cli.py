@@ -1,13 +1,26 @@
-"""Command line: ``gear-vibration node | rig | demo | replay | simulate | sweep | report | modes | stiffness``."""
+"""Command line: ``gear-vibration node | rig | demo | replay | bag | simulate | sweep | report | modes | stiffness``.
+
+Every command keeps the error contract (README: errors and exit codes): a user error is one
+line and exit 2; an interrupted run exits 130 after finalizing its files; a run that produced
+nothing it was asked for exits 3 with the reasons counted; a failed output exits 1; internal
+errors keep their traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from .config import ConfigError, load_config
+from .arguments import Parser, number, parameter
+from .config import load_config
+from .errors import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_NOTHING, EXIT_OUTPUT, EXIT_USER, NothingProduced,
+                     OutputError, UserError)
 from .units import RPM
+
+MAX_SPEED_RPM = 30000.0  # the node's max_speed limit: no option asks for a faster pinion
+MAX_TORQUE_NM = 1.0e6
 
 
 def _add_common(p: argparse.ArgumentParser, defaults: dict) -> None:
@@ -22,14 +35,21 @@ def _pair(args):
     return GearPair.from_config(load_config(args.config), args.relief)
 
 
+def _output(path: Path, what: str) -> Path:
+    from .io.paths import check_writable
+
+    return check_writable(path, what)
+
+
 def cmd_simulate(args) -> int:
     from .simulation.steady_state import simulate
 
     pair = _pair(args)
+    if args.output:
+        _output(args.output, "-o")
     result = simulate(pair, args.speed * RPM, args.torque, dt=args.dt * 1e-6 if args.dt else None)
     print(result.format_summary())
     if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
         result.save_csv(args.output)
         print(f"time histories: {args.output} ({result.time.size} samples)")
     return 0 if result.success else 3
@@ -54,6 +74,8 @@ def cmd_stiffness(args) -> int:
     geo = pair.geometry
     rolls = pair.table.rolls
     inside = (rolls >= geo.roll_start) & (rolls <= geo.roll_end)
+    if args.plot:
+        _output(args.plot, "--plot")
     angles, k_mesh = pair.mesh_stiffness_curve(samples=args.samples, periods=2.0, load=args.load)
     print(f"single pair stiffness over the path of contact: {pair.table.values[inside].min():.4g} .. "
           f"{pair.table.values[inside].max():.4g} N/m")
@@ -74,6 +96,19 @@ def cmd_sweep(args) -> int:
     reliefs = args.reliefs or list(cfg.reliefs)
     for r in reliefs:
         cfg.relief(r)  # a clear error for an unknown design
+    limit, unit = (MAX_SPEED_RPM, "r/min") if args.kind == "speed" else (MAX_TORQUE_NM, "N m")
+    stop = args.stop if args.stop is not None else 5000.0
+    step = args.step or (50.0 if args.kind == "speed" else 100.0)
+    for name, value in (("--start", args.start), ("--stop", stop)):
+        if value > limit:
+            raise UserError(f"{name} {value:g} is out of range for a {args.kind} sweep: allowed 0 .. {limit:g} {unit}")
+    if stop < args.start:
+        raise UserError(f"--stop {stop:g} is below --start {args.start:g}: allowed --stop >= --start")
+    if (stop - args.start) / step > 100000:
+        raise UserError(f"--step {step:g} from {args.start:g} to {stop:g} makes {(stop - args.start) / step:.0f} "
+                        "points: allowed at most 100000")
+    out = args.output or Path(f"results/sweep_{args.kind}.csv")
+    _output(out, "-o")
     if args.kind == "speed":
         points = speed_points(reliefs, args.start, args.stop if args.stop is not None else 5000.0,
                               args.step or 50.0, args.torque if args.torque is not None else 2500.0)
@@ -83,8 +118,6 @@ def cmd_sweep(args) -> int:
                                args.step or 100.0, args.speed if args.speed is not None else 2500.0)
         x, label = "torque_nm", "input torque (N m)"
     table = run_sweep(cfg, points, scheduler=args.scheduler, cache_dir=args.cache, workers=args.workers)
-    out = args.output or Path(f"results/sweep_{args.kind}.csv")
-    out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix == ".parquet":
         table.to_parquet(out, index=False)
     else:
@@ -119,35 +152,58 @@ def cmd_report(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from .io.bag import BagError
     from .ros.replay import Source, replay
 
-    try:
-        report = replay(args.input, args.output, speed=Source.parse(args.speed), torque=Source.parse(args.torque),
-                        speed_unit=args.speed_unit, torque_unit=args.torque_unit, rrd_path=args.rrd,
-                        config_path=args.config, relief=args.relief, block_rate=args.block_rate,
-                        output_rate=args.output_rate, max_gap=args.max_gap, gap=args.gap,
-                        max_speed=args.max_speed * RPM, max_torque=args.max_torque, progress=not args.quiet)
-    except (BagError, ValueError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    report = replay(args.input, args.output, speed=Source.parse(args.speed), torque=Source.parse(args.torque),
+                    speed_unit=args.speed_unit, torque_unit=args.torque_unit, rrd_path=args.rrd,
+                    config_path=args.config, relief=args.relief, block_rate=args.block_rate,
+                    output_rate=args.output_rate, max_gap=args.max_gap, max_hold=args.max_hold, gap=args.gap,
+                    max_speed=args.max_speed * RPM, max_torque=args.max_torque, progress=not args.quiet)
     print(report.format())
+    if report.blocks == 0:
+        raise NothingProduced(report.why_nothing())
+    return 0
+
+
+def cmd_bag_recover(args) -> int:
+    from .io.bag import recover_mcap
+    from .io.paths import AtomicOutput, check_distinct
+
+    check_distinct({"IN": args.input}, {"-o": args.output})
+    _output(args.output, "-o")
+    target = AtomicOutput(args.output)
+    try:
+        reader = recover_mcap(args.input, target.path)
+        target.commit()
+    finally:
+        target.discard()
+    state = f"cut or damaged: {reader.damage}" if reader.damage else "read whole"
+    print(f"{args.input}: {state}; {reader.recovered} messages -> {args.output} (with summary and index)")
     return 0
 
 
 REPLAY_HELP = """Recorded timeline: the messages' log (receive) time. Out-of-order samples are put in
 time order; a second sample on a topic at the same log time replaces the first; a gap of
 more than --max-gap seconds without input is held over (--gap hold, like the live node) or
-restarts the twin at the next input (--gap restart). All are counted in the summary.
-Values are taken through the node's input gate (NaN, inf, negative, out of range: rejected)."""
+restarts the twin at the next input (--gap restart); a hold never lasts more than
+--max-hold seconds (then the twin restarts at the next input). All are counted in the
+summary. Values are taken through the node's input gate (NaN, inf, negative, out of range:
+rejected). The input may be an MCAP file (a damaged one is read up to the damage, with a
+warning), a rosbag2 bag folder (MCAP or sqlite3 storage) or a .db3 file. Exit codes: 0 done,
+1 an output could not be written, 2 bad input, 3 no prediction blocks, 130 interrupted
+(the output is finalized)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
     from .twin.settings import node_parameters
 
     defaults = node_parameters()
-    parser = argparse.ArgumentParser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = Parser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    speed = number(0.0, MAX_SPEED_RPM, unit="r/min")
+    torque = number(-MAX_TORQUE_NM, MAX_TORQUE_NM, unit="N m")
+    positive_torque = number(0.0, MAX_TORQUE_NM, unit="N m")
+    workers = number(1, 256, integer=True)
 
     sub.add_parser("node", help="the ROS 2 digital twin node (takes --ros-args)", add_help=False)
     sub.add_parser("rig", help="a simulated test rig publishing speed and torque", add_help=False)
@@ -155,9 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="one operating point to steady state; prints the summary")
     _add_common(p, defaults)
-    p.add_argument("--speed", type=float, required=True, help="gear 1 (input) speed, r/min")
-    p.add_argument("--torque", type=float, required=True, help="input torque T1, N m")
-    p.add_argument("--dt", type=float, default=None, help="RK4 step in microseconds (default: from the config)")
+    p.add_argument("--speed", type=speed, required=True, help="gear 1 (input) speed, r/min")
+    p.add_argument("--torque", type=torque, required=True, help="input torque T1, N m")
+    p.add_argument("--dt", type=number(0.01, 100.0, unit="us"), default=None,
+                   help="RK4 step in microseconds (default: from the config)")
     p.add_argument("-o", "--output", type=Path, default=None, help="CSV file for the time histories")
     p.set_defaults(func=cmd_simulate)
 
@@ -165,13 +222,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=["speed", "torque"])
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("--reliefs", nargs="+", default=None, help="designs (default: all in the config)")
-    p.add_argument("--start", type=float, default=0.0, help="first speed (r/min) or torque (N m)")
-    p.add_argument("--stop", type=float, default=None, help="last speed (default 5000 r/min) or torque (5000 N m)")
-    p.add_argument("--step", type=float, default=None, help="step (default 50 r/min or 100 N m)")
-    p.add_argument("--torque", type=float, default=None, help="torque of a speed sweep, N m (default 2500)")
-    p.add_argument("--speed", type=float, default=None, help="speed of a torque sweep, r/min (default 2500)")
+    p.add_argument("--start", type=number(0.0, MAX_TORQUE_NM), default=0.0, help="first speed (r/min) or torque (N m)")
+    p.add_argument("--stop", type=number(0.0, MAX_TORQUE_NM), default=None,
+                   help="last speed (default 5000 r/min) or torque (5000 N m)")
+    p.add_argument("--step", type=number(0.0, MAX_TORQUE_NM, low_open=True), default=None,
+                   help="step (default 50 r/min or 100 N m)")
+    p.add_argument("--torque", type=positive_torque, default=None, help="torque of a speed sweep, N m (default 2500)")
+    p.add_argument("--speed", type=speed, default=None, help="speed of a torque sweep, r/min (default 2500)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786 (default: local cores)")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    p.add_argument("--workers", type=workers, default=None, help="local worker processes (default: one per core)")
     p.add_argument("--cache", type=Path, default=Path("results/cache"), help="per-point cache folder (resume)")
     p.add_argument("-o", "--output", type=Path, default=None, help="table, .csv or .parquet")
     p.add_argument("--plot", type=Path, default=None, help="PNG of peak-to-peak force")
@@ -180,15 +239,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="the whole study of MODEL.md §6 into a folder with an index page")
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("-o", "--output", type=Path, default=Path("results/report"))
-    p.add_argument("--speed-step", type=float, default=50.0, help="r/min")
-    p.add_argument("--torque-step", type=float, default=100.0, help="N m")
+    p.add_argument("--speed-step", type=number(1.0, 5000.0, unit="r/min"), default=50.0, help="r/min")
+    p.add_argument("--torque-step", type=number(1.0, 5000.0, unit="N m"), default=100.0, help="N m")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (default: local cores)")
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--workers", type=workers, default=None)
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("replay", help="the node's predictions from a recorded rosbag2 MCAP, offline",
+    p = sub.add_parser("replay", help="the node's predictions from a recorded rosbag2 bag, offline",
                        description=REPLAY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("input", type=Path, help="rosbag2 .mcap with speed and torque")
+    p.add_argument("input", type=Path, help="rosbag2 .mcap, bag folder or .db3 with speed and torque")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .mcap (rosbag2 structure)")
     p.add_argument("--rrd", type=Path, default=None, help="also a Rerun recording")
     p.add_argument("--speed", default="/rig/speed",
@@ -198,31 +257,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--torque-unit", default="N*m", choices=["N*m", "kN*m"])
     _add_common(p, defaults)
     # the node's settings, with the node's defaults (config/node.yaml)
-    p.add_argument("--block-rate", type=float, default=defaults["block_rate"], help="blocks per second, Hz")
-    p.add_argument("--output-rate", type=float, default=defaults["output_rate"], help="samples per second, Hz")
-    p.add_argument("--max-speed", type=float, default=defaults["max_speed"], help="r/min; above: rejected")
-    p.add_argument("--max-torque", type=float, default=defaults["max_torque"], help="N m; above: rejected")
-    p.add_argument("--max-gap", type=float, default=defaults["max_gap"], help="s without input that counts as a gap")
+    p.add_argument("--block-rate", type=parameter("block_rate", "Hz"), default=defaults["block_rate"],
+                   help="blocks per second, Hz")
+    p.add_argument("--output-rate", type=parameter("output_rate", "Hz"), default=defaults["output_rate"],
+                   help="samples per second, Hz")
+    p.add_argument("--max-speed", type=parameter("max_speed", "r/min"), default=defaults["max_speed"],
+                   help="r/min; above: rejected")
+    p.add_argument("--max-torque", type=parameter("max_torque", "N m"), default=defaults["max_torque"],
+                   help="N m; above: rejected")
+    p.add_argument("--max-gap", type=parameter("max_gap", "s"), default=defaults["max_gap"],
+                   help="s without input that counts as a gap")
+    p.add_argument("--max-hold", type=parameter("max_hold", "s"), default=defaults["max_hold"],
+                   help="s a hold lasts at most; longer silence restarts the twin at the next input")
     p.add_argument("--gap", choices=["hold", "restart"], default=defaults["gap"])
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_replay)
 
+    p = sub.add_parser("bag", help="recordings: bag recover IN -o OUT rewrites a killed or damaged MCAP whole")
+    bag = p.add_subparsers(dest="bag_command", required=True, parser_class=Parser)
+    p = bag.add_parser("recover", help="rewrite a killed node's (or a damaged) MCAP with its summary and index, "
+                                       "so that every standard reader reads all of it")
+    p.add_argument("input", type=Path, help="the MCAP file to recover (not changed)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="the recovered MCAP")
+    p.set_defaults(func=cmd_bag_recover)
+
     p = sub.add_parser("modes", help="natural frequencies of the linearized system")
     _add_common(p, defaults)
-    p.add_argument("--speed", type=float, default=0.0, help="gear 1 speed for the gyroscopic terms, r/min")
+    p.add_argument("--speed", type=speed, default=0.0, help="gear 1 speed for the gyroscopic terms, r/min")
     p.set_defaults(func=cmd_modes)
 
     p = sub.add_parser("stiffness", help="single pair and mesh stiffness; optional figure")
     _add_common(p, defaults)
-    p.add_argument("--load", type=float, default=None, help="mesh force for the load sharing with relief, N")
-    p.add_argument("--samples", type=int, default=2000)
+    p.add_argument("--load", type=number(0.0, 1e8, unit="N", low_open=True), default=None,
+                   help="mesh force for the load sharing with relief, N")
+    p.add_argument("--samples", type=number(16, 1_000_000, integer=True), default=2000)
     p.add_argument("--plot", type=Path, default=None, help="PNG file")
     p.set_defaults(func=cmd_stiffness)
     return parser
 
 
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _dispatch(argv: list[str]) -> int:
     # ROS programs parse their own arguments (--ros-args ...)
     if argv and argv[0] == "node":
         from .ros.node import main as node_main
@@ -237,11 +311,36 @@ def main(argv=None) -> int:
 
         return demo_main(argv[1:])
     args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+def main(argv=None) -> int:
+    """Run a command under the error contract; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    prog = "gear-vibration" + (f" {argv[0]}" if argv and not argv[0].startswith("-") else "")
     try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        code = _dispatch(argv)
+        sys.stdout.flush()
+        return code
+    except SystemExit as exc:  # argparse: --help (0) or a refused argument (2, already said)
+        return exc.code if isinstance(exc.code, int) else EXIT_USER
+    except UserError as exc:
+        print(f"{prog}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_USER
+    except NothingProduced as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_NOTHING
+    except OutputError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_OUTPUT
+    except KeyboardInterrupt as exc:
+        print(f"{prog}: interrupted{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # the reader went away (| head): no traceback; stdout must not be flushed again at exit
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

@@ -5,7 +5,11 @@ in the middle; prediction blocks, summaries, /diagnostics, MCAP and Rerun out. T
 on its own thread against the node's clock (ROS time: /clock with use_sim_time).
 
 Run: ``gear-vibration node [--ros-args -p name:=value ...]``; parameters default from
-``config/node.yaml``.
+``config/node.yaml``. Every parameter is checked at start-up against its range in
+:data:`~gear_vibration.twin.settings.PARAMETERS` (an integer is fine for a real number:
+``block_rate:=100``); a bad one, an unwritable recording path, or one that another process is
+recording to (an exclusive lock), refuses the start in one line, exit 2. A recording that
+fails later (disk full) stops the recording, not the twin: /diagnostics reports it as ERROR.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from pathlib import Path
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -28,10 +32,12 @@ from std_msgs.msg import Float64
 
 from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
 
-from ..config import DEFAULT_NODE_PARAMS, ConfigError, load_config
+from ..config import DEFAULT_CONFIG, DEFAULT_NODE_PARAMS, load_config
+from ..errors import UserError
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
+from ..io.paths import PathLock, check_distinct, check_writable
 from ..model.gear_pair import GearPair
-from ..twin.settings import CHOICES, NODE_NAME, PARAMETERS, Parameter, TwinSettings, node_parameters
+from ..twin.settings import NODE_NAME, PARAMETERS, Parameter, TwinSettings, check_parameter, node_parameters
 from ..twin.timeline import SPEED, TORQUE, TimelineState
 from ..twin.twin import build_twin
 from ..units import RPM
@@ -41,14 +47,13 @@ DEFAULT_PARAMS = DEFAULT_NODE_PARAMS
 
 
 def _descriptor(name: str, param: Parameter) -> ParameterDescriptor:
-    d = ParameterDescriptor(name=name, description=param.description)
+    """Dynamically typed, so that ``block_rate:=100`` (an integer) reaches our own check, which
+    takes it as 100.0 and refuses a bad value in one line; the range is in the description.
+    Read-only: the twin reads its parameters once, at start-up."""
+    description = param.description
     if param.limits is not None:
-        lo, hi = param.limits
-        if isinstance(lo, int) and isinstance(hi, int):
-            d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
-        else:
-            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-    return d
+        description += f"; allowed {param.limits[0]} .. {param.limits[1]}"
+    return ParameterDescriptor(name=name, description=description, dynamic_typing=True, read_only=True)
 
 
 class TwinNode(Node):
@@ -65,10 +70,7 @@ class TwinNode(Node):
         self.p = {}
         for name, param in PARAMETERS.items():
             self.declare_parameter(name, defaults[name], _descriptor(name, param))
-            self.p[name] = self.get_parameter(name).value
-        for name, allowed in CHOICES.items():
-            if self.p[name] not in allowed:
-                raise ValueError(f"parameter {name} = {self.p[name]!r}: allowed {' or '.join(allowed)}")
+            self.p[name] = check_parameter(name, self.get_parameter(name).value)
         settings = TwinSettings.from_parameters(self.p)
         cfg = load_config(self.p["config_file"] or None)
         self.pair = GearPair.from_config(cfg, settings.relief)
@@ -80,6 +82,20 @@ class TwinNode(Node):
         self.lock = threading.Lock()
         self.published = {"prediction": 0, "summary": 0}
 
+        # Recording paths: checked and locked before anything is truncated.
+        check_distinct({"config_file": self.p["config_file"] or DEFAULT_CONFIG},
+                       {"mcap_path": self.p["mcap_path"] or None, "rrd_path": self.p["rrd_path"] or None})
+        self.locks = []
+        self.recording_error = None  # why the MCAP recording stopped, if it failed
+        self._recording_lock = threading.Lock()
+        try:
+            for name in ("mcap_path", "rrd_path"):
+                if self.p[name]:
+                    check_writable(self.p[name], f"parameter {name}")
+                    self.locks.append(PathLock(self.p[name], f"parameter {name}"))
+        except UserError:
+            self._release_locks()
+            raise
         self.bag = Rosbag2McapWriter(Path(self.p["mcap_path"])) if self.p["mcap_path"] else None
         self.rerun = None
         if self.p["rrd_path"] or self.p["rerun_connect"]:
@@ -146,7 +162,36 @@ class TwinNode(Node):
             for kind, value in samples:
                 self.timeline.feed(kind, t, value, age)
         if self.bag:
-            self.bag.write(topic, serialize_message(msg), ns)
+            self._record(topic, serialize_message(msg), ns)
+
+    # -- the recording ----------------------------------------------------------------------
+    def _record(self, topic: str, data: bytes, ns: int) -> None:
+        """Write one message to the MCAP; a failing write (disk full, I/O error) stops the
+        recording, never the twin or the callbacks."""
+        bag = self.bag
+        if bag is None:
+            return
+        try:
+            bag.write(topic, data, ns)
+        except OSError as exc:
+            self._recording_failed(bag, exc)
+
+    def _recording_failed(self, bag, exc: OSError) -> None:
+        with self._recording_lock:
+            if self.bag is not bag:
+                return  # the other thread saw it first
+            self.bag = None
+            self.recording_error = f"{exc.strerror or exc} (errno {exc.errno}) writing {self.p['mcap_path']}"
+        self.get_logger().error(f"recording stopped: {self.recording_error}; the twin goes on predicting")
+        try:
+            bag.close()
+        except Exception:  # the footer fails on the same full disk; the chunks written stay readable
+            pass
+
+    def _release_locks(self) -> None:
+        for lock in self.locks:
+            lock.release()
+        self.locks = []
 
     # -- the twin's thread ------------------------------------------------------------------
     def _run(self) -> None:
@@ -183,7 +228,7 @@ class TwinNode(Node):
     def _publish(self, publisher, topic: str, msg) -> None:
         publisher.publish(msg)
         if self.bag:
-            self.bag.write(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
+            self._record(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
 
     def _publish_diagnostics(self) -> None:
         timeline, gate, counters = self.timeline, self.timeline.gate, self.timeline.counters
@@ -208,19 +253,42 @@ class TwinNode(Node):
             "published_predictions": str(self.published["prediction"]),
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        msg = DiagnosticArray(status=[status])
+        msg = DiagnosticArray(status=[status, self._recording_status()])
         msg.header.stamp = self.get_clock().now().to_msg()
         self._publish(self.pub_diag, "/diagnostics", msg)
+
+    def _recording_status(self) -> DiagnosticStatus:
+        """The MCAP recording's own status: OK while it records, ERROR with the reason once it failed."""
+        status = DiagnosticStatus(name="gear_vibration: recording", hardware_id=self.frame)
+        path = self.p["mcap_path"]
+        bag = self.bag
+        if self.recording_error:
+            status.level, status.message = DiagnosticStatus.ERROR, f"recording stopped: {self.recording_error}"
+        elif path:
+            status.level, status.message = DiagnosticStatus.OK, "recording"
+        else:
+            status.level, status.message = DiagnosticStatus.OK, "not recording (mcap_path empty)"
+        values = {"mcap_path": path, "recording": str(bag is not None).lower(), "error": self.recording_error or ""}
+        if bag is not None:
+            values["messages"] = str(sum(bag.counts.values()))
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        return status
 
     def close(self) -> None:
         """Stop the twin's thread and close the files (MCAP footer, Rerun flush)."""
         self.running = False
         if self.thread.is_alive():
             self.thread.join(timeout=5.0)
-        if self.bag:
-            self.bag.close()
+        bag, self.bag = self.bag, None
+        if bag:
+            try:
+                bag.close()
+            except OSError as exc:
+                self.recording_error = f"{exc.strerror or exc} closing {self.p['mcap_path']}"
+                self.get_logger().error(f"recording not finalized: {self.recording_error}")
         if self.rerun:
             self.rerun.close()
+        self._release_locks()
         self.get_logger().info(
             f"closed: published prediction={self.published['prediction']} summary={self.published['summary']}; "
             f"{self.timeline.gate.total_rejected} inputs rejected, {self.timeline.counters.overruns} overruns, "
@@ -249,9 +317,9 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         node = TwinNode()
-    except (ConfigError, ValueError, rclpy.exceptions.InvalidParameterValueException,
+    except (UserError, rclpy.exceptions.InvalidParameterValueException,
             rclpy.exceptions.ParameterException) as exc:
-        print(f"gear_vibration node: refusing to start: {exc}", file=sys.stderr)
+        print(f"gear_vibration node: refusing to start: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
     executor = SingleThreadedExecutor()

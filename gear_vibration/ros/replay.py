@@ -13,13 +13,22 @@ Recording defects, as ``--help`` states:
 * duplicates (a second sample on a topic at the same log time) replace the first, counted;
 * gaps (no input for longer than ``max_gap``) are bridged by holding the last values
   (``gap=hold``, what the node does) or end the segment (``gap=restart``): the twin restarts
-  from static equilibrium at the next input; either way counted.
+  from static equilibrium at the next input; either way counted. A hold never outlasts
+  ``max_hold``: beyond it the twin restarts at the next input (a day's gap costs nothing).
+
+Files: the input may be an MCAP file (a damaged or cut-off one is read up to the damage,
+with a warning), a rosbag2 bag folder or a .db3 file. No output may be the input or another
+output; the MCAP (and .rrd) are written beside their targets and renamed at the end, so a
+failed run leaves nothing under the final names. A failing writer (disk full) stops the
+replay within a second; Ctrl-C finalizes what was written and re-raises KeyboardInterrupt.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import queue
+import signal
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -28,7 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from ..config import load_config
-from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, iter_decoded, recorded_topics
+from ..errors import OutputError, UserError
+from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, open_bag
+from ..io.paths import AtomicOutput, PathLock, check_distinct, check_writable, is_regular_target
 from ..model.gear_pair import GearPair
 from ..units import RPM
 from ..twin.settings import TwinSettings
@@ -67,6 +78,8 @@ class ReplayReport:
     rejected: dict = field(default_factory=dict)
     blowups: int = 0
     missing_field: int = 0
+    hold_limits: int = 0
+    input_warning: str | None = None
     output: str = ""
 
     def format(self) -> str:
@@ -76,31 +89,41 @@ class ReplayReport:
             f"replayed {self.simulated:.2f} s of telemetry in {self.wall:.2f} s ({rate:.1f} simulated s per wall s)",
             f"inputs: {self.inputs['speed']} speed, {self.inputs['torque']} torque samples; rejected: {rej}",
             f"recording: {self.out_of_order} out of order, {self.duplicates} duplicates, {self.gaps} gaps "
-            f"({self.restarts} restarts), {self.missing_field} messages without the field",
+            f"({self.restarts} restarts, {self.hold_limits} after max_hold), {self.missing_field} messages without the field",
             f"predictions: {self.blocks} blocks, {self.summaries} summaries, {self.blowups} blow-ups -> {self.output}",
         ])
 
+    def why_nothing(self) -> str:
+        """The reasons counted, for a replay that produced no block."""
+        rej = ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v) or "none"
+        return (f"no prediction blocks: {self.inputs['speed']} speed and {self.inputs['torque']} torque samples "
+                f"read, rejected: {rej}; {self.missing_field} messages without the field (the twin starts once "
+                "both a speed and a torque have been accepted)")
 
-def _check_sources(path, sources: dict) -> dict:
-    topics = recorded_topics(path)
+
+def _check_sources(path, topics: dict, sources: dict) -> dict:
     missing = [s.topic for s in sources.values() if s.topic not in topics]
     if missing:
-        listing = "\n".join(f"  {t.name}  [{t.type_name}]  {t.count} messages" for t in sorted(topics.values(), key=lambda t: t.name))
-        raise BagError(f"{path} has no topic {', '.join(missing)}; it holds:\n{listing or '  (no topics)'}")
+        listing = "; ".join(f"{t.name}  [{t.type_name}]  {t.count} messages"
+                            for t in sorted(topics.values(), key=lambda t: t.name))
+        raise BagError(f"{path} has no topic {', '.join(missing)}; it holds: {listing or '(no topics)'}")
     return topics
 
 
-def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_scale: float, report: ReplayReport):
+def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_scale: float, report: ReplayReport,
+                reader=None):
     """Time-ordered input samples: arrays of log time (ns), kind (0 speed, 1 torque), value (SI).
 
-    Also the raw messages, to copy the inputs used into the output bag.
+    Also the raw messages, to copy the inputs used into the output bag. ``reader``: an open
+    :func:`~gear_vibration.io.bag.open_bag` reader of ``path`` (default: opened here).
     """
+    reader = reader if reader is not None else open_bag(path)
     sources = {"speed": speed, "torque": torque}
     wanted = {speed.topic, torque.topic}
     times, kinds, values, raw = [], [], [], []
     last = {}
     checked = set()
-    for topic, t_ns, msg, data in iter_decoded(path, wanted):
+    for topic, t_ns, msg, data in reader.messages(wanted):
         raw.append((topic, t_ns, data))
         for kind, (name, src) in enumerate(sources.items()):
             if src.topic != topic:
@@ -123,8 +146,11 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
             times.append(t_ns)
             kinds.append(kind)
             values.append(value * scale if math.isfinite(value) else value)
+    report.input_warning = reader.warning()
     if not times:
-        raise BagError(f"{path}: no {speed.topic}:{speed.field} or {torque.topic}:{torque.field} samples")
+        raise BagError(f"{path}: no {speed.topic}:{speed.field} or {torque.topic}:{torque.field} samples "
+                       f"({report.missing_field} messages without the field"
+                       f"{'; ' + reader.damage if reader.damage else ''})")
     times = np.asarray(times, dtype=np.int64)
     kinds = np.asarray(kinds, dtype=np.int8)
     values = np.asarray(values, dtype=np.float64)
@@ -155,22 +181,38 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     from tqdm import tqdm
 
     if speed_unit not in SPEED_UNITS:
-        raise ValueError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
+        raise UserError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
     if torque_unit not in TORQUE_UNITS:
-        raise ValueError(f"torque unit {torque_unit!r}: allowed {', '.join(TORQUE_UNITS)}")
+        raise UserError(f"torque unit {torque_unit!r}: allowed {', '.join(TORQUE_UNITS)}")
     settings = TwinSettings.defaults(**settings)
-    if settings.gap not in ("hold", "restart"):
-        raise ValueError(f"gap {settings.gap!r}: allowed hold or restart")
 
     wall0 = _time.perf_counter()
     report = ReplayReport(output=str(output_path))
-    topics = _check_sources(input_path, {"speed": speed, "torque": torque})
-    times, kinds, values, raw = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
-                                            TORQUE_UNITS[torque_unit], report)
+    # Outputs never destroy inputs; everything that can be refused is refused before any work.
+    check_distinct({"input": input_path}, {"-o": output_path, "--rrd": rrd_path})
+    check_writable(output_path, "-o")
+    if rrd_path:
+        check_writable(rrd_path, "--rrd")
+    reader = open_bag(input_path)
+    topics = _check_sources(input_path, reader.topics, {"speed": speed, "torque": torque})
     pair = GearPair.from_config(load_config(config_path), settings.relief)
+    times, kinds, values, raw = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
+                                            TORQUE_UNITS[torque_unit], report, reader)
+    if report.input_warning:
+        print(report.input_warning, file=sys.stderr)
     frame = f"{pair.geometry.z1}x{pair.geometry.z2}/{settings.relief}"
     twin, timeline = build_twin(pair, settings)
-    bag = Rosbag2McapWriter(Path(output_path))
+
+    # A node recording to the same file holds its lock: refused, not overwritten.
+    locks = [PathLock(p, name) for name, p in (("-o", output_path), ("--rrd", rrd_path))
+             if p and is_regular_target(Path(p))]
+    targets = [AtomicOutput(output_path)] + ([AtomicOutput(rrd_path)] if rrd_path else [])
+    try:
+        bag = Rosbag2McapWriter(targets[0].path)
+    except OSError as exc:
+        for lock in locks:
+            lock.release()
+        raise OutputError(f"cannot write -o {output_path}: {exc.strerror or exc}") from None
     pred_topic, summ_topic = "/gear_vibration/prediction", "/gear_vibration/summary"
     bag.add_topic(pred_topic, PREDICTION_TYPE, QOS_RELIABLE)
     bag.add_topic(summ_topic, SUMMARY_TYPE, QOS_RELIABLE)
@@ -181,11 +223,12 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     if rrd_path:
         from ..io.rerun_log import RerunLog
 
-        rerun = RerunLog("gear_vibration_replay", rrd_path)
+        rerun = RerunLog("gear_vibration_replay", targets[1].path)
 
     out: queue.Queue = queue.Queue(maxsize=256)
+    failure: list[BaseException] = []  # the writer's exception, if it failed
 
-    def writer():
+    def write_items():
         while True:
             item = out.get()
             if item is None:
@@ -209,44 +252,101 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 bag.write(summ_topic, serialize_message(sm), log_ns)
                 report.summaries += 1
 
+    def writer():
+        try:
+            write_items()
+        except BaseException as exc:  # disk full, I/O error: the main loop stops within a second
+            failure.append(exc)
+            while out.get() is not None:  # keep the queue moving until the main loop has seen it
+                pass
+
+    def put(item) -> None:
+        """Queue an item for the writer; never blocks for good on a writer that has failed."""
+        while True:
+            if failure:
+                raise failure[0]
+            try:
+                out.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
     thread = threading.Thread(target=writer, name="replay_writer", daemon=True)
     # The kernel releases the GIL; hand it back and forth quickly so that neither thread
     # waits out the default 5 ms switch interval.
     switch = sys.getswitchinterval()
     sys.setswitchinterval(1e-4)
     thread.start()
+    interrupted = False
+    finished = False
     try:
-        raw.sort(key=lambda r: r[1])
-        raw_i = 0
-        bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
-                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
-        chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
-        for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report):
-            results = twin.run(plans)
-            for plan, (block, summary) in zip(plans, results):
-                first = raw_i
-                while raw_i < len(raw) and raw[raw_i][1] * 1e-9 <= plan.end:
-                    raw_i += 1
-                if raw_i > first:
-                    out.put(("raw", raw[first:raw_i]))
-                # Serializing and writing run on another thread while the kernel (GIL
-                # released) computes the next chunk.
-                out.put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups)))
-                report.blocks += 1
-                report.simulated += twin.block_duration
-                bar.update(twin.block_duration)
-        bar.close()
+        try:
+            raw.sort(key=lambda r: r[1])
+            raw_i = 0
+            bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
+                       bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
+            chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
+            for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report):
+                if failure:
+                    raise failure[0]
+                results = twin.run(plans)
+                for plan, (block, summary) in zip(plans, results):
+                    first = raw_i
+                    while raw_i < len(raw) and raw[raw_i][1] * 1e-9 <= plan.end:
+                        raw_i += 1
+                    if raw_i > first:
+                        put(("raw", raw[first:raw_i]))
+                    # Serializing and writing run on another thread while the kernel (GIL
+                    # released) computes the next chunk.
+                    put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups)))
+                    report.blocks += 1
+                    report.simulated += twin.block_duration
+                    bar.update(twin.block_duration)
+            bar.close()
+        except KeyboardInterrupt:
+            interrupted = True  # finalize what was written, then re-raise
+        # A second Ctrl-C must not cut the finalization short (main thread only).
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        else:
+            previous = None
+        try:
+            put(None)
+            thread.join()
+            if failure:
+                raise failure[0]
+            bag.close()
+            if rerun:
+                rerun.close()
+            for target in targets:
+                target.commit()
+            finished = True
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+    except OSError as exc:
+        raise OutputError(f"cannot write -o {output_path}"
+                          f"{' or --rrd ' + str(rrd_path) if rrd_path else ''}: {exc.strerror or exc}") from None
     finally:
-        out.put(None)
-        thread.join()
         sys.setswitchinterval(switch)
-    bag.close()
-    if rerun:
-        rerun.close()
+        if not finished:
+            if thread.is_alive():  # an internal error in the main loop: let the writer end
+                with contextlib.suppress(queue.Full):
+                    out.put(None, timeout=1.0)
+                thread.join(timeout=1.0)
+            with contextlib.suppress(Exception):  # a failed writer fails again on its footer
+                bag.close()
+            for target in targets:
+                target.discard()
+        for lock in locks:
+            lock.release()
     report.rejected = dict(timeline.gate.rejected)
     report.gaps, report.restarts = timeline.counters.gaps, timeline.counters.restarts
+    report.hold_limits = timeline.counters.hold_limits
     report.blowups = twin.blowups
     report.wall = _time.perf_counter() - wall0
+    if interrupted:
+        raise KeyboardInterrupt(f"replay interrupted after {report.blocks} blocks; {output_path} is finalized")
     return report
 
 

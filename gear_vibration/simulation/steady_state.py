@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core import layout as lay
+from ..errors import UserError
 from ..model.gear_pair import GearPair
 from ..units import RPM
 from .stepper import Stepper
@@ -97,6 +98,23 @@ def summarize(force, dte, stiffness, case, nominal_force: float) -> dict:
     }
 
 
+# Bytes of sampled output one operating point may hold (the windows kept for an unsettled
+# response, plus the one being computed and the concatenated record): a quarter of a 16 GiB
+# machine, and far above any point of the study (about 0.3 GiB at 2500 r/min).
+MAX_RECORD_BYTES = 4 * 2**30
+
+
+def _check_memory(pair: GearPair, speed: float, window_steps: int, stride: int, dt: float, windows: int) -> None:
+    """Refuse, before allocating, a point whose record would exceed MAX_RECORD_BYTES."""
+    need = (windows + 2) * (window_steps // max(stride, 1)) * lay.NOUT * 8
+    if need > MAX_RECORD_BYTES:
+        window = window_steps * dt
+        cause = (f"a window is the hunting period, {pair.hunting_mesh_periods} mesh periods = {window:.3g} s "
+                 f"of {dt * 1e6:.3g} us steps" if pair.is_eccentric else f"a window is {window:.3g} s of {dt * 1e6:.3g} us steps")
+        raise UserError(f"speed {speed / RPM:g} r/min needs {need / 2**30:.1f} GiB of samples ({cause}); allowed at "
+                        f"most {MAX_RECORD_BYTES / 2**30:.0f} GiB: raise the speed (or remove the eccentricity)")
+
+
 def simulate(
     pair: GearPair,
     speed: float,
@@ -136,6 +154,7 @@ def simulate(
         window_steps = periods * steps_per_period
     else:
         window_steps = max(int(0.002 / stepper.dt), 16)
+    _check_memory(pair, speed, window_steps, stride, stepper.dt, unsettled_windows)
     nominal = torque / pair.geometry.rb1
     scale = max(abs(nominal), 1.0)
     previous = None
