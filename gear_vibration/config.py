@@ -60,7 +60,7 @@ class YamlLoader(yaml.SafeLoader):
                 line = key_node.start_mark.line + 1
                 if first is not None:
                     raise yaml.constructor.ConstructorError(
-                        None, None, f"duplicate key {key!r} at line {line} (first given at line {first})",
+                        None, None, f"duplicate key {key!r} at line {line}, first given at line {first}",
                         key_node.start_mark)
                 seen[key] = line
         return super().construct_mapping(node, deep=deep)
@@ -88,6 +88,11 @@ def load_yaml(path: Path, what: str):
         raise ConfigError(f"{what} {path} cannot be read: {exc}") from None
     try:
         return yaml.load(text, Loader=YamlLoader)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        context = f"{exc.context}: " if exc.context else ""
+        raise ConfigError(f"{path} is not valid YAML: {context}{exc.problem}{where}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path} is not valid YAML: {' '.join(str(exc).split())}") from None
 

@@ -88,3 +88,48 @@ def test_user_defined_pair(tmp_path):
     assert pair.geometry.r1 == pytest.approx(0.05)
     assert 1.0 < pair.geometry.contact_ratio < 2.0
     assert pair.mean_mesh_stiffness() > 0
+
+
+def test_numbers_in_any_yaml_spelling_are_read_as_numbers(tmp_path):
+    """YAML 1.1 (PyYAML) reads 6e-3 as a string; the loader reads it as 0.006 (SI)."""
+    text = DEFAULT_CONFIG.read_text().replace("module: 6 mm", "module: 6e-3").replace(
+        "youngs_modulus: 206 GPa", "youngs_modulus: 2.06E+11")
+    path = tmp_path / "plain.yaml"
+    path.write_text(text)
+    gp = load_config(path).gear_pair
+    assert gp.module == 6e-3 and gp.youngs_modulus == 2.06e11
+
+
+def test_a_key_given_twice_is_refused_with_its_line(tmp_path):
+    lines = DEFAULT_CONFIG.read_text().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.strip().startswith("module:"))
+    lines.insert(at + 1, "  module: 8 mm")
+    path = tmp_path / "twice.yaml"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert "duplicate key 'module'" in msg and f"line {at + 2}" in msg and f"line {at + 1}" in msg, msg
+    assert "\n" not in msg
+
+
+def test_a_relief_longer_than_the_path_of_contact_is_refused(config):
+    raw = _raw()
+    from gear_vibration.model.geometry import GearGeometry
+
+    contact = GearGeometry.from_config(config.gear_pair).contact_length  # about 29 mm
+    raw["reliefs"]["deep"] = {"length": f"{contact * 1e3 + 0.5} mm", "amount": "0.02 mm"}
+    with pytest.raises(ConfigError, match=r"reliefs.deep.length = .* not shorter than the path of contact"):
+        parse_config(raw)
+    raw["reliefs"]["deep"]["length"] = f"{contact * 1e3 - 0.5} mm"  # just inside: accepted
+    parse_config(raw)
+
+
+def test_undercut_teeth_are_refused_with_the_minimum():
+    """A standard 20 deg rack cuts a pinion of fewer than 2 / sin^2(20 deg) = 17.1 teeth."""
+    raw = _raw()
+    raw["gear_pair"]["teeth"] = [17, 45]
+    with pytest.raises(ConfigError, match="gear 1 with 17 teeth is undercut.*at least 18 teeth"):
+        parse_config(raw)
+    raw["gear_pair"]["teeth"] = [18, 45]
+    parse_config(raw)

@@ -52,9 +52,9 @@ def check_distinct(inputs: dict, outputs: dict) -> None:
         for in_name, src in inputs.items():
             inside = src.is_dir() and out.resolve().is_relative_to(src.resolve())
             if same_file(out, src) or inside:
-                raise UserError(f"{name} {out} is the input {in_name} {src}"
-                                f"{' (inside the bag folder)' if inside else ''}: "
-                                "an output must not overwrite an input; choose another file")
+                where = "is inside the bag folder of" if inside else "is the same file as"
+                raise UserError(f"{name} {out} {where} {in_name} {src}: an output must not overwrite an input; "
+                                "choose another file")
         for other in names[i + 1:]:
             if same_file(out, outputs[other]):
                 raise UserError(f"{name} {out} and {other} {outputs[other]} are the same file: "

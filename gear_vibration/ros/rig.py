@@ -9,13 +9,14 @@ Run: ``gear-vibration rig --profile runup --speed 5000 --torque 2500 --ramp 30 -
 
 from __future__ import annotations
 
-import argparse
 import math
 import signal
 import sys
 import time
 
 import numpy as np
+
+from ..arguments import Parser, number
 
 
 def profile_value(profile: str, t: float, start: float, speed: float, ramp: float) -> float:
@@ -26,17 +27,20 @@ def profile_value(profile: str, t: float, start: float, speed: float, ramp: floa
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gear-vibration rig", description=__doc__.splitlines()[0])
+    p = Parser(prog="gear-vibration rig", description=__doc__.splitlines()[0])
     p.add_argument("--profile", choices=["runup", "constant"], default="runup")
-    p.add_argument("--start", type=float, default=0.0, help="speed at t = 0, r/min (runup)")
-    p.add_argument("--speed", type=float, default=5000.0, help="final or constant speed, r/min")
-    p.add_argument("--torque", type=float, default=2500.0, help="input torque, N m")
-    p.add_argument("--ramp", type=float, default=30.0, help="ramp duration, s (runup)")
-    p.add_argument("--duration", type=float, default=35.0, help="publishing time, s")
-    p.add_argument("--rate", type=float, default=200.0, help="messages per second per topic, Hz")
-    p.add_argument("--noise", type=float, default=0.0, help="relative Gaussian noise on both signals")
+    p.add_argument("--start", type=number(0.0, 30000.0, unit="r/min"), default=0.0, help="speed at t = 0, r/min (runup)")
+    p.add_argument("--speed", type=number(0.0, 30000.0, unit="r/min"), default=5000.0,
+                   help="final or constant speed, r/min")
+    p.add_argument("--torque", type=number(-1e6, 1e6, unit="N m"), default=2500.0, help="input torque, N m")
+    p.add_argument("--ramp", type=number(0.0, 86400.0, unit="s"), default=30.0, help="ramp duration, s (runup)")
+    p.add_argument("--duration", type=number(0.0, 86400.0, unit="s", low_open=True), default=35.0,
+                   help="publishing time, s")
+    p.add_argument("--rate", type=number(0.1, 10000.0, unit="Hz"), default=200.0,
+                   help="messages per second per topic, Hz")
+    p.add_argument("--noise", type=number(0.0, 1.0), default=0.0, help="relative Gaussian noise on both signals")
     p.add_argument("--joint-state", action="store_true", help="publish sensor_msgs/JointState on /joint_states")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=1)
     return p
 
 

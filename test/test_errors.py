@@ -1,0 +1,242 @@
+"""The error contract, tried as a careless or hostile user would (README: errors and exit codes).
+
+Every subcommand gets bad arguments, values, files and config edits. Each case asserts what
+the contract promises: exit code 2, no traceback, one line on stderr, and that line names
+the culprit (the option, parameter, file or key) and what is allowed. Most cases run
+in-process through ``cli.main`` (fast); a representative few run as real processes, where
+a traceback, a hang or a wrong exit code would show as they would to a user.
+"""
+
+import hashlib
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import ROOT
+from gear_vibration.cli import main
+from gear_vibration.config import DEFAULT_CONFIG
+from support.telemetry import write_rig_bag
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("inputs")
+    bag = write_rig_bag(d / "rig.mcap", lambda t: 1500.0, lambda t: 800.0, 1.0)
+    (d / "empty.mcap").write_bytes(b"")
+    (d / "text.mcap").write_text("this is not a recording\n")
+    (d / "folder").mkdir()
+    (d / "folder" / "x.txt").write_text("x")
+    (d / "junk.yaml").write_text("gear_pair: [unclosed\n")
+    cut = bag.read_bytes()
+    (d / "cut.mcap").write_bytes(cut[: len(cut) // 2])
+    config = DEFAULT_CONFIG.read_text()
+    edits = {
+        "dup.yaml": config.replace("  module: 6 mm\n", "  module: 6 mm\n  module: 7 mm\n"),
+        "undercut.yaml": config.replace("teeth: [35, 45]", "teeth: [15, 45]"),
+        "relief.yaml": config.replace("long:  {length: 6 mm", "long:  {length: 60 mm"),
+        "deep_relief.yaml": config.replace("long:  {length: 6 mm", "long:  {length: 40 mm"),
+        "units.yaml": config.replace("module: 6 mm", "module: 6 kg"),
+        "list.yaml": "- just\n- a list\n",
+    }
+    for name, text in edits.items():
+        (d / name).write_text(text)
+    return d
+
+
+def _run(capsys, argv):
+    code = main(argv)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+# (argv with {d} for the inputs folder and {t} for a scratch folder, words the message must hold)
+BAD = [
+    # replay: files
+    (["replay", "{d}/rig.mcap", "-o", "{d}/rig.mcap"], ["-o", "rig.mcap", "same file as the input"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--rrd", "{t}/o.mcap"], ["--rrd", "o.mcap", "same file"]),
+    (["replay", "{d}/nope.mcap", "-o", "{t}/o.mcap"], ["nope.mcap", "does not exist", "allowed"]),
+    (["replay", "{d}/empty.mcap", "-o", "{t}/o.mcap"], ["empty.mcap", "empty", "allowed"]),
+    (["replay", "{d}/text.mcap", "-o", "{t}/o.mcap"], ["text.mcap", "not an MCAP file", "allowed"]),
+    (["replay", "{d}/folder", "-o", "{t}/o.mcap"], ["folder", "without metadata.yaml", "allowed"]),
+    (["replay", "{d}/rig.mcap", "-o", "{d}/folder"], ["-o", "folder", "is a folder"]),
+    (["replay", "{d}/rig.mcap", "-o", "/proc/none/o.mcap"], ["-o", "/proc/none/o.mcap", "cannot create"]),
+    # replay: values
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--block-rate", "0"], ["--block-rate", "0", ">= 5", "200"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--block-rate", "-40"], ["--block-rate", "-40", ">= 5"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--block-rate", "nan"], ["--block-rate", "nan", "finite"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--output-rate", "1e9"], ["--output-rate", "1e9", "200000"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--max-gap", "-1"], ["--max-gap", "-1"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--max-hold", "0"], ["--max-hold", "0"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--max-speed", "inf"], ["--max-speed", "inf"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--max-torque", "ten"], ["--max-torque", "ten", "not a number"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--gap", "wait"], ["--gap", "wait", "hold", "restart"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed-unit", "rps"], ["--speed-unit", "rps", "rpm"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--relief", "medium"], ["relief", "medium", "none, short, long"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed", "/rig/speed:data[0]"],
+     ["'data'", "not an array", "[0]"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed", "/rig/speed:speed"], ["no field 'speed'", "data"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed", "/nope"], ["has no topic /nope", "/rig/speed"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed", "/chatter"], ["'data' is str, not a number"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--config", "{d}/junk.yaml"], ["junk.yaml", "not valid YAML"]),
+    # bag recover
+    (["bag", "recover", "{d}/rig.mcap", "-o", "{d}/rig.mcap"], ["-o", "same file as IN"]),
+    (["bag", "recover", "{d}/text.mcap", "-o", "{t}/r.mcap"], ["text.mcap", "not an MCAP file"]),
+    (["bag", "recover", "{d}/folder", "-o", "{t}/r.mcap"], ["folder", "without metadata.yaml"]),
+    (["bag"], ["bag_command", "required"]),
+    # simulate / modes / stiffness
+    (["simulate", "--speed", "inf", "--torque", "100"], ["--speed", "inf", "finite", "r/min"]),
+    (["simulate", "--speed", "-100", "--torque", "100"], ["--speed", "-100", ">= 0"]),
+    (["simulate", "--speed", "0.05", "--torque", "100"], ["speed 0.05 r/min", "GiB", "hunting period", "allowed"]),
+    (["simulate", "--speed", "1000", "--torque", "nan"], ["--torque", "nan"]),
+    (["simulate", "--speed", "1000", "--torque", "100", "--dt", "0"], ["--dt", "0", "us"]),
+    (["simulate", "--speed", "1000", "--torque", "100", "-o", "{d}/folder"], ["-o", "is a folder"]),
+    (["simulate", "--speed", "1000"], ["--torque", "required"]),
+    (["modes", "--speed", "nan"], ["--speed", "nan", "finite"]),
+    (["modes", "--relief", "medium"], ["relief design 'medium'", "none, short, long"]),
+    (["stiffness", "--samples", "0"], ["--samples", "0", ">= 16"]),
+    (["stiffness", "--samples", "2.5"], ["--samples", "2.5", "integer"]),
+    (["stiffness", "--load", "-5"], ["--load", "-5", "> 0"]),
+    # sweep / report
+    (["sweep", "speed", "--step", "0"], ["--step", "0", "> 0"]),
+    (["sweep", "speed", "--stop", "90000"], ["--stop", "90000", "speed sweep", "30000"]),
+    (["sweep", "speed", "--start", "3000", "--stop", "1000"], ["--stop", "below --start"]),
+    (["sweep", "speed", "--step", "0.0001"], ["--step", "points", "100000"]),
+    (["sweep", "speed", "--workers", "0"], ["--workers", "0", ">= 1"]),
+    (["sweep", "speed", "--reliefs", "medium"], ["relief design 'medium'"]),
+    (["sweep", "sideways"], ["sideways", "speed", "torque"]),
+    (["report", "--speed-step", "0"], ["--speed-step", "0", ">= 1"]),
+    (["report", "--torque-step", "-1"], ["--torque-step", "-1"]),
+    # config files and edits
+    (["modes", "--config", "{d}/nope.yaml"], ["nope.yaml", "does not exist"]),
+    (["modes", "--config", "{d}/folder"], ["folder", "is a folder"]),
+    (["modes", "--config", "{d}/junk.yaml"], ["junk.yaml", "not valid YAML", "line"]),
+    (["modes", "--config", "{d}/list.yaml"], ["list.yaml", "mapping"]),
+    (["modes", "--config", "{d}/dup.yaml"], ["dup.yaml", "duplicate key 'module' at line 10, first given at line 9"]),
+    (["modes", "--config", "{d}/undercut.yaml"], ["15 teeth is undercut", "at least 18"]),
+    (["modes", "--config", "{d}/relief.yaml"], ["reliefs.long.length", "60 mm", "0.05"]),
+    (["modes", "--config", "{d}/deep_relief.yaml"], ["reliefs.long.length", "40 mm", "path of contact"]),
+    (["modes", "--config", "{d}/units.yaml"], ["gear_pair.module", "6 kg", "[mass]"]),
+    # the ROS programs' own options (refused before anything starts)
+    (["demo", "--relief", "medium"], ["relief design 'medium'", "none, short, long"]),
+    (["demo", "--ramp", "-5"], ["--ramp", "-5", ">= 0"]),
+    (["demo", "--speed", "0"], ["--speed", "0", "> 0"]),
+    (["demo", "--out", "{d}/rig.mcap"], ["--out", "rig.mcap", "a folder"]),
+    (["rig", "--rate", "0"], ["--rate", "0", ">= 0.1"]),
+    (["rig", "--duration", "inf"], ["--duration", "inf"]),
+    (["rig", "--profile", "zigzag"], ["--profile", "zigzag", "runup"]),
+    (["frobnicate"], ["frobnicate", "choose from"]),
+]
+
+
+@pytest.mark.parametrize("argv, words", BAD, ids=[" ".join(a).replace("{d}/", "").replace("{t}/", "") for a, _ in BAD])
+def test_bad_input_is_one_line_naming_the_culprit_and_exit_2(argv, words, files, tmp_path, capsys):
+    argv = [a.format(d=files, t=tmp_path) for a in argv]
+    code, out, err = _run(capsys, argv)
+    assert code == 2, (code, out, err)
+    assert "Traceback" not in err + out
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+
+
+def test_the_refused_input_is_left_as_it_was(files, capsys):
+    bag = files / "rig.mcap"
+    before = hashlib.sha256(bag.read_bytes()).hexdigest()
+    link = files / "link.mcap"
+    link.unlink(missing_ok=True)
+    link.symlink_to(bag)
+    hard = files / "hard.mcap"
+    hard.unlink(missing_ok=True)
+    os.link(bag, hard)
+    for out in (bag, link, hard, files / "." / "rig.mcap"):
+        code, _, err = _run(capsys, ["replay", str(bag), "-o", str(out), "-q"])
+        assert code == 2 and "same file as the input" in err, err
+    assert hashlib.sha256(bag.read_bytes()).hexdigest() == before
+    # nothing was left beside it either
+    assert sorted(p.name for p in files.glob(".*partial")) == []
+
+
+def test_a_replay_that_predicts_nothing_exits_3_with_the_reasons(files, tmp_path, capsys):
+    """All inputs rejected (speeds above max_speed): the command says why there is nothing."""
+    code, out, err = _run(capsys, ["replay", str(files / "rig.mcap"), "-o", str(tmp_path / "o.mcap"), "-q",
+                                   "--max-speed", "1000"])
+    assert code == 3, err
+    assert "no prediction blocks" in err and "200 speed" in err and "out_of_range 200" in err, err
+    # the wrong unit: 800 "kN m" is above max_torque, every torque is rejected
+    code, _, err = _run(capsys, ["replay", str(files / "rig.mcap"), "-o", str(tmp_path / "o.mcap"), "-q",
+                                 "--torque-unit", "kN*m"])
+    assert code == 3 and "200 torque" in err and "out_of_range 200" in err, err
+
+
+def test_config_numbers_in_yaml_1_2_spelling_are_accepted(files, tmp_path, capsys):
+    path = tmp_path / "plain.yaml"
+    path.write_text(DEFAULT_CONFIG.read_text().replace("module: 6 mm", "module: 6e-3"))
+    code, out, err = _run(capsys, ["modes", "--config", str(path)])
+    assert code == 0, err
+    assert "lowest torsional mode" in out
+
+
+def _cli(args, timeout=120, **kw):
+    return subprocess.run([sys.executable, "-m", "gear_vibration", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
+def test_as_processes_bad_input_exits_2_without_traceback(files, tmp_path):
+    cases = [
+        (["replay", str(files / "cut.mcap"), "-o", str(files / "cut.mcap")], "same file as the input"),
+        (["modes", "--speed", "nan"], "--speed"),
+        (["stiffness", "--samples", "0"], "--samples"),
+        (["simulate", "--speed", "0.05", "--torque", "100"], "hunting period"),
+    ]
+    for args, words in cases:
+        run = _cli(args)
+        assert run.returncode == 2, (args, run.stderr)
+        assert "Traceback" not in run.stderr and words in run.stderr, run.stderr
+        assert len(run.stderr.strip().splitlines()) == 1, run.stderr
+
+
+def test_demo_with_an_unknown_relief_fails_fast(tmp_path):
+    t0 = time.monotonic()
+    run = _cli(["demo", "--relief", "medium", "--out", str(tmp_path / "demo")])
+    assert run.returncode == 2 and "relief design 'medium' is not defined" in run.stderr, run.stderr
+    assert time.monotonic() - t0 < 30  # not the two minutes of waiting for a node that refused
+    assert not (tmp_path / "demo" / "node.log").exists()  # no node was started
+
+
+@pytest.mark.slow
+def test_node_refuses_bad_parameters_in_one_line(tmp_path):
+    from rosgraph import graph_env, new_domain
+
+    env = graph_env(new_domain())
+    (tmp_path / "ro").mkdir()
+    os.chmod(tmp_path / "ro", 0o500)
+    cases = [
+        ("block_rate:=-40", "parameter block_rate = -40.0: allowed 5.0 .. 200.0"),
+        ("block_rate:=fast", "parameter block_rate = 'fast': allowed a number"),
+        ("joint_index:=1.5", "parameter joint_index = 1.5: allowed a whole number"),
+        ("gap:=wait", "parameter gap = 'wait': allowed hold or restart"),
+        ("relief:=medium", "relief design 'medium' is not defined"),
+        (f"mcap_path:={tmp_path}", f"parameter mcap_path = '{tmp_path}' is a folder"),
+        ("mcap_path:=/proc/none/twin.mcap", "parameter mcap_path = '/proc/none/twin.mcap': cannot create its folder"),
+        (f"rrd_path:={DEFAULT_CONFIG}", "rrd_path"),
+    ]
+    if os.geteuid() != 0:  # root writes anywhere: the permission case only means something for a user
+        cases.append((f"mcap_path:={tmp_path / 'ro' / 'twin.mcap'}", "not writable"))
+    for arg, words in cases:
+        run = _cli(["node", "--ros-args", "-p", arg], env=env)
+        assert run.returncode == 2, (arg, run.stderr[-2000:])
+        assert "Traceback" not in run.stderr, run.stderr
+        refusal = [line for line in run.stderr.splitlines() if "refusing to start" in line]
+        assert len(refusal) == 1 and words in refusal[0], (arg, run.stderr[-2000:])
+
+
+def test_output_cut_off_by_head_is_no_traceback():
+    """``gear-vibration modes | head -1``: the reader goes away; no BrokenPipe traceback."""
+    cmd = f"{sys.executable} -m gear_vibration modes | head -c 10"
+    run = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert "Traceback" not in run.stderr and "BrokenPipe" not in run.stderr, run.stderr
+    assert run.stdout.startswith("linearized")
