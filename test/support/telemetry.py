@@ -16,13 +16,14 @@ from gear_vibration.io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWrit
 
 
 def write_rig_bag(path, speed_rpm, torque_nm, duration: float, rate: float = 200.0, start_ns: int = 1_700_000_000 * 10**9,
-                  chatter: bool = True) -> Path:
+                  chatter: bool = True, chunk_size: int = 256 * 1024) -> Path:
     """A bag with /rig/speed (r/min) and /rig/torque (N m) as Float64 at ``rate`` Hz.
 
     ``speed_rpm`` and ``torque_nm`` are functions of time (s). With ``chatter``, unrelated
     topics ride along (/chatter strings and /rig/temperature), as in a real recording.
+    ``chunk_size``: bytes per MCAP chunk (small: many chunks).
     """
-    bag = Rosbag2McapWriter(Path(path))
+    bag = Rosbag2McapWriter(Path(path), chunk_size=chunk_size)
     bag.add_topic("/rig/speed", "std_msgs/msg/Float64", QOS_BEST_EFFORT)
     bag.add_topic("/rig/torque", "std_msgs/msg/Float64", QOS_BEST_EFFORT)
     if chatter:
