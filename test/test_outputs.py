@@ -1,0 +1,210 @@
+"""Outputs never destroy inputs, writer failures surface, interrupted and killed runs leave
+readable files. Real processes, real DDS, real files read back by ``mcap``'s default reader
+(``make_reader(f).iter_messages()``, log time order) and by ``rosbags``.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from mcap.reader import NonSeekingReader, make_reader
+
+from conftest import ROOT
+from gear_vibration.cli import main
+from rosgraph import graph_env, listener, new_domain, start, stop, wait_for_log
+from support.telemetry import write_rig_bag
+
+
+def _default_read(path):
+    """Every message as mcap's default reader gives it (seeking, summary and index, log time order)."""
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages()]
+
+
+def _stream_read(path):
+    """Every message a linear scan finds (log_time_order=False), up to a cut-off tail."""
+    from mcap.exceptions import EndOfFile
+
+    out = []
+    with open(path, "rb") as f:
+        try:
+            for _, c, m in NonSeekingReader(f).iter_messages(log_time_order=False):
+                out.append((c.topic, m.log_time, m.data))
+        except EndOfFile:
+            pass
+    return out
+
+
+@pytest.fixture(scope="module")
+def long_bag(tmp_path_factory):
+    """Two minutes of rig telemetry: far more than a replay does in a few seconds."""
+    return write_rig_bag(tmp_path_factory.mktemp("long") / "long.mcap", lambda t: 2000.0 + 10.0 * t,
+                         lambda t: 1500.0, 120.0)
+
+
+def test_replay_to_a_full_disk_stops_within_5_s(long_bag, tmp_path, capsys):
+    warm = write_rig_bag(tmp_path / "short.mcap", lambda t: 2000.0, lambda t: 1500.0, 0.5)
+    assert main(["replay", str(warm), "-o", str(tmp_path / "warm.mcap"), "-q"]) == 0  # imports, kernel, pair
+    capsys.readouterr()
+    result = {}
+    run = threading.Thread(target=lambda: result.update(code=main(["replay", str(long_bag), "-o", "/dev/full", "-q"])),
+                           daemon=True)
+    t0 = time.monotonic()
+    run.start()
+    run.join(timeout=5.0)
+    assert not run.is_alive(), "replay to /dev/full still running after 5 s"
+    assert time.monotonic() - t0 < 5.0
+    err = capsys.readouterr().err
+    assert result["code"] == 1 and "cannot write -o /dev/full: No space left on device" in err, err
+    assert "Traceback" not in err
+
+
+def test_ctrl_c_during_a_replay_leaves_a_file_the_default_reader_reads_whole(long_bag, tmp_path):
+    out = tmp_path / "interrupted.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "gear_vibration", "replay", str(long_bag), "-o", str(out), "-q"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    partial = []
+    while time.time() < deadline and not partial:  # the replay is writing (beside the target)
+        partial = [p for p in tmp_path.glob(".interrupted.mcap.*.partial") if p.stat().st_size > 100_000]
+        time.sleep(0.1)
+    assert partial, proc.stderr.read() if proc.poll() is not None else "no output after 60 s"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err, err
+    assert not list(tmp_path.glob(".*partial")) and not (tmp_path / "interrupted.mcap.lock").exists()
+    whole = _default_read(out)
+    assert whole and sorted(whole, key=lambda m: m[1]) == sorted(_stream_read(out), key=lambda m: m[1])
+    assert sum(t == "/gear_vibration/prediction" for t, _, _ in whole) > 10
+
+
+def _node(domain, path, log, *extra):
+    return start(["node", "--ros-args", "-p", f"mcap_path:={path}", *extra], domain, log)
+
+
+def test_a_second_node_on_the_same_mcap_path_refuses_and_the_first_reads_back_whole(tmp_path):
+    domain = new_domain()
+    mcap = tmp_path / "twin.mcap"
+    # block_rate given as an integer: accepted for the real-valued parameter
+    first = _node(domain, mcap, tmp_path / "first.log", "-p", "block_rate:=100")
+    rig = None
+    try:
+        assert wait_for_log(tmp_path / "first.log", "twin of", 60), (tmp_path / "first.log").read_text()
+        assert "blocks of 9.97 ms" in (tmp_path / "first.log").read_text()  # 100 Hz
+        rig = start(["rig", "--profile", "constant", "--speed", "3000", "--duration", "8"], domain,
+                    tmp_path / "rig.log")
+        second = subprocess.run([sys.executable, "-m", "gear_vibration", "node", "--ros-args", "-p",
+                                 f"mcap_path:={mcap}"], cwd=ROOT, env=graph_env(domain), capture_output=True,
+                                text=True, timeout=120)
+        assert second.returncode == 2, second.stderr[-2000:]
+        assert f"parameter mcap_path = '{mcap}' is being written by another process (pid {first.pid})" in second.stderr
+        assert rig.wait(timeout=60) == 0
+    finally:
+        if rig is not None:
+            stop(rig)
+        assert stop(first) == 0
+    whole = _default_read(mcap)
+    assert sorted(whole, key=lambda m: (m[1], m[0])) == sorted(_stream_read(mcap), key=lambda m: (m[1], m[0]))
+    predictions = [m for m in whole if m[0] == "/gear_vibration/prediction"]
+    assert len(predictions) > 300  # ~8 s at 100 blocks per second
+    assert not (tmp_path / "twin.mcap.lock").exists()
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 384 KiB tmpfs: a recording fills it within seconds."""
+    mount = tmp_path / "small"
+    mount.mkdir()
+    run = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=384k", "tmpfs", str(mount)], capture_output=True,
+                         text=True)
+    if run.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {run.stderr.strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def _recording_status(diag):
+    for status in diag.status:
+        if status.name == "gear_vibration: recording":
+            return status
+    return None
+
+
+@pytest.mark.slow
+def test_a_node_whose_disk_fills_keeps_predicting_and_says_so(small_disk, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    domain = new_domain()
+    mcap = small_disk / "twin.mcap"
+    with listener(domain) as ls:
+        node = _node(domain, mcap, tmp_path / "node.log")
+        rig = start(["rig", "--profile", "constant", "--speed", "3000", "--duration", "40"], domain,
+                    tmp_path / "rig.log")
+        try:
+            assert wait_for_log(tmp_path / "node.log", "twin of", 60)
+
+            def failed():
+                return any((s := _recording_status(d)) is not None and s.level == DiagnosticStatus.ERROR
+                           for d in ls.diagnostics)
+
+            assert ls.wait_for(failed, 60), (tmp_path / "node.log").read_text()[-3000:]
+            n_at_failure = len(ls.blocks)
+            time.sleep(3.0)
+            after = len(ls.blocks) - n_at_failure
+            diag = ls.diagnostics[-1]
+            assert node.poll() is None  # the node is alive
+        finally:
+            stop(rig)
+            code = stop(node)
+    log = (tmp_path / "node.log").read_text()
+    assert after >= 3.0 * 40 * 0.5, (after, log[-2000:])  # still predicting at about its 40 blocks per second
+    status = _recording_status(diag)
+    assert status.level == DiagnosticStatus.ERROR and "No space left on device" in status.message, status
+    twin = next(s for s in diag.status if s.name == "gear_vibration: twin")
+    assert twin.message == "running", twin  # the twin runs on (its level may be WARN for overruns on a busy machine)
+    assert "recording stopped: No space left on device" in log and "Traceback" not in log
+    assert code == 0
+    # what was written before the disk filled is still readable, up to the failed chunk
+    assert len(_stream_read(mcap)) > 100
+
+
+@pytest.mark.slow
+def test_bag_recover_makes_a_killed_nodes_recording_read_whole(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    domain = new_domain()
+    mcap = tmp_path / "killed.mcap"
+    node = _node(domain, mcap, tmp_path / "node.log")
+    rig = start(["rig", "--profile", "constant", "--speed", "3000", "--duration", "30"], domain, tmp_path / "rig.log")
+    try:
+        deadline = time.time() + 40
+        while time.time() < deadline and (not mcap.exists() or mcap.stat().st_size < 400_000):
+            time.sleep(0.2)
+        assert mcap.exists() and mcap.stat().st_size >= 400_000, (tmp_path / "node.log").read_text()
+        stop(node, sig=signal.SIGKILL)
+    finally:
+        stop(rig)
+    linear = _stream_read(mcap)
+    assert len(linear) > 200
+    out = tmp_path / "recovered.mcap"
+    run = subprocess.run([sys.executable, "-m", "gear_vibration", "bag", "recover", str(mcap), "-o", str(out)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert f"{len(linear)} messages" in run.stdout, run.stdout
+    recovered = _default_read(out)
+    assert sorted(recovered, key=lambda m: (m[1], m[0])) == sorted(linear, key=lambda m: (m[1], m[0]))
+    # an independent reader agrees (rosbags, with the rosbag2 metadata the recovery wrote)
+    with AnyReader([out]) as reader:
+        assert sum(1 for _ in reader.messages()) == len(linear)
+    # the killed node's lock died with it: its path may be recorded to again
+    from gear_vibration.io.paths import PathLock
+
+    assert os.path.exists(str(mcap) + ".lock")  # a stale lock file, but no lock
+    PathLock(mcap, "mcap_path").release()
