@@ -35,10 +35,23 @@ def _pair(args):
     return GearPair.from_config(load_config(args.config), args.relief)
 
 
-def _output(path: Path, what: str) -> Path:
-    from .io.paths import check_writable
+def _output(path: Path, what: str, args=None) -> Path:
+    """An output path that can be written and is not the config file (UserError otherwise)."""
+    from .io.paths import check_distinct, check_writable
 
+    if args is not None:
+        check_distinct({"--config": getattr(args, "config", None)}, {what: path})
     return check_writable(path, what)
+
+
+def _output_folder(path: Path, what: str) -> Path:
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{what} {path} is a file: allowed a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{what} {path}: cannot create the folder ({exc.strerror})") from None
+    return path
 
 
 def cmd_simulate(args) -> int:
@@ -46,7 +59,7 @@ def cmd_simulate(args) -> int:
 
     pair = _pair(args)
     if args.output:
-        _output(args.output, "-o")
+        _output(args.output, "-o", args)
     result = simulate(pair, args.speed * RPM, args.torque, dt=args.dt * 1e-6 if args.dt else None)
     print(result.format_summary())
     if args.output:
@@ -75,7 +88,7 @@ def cmd_stiffness(args) -> int:
     rolls = pair.table.rolls
     inside = (rolls >= geo.roll_start) & (rolls <= geo.roll_end)
     if args.plot:
-        _output(args.plot, "--plot")
+        _output(args.plot, "--plot", args)
     angles, k_mesh = pair.mesh_stiffness_curve(samples=args.samples, periods=2.0, load=args.load)
     print(f"single pair stiffness over the path of contact: {pair.table.values[inside].min():.4g} .. "
           f"{pair.table.values[inside].max():.4g} N/m")
@@ -108,7 +121,10 @@ def cmd_sweep(args) -> int:
         raise UserError(f"--step {step:g} from {args.start:g} to {stop:g} makes {(stop - args.start) / step:.0f} "
                         "points: allowed at most 100000")
     out = args.output or Path(f"results/sweep_{args.kind}.csv")
-    _output(out, "-o")
+    _output(out, "-o", args)
+    if args.plot:
+        _output(args.plot, "--plot", args)
+    _output_folder(args.cache, "--cache")
     if args.kind == "speed":
         points = speed_points(reliefs, args.start, args.stop if args.stop is not None else 5000.0,
                               args.step or 50.0, args.torque if args.torque is not None else 2500.0)
@@ -135,6 +151,7 @@ def cmd_report(args) -> int:
     from .study.report import run_report
 
     cfg = load_config(args.config)
+    _output_folder(args.output, "-o")
     findings = run_report(cfg, args.output, speed_step=args.speed_step, torque_step=args.torque_step,
                           scheduler=args.scheduler, workers=args.workers)
     print(f"report: {args.output / 'index.html'} ({findings['elapsed_s']} s)")
@@ -169,7 +186,7 @@ def cmd_bag_recover(args) -> int:
     from .io.bag import recover_mcap
     from .io.paths import AtomicOutput, check_distinct
 
-    check_distinct({"IN": args.input}, {"-o": args.output})
+    check_distinct({"IN": args.input}, {"-o": args.output})  # before anything is opened
     _output(args.output, "-o")
     target = AtomicOutput(args.output)
     try:

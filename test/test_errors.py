@@ -40,6 +40,7 @@ def files(tmp_path_factory):
         "deep_relief.yaml": config.replace("long:  {length: 6 mm", "long:  {length: 40 mm"),
         "units.yaml": config.replace("module: 6 mm", "module: 6 kg"),
         "list.yaml": "- just\n- a list\n",
+        "plain.yaml": config,
     }
     for name, text in edits.items():
         (d / name).write_text(text)
@@ -108,6 +109,12 @@ BAD = [
     (["sweep", "speed", "--reliefs", "medium"], ["relief design 'medium'"]),
     (["sweep", "sideways"], ["sideways", "speed", "torque"]),
     (["report", "--speed-step", "0"], ["--speed-step", "0", ">= 1"]),
+    (["report", "-o", "{d}/rig.mcap"], ["-o", "rig.mcap", "is a file", "folder"]),
+    (["sweep", "torque", "-o", "/proc/none/t.csv"], ["-o", "/proc/none/t.csv", "cannot create"]),
+    (["simulate", "--speed", "1000", "--torque", "100", "--config", "{d}/plain.yaml", "-o", "{d}/plain.yaml"],
+     ["-o", "plain.yaml", "same file as --config"]),
+    (["replay", "{d}/rig.mcap", "-o", "{d}/plain.yaml", "--config", "{d}/plain.yaml"], ["-o", "same file as --config"]),
+    (["stiffness", "--config", "{d}/plain.yaml", "--plot", "{d}/plain.yaml"], ["--plot", "same file as --config"]),
     (["report", "--torque-step", "-1"], ["--torque-step", "-1"]),
     # config files and edits
     (["modes", "--config", "{d}/nope.yaml"], ["nope.yaml", "does not exist"]),

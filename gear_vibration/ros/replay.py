@@ -189,7 +189,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     wall0 = _time.perf_counter()
     report = ReplayReport(output=str(output_path))
     # Outputs never destroy inputs; everything that can be refused is refused before any work.
-    check_distinct({"the input": input_path}, {"-o": output_path, "--rrd": rrd_path})
+    check_distinct({"the input": input_path, "--config": config_path}, {"-o": output_path, "--rrd": rrd_path})
     check_writable(output_path, "-o")
     if rrd_path:
         check_writable(rrd_path, "--rrd")
