@@ -33,7 +33,7 @@ def _files(room: str | None = None):
     return sorted(root.rglob("*.py"))
 
 
-@pytest.mark.parametrize("names, room", [(ROS_MODULES, "ros"), ({"mcap", "mcap_ros2", "rerun"}, "io")])
+@pytest.mark.parametrize("names, room", [(ROS_MODULES, "ros"), ({"mcap", "mcap_ros2", "rerun", "rosbags"}, "io")])
 def test_only_its_room_imports_a_library(names, room):
     offenders = {str(f.relative_to(PACKAGE)): sorted(_imports(f) & names)
                  for f in _files() if f.relative_to(PACKAGE).parts[0] != room and _imports(f) & names}

@@ -247,3 +247,21 @@ def test_output_cut_off_by_head_is_no_traceback():
     run = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert "Traceback" not in run.stderr and "BrokenPipe" not in run.stderr, run.stderr
     assert run.stdout.startswith("linearized")
+
+
+def test_the_python_api_checks_the_node_parameters_ranges():
+    """replay(..., block_rate=-40) and the node's parameters share one set of limits."""
+    from gear_vibration.config import ConfigError
+    from gear_vibration.twin.settings import TwinSettings, check_parameter
+
+    assert check_parameter("block_rate", 100) == 100.0 and isinstance(check_parameter("block_rate", 100), float)
+    assert check_parameter("mesh_orders", 5.0) == 5 and isinstance(check_parameter("mesh_orders", 5.0), int)
+    for name, value, words in [("block_rate", -40.0, "allowed 5.0 .. 200.0"), ("block_rate", True, "a number"),
+                               ("max_hold", float("nan"), "finite"), ("gap", "wait", "hold or restart"),
+                               ("relief", 3, "a string")]:
+        with pytest.raises(ConfigError, match=f"parameter {name} = .*{words}"):
+            check_parameter(name, value)
+    with pytest.raises(ConfigError, match="parameter block_rate = -40.0"):
+        TwinSettings.defaults(block_rate=-40.0)
+    with pytest.raises(ConfigError, match="parameter max_speed = 60000.0"):
+        TwinSettings.defaults(max_speed=60000.0 * 3.141592653589793 / 30)
