@@ -233,8 +233,12 @@ def test_node_refuses_bad_parameters_in_one_line(tmp_path):
     ]
     if os.geteuid() != 0:  # root writes anywhere: the permission case only means something for a user
         cases.append((f"mcap_path:={tmp_path / 'ro' / 'twin.mcap'}", "not writable"))
+    cases = [(["-p", arg], words) for arg, words in cases] + [
+        (["--params-file", str(tmp_path / "none.yaml")], "Couldn't parse params file"),
+        (["-p", "block_rate"], "Couldn't parse parameter override rule: '-p block_rate'"),
+    ]
     for arg, words in cases:
-        run = _cli(["node", "--ros-args", "-p", arg], env=env)
+        run = _cli(["node", "--ros-args", *arg], env=env)
         assert run.returncode == 2, (arg, run.stderr[-2000:])
         assert "Traceback" not in run.stderr, run.stderr
         refusal = [line for line in run.stderr.splitlines() if "refusing to start" in line]

@@ -24,6 +24,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.serialization import serialize_message
@@ -310,7 +311,15 @@ def main(argv=None) -> int:
     # The twin's thread runs the kernel with the GIL released; let it take the GIL back
     # quickly from the executor's callbacks instead of waiting out the 5 ms default.
     sys.setswitchinterval(2e-4)
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except _rclpy.RCLError as exc:
+        # a --ros-args rule rcl cannot parse (a missing params file, `-p name` without a value)
+        if "Couldn't parse" not in str(exc):
+            raise
+        reason = str(exc).removeprefix("failed to initialize rcl: ").split(", at /")[0]
+        print(f"gear_vibration node: refusing to start: {reason}", file=sys.stderr, flush=True)
+        return 2
     # Ctrl-C and SIGTERM end the spin loop; the files are then closed in order.
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
