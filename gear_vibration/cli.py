@@ -342,7 +342,7 @@ def main(argv=None) -> int:
     except SystemExit as exc:  # argparse: --help (0) or a refused argument (2, already said)
         return exc.code if isinstance(exc.code, int) else EXIT_USER
     except UserError as exc:
-        print(f"{prog}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"{prog}: error: {' '.join(str(exc).strip().splitlines())}", file=sys.stderr)
         return EXIT_USER
     except NothingProduced as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
