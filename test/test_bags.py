@@ -7,6 +7,7 @@ folders are written by the ``rosbags`` package, an independent implementation of
 """
 
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -165,3 +166,31 @@ def test_a_split_rosbag2_folder_replays_like_the_same_data_in_one_mcap(storage, 
         shutil.copy(folder / "split_0.db3", lone)
         part = replay(lone, tmp_path / "lone_out.mcap", **kw)
         assert 0 < part.blocks < one.blocks
+
+
+def test_a_day_long_gap_costs_no_simulation(tmp_path):
+    """Under the default --gap hold, a day without input is held for max_hold (5 s), then the
+    twin waits and restarts at the next input: blocks for 1 + 5 + 1 s, not for a day."""
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64
+
+    from gear_vibration.io.bag import QOS_BEST_EFFORT, Rosbag2McapWriter
+
+    bag = Rosbag2McapWriter(tmp_path / "gap.mcap")
+    for topic in INPUTS:
+        bag.add_topic(topic, "std_msgs/msg/Float64", QOS_BEST_EFFORT)
+    t0 = 1_700_000_000 * 10**9
+    for start in (0, 86400 * 10**9):
+        for k in range(200):  # 1 s at 200 Hz
+            ns = t0 + start + k * 5_000_000
+            bag.write("/rig/speed", serialize_message(Float64(data=2000.0)), ns)
+            bag.write("/rig/torque", serialize_message(Float64(data=1000.0)), ns + 1000)
+    bag.close()
+    t = time.monotonic()
+    report = replay(tmp_path / "gap.mcap", tmp_path / "o.mcap", speed=Source.parse("/rig/speed"),
+                    torque=Source.parse("/rig/torque"), progress=False)
+    assert time.monotonic() - t < 60
+    assert (report.gaps, report.hold_limits, report.restarts) == (1, 1, 1)
+    block = 1 / 40
+    # 1 s of input, held up to 5 s after the last one, then 1 s more (and a block past it)
+    assert (1.0 + 5.0 + 1.0) / block - 4 <= report.blocks <= (1.0 + 5.0 + 1.0) / block + 4
