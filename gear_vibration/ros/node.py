@@ -22,7 +22,7 @@ from pathlib import Path
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -48,13 +48,19 @@ DEFAULT_PARAMS = DEFAULT_NODE_PARAMS
 
 
 def _descriptor(name: str, param: Parameter) -> ParameterDescriptor:
-    """Dynamically typed, so that ``block_rate:=100`` (an integer) reaches our own check, which
-    takes it as 100.0 and refuses a bad value in one line; the range is in the description.
-    Read-only: the twin reads its parameters once, at start-up."""
-    description = param.description
+    """What ``ros2 param describe`` shows: description, range, read-only (the twin reads its
+    parameters once, at start-up). Dynamically typed, so that ``block_rate:=100`` (an
+    integer for a real number) is not refused by rclpy: it is applied after our own check
+    (:func:`~gear_vibration.twin.settings.check_parameter`), which takes it as 100.0 and
+    refuses a bad value in one line."""
+    d = ParameterDescriptor(name=name, description=param.description, dynamic_typing=True, read_only=True)
     if param.limits is not None:
-        description += f"; allowed {param.limits[0]} .. {param.limits[1]}"
-    return ParameterDescriptor(name=name, description=description, dynamic_typing=True, read_only=True)
+        lo, hi = param.limits
+        if isinstance(lo, int) and isinstance(hi, int):
+            d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    return d
 
 
 class TwinNode(Node):
@@ -70,8 +76,10 @@ class TwinNode(Node):
         defaults = node_parameters()
         self.p = {}
         for name, param in PARAMETERS.items():
-            self.declare_parameter(name, defaults[name], _descriptor(name, param))
+            # declared untyped and unranged, checked by us, then described in full
+            self.declare_parameter(name, defaults[name], ParameterDescriptor(name=name, dynamic_typing=True))
             self.p[name] = check_parameter(name, self.get_parameter(name).value)
+            self.set_descriptor(name, _descriptor(name, param))
         settings = TwinSettings.from_parameters(self.p)
         cfg = load_config(self.p["config_file"] or None)
         self.pair = GearPair.from_config(cfg, settings.relief)

@@ -26,7 +26,7 @@ def profile_value(profile: str, t: float, start: float, speed: float, ramp: floa
     return start + (speed - start) * min(max(t / ramp, 0.0), 1.0)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> Parser:
     p = Parser(prog="gear-vibration rig", description=__doc__.splitlines()[0])
     p.add_argument("--profile", choices=["runup", "constant"], default="runup")
     p.add_argument("--start", type=number(0.0, 30000.0, unit="r/min"), default=0.0, help="speed at t = 0, r/min (runup)")
