@@ -204,26 +204,33 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     twin, timeline = build_twin(pair, settings)
 
     # A node recording to the same file holds its lock: refused, not overwritten.
-    locks = [PathLock(p, name) for name, p in (("-o", output_path), ("--rrd", rrd_path))
-             if p and is_regular_target(Path(p))]
-    targets = [AtomicOutput(output_path)] + ([AtomicOutput(rrd_path)] if rrd_path else [])
+    locks, targets = [], []
     try:
-        bag = Rosbag2McapWriter(targets[0].path)
-    except OSError as exc:
+        for name, p in (("-o", output_path), ("--rrd", rrd_path)):
+            if p and is_regular_target(Path(p)):
+                locks.append(PathLock(p, name))
+        targets = [AtomicOutput(output_path)] + ([AtomicOutput(rrd_path)] if rrd_path else [])
+        try:
+            bag = Rosbag2McapWriter(targets[0].path)
+        except OSError as exc:
+            raise OutputError(f"cannot write -o {output_path}: {exc.strerror or exc}") from None
+        pred_topic, summ_topic = "/gear_vibration/prediction", "/gear_vibration/summary"
+        bag.add_topic(pred_topic, PREDICTION_TYPE, QOS_RELIABLE)
+        bag.add_topic(summ_topic, SUMMARY_TYPE, QOS_RELIABLE)
+        for t in {speed.topic, torque.topic}:
+            rt = topics[t]
+            bag.add_topic(t, rt.type_name, rt.qos, definition=rt.definition, hash_string=rt.hash_string or "unknown")
+        rerun = None
+        if rrd_path:
+            from ..io.rerun_log import RerunLog
+
+            rerun = RerunLog("gear_vibration_replay", targets[1].path)
+    except BaseException:
+        for target in targets:
+            target.discard()
         for lock in locks:
             lock.release()
-        raise OutputError(f"cannot write -o {output_path}: {exc.strerror or exc}") from None
-    pred_topic, summ_topic = "/gear_vibration/prediction", "/gear_vibration/summary"
-    bag.add_topic(pred_topic, PREDICTION_TYPE, QOS_RELIABLE)
-    bag.add_topic(summ_topic, SUMMARY_TYPE, QOS_RELIABLE)
-    for t in {speed.topic, torque.topic}:
-        rt = topics[t]
-        bag.add_topic(t, rt.type_name, rt.qos, definition=rt.definition, hash_string=rt.hash_string or "unknown")
-    rerun = None
-    if rrd_path:
-        from ..io.rerun_log import RerunLog
-
-        rerun = RerunLog("gear_vibration_replay", targets[1].path)
+        raise
 
     out: queue.Queue = queue.Queue(maxsize=256)
     failure: list[BaseException] = []  # the writer's exception, if it failed
