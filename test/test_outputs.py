@@ -208,3 +208,13 @@ def test_bag_recover_makes_a_killed_nodes_recording_read_whole(tmp_path):
 
     assert os.path.exists(str(mcap) + ".lock")  # a stale lock file, but no lock
     PathLock(mcap, "mcap_path").release()
+
+
+def test_a_replay_that_fails_leaves_nothing_under_the_final_name(long_bag, small_disk, capsys):
+    """Disk full on a real file system (a 384 KiB tmpfs): exit 1, and neither the target nor
+    the temporary file beside it is left behind."""
+    target = small_disk / "replayed.mcap"
+    code = main(["replay", str(long_bag), "-o", str(target), "-q"])
+    err = capsys.readouterr().err
+    assert code == 1 and f"cannot write -o {target}: No space left on device" in err, err
+    assert sorted(p.name for p in small_disk.iterdir()) == []
