@@ -21,8 +21,10 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from .errors import UserError
 
-class ClusterError(RuntimeError):
+
+class ClusterError(UserError):
     """The scheduler could not be reached or refused us; the message says which and why."""
 
 
