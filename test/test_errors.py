@@ -61,8 +61,9 @@ BAD = [
     (["replay", "{d}/nope.mcap", "-o", "{t}/o.mcap"], ["nope.mcap", "does not exist", "allowed"]),
     (["replay", "{d}/empty.mcap", "-o", "{t}/o.mcap"], ["empty.mcap", "empty", "allowed"]),
     (["replay", "{d}/text.mcap", "-o", "{t}/o.mcap"], ["text.mcap", "not an MCAP file", "allowed"]),
-    (["replay", "{d}/folder", "-o", "{t}/o.mcap"], ["folder", "without metadata.yaml", "allowed"]),
-    (["replay", "{d}/rig.mcap", "-o", "{d}/folder"], ["-o", "folder", "is a folder"]),
+    # a folder is a bag folder (metadata.yaml) or a folder of recordings (replayed at fleet scale)
+    (["replay", "{d}/folder", "-o", "{t}/o.mcap"], ["folder", "holds no .mcap file and no bag folder"]),
+    (["replay", "{d}/rig.mcap", "-o", "{d}/folder"], ["-o", "folder", "already exists and is not empty"]),
     (["replay", "{d}/rig.mcap", "-o", "/proc/none/o.mcap"], ["-o", "/proc/none/o.mcap", "cannot create"]),
     # replay: values
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--block-rate", "0"], ["--block-rate", "0", ">= 5", "200"]),

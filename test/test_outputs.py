@@ -70,7 +70,7 @@ def test_ctrl_c_during_a_replay_leaves_a_file_the_default_reader_reads_whole(lon
     deadline = time.time() + 60
     partial = []
     while time.time() < deadline and not partial:  # the replay is writing (beside the target)
-        partial = [p for p in tmp_path.glob(".interrupted.mcap.*.partial") if p.stat().st_size > 100_000]
+        partial = [p for p in tmp_path.glob(".interrupted.*.partial.mcap") if p.stat().st_size > 100_000]
         time.sleep(0.1)
     assert partial, proc.stderr.read() if proc.poll() is not None else "no output after 60 s"
     proc.send_signal(signal.SIGINT)

@@ -129,18 +129,20 @@ def type_hash(type_name: str) -> str:
 METADATA_VERSION = 8  # rosbag2_storage::BagMetadata::version in Jazzy (0.26)
 
 
-def bag_layout(path) -> tuple[Path, Path | None]:
+def bag_layout(path, name: str | None = None) -> tuple[Path, Path | None]:
     """(the .mcap file to write, the bag folder or None) for an output ``path``.
 
-    ``X.mcap``: the single file X.mcap. Anything else: the bag folder X holding X_0.mcap.
+    ``X.mcap``: the single file X.mcap. Anything else: the bag folder X holding X_0.mcap
+    (``name``_0.mcap when the folder is written under a temporary name and renamed to
+    ``name`` at the end).
     """
     path = Path(path)
-    if path.suffix == ".mcap":
-        return path, None
+    if path.suffix == ".mcap" or (path.exists() and not path.is_dir() and not path.is_file()):
+        return path, None  # (a device such as /dev/full, or a FIFO: one stream)
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise UserError(f"bag folder {path} already exists and is not empty: name a new folder "
                           f"(or a path ending in .mcap for a single file)")
-    return path / f"{path.name}_0.mcap", path
+    return path / f"{name or path.name}_0.mcap", path
 
 
 @dataclass
@@ -161,18 +163,20 @@ class Rosbag2McapWriter:
     path : output; ``*.mcap``: that file (its folder is created); otherwise a new bag folder
         (see :func:`bag_layout`). After construction ``path`` is the .mcap file and
         ``folder`` the bag folder (None for the single-file form).
+    name : the bag folder's final name, when ``path`` is a temporary one renamed at the end.
     chunk_size : bytes of messages per chunk.
     flush_interval : seconds after which a partly filled chunk is written out anyway.
     """
 
     path: Path
+    name: str | None = None
     chunk_size: int = 256 * 1024
     flush_interval: float = 1.0
     _topics: dict = field(default_factory=dict)
     _schemas: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        self.path, self.folder = bag_layout(self.path)
+        self.path, self.folder = bag_layout(self.path, self.name)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+import shutil
 import stat
 from pathlib import Path
 
@@ -61,11 +62,19 @@ def check_distinct(inputs: dict, outputs: dict) -> None:
                                 "each output needs its own file")
 
 
-def check_writable(path, what: str) -> Path:
-    """Refuse (UserError, naming ``what``) a path that cannot be written: a folder, a folder
-    that cannot be created, or one without write permission. Creates the parent folder."""
+def check_writable(path, what: str, bag: bool = False) -> Path:
+    """Refuse (UserError, naming ``what``) a path that cannot be written: a folder (for a
+    ``bag`` output: a folder that is not empty, see io.bag.bag_layout), a folder that cannot be
+    created, or one without write permission. Creates the parent folder."""
     path = Path(path)
-    if path.is_dir():
+    if bag:
+        from .bag import bag_layout
+
+        try:
+            bag_layout(path)  # a bag folder that exists and is not empty is refused there
+        except UserError as exc:
+            raise UserError(f"{what} = {str(path)!r}: {exc}") from None
+    elif path.is_dir():
         raise UserError(f"{what} = {str(path)!r} is a folder: allowed a file path")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -91,7 +100,9 @@ class AtomicOutput:
     def __init__(self, target):
         self.target = Path(target)
         if is_regular_target(self.target):
-            self.path = self.target.with_name(f".{self.target.name}.{os.getpid()}.partial")
+            # the same suffix: a writer that picks its form by the name (.mcap: a file, none:
+            # a bag folder) picks the target's
+            self.path = self.target.with_name(f".{self.target.stem}.{os.getpid()}.partial{self.target.suffix}")
         else:
             self.path = self.target  # /dev/full, a FIFO: written in place
         self.done = False
@@ -104,10 +115,13 @@ class AtomicOutput:
 
     def discard(self) -> None:
         if self.path != self.target and not self.done:
-            try:
-                self.path.unlink()
-            except FileNotFoundError:
-                pass
+            if self.path.is_dir():
+                shutil.rmtree(self.path, ignore_errors=True)
+            else:
+                try:
+                    self.path.unlink()
+                except FileNotFoundError:
+                    pass
         self.done = True
 
 

@@ -36,7 +36,8 @@ def expand_inputs(specs) -> list[Path]:
             if m.is_dir() and not (m / "metadata.yaml").exists():
                 inner = sorted(p for p in m.iterdir() if p.suffix == ".mcap" or (p / "metadata.yaml").exists())
                 if not inner:
-                    raise BagError(f"input folder {m}: holds no .mcap file and no bag folder")
+                    raise BagError(f"input folder {m}: holds no .mcap file and no bag folder (allowed: a rosbag2 "
+                                   "bag folder with metadata.yaml, or a folder of recordings)")
                 found += inner
             elif m.exists():
                 found.append(m)

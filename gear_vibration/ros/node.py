@@ -100,7 +100,7 @@ class TwinNode(Node):
         try:
             for name in ("mcap_path", "rrd_path"):
                 if self.p[name]:
-                    check_writable(self.p[name], f"parameter {name}")
+                    check_writable(self.p[name], f"parameter {name}", bag=name == "mcap_path")
                     self.locks.append(PathLock(self.p[name], f"parameter {name}"))
         except UserError:
             self._release_locks()

@@ -214,7 +214,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     report = ReplayReport(output=str(output_path))
     # Outputs never destroy inputs; everything that can be refused is refused before any work.
     check_distinct({"the input": input_path, "--config": config_path}, {"-o": output_path, "--rrd": rrd_path})
-    check_writable(output_path, "-o")
+    check_writable(output_path, "-o", bag=True)
     if rrd_path:
         check_writable(rrd_path, "--rrd")
     reader = open_bag(input_path)
@@ -235,7 +235,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 locks.append(PathLock(p, name))
         targets = [AtomicOutput(output_path)] + ([AtomicOutput(rrd_path)] if rrd_path else [])
         try:
-            bag = Rosbag2McapWriter(targets[0].path)
+            bag = Rosbag2McapWriter(targets[0].path, name=Path(output_path).name)
         except OSError as exc:
             raise OutputError(f"cannot write -o {output_path}: {exc.strerror or exc}") from None
         pred_topic, summ_topic = "/gear_vibration/prediction", "/gear_vibration/summary"
