@@ -24,12 +24,13 @@ from numba import njit
 
 from .layout import (
     ACOS_C1, ACOS_C2, ACOS_C3, ALPHA_REF, ALPHA_T, BACKLASH, BLOWUP, CB1, CB2, CD, COS_AT, COS_REF,
-    CR1, CR2, ECC1, ECC2, GYRO, INV_ALPHA_T, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2, INV_M1, INV_M2,
-    INV_PITCH1, INV_RB1, INV_RB2, IZ1, IZ2, KB1, KB2, KR1, KR2, K_CONST, MESH_MASS, MESH_ROLL_START,
-    MESH_SHIFT, MESH_XI, NMESH, NOUT, NSTATE, OUT_BACKLASH, OUT_CASE, OUT_CENTER, OUT_DEFLECTION,
-    OUT_DTE, OUT_FORCE, OUT_PRESSURE, OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2,
+    CR1, CR2, ECC1, ECC2, GYRO, GYRO_STANDARD, GYRO_STUDY, INV_ALPHA_T, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,
+    INV_M1, INV_M2, INV_PITCH1, INV_RB1, INV_RB2, IZ1, IZ2, KB1, KB2, KR1, KR2, K_CONST, MESH_MASS,
+    MESH_ROLL_START, MESH_SHIFT, MESH_XI, NMESH, NOUT, NQ, NSTATE, OUT_BACKLASH, OUT_CASE, OUT_CENTER,
+    OUT_DEFLECTION, OUT_DTE, OUT_FORCE, OUT_PRESSURE, OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2,
     RIGID_INV_MASS, RIGID_W1, RIGID_W2, ROLL_END, ROLL_REF, SIN_AT, STATUS_BLOWUP, STATUS_OK, TAU,
-    TIP2_REACH, WRAP1,
+    TIP2_REACH, TX1, TX2, TY1, TY2, TZ1, TZ2, VTX1, VTX2, VTY1, VTY2, VTZ1, VTZ2, VX1, VX2, VY1, VY2,
+    WRAP1, X1, X2, Y1, Y2,
 )
 from .mesh import (
     MAX_PAIRS, contact_case, load_sharing, pairs_in_contact, small_deflection_stiffness,
@@ -87,36 +88,21 @@ def nominal_rotation(angle1, P, rot):
     rot[2], rot[3] = math.cos(a2), math.sin(a2)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
-def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zone, dydt, mesh):
-    """Right-hand side dy/dt of the 20-state system; fills ``mesh`` with the mesh outputs.
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
+    """Dynamic centre distance, pressure angle, position angle and backlash (MODEL.md §2).
 
-    angle1, speed1, accel1: gear 1's nominal rotation (rad), speed (rad/s) and angular
-    acceleration (rad/s^2); rot: see :func:`nominal_rotation` at angle1; torque1: input
-    torque T1 (N m).
+    From the geometric centres (bearing centre plus eccentricity at the total angles, whose
+    cos/sin are c_i, s_i, spinning at spin_i rad/s). Returns (L (m), cos and sin of the
+    centre line's angle, cos and sin of the dynamic pressure angle alpha, alpha (rad),
+    gamma (rad), b~ (m), db~/dt (m/s), dL/dthz1 and dL/dthz2 (m/rad)).
     """
-    x1, y1, tx1, ty1, tz1 = y[0], y[1], y[2], y[3], y[4]
-    x2, y2, tx2, ty2, tz2 = y[5], y[6], y[7], y[8], y[9]
-    vx1, vy1, vtx1, vty1, vtz1 = y[10], y[11], y[12], y[13], y[14]
-    vx2, vy2, vtx2, vty2, vtz2 = y[15], y[16], y[17], y[18], y[19]
-
-    ratio = P[RATIO]
     e1, e2 = P[ECC1], P[ECC2]
-    rb1, rb2 = P[RB1], P[RB2]
-    rbsum = rb1 + rb2
-    tau = P[TAU]
-
-    # Total angles, counter-clockwise: gear 2 turns clockwise at speed1 * z1/z2.
-    w1 = speed1 + vtz1
-    w2 = -speed1 * ratio + vtz2
-    c1, s1 = _rotate(rot[0], rot[1], tz1)
-    c2, s2 = _rotate(rot[2], rot[3], tz2)
-
-    # Geometric centres: dynamic centre distance, pressure angle, position angle, backlash.
-    u = P[CD] + x2 - x1 + e2 * c2 - e1 * c1
-    v = y2 - y1 + e2 * s2 - e1 * s1
-    du = vx2 - vx1 - e2 * w2 * s2 + e1 * w1 * s1
-    dv = vy2 - vy1 + e2 * w2 * c2 - e1 * w1 * c1
+    rbsum = P[RB1] + P[RB2]
+    u = P[CD] + y[X2] - y[X1] + e2 * c2 - e1 * c1
+    v = y[Y2] - y[Y1] + e2 * s2 - e1 * s1
+    du = y[VX2] - y[VX1] - e2 * spin2 * s2 + e1 * spin1 * s1
+    dv = y[VY2] - y[VY1] + e2 * spin2 * c2 - e1 * spin1 * c1
     L = math.sqrt(u * u + v * v)
     inv_L = 1.0 / L
     cg, sg = u * inv_L, v * inv_L
@@ -132,19 +118,43 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zo
     # dL/dthz_i through the eccentric geometric centres
     dL_tz1 = e1 * (cg * s1 - sg * c1)
     dL_tz2 = e2 * (sg * c2 - cg * s2)
+    return L, cg, sg, cos_a, sin_a, alpha, gamma, backlash, dbacklash, dL_tz1, dL_tz2
 
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _transmission_error(y, P):
+    """Delta (m) and dDelta/dt (m/s): the approach of the flanks along the line of action,
+    from the middle of the gap (MODEL.md §4; the centre-line part is in b~, module docstring)."""
     ca0, sa0 = P[COS_AT], P[SIN_AT]
-    dte = (y1 - y2) * ca0 + rb1 * tz1 + rb2 * tz2 + tau * ((ty1 - ty2) * sa0 - (tx1 - tx2) * ca0)
-    ddte = (vy1 - vy2) * ca0 + rb1 * vtz1 + rb2 * vtz2 + tau * ((vty1 - vty2) * sa0 - (vtx1 - vtx2) * ca0)
+    rb1, rb2, tau = P[RB1], P[RB2], P[TAU]
+    dte = ((y[Y1] - y[Y2]) * ca0 + rb1 * y[TZ1] + rb2 * y[TZ2]
+           + tau * ((y[TY1] - y[TY2]) * sa0 - (y[TX1] - y[TX2]) * ca0))
+    ddte = ((y[VY1] - y[VY2]) * ca0 + rb1 * y[VTZ1] + rb2 * y[VTZ2]
+            + tau * ((y[VTY1] - y[VTY2]) * sa0 - (y[VTX1] - y[VTX2]) * ca0))
+    return dte, ddte
 
-    # Mesh position: nominal rotation plus the roll shift of the moving line of action,
-    # Phi - Phi_ref with Phi = alpha - gamma.
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _mesh_position(angle1, L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone):
+    """Where the mesh is (MODEL.md §3, README "Mesh position"): fills the pairs in contact.
+
+    Returns (roll shift Phi - Phi_ref with Phi = alpha - gamma (rad), gear 1 roll at the
+    start of action for the current centre distance (rad), number of pairs in contact).
+    """
     shift = (alpha - P[ALPHA_T]) - gamma
     roll_newest = P[ROLL_REF] + wrap_positive(angle1 + shift, P[PITCH1], P[INV_PITCH1])
     roll_start = (L * sin_a - P[TIP2_REACH]) * P[INV_RB1]
-    n = pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone)
+    n_pairs = pairs_in_contact(roll_newest, roll_start, P, table, k_pairs, relief, zone)
+    return shift, roll_start, n_pairs
 
-    # Dead-zone force law with load sharing (MODEL.md §4).
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _mesh_force(dte, ddte, backlash, dbacklash, P, k_pairs, relief, zone, n_pairs):
+    """Dead-zone force law with load sharing (MODEL.md §4).
+
+    Returns (F_m (N), k~ (N/m), contact case (signed, 0 none), side (+1 drive, -1 back,
+    0 in the gap), elastic deflection f (m)).
+    """
     side = 0.0
     f = 0.0
     df = 0.0
@@ -158,14 +168,86 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zo
         df = ddte + dbacklash
     force = 0.0
     case = 0.0
-    elastic = side * load_sharing(side * f, k, relief, n) if side != 0.0 else 0.0
+    elastic = side * load_sharing(side * f, k_pairs, relief, n_pairs) if side != 0.0 else 0.0
     if elastic != 0.0:
         stiffness = elastic / f
         damping = P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
         force = elastic + damping * df
-        case = side * contact_case(n, zone)
+        case = side * contact_case(n_pairs, zone)
     else:  # no contact: report the stiffness the mesh would have at first touch
-        stiffness = small_deflection_stiffness(k, relief, n)
+        stiffness = small_deflection_stiffness(k_pairs, relief, n_pairs)
+    return force, stiffness, case, side, f
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, P):
+    """Generalized mesh forces Q_k = -F_m df/dq_k, df/dq = dDelta/dq - side db~/dL dL/dq
+    (MODEL.md §5, "Signs"), in the order of the coordinates x1..thz2."""
+    ca0, sa0 = P[COS_AT], P[SIN_AT]
+    tau = P[TAU]
+    fs = force * side * sin_a
+    qx1 = -fs * cg
+    qx2 = fs * cg
+    qy1 = -force * ca0 - fs * sg
+    qy2 = force * ca0 + fs * sg
+    qtx1 = force * tau * ca0
+    qtx2 = -qtx1
+    qty1 = -force * tau * sa0
+    qty2 = -qty1
+    qtz1 = -force * P[RB1] + fs * dL_tz1
+    qtz2 = -force * P[RB2] + fs * dL_tz2
+    return qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _support_loads(y, P):
+    """Bearing and rocking support forces (N, N m) on each gear, to be subtracted from Q
+    (MODEL.md §5, K_i q_i + C_i dq_i/dt; diagonal supports): x1, y1, thx1, thy1, x2, ..."""
+    return (P[KB1] * y[X1] + P[CB1] * y[VX1], P[KB1] * y[Y1] + P[CB1] * y[VY1],
+            P[KR1] * y[TX1] + P[CR1] * y[VTX1], P[KR1] * y[TY1] + P[CR1] * y[VTY1],
+            P[KB2] * y[X2] + P[CB2] * y[VX2], P[KB2] * y[Y2] + P[CB2] * y[VY2],
+            P[KR2] * y[TX2] + P[CR2] * y[VTX2], P[KR2] * y[TY2] + P[CR2] * y[VTY2])
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _gyroscopic_moments(y, spin1, spin2, P):
+    """Gyroscopic moments (N m) to be subtracted from Q_thx1, Q_thy1, Q_thx2, Q_thy2 (MODEL.md §5).
+
+    Standard rotor form: +Iz Omega dthy/dt in the thx equation, -Iz Omega dthx/dt in the thy
+    equation; the study's form acts on each rocking rate like damping (with |Omega|).
+    """
+    gyro = P[GYRO]
+    if gyro == GYRO_STANDARD:
+        return (P[IZ1] * spin1 * y[VTY1], -P[IZ1] * spin1 * y[VTX1],
+                P[IZ2] * spin2 * y[VTY2], -P[IZ2] * spin2 * y[VTX2])
+    if gyro == GYRO_STUDY:
+        return (P[IZ1] * abs(spin1) * y[VTX1], P[IZ1] * abs(spin1) * y[VTY1],
+                P[IZ2] * abs(spin2) * y[VTX2], P[IZ2] * abs(spin2) * y[VTY2])
+    return 0.0, 0.0, 0.0, 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, relief, zone, dydt, mesh):
+    """Right-hand side dy/dt of the 20-state system; fills ``mesh`` with the mesh outputs.
+
+    angle1, speed1, accel1: gear 1's nominal rotation (rad), speed (rad/s) and angular
+    acceleration (rad/s^2); rot: see :func:`nominal_rotation` at angle1; torque1: input
+    torque T1 (N m). k_pairs, relief, zone: scratch of MAX_PAIRS for the pairs in contact.
+    """
+    ratio = P[RATIO]
+    e1, e2 = P[ECC1], P[ECC2]
+
+    # Total angles, counter-clockwise: gear 2 turns clockwise at speed1 * z1/z2.
+    spin1 = speed1 + y[VTZ1]
+    spin2 = -speed1 * ratio + y[VTZ2]
+    c1, s1 = _rotate(rot[0], rot[1], y[TZ1])
+    c2, s2 = _rotate(rot[2], rot[3], y[TZ2])
+
+    L, cg, sg, cos_a, sin_a, alpha, gamma, backlash, dbacklash, dL_tz1, dL_tz2 = _centre_geometry(
+        y, c1, s1, c2, s2, spin1, spin2, P)
+    dte, ddte = _transmission_error(y, P)
+    shift, roll_start, n_pairs = _mesh_position(angle1, L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone)
+    force, stiffness, case, side, f = _mesh_force(dte, ddte, backlash, dbacklash, P, k_pairs, relief, zone, n_pairs)
 
     mesh[OUT_FORCE] = force
     mesh[OUT_DTE] = dte
@@ -178,63 +260,44 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zo
     mesh[MESH_SHIFT] = shift
     mesh[MESH_ROLL_START] = roll_start
 
-    # Generalized mesh forces -F df/dq (df/dq = dDelta/dq - side db~/dL dL/dq).
-    fs = force * side * sin_a
-    qx1 = -fs * cg
-    qx2 = fs * cg
-    qy1 = -force * ca0 - fs * sg
-    qy2 = force * ca0 + fs * sg
-    qtx1 = force * tau * ca0
-    qtx2 = -qtx1
-    qty1 = -force * tau * sa0
-    qty2 = -qty1
-    qtz1 = -force * rb1 + fs * dL_tz1 + torque1
-    qtz2 = -force * rb2 + fs * dL_tz2 + load_torque(torque1, accel1, P)
+    # Generalized forces: mesh, input and load torques, supports, gyroscopic moments (§5).
+    qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2 = _mesh_loads(
+        force, side, sin_a, cg, sg, dL_tz1, dL_tz2, P)
+    qtz1 += torque1
+    qtz2 += load_torque(torque1, accel1, P)
+    sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads(y, P)
+    qx1 -= sx1
+    qy1 -= sy1
+    qx2 -= sx2
+    qy2 -= sy2
+    qtx1 -= stx1
+    qty1 -= sty1
+    qtx2 -= stx2
+    qty2 -= sty2
+    gx1, gy1, gx2, gy2 = _gyroscopic_moments(y, spin1, spin2, P)
+    qtx1 -= gx1
+    qty1 -= gy1
+    qtx2 -= gx2
+    qty2 -= gy2
 
-    # Supports.
-    qx1 -= P[KB1] * x1 + P[CB1] * vx1
-    qy1 -= P[KB1] * y1 + P[CB1] * vy1
-    qx2 -= P[KB2] * x2 + P[CB2] * vx2
-    qy2 -= P[KB2] * y2 + P[CB2] * vy2
-    qtx1 -= P[KR1] * tx1 + P[CR1] * vtx1
-    qty1 -= P[KR1] * ty1 + P[CR1] * vty1
-    qtx2 -= P[KR2] * tx2 + P[CR2] * vtx2
-    qty2 -= P[KR2] * ty2 + P[CR2] * vty2
-
-    # Gyroscopic moments: standard rotor form couples the rocking rates; the study's form
-    # acts on each rate like damping (with the spin magnitude).
-    gyro = P[GYRO]
-    if gyro == 1.0:
-        qtx1 -= P[IZ1] * w1 * vty1
-        qty1 += P[IZ1] * w1 * vtx1
-        qtx2 -= P[IZ2] * w2 * vty2
-        qty2 += P[IZ2] * w2 * vtx2
-    elif gyro == 2.0:
-        qtx1 -= P[IZ1] * abs(w1) * vtx1
-        qty1 -= P[IZ1] * abs(w1) * vty1
-        qtx2 -= P[IZ2] * abs(w2) * vtx2
-        qty2 -= P[IZ2] * abs(w2) * vty2
-
-    # x, y, thz of each gear are coupled through the eccentric mass: exact solution of the
-    # 3x3 mass system (Schur complement on the diagonal lateral block).
-    acc_n1 = accel1
-    acc_n2 = -accel1 * ratio
+    # x, y, thz of each gear are coupled through the eccentric mass (§5): exact solution of
+    # the 3x3 mass system (Schur complement on the diagonal lateral block).
     ddphi1 = (qtz1 + e1 * (qx1 * s1 - qy1 * c1)) * P[INV_IZ1]
     ddphi2 = (qtz2 + e2 * (qx2 * s2 - qy2 * c2)) * P[INV_IZ2]
 
-    for i in range(10):
-        dydt[i] = y[10 + i]
+    for i in range(NQ):
+        dydt[i] = y[NQ + i]
     im1, im2 = P[INV_M1], P[INV_M2]
-    dydt[10] = qx1 * im1 + e1 * (w1 * w1 * c1 + ddphi1 * s1)
-    dydt[11] = qy1 * im1 + e1 * (w1 * w1 * s1 - ddphi1 * c1)
-    dydt[12] = qtx1 * P[INV_IR1]
-    dydt[13] = qty1 * P[INV_IR1]
-    dydt[14] = ddphi1 - acc_n1
-    dydt[15] = qx2 * im2 + e2 * (w2 * w2 * c2 + ddphi2 * s2)
-    dydt[16] = qy2 * im2 + e2 * (w2 * w2 * s2 - ddphi2 * c2)
-    dydt[17] = qtx2 * P[INV_IR2]
-    dydt[18] = qty2 * P[INV_IR2]
-    dydt[19] = ddphi2 - acc_n2
+    dydt[VX1] = qx1 * im1 + e1 * (spin1 * spin1 * c1 + ddphi1 * s1)
+    dydt[VY1] = qy1 * im1 + e1 * (spin1 * spin1 * s1 - ddphi1 * c1)
+    dydt[VTX1] = qtx1 * P[INV_IR1]
+    dydt[VTY1] = qty1 * P[INV_IR1]
+    dydt[VTZ1] = ddphi1 - accel1  # the vibratory angle: total less the nominal acceleration
+    dydt[VX2] = qx2 * im2 + e2 * (spin2 * spin2 * c2 + ddphi2 * s2)
+    dydt[VY2] = qy2 * im2 + e2 * (spin2 * spin2 * s2 - ddphi2 * c2)
+    dydt[VTX2] = qtx2 * P[INV_IR2]
+    dydt[VTY2] = qty2 * P[INV_IR2]
+    dydt[VTZ2] = ddphi2 + accel1 * ratio
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
@@ -254,19 +317,20 @@ def _knot(values, segment, position, inv_spacing):
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
 def _remove_rigid_rotation(y, P):
-    """Project out the torsional rigid-body mode (thz1/rb1, -thz2/rb2), mass-weighted.
+    """Project out the torsional rigid-body mode (thz1/rb1, -thz2/rb2), mass-weighted (§5).
 
     The mode has no stiffness, and the nominal rotation is imposed, so its position only
     accumulates round-off; removing it leaves Delta unchanged and keeps hours of online
     running from drifting.
     """
-    # With w_i = I_i / rb_i, the rigid-body coordinate is r = (w1 thz1 - w2 thz2) / (w1/rb1 + w2/rb2).
-    w1, w2, inv_mass = P[RIGID_W1], P[RIGID_W2], P[RIGID_INV_MASS]
+    # With weight_i = I_i / rb_i, the rigid-body coordinate is
+    # r = (weight1 thz1 - weight2 thz2) / (weight1/rb1 + weight2/rb2).
+    weight1, weight2, inv_mass = P[RIGID_W1], P[RIGID_W2], P[RIGID_INV_MASS]
     inv_rb1, inv_rb2 = P[INV_RB1], P[INV_RB2]
-    for j in (4, 14):
-        r = (w1 * y[j] - w2 * y[j + 5]) * inv_mass
-        y[j] -= r * inv_rb1
-        y[j + 5] += r * inv_rb2
+    for j1, j2 in ((TZ1, TZ2), (VTZ1, VTZ2)):  # the angles, then their rates
+        r = (weight1 * y[j1] - weight2 * y[j2]) * inv_mass
+        y[j1] -= r * inv_rb1
+        y[j2] += r * inv_rb2
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
@@ -276,39 +340,60 @@ def _advance_rotation(rot_a, d1, ratio, rot_out):
     rot_out[2], rot_out[3] = _rotate(rot_a[2], rot_a[3], -d1 * ratio)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
-def _rk4(y, angle, rot, w0, w1, t0, t1, h, k1, P, table, ws):
-    """One classical RK4 step of length h (s) from y (in place), k1 = f(y) given.
+# Scratch layout of run_block's ``work`` (float64): the start offset of each array.
+WORK_PAIR_K = 0                                # stiffness of the pairs in contact (N/m)
+WORK_PAIR_RELIEF = WORK_PAIR_K + MAX_PAIRS     # their relief (m)
+WORK_PAIR_ZONE = WORK_PAIR_RELIEF + MAX_PAIRS  # their relief zone codes
+WORK_STAGE1 = WORK_PAIR_ZONE + MAX_PAIRS       # RK4 stage slopes k1..k4 (NSTATE each)
+WORK_STAGE2 = WORK_STAGE1 + NSTATE
+WORK_STAGE3 = WORK_STAGE2 + NSTATE
+WORK_STAGE4 = WORK_STAGE3 + NSTATE
+WORK_TRIAL = WORK_STAGE4 + NSTATE              # the state at which a stage is evaluated
+WORK_LAST = WORK_TRIAL + NSTATE                # the last good state (blow-up recovery)
+WORK_MESH = WORK_LAST + NSTATE                 # mesh outputs and internal mesh values
+WORK_ROT = WORK_MESH + NMESH                   # cos/sin of the nominal angles: step start,
+WORK_ROT_MID = WORK_ROT + 4                    # mid-step,
+WORK_ROT_END = WORK_ROT_MID + 4                # step end
+WORK_SIZE = WORK_ROT_END + 4                   # float64 scratch run_block needs
 
-    Speed is linear from w0 to w1 over the step (so the nominal rotation is its exact
-    integral) and torque from t0 to t1. ``ws`` is scratch (see run_block).
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, stage1, P, table, ws):
+    """One classical RK4 step of length h (s) from y (in place), stage1 = f(y) given.
+
+    Speed is linear from speed_a to speed_b (rad/s) over the step (so the nominal rotation is
+    its exact integral) and torque from torque_a to torque_b (N m). ``ws`` is scratch (see
+    run_block).
     """
-    k, relief, zone = ws[0], ws[1], ws[2]
-    k2, k3, k4, tmp, mesh = ws[3], ws[4], ws[5], ws[6], ws[7]
-    rot_m, rot_b = ws[8], ws[9]
+    k_pairs, relief, zone = ws[0], ws[1], ws[2]
+    stage2, stage3, stage4, trial, mesh = ws[3], ws[4], ws[5], ws[6], ws[7]
+    rot_mid, rot_end = ws[8], ws[9]
     ratio = P[RATIO]
-    acc = (w1 - w0) / h
-    w_m = 0.5 * (w0 + w1)
-    t_m = 0.5 * (t0 + t1)
-    d_m = 0.5 * h * w0 + 0.125 * h * (w1 - w0)
-    d_b = 0.5 * h * (w0 + w1)
-    _advance_rotation(rot, d_m, ratio, rot_m)
-    _advance_rotation(rot, d_b, ratio, rot_b)
+    accel = (speed_b - speed_a) / h
+    speed_mid = 0.5 * (speed_a + speed_b)
+    torque_mid = 0.5 * (torque_a + torque_b)
+    advance_mid = 0.5 * h * speed_a + 0.125 * h * (speed_b - speed_a)
+    advance_end = 0.5 * h * (speed_a + speed_b)
+    _advance_rotation(rot, advance_mid, ratio, rot_mid)
+    _advance_rotation(rot, advance_end, ratio, rot_end)
     n = y.shape[0]
     for i in range(n):
-        tmp[i] = y[i] + 0.5 * h * k1[i]
-    derivatives(tmp, angle + d_m, rot_m, w_m, acc, t_m, P, table, k, relief, zone, k2, mesh)
+        trial[i] = y[i] + 0.5 * h * stage1[i]
+    derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
+                stage2, mesh)
     for i in range(n):
-        tmp[i] = y[i] + 0.5 * h * k2[i]
-    derivatives(tmp, angle + d_m, rot_m, w_m, acc, t_m, P, table, k, relief, zone, k3, mesh)
+        trial[i] = y[i] + 0.5 * h * stage2[i]
+    derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
+                stage3, mesh)
     for i in range(n):
-        tmp[i] = y[i] + h * k3[i]
-    derivatives(tmp, angle + d_b, rot_b, w1, acc, t1, P, table, k, relief, zone, k4, mesh)
+        trial[i] = y[i] + h * stage3[i]
+    derivatives(trial, angle + advance_end, rot_end, speed_b, accel, torque_b, P, table, k_pairs, relief, zone,
+                stage4, mesh)
     for i in range(n):
-        y[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        y[i] += h / 6.0 * (stage1[i] + 2.0 * stage2[i] + 2.0 * stage3[i] + stage4[i])
     for i in range(4):
-        rot[i] = rot_b[i]
-    return angle + d_b
+        rot[i] = rot_end[i]
+    return angle + advance_end
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
@@ -324,19 +409,56 @@ def _next_event(phase_a, phase_b, event, pitch, inv_pitch):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _time_to_angle(delta, w0, w1, h):
-    """Time (s) after which the nominal angle has advanced ``delta``, speed linear w0 -> w1 over h."""
-    acc = (w1 - w0) / h
-    if abs(acc * h) <= 1e-9 * max(abs(w0), 1e-300):
-        return delta / w0
-    disc = w0 * w0 + 2.0 * acc * delta
+def _time_to_angle(delta, speed_a, speed_b, h):
+    """Time (s) after which the nominal angle has advanced ``delta``, speed linear speed_a -> speed_b over h."""
+    accel = (speed_b - speed_a) / h
+    if abs(accel * h) <= 1e-9 * max(abs(speed_a), 1e-300):
+        return delta / speed_a
+    disc = speed_a * speed_a + 2.0 * accel * delta
     root = math.sqrt(disc) if disc > 0.0 else 0.0
-    if w0 < 0.0:
+    if speed_a < 0.0:
         root = -root
-    return 2.0 * delta / (w0 + root)  # the stable form of (-w0 + root) / acc
+    return 2.0 * delta / (speed_a + root)  # the stable form of (-speed_a + root) / accel
 
 
-WORK_SIZE = 3 * MAX_PAIRS + 6 * NSTATE + NMESH + 12  # float64 scratch run_block needs
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _mesh_event_split(angle1, mesh, speed_a, speed_b, dt, P):
+    """Time (s) into the step at which a tooth pair enters or leaves contact, or NaN.
+
+    Located from the nominal rotation and the line of action's current shift (``mesh`` of
+    the step's start). Events within 1e-3 dt of either end are not split (NaN).
+    """
+    pitch = P[PITCH1]
+    inv_pitch = P[INV_PITCH1]
+    phase = angle1 + mesh[MESH_SHIFT]
+    advance = 0.5 * dt * (speed_a + speed_b)
+    entry = _next_event(phase, phase + advance, mesh[MESH_ROLL_START] - P[ROLL_REF], pitch, inv_pitch)
+    leave = _next_event(phase, phase + advance, P[ROLL_END] - P[ROLL_REF] - pitch, pitch, inv_pitch)
+    first = entry
+    if math.isnan(first) or (not math.isnan(leave) and abs(leave - phase) < abs(first - phase)):
+        first = leave
+    if math.isnan(first):
+        return math.nan
+    split = _time_to_angle(first - phase, speed_a, speed_b, dt)
+    if not (split > 1e-3 * dt and split < (1.0 - 1e-3) * dt):
+        return math.nan
+    return split
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _blown_up(y, P):
+    """True when the state is non-finite, or its torsional DTE or a bearing displacement
+    exceeds P[BLOWUP] (m)."""
+    total = 0.0
+    for i in range(NSTATE):
+        total += y[i]
+    if not math.isfinite(total):  # a NaN or inf anywhere makes the sum non-finite
+        return True
+    limit = P[BLOWUP]
+    torsion = P[RB1] * y[TZ1] + P[RB2] * y[TZ2]
+    if abs(torsion) > limit or abs(y[X1]) > limit or abs(y[Y1]) > limit:
+        return True
+    return abs(y[X2]) > limit or abs(y[Y2]) > limit
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
@@ -347,102 +469,70 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     uniformly spaced steps, n_steps / (len - 1) apart (one value: constant); they are linear
     between knots, and the nominal rotation is their exact integral. The sines of the
     nominal rotation are re-evaluated exactly every ``resync`` steps (a block: one call of
-    several blocks then computes exactly what one call per block computes). Every ``stride``-th step the mesh outputs of
-    the new state go into a row of ``out`` (shape (>= n_steps // stride, NOUT)); ``work``
-    is float64 scratch of WORK_SIZE.
+    several blocks then computes exactly what one call per block computes). Every
+    ``stride``-th step the mesh outputs of the new state go into a row of ``out`` (shape
+    (>= n_steps // stride, NOUT)); ``work`` is float64 scratch of WORK_SIZE.
 
     Mesh events: a tooth pair entering or leaving contact makes the stiffness jump, which
     RK4 only integrates to first order when the jump falls inside a step. A step that
-    contains one is split at the event (located from the nominal rotation and the line of
-    action's current shift), so the grid of output samples stays regular.
+    contains one is split at the event (:func:`_mesh_event_split`), so the grid of output
+    samples stays regular.
 
     Returns (status, steps_done, rows_written, angle1): STATUS_OK, or STATUS_BLOWUP when the
     state became non-finite or its DTE or a displacement exceeded P[BLOWUP]; then ``y``
     holds the last good state and angle1 its nominal angle.
     """
-    k = work[0:MAX_PAIRS]
-    relief = work[MAX_PAIRS:2 * MAX_PAIRS]
-    zone = work[2 * MAX_PAIRS:3 * MAX_PAIRS]
-    b = 3 * MAX_PAIRS
-    k1 = work[b:b + NSTATE]
-    k2 = work[b + NSTATE:b + 2 * NSTATE]
-    k3 = work[b + 2 * NSTATE:b + 3 * NSTATE]
-    k4 = work[b + 3 * NSTATE:b + 4 * NSTATE]
-    tmp = work[b + 4 * NSTATE:b + 5 * NSTATE]
-    last = work[b + 5 * NSTATE:b + 6 * NSTATE]
-    b += 6 * NSTATE
-    mesh = work[b:b + NMESH]
-    rot = work[b + NMESH:b + NMESH + 4]
-    rot_m = work[b + NMESH + 4:b + NMESH + 8]
-    rot_b = work[b + NMESH + 8:b + NMESH + 12]
-    ws = (k, relief, zone, k2, k3, k4, tmp, mesh, rot_m, rot_b)
-    limit = P[BLOWUP]
+    k_pairs = work[WORK_PAIR_K:WORK_PAIR_RELIEF]
+    relief = work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE]
+    zone = work[WORK_PAIR_ZONE:WORK_STAGE1]
+    stage1 = work[WORK_STAGE1:WORK_STAGE2]
+    trial = work[WORK_TRIAL:WORK_LAST]
+    last = work[WORK_LAST:WORK_MESH]
+    mesh = work[WORK_MESH:WORK_ROT]
+    rot = work[WORK_ROT:WORK_ROT_MID]
+    ws = (k_pairs, relief, zone, work[WORK_STAGE2:WORK_STAGE3], work[WORK_STAGE3:WORK_STAGE4],
+          work[WORK_STAGE4:WORK_TRIAL], trial, mesh, work[WORK_ROT_MID:WORK_ROT_END], work[WORK_ROT_END:WORK_SIZE])
     wrap = P[WRAP1]
     inv_wrap = 1.0 / wrap
-    pitch = P[PITCH1]
-    inv_pitch = P[INV_PITCH1]
     n_knots = max(speed_knots.shape[0], torque_knots.shape[0])
     spacing = n_steps // (n_knots - 1) if n_knots > 1 else n_steps
     inv_spacing = 1.0 / spacing
     inv_dt = 1.0 / dt
-    exit_phase = P[ROLL_END] - P[ROLL_REF] - pitch
-    events = P[K_CONST] <= 0.0
-    rb1, rb2 = P[RB1], P[RB2]
+    events = P[K_CONST] <= 0.0  # a constant mesh stiffness has no events
     rows = 0
     pending = False
     nominal_rotation(angle1, P, rot)
     seg_a, pos_a = 0, 0  # knot interval and steps into it, kept without integer division
     for step in range(n_steps):
         seg_b, pos_b = (seg_a, pos_a + 1) if pos_a + 1 < spacing else (seg_a + 1, 0)
-        w_a = _knot(speed_knots, seg_a, pos_a, inv_spacing)
-        w_b = _knot(speed_knots, seg_b, pos_b, inv_spacing)
-        t_a = _knot(torque_knots, seg_a, pos_a, inv_spacing)
-        t_b = _knot(torque_knots, seg_b, pos_b, inv_spacing)
+        speed_a = _knot(speed_knots, seg_a, pos_a, inv_spacing)
+        speed_b = _knot(speed_knots, seg_b, pos_b, inv_spacing)
+        torque_a = _knot(torque_knots, seg_a, pos_a, inv_spacing)
+        torque_b = _knot(torque_knots, seg_b, pos_b, inv_spacing)
         seg_a, pos_a = seg_b, pos_b
         for i in range(NSTATE):
             last[i] = y[i]
-        acc = (w_b - w_a) * inv_dt
-        derivatives(y, angle1, rot, w_a, acc, t_a, P, table, k, relief, zone, k1, mesh)
+        accel = (speed_b - speed_a) * inv_dt
+        derivatives(y, angle1, rot, speed_a, accel, torque_a, P, table, k_pairs, relief, zone, stage1, mesh)
         if pending:
             for c in range(NOUT):
                 out[rows, c] = mesh[c]
             rows += 1
             pending = False
 
-        split = math.nan
-        if events:
-            phase = angle1 + mesh[MESH_SHIFT]
-            advance = 0.5 * dt * (w_a + w_b)
-            entry = _next_event(phase, phase + advance, mesh[MESH_ROLL_START] - P[ROLL_REF], pitch, inv_pitch)
-            leave = _next_event(phase, phase + advance, exit_phase, pitch, inv_pitch)
-            first = entry
-            if math.isnan(first) or (not math.isnan(leave) and abs(leave - phase) < abs(first - phase)):
-                first = leave
-            if not math.isnan(first):
-                split = _time_to_angle(first - phase, w_a, w_b, dt)
-                if not (split > 1e-3 * dt and split < (1.0 - 1e-3) * dt):
-                    split = math.nan
+        split = _mesh_event_split(angle1, mesh, speed_a, speed_b, dt, P) if events else math.nan
         if math.isnan(split):
-            angle = _rk4(y, angle1, rot, w_a, w_b, t_a, t_b, dt, k1, P, table, ws)
+            angle = _rk4(y, angle1, rot, speed_a, speed_b, torque_a, torque_b, dt, stage1, P, table, ws)
         else:
             frac = split / dt
-            w_s = w_a + (w_b - w_a) * frac
-            t_s = t_a + (t_b - t_a) * frac
-            angle = _rk4(y, angle1, rot, w_a, w_s, t_a, t_s, split, k1, P, table, ws)
-            derivatives(y, angle, rot, w_s, acc, t_s, P, table, k, relief, zone, k1, mesh)
-            angle = _rk4(y, angle, rot, w_s, w_b, t_s, t_b, dt - split, k1, P, table, ws)
+            speed_s = speed_a + (speed_b - speed_a) * frac
+            torque_s = torque_a + (torque_b - torque_a) * frac
+            angle = _rk4(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, split, stage1, P, table, ws)
+            derivatives(y, angle, rot, speed_s, accel, torque_s, P, table, k_pairs, relief, zone, stage1, mesh)
+            angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, dt - split, stage1, P, table, ws)
         _remove_rigid_rotation(y, P)
 
-        total = 0.0
-        for i in range(NSTATE):
-            total += y[i]
-        bad = not math.isfinite(total)  # a NaN or inf anywhere makes the sum non-finite
-        torsion = rb1 * y[4] + rb2 * y[9]
-        if abs(torsion) > limit or abs(y[0]) > limit or abs(y[1]) > limit:
-            bad = True
-        if abs(y[5]) > limit or abs(y[6]) > limit:
-            bad = True
-        if bad:
+        if _blown_up(y, P):
             for i in range(NSTATE):
                 y[i] = last[i]
             return STATUS_BLOWUP, step, rows, angle1
@@ -455,7 +545,8 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
         # (outputs do not depend on the input rates), so it is written from there.
         pending = (step + 1) % stride == 0 and rows < out.shape[0]
     if pending:
-        derivatives(y, angle1, rot, speed_knots[-1], 0.0, torque_knots[-1], P, table, k, relief, zone, tmp, mesh)
+        derivatives(y, angle1, rot, speed_knots[-1], 0.0, torque_knots[-1], P, table, k_pairs, relief, zone, trial,
+                    mesh)
         for c in range(NOUT):
             out[rows, c] = mesh[c]
         rows += 1

@@ -11,6 +11,8 @@ lets the kernel stay free of Python objects.
 # counter-clockwise positive: thz1 along gear 1's rotation, thz2 against gear 2's.
 X1, Y1, TX1, TY1, TZ1, X2, Y2, TX2, TY2, TZ2 = range(10)
 NQ = 10
+# ... and their rates, dq/dt, in the second half of the state.
+VX1, VY1, VTX1, VTY1, VTZ1, VX2, VY2, VTX2, VTY2, VTZ2 = range(NQ, 2 * NQ)
 NSTATE = 20
 
 # Parameter vector P.
@@ -32,7 +34,7 @@ NSTATE = 20
     CR1, CR2,          # rocking damping (N m s/rad)
     MESH_XI,           # mesh damping ratio
     MESH_MASS,         # m1 m2 / (m1 + m2) (kg), in the mesh damping
-    GYRO,              # 0 none, 1 standard (rotor), 2 study form
+    GYRO,              # gyroscopic form: GYRO_NONE, GYRO_STANDARD or GYRO_STUDY (below)
     RATIO,             # z1 / z2
     PITCH1,            # 2 pi / z1 (rad)
     ROLL_REF,          # gear 1 roll at the start of action, reference geometry (rad)
@@ -57,6 +59,12 @@ NSTATE = 20
     INV_RB1, INV_RB2,
     NPARAM,
 ) = range(61)
+
+# Gyroscopic forms (P[GYRO]): none; the standard rotor form, which couples the rocking rates;
+# the study's form, which acts on each rocking rate like damping (MODEL.md §5, README).
+GYRO_NONE = 0.0
+GYRO_STANDARD = 1.0
+GYRO_STUDY = 2.0
 
 # Output channels, one row per recorded sample.
 (

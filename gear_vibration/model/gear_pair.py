@@ -22,7 +22,7 @@ from ..core.mesh import MAX_PAIRS
 from .geometry import GearGeometry, involute
 from .stiffness import StiffnessTable, tabulate_pair_stiffness
 
-GYRO_CODES = {"none": 0.0, "standard": 1.0, "study": 2.0}
+GYRO_CODES = {"none": lay.GYRO_NONE, "standard": lay.GYRO_STANDARD, "study": lay.GYRO_STUDY}
 BLOWUP_LIMIT = 0.01  # m: a DTE or bearing displacement of 10 mm is no longer a gear mesh
 
 
@@ -228,10 +228,10 @@ class GearPair:
         w1 = speed
         for base, iz, spin in ((0, p[lay.IZ1], w1), (5, p[lay.IZ2], -w1 * p[lay.RATIO])):
             tx, ty = base + 2, base + 3
-            if p[lay.GYRO] == 1.0:
+            if p[lay.GYRO] == lay.GYRO_STANDARD:
                 G[tx, ty] += iz * spin
                 G[ty, tx] -= iz * spin
-            elif p[lay.GYRO] == 2.0:
+            elif p[lay.GYRO] == lay.GYRO_STUDY:
                 G[tx, tx] += iz * abs(spin)
                 G[ty, ty] += iz * abs(spin)
         return M, C, G, K
