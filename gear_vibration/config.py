@@ -126,6 +126,7 @@ class SupportConfig(_Strict):
 
 class MeshConfig(_Strict):
     damping_ratio: Annotated[float, Field(ge=0.0, le=0.5)]
+    damping_form: Literal["constant", "study"] = "constant"
     gyroscopic: Literal["standard", "study", "none"] = "standard"
 
 

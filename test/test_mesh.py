@@ -136,7 +136,8 @@ def test_back_side_contact_is_reported_negative(designs):
     y[lay.TZ1] = -(backlash + 30e-6) / p[lay.RB1]
     out = np.empty(lay.NMESH)
     rot = np.empty(4)
-    angle = u - (pair.geometry.working_pressure_angle - p[lay.ALPHA_T])
+    # the back flanks have their own phase (README, "Back flanks"): put their newest pair at u
+    angle = p[lay.BACK_PHASE] + (pair.geometry.working_pressure_angle - p[lay.ALPHA_T]) - u
     nominal_rotation(angle, p, rot)
     derivatives(y, angle, rot, 0.0, 0.0, 0.0, p, pair.table.values, np.empty(4), np.empty(4), np.empty(4),
                 np.empty(lay.NSTATE), out)

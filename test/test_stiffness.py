@@ -26,13 +26,48 @@ def iso_6336_mesh_stiffness(z1, z2, module, face_width, pressure_angle, contact_
     return c_gamma_alpha * (face_width * 1e3) * 1e6  # N/(mm um) * mm -> N/m
 
 
-def test_mean_mesh_stiffness_within_25_percent_of_iso(config, pair):
+def test_mean_mesh_stiffness_within_10_percent_of_iso(config, pair):
+    """The PE model with gear 1's root-to-base segment gives 19.5 N/(mm um) against ISO's
+    20.8 (-6 %); ISO's method B is itself an empirical fit, so 10 % is the honest bound."""
     gp = config.gear_pair
     geo = pair.geometry
     iso = iso_6336_mesh_stiffness(geo.z1, geo.z2, geo.module, gp.face_width, gp.pressure_angle, geo.contact_ratio)
     assert 4e8 < iso < 6e8  # ~20 N/(mm um) * 24 mm: the order MODEL.md quotes
     mean = pair.mean_mesh_stiffness()
-    assert mean == pytest.approx(iso, rel=0.25)
+    assert mean == pytest.approx(iso, rel=0.10)
+
+
+def test_root_to_base_segment_adds_a_short_cantilevers_compliance(config, pair):
+    """Gear 1's root circle lies 1.17 mm below its base circle (MODEL.md §7): that segment adds
+    the compliance of a short cantilever piece, which a one-point estimate at the base
+    circle section (moment, shear and axial force there, length r_b - r_f along the centre
+    line) gives to within a few per cent; it costs the pair about 3 % of its stiffness."""
+    gp, geo = config.gear_pair, pair.geometry
+    assert geo.rf1 < geo.rb1 and geo.rb1 - geo.rf1 == pytest.approx(1.17e-3, abs=0.01e-3)
+    common = dict(pressure_angle=gp.pressure_angle, face_width=gp.face_width, youngs_modulus=gp.youngs_modulus,
+                  poisson_ratio=gp.poisson_ratio, bore_radius=gp.bore_to_root_ratio * geo.rf1)
+    E, B, nu = gp.youngs_modulus, gp.face_width, gp.poisson_ratio
+    alpha2 = math.pi / (2 * geo.z1) + math.tan(gp.pressure_angle) - gp.pressure_angle
+    for roll in np.linspace(geo.roll_start, geo.roll_end, 5):
+        with_seg = tooth_compliance(geo.z1, geo.rb1, geo.rf1, roll, **common)
+        without = tooth_compliance(geo.z1, geo.rb1, geo.rf1, roll, root_segment=False, **common)
+        added = with_seg.total - without.total
+        # one-point estimate: section at mid-segment, load point on the involute at ``roll``
+        a1 = roll - alpha2
+        r_c = geo.rb1 * math.hypot(1.0, roll)
+        polar = alpha2 - (math.tan(math.atan(roll)) - math.atan(roll))
+        y_c, h_c = r_c * math.cos(polar), r_c * math.sin(polar)
+        length = (geo.rb1 - geo.rf1) * math.cos(alpha2)
+        x_mid = 0.5 * (geo.rb1 + geo.rf1) * math.cos(alpha2)
+        h = x_mid * math.tan(alpha2)
+        area, inertia = 2 * h * B, (2 * h) ** 3 * B / 12
+        moment = math.cos(a1) * (y_c - x_mid) - math.sin(a1) * h_c
+        estimate = length * (moment**2 / (E * inertia) + 1.2 * math.cos(a1) ** 2 / (E / (2 * (1 + nu)) * area)
+                             + math.sin(a1) ** 2 / (E * area))
+        assert added == pytest.approx(estimate, rel=0.03)
+    k_with = np.mean([pair_stiffness(geo, gp, r) for r in np.linspace(geo.roll_start, geo.roll_end, 21)])
+    k_without = np.mean([pair_stiffness(geo, gp, r, root_segment=False) for r in np.linspace(geo.roll_start, geo.roll_end, 21)])
+    assert 0.02 < 1 - k_with / k_without < 0.05
 
 
 def test_single_pair_stiffness_is_of_iso_single_pair_order(config, pair):

@@ -4,15 +4,23 @@ The equations are MODEL.md §5 with the sign conventions of ``layout``. The mesh
 through one potential, V = 1/2 k~ f(b~, Delta)^2, and every mesh force projection is its
 gradient, Q_k = -F_m df/dq_k (MODEL.md §5, "Signs"):
 
-* Delta = (y1 - y2) cos(alpha_t) + rb1 thz1 + rb2 thz2
-          + tau [(thy1 - thy2) sin(alpha_t) - (thx1 - thx2) cos(alpha_t)],
-  the approach of the flanks along the line of action from the middle of the gap;
+* Delta = (y1 - y2 + e1 sin phi1 - e2 sin phi2) cos(alpha_t) + rb1 thz1 + rb2 thz2
+          - tau (thx1 - thx2) cos(alpha_t),
+  the approach of the flanks along the line of action from the middle of the gap: the
+  geometric centres' motion across the centre line, eccentricity included (MODEL.md §7.3),
+  the torsion, and the rocking about x that moves the load point (at tau from mid-face)
+  across the centre line;
 * the motion along the centre line enters through the dynamic centre distance L, hence the
   dynamic backlash b~(L) (MODEL.md §2), with db~/dL = sin(alpha): a separation of the
   centres opens the gap on both flanks, and the mesh force pushes the centres apart on
-  either flank. MODEL.md's Delta also holds (x1 - x2) sin(Phi); with b~(L) that would count
-  the centre-line motion twice and pull the centres together in back-side contact, so it
-  is left out here (README, model section).
+  either flank. L is taken at the load point, so the rocking about y, which moves it along
+  the centre line by tau (thy2 - thy1), is in L too (MODEL.md §7, smaller items).
+  MODEL.md's Delta also holds (x1 - x2) sin(Phi); with b~(L) that would count the
+  centre-line motion twice and pull the centres together in back-side contact, so it is
+  left out here (README, model section).
+* A flank only pushes (MODEL.md §7.1): the force k~ f + c df/dt is clipped to >= 0 on the
+  drive flanks and <= 0 on the back flanks; where the clip acts the flanks are parting,
+  and the sample counts as separation (contact case 0).
 
 The kernel imports nothing but numba and math, allocates nothing in its step loop
 and is driven through :func:`run_block`.
@@ -26,7 +34,7 @@ from .layout import (
     ACOS_C1, ACOS_C2, ACOS_C3, ALPHA_REF, ALPHA_T, BACKLASH, BLOWUP, CB1, CB2, CD, COS_AT, COS_REF,
     CR1, CR2, ECC1, ECC2, GYRO, GYRO_STANDARD, GYRO_STUDY, INV_ALPHA_T, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,
     INV_M1, INV_M2, INV_PITCH1, INV_RB1, INV_RB2, IZ1, IZ2, KB1, KB2, KR1, KR2, K_CONST, MESH_MASS,
-    MESH_ROLL_START, MESH_SHIFT, MESH_XI, NMESH, NOUT, NQ, NSTATE, OUT_BACKLASH, OUT_CASE, OUT_CENTER,
+    MESH_DIRECTION, MESH_PHASE, MESH_ROLL_START, MESH_XI, N_DAMPING, OUT_ATE, OUT_BEARING_X1, OUT_BEARING_X2, OUT_BEARING_Y1, OUT_BEARING_Y2, BACK_PHASE, DAMPING_FORM, DAMPING_STUDY, DAMPING_TABLE, INV_DAMPING_TORQUE_STEP, NMESH, NOUT, NQ, NSTATE, OUT_BACKLASH, OUT_CASE, OUT_CENTER,
     OUT_DEFLECTION, OUT_DTE, OUT_FORCE, OUT_PRESSURE, OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2,
     RIGID_INV_MASS, RIGID_W1, RIGID_W2, ROLL_END, ROLL_REF, SIN_AT, STATUS_BLOWUP, STATUS_OK, TAU,
     TIP2_REACH, TX1, TX2, TY1, TY2, TZ1, TZ2, VTX1, VTX2, VTY1, VTY2, VTZ1, VTZ2, VX1, VX2, VY1, VY2,
@@ -99,9 +107,11 @@ def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
     """
     e1, e2 = P[ECC1], P[ECC2]
     rbsum = P[RB1] + P[RB2]
-    u = P[CD] + y[X2] - y[X1] + e2 * c2 - e1 * c1
+    tau = P[TAU]
+    # along the centre line at the load point: the rocking about y moves it by tau thy
+    u = P[CD] + y[X2] - y[X1] + e2 * c2 - e1 * c1 - tau * (y[TY1] - y[TY2])
     v = y[Y2] - y[Y1] + e2 * s2 - e1 * s1
-    du = y[VX2] - y[VX1] - e2 * spin2 * s2 + e1 * spin1 * s1
+    du = y[VX2] - y[VX1] - e2 * spin2 * s2 + e1 * spin1 * s1 - tau * (y[VTY1] - y[VTY2])
     dv = y[VY2] - y[VY1] + e2 * spin2 * c2 - e1 * spin1 * c1
     L = math.sqrt(u * u + v * v)
     inv_L = 1.0 / L
@@ -122,68 +132,100 @@ def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _transmission_error(y, P):
+def _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P):
     """Delta (m) and dDelta/dt (m/s): the approach of the flanks along the line of action,
-    from the middle of the gap (MODEL.md §4; the centre-line part is in b~, module docstring)."""
-    ca0, sa0 = P[COS_AT], P[SIN_AT]
+    from the middle of the gap (MODEL.md §4, §7.3; the centre-line part is in b~, module
+    docstring). c_i, s_i: cos/sin of the total angles, spin_i their rates (rad/s)."""
+    ca0 = P[COS_AT]
     rb1, rb2, tau = P[RB1], P[RB2], P[TAU]
-    dte = ((y[Y1] - y[Y2]) * ca0 + rb1 * y[TZ1] + rb2 * y[TZ2]
-           + tau * ((y[TY1] - y[TY2]) * sa0 - (y[TX1] - y[TX2]) * ca0))
-    ddte = ((y[VY1] - y[VY2]) * ca0 + rb1 * y[VTZ1] + rb2 * y[VTZ2]
-            + tau * ((y[VTY1] - y[VTY2]) * sa0 - (y[VTX1] - y[VTX2]) * ca0))
+    e1, e2 = P[ECC1], P[ECC2]
+    across = y[Y1] - y[Y2] + e1 * s1 - e2 * s2 - tau * (y[TX1] - y[TX2])
+    d_across = y[VY1] - y[VY2] + e1 * spin1 * c1 - e2 * spin2 * c2 - tau * (y[VTX1] - y[VTX2])
+    dte = across * ca0 + rb1 * y[TZ1] + rb2 * y[TZ2]
+    ddte = d_across * ca0 + rb1 * y[VTZ1] + rb2 * y[VTZ2]
     return dte, ddte
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_position(angle1, L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone):
+def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone):
     """Where the mesh is (MODEL.md §3, README "Mesh position"): fills the pairs in contact.
 
-    Returns (roll shift Phi - Phi_ref with Phi = alpha - gamma (rad), gear 1 roll at the
-    start of action for the current centre distance (rad), number of pairs in contact).
+    Drive flanks: gear 1's roll of the newest pair is ROLL_REF + angle1 + (Phi - Phi_ref),
+    Phi = alpha - gamma. Back flanks (``back``) mesh along the other line of action, the
+    mirror image about the centre line (Phi_b = alpha + gamma), and their contact point
+    moves against the rotation: roll = ROLL_REF + BACK_PHASE - angle1 + (alpha - alpha_t)
+    + gamma (README "Back flanks"). Symmetric teeth: the same stiffness table and reliefs.
+
+    Returns (phase: the roll less ROLL_REF, unwrapped (rad); its direction d(phase)/d(angle1);
+    gear 1 roll at the start of action for the current centre distance (rad); number of
+    pairs in contact).
     """
-    shift = (alpha - P[ALPHA_T]) - gamma
-    roll_newest = P[ROLL_REF] + wrap_positive(angle1 + shift, P[PITCH1], P[INV_PITCH1])
+    if back:
+        phase = P[BACK_PHASE] - angle1 + (alpha - P[ALPHA_T]) + gamma
+        direction = -1.0
+    else:
+        phase = angle1 + ((alpha - P[ALPHA_T]) - gamma)
+        direction = 1.0
+    roll_newest = P[ROLL_REF] + wrap_positive(phase, P[PITCH1], P[INV_PITCH1])
     roll_start = (L * sin_a - P[TIP2_REACH]) * P[INV_RB1]
     n_pairs = pairs_in_contact(roll_newest, roll_start, P, table, k_pairs, relief, zone)
-    return shift, roll_start, n_pairs
+    return phase, direction, roll_start, n_pairs
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_force(dte, ddte, backlash, dbacklash, P, k_pairs, relief, zone, n_pairs):
-    """Dead-zone force law with load sharing (MODEL.md §4).
+def _mesh_damping(stiffness, torque1, P):
+    """Mesh damping coefficient c (N s/m) (MODEL.md §7.2, layout DAMPING_*).
 
-    Returns (F_m (N), k~ (N/m), contact case (signed, 0 none), side (+1 drive, -1 back,
-    0 in the gap), elastic deflection f (m)).
+    Constant form: c_m = 2 zeta_m sqrt(kbar m_e) from the table over |T1| (linear between
+    its points, constant beyond its end); study form: xi sqrt(k~ m1 m2 / (m1 + m2)).
     """
-    side = 0.0
-    f = 0.0
-    df = 0.0
+    if P[DAMPING_FORM] == DAMPING_STUDY:
+        return P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
+    u = abs(torque1) * P[INV_DAMPING_TORQUE_STEP]
+    if u >= N_DAMPING - 1:
+        return P[DAMPING_TABLE + N_DAMPING - 1]
+    i = int(u)
+    w = u - i
+    return P[DAMPING_TABLE + i] * (1.0 - w) + P[DAMPING_TABLE + i + 1] * w
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _flank_deflection(dte, ddte, backlash, dbacklash):
+    """Which flanks close the gap (side +1 drive, -1 back, 0 none), the elastic deflection
+    f(b~, Delta) (m) and its rate (m/s) (MODEL.md §4, dead zone of half-width b~)."""
     if dte > backlash:
-        side = 1.0
-        f = dte - backlash
-        df = ddte - dbacklash
-    elif dte < -backlash:
-        side = -1.0
-        f = dte + backlash
-        df = ddte + dbacklash
+        return 1.0, dte - backlash, ddte - dbacklash
+    if dte < -backlash:
+        return -1.0, dte + backlash, ddte + dbacklash
+    return 0.0, 0.0, 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs):
+    """Force law with load sharing (MODEL.md §4), flanks that only push (§7.1).
+
+    Returns (F_m (N), k~ (N/m), contact case (signed, 0: no contact or flanks parting)).
+    """
     force = 0.0
     case = 0.0
     elastic = side * load_sharing(side * f, k_pairs, relief, n_pairs) if side != 0.0 else 0.0
     if elastic != 0.0:
         stiffness = elastic / f
-        damping = P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
-        force = elastic + damping * df
-        case = side * contact_case(n_pairs, zone)
+        force = elastic + _mesh_damping(stiffness, torque1, P) * df
+        if force * side > 0.0:
+            case = side * contact_case(n_pairs, zone)
+        else:  # the damping would pull the parting flanks together: they separate
+            force = 0.0
     else:  # no contact: report the stiffness the mesh would have at first touch
         stiffness = small_deflection_stiffness(k_pairs, relief, n_pairs)
-    return force, stiffness, case, side, f
+    return force, stiffness, case
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, P):
+def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P):
     """Generalized mesh forces Q_k = -F_m df/dq_k, df/dq = dDelta/dq - side db~/dL dL/dq
     (MODEL.md §5, "Signs"), in the order of the coordinates x1..thz2."""
-    ca0, sa0 = P[COS_AT], P[SIN_AT]
+    ca0 = P[COS_AT]
     tau = P[TAU]
     fs = force * side * sin_a
     qx1 = -fs * cg
@@ -192,10 +234,11 @@ def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, P):
     qy2 = force * ca0 + fs * sg
     qtx1 = force * tau * ca0
     qtx2 = -qtx1
-    qty1 = -force * tau * sa0
+    qty1 = -fs * tau * cg  # dL/dthy1 = -tau cos(gamma)
     qty2 = -qty1
-    qtz1 = -force * P[RB1] + fs * dL_tz1
-    qtz2 = -force * P[RB2] + fs * dL_tz2
+    # dDelta/dthz_i holds rb_i and the eccentric centre's motion across the centre line
+    qtz1 = -force * (P[RB1] + P[ECC1] * c1 * ca0) + fs * dL_tz1
+    qtz2 = -force * (P[RB2] - P[ECC2] * c2 * ca0) + fs * dL_tz2
     return qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2
 
 
@@ -245,9 +288,13 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, reli
 
     L, cg, sg, cos_a, sin_a, alpha, gamma, backlash, dbacklash, dL_tz1, dL_tz2 = _centre_geometry(
         y, c1, s1, c2, s2, spin1, spin2, P)
-    dte, ddte = _transmission_error(y, P)
-    shift, roll_start, n_pairs = _mesh_position(angle1, L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone)
-    force, stiffness, case, side, f = _mesh_force(dte, ddte, backlash, dbacklash, P, k_pairs, relief, zone, n_pairs)
+    dte, ddte = _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P)
+    side, f, df = _flank_deflection(dte, ddte, backlash, dbacklash)
+    # the flanks in contact, or in the gap the nearer ones
+    phase, direction, roll_start, n_pairs = _mesh_position(
+        angle1, side < 0.0 or (side == 0.0 and dte < 0.0), L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone)
+    force, stiffness, case = _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs)
+    sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads(y, P)
 
     mesh[OUT_FORCE] = force
     mesh[OUT_DTE] = dte
@@ -257,15 +304,20 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, reli
     mesh[OUT_CENTER] = L
     mesh[OUT_CASE] = case
     mesh[OUT_DEFLECTION] = f
-    mesh[MESH_SHIFT] = shift
+    mesh[OUT_ATE] = P[RB1] * y[TZ1] + P[RB2] * y[TZ2]
+    mesh[OUT_BEARING_X1] = sx1
+    mesh[OUT_BEARING_Y1] = sy1
+    mesh[OUT_BEARING_X2] = sx2
+    mesh[OUT_BEARING_Y2] = sy2
+    mesh[MESH_PHASE] = phase
+    mesh[MESH_DIRECTION] = direction
     mesh[MESH_ROLL_START] = roll_start
 
     # Generalized forces: mesh, input and load torques, supports, gyroscopic moments (§5).
     qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2 = _mesh_loads(
-        force, side, sin_a, cg, sg, dL_tz1, dL_tz2, P)
+        force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P)
     qtz1 += torque1
     qtz2 += load_torque(torque1, accel1, P)
-    sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads(y, P)
     qx1 -= sx1
     qy1 -= sy1
     qx2 -= sx2
@@ -422,24 +474,24 @@ def _time_to_angle(delta, speed_a, speed_b, h):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_event_split(angle1, mesh, speed_a, speed_b, dt, P):
+def _mesh_event_split(mesh, speed_a, speed_b, dt, P):
     """Time (s) into the step at which a tooth pair enters or leaves contact, or NaN.
 
-    Located from the nominal rotation and the line of action's current shift (``mesh`` of
-    the step's start). Events within 1e-3 dt of either end are not split (NaN).
+    Located from the phase of the flanks in contact (``mesh`` of the step's start), which
+    moves with the nominal rotation (drive flanks) or against it (back flanks). Events within 1e-3 dt of either end are not split (NaN).
     """
     pitch = P[PITCH1]
     inv_pitch = P[INV_PITCH1]
-    phase = angle1 + mesh[MESH_SHIFT]
+    phase = mesh[MESH_PHASE]
     advance = 0.5 * dt * (speed_a + speed_b)
-    entry = _next_event(phase, phase + advance, mesh[MESH_ROLL_START] - P[ROLL_REF], pitch, inv_pitch)
-    leave = _next_event(phase, phase + advance, P[ROLL_END] - P[ROLL_REF] - pitch, pitch, inv_pitch)
+    entry = _next_event(phase, phase + mesh[MESH_DIRECTION] * advance, mesh[MESH_ROLL_START] - P[ROLL_REF], pitch, inv_pitch)
+    leave = _next_event(phase, phase + mesh[MESH_DIRECTION] * advance, P[ROLL_END] - P[ROLL_REF] - pitch, pitch, inv_pitch)
     first = entry
     if math.isnan(first) or (not math.isnan(leave) and abs(leave - phase) < abs(first - phase)):
         first = leave
     if math.isnan(first):
         return math.nan
-    split = _time_to_angle(first - phase, speed_a, speed_b, dt)
+    split = _time_to_angle(abs(first - phase), speed_a, speed_b, dt)
     if not (split > 1e-3 * dt and split < (1.0 - 1e-3) * dt):
         return math.nan
     return split
@@ -520,7 +572,7 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             rows += 1
             pending = False
 
-        split = _mesh_event_split(angle1, mesh, speed_a, speed_b, dt, P) if events else math.nan
+        split = _mesh_event_split(mesh, speed_a, speed_b, dt, P) if events else math.nan
         if math.isnan(split):
             angle = _rk4(y, angle1, rot, speed_a, speed_b, torque_a, torque_b, dt, stage1, P, table, ws)
         else:

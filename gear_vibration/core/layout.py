@@ -32,8 +32,8 @@ NSTATE = 20
     KR1, KR2,          # rocking stiffness (N m/rad)
     CB1, CB2,          # bearing damping (N s/m)
     CR1, CR2,          # rocking damping (N m s/rad)
-    MESH_XI,           # mesh damping ratio
-    MESH_MASS,         # m1 m2 / (m1 + m2) (kg), in the mesh damping
+    MESH_XI,           # study form: mesh damping ratio xi
+    MESH_MASS,         # study form: m1 m2 / (m1 + m2) (kg)
     GYRO,              # gyroscopic form: GYRO_NONE, GYRO_STANDARD or GYRO_STUDY (below)
     RATIO,             # z1 / z2
     PITCH1,            # 2 pi / z1 (rad)
@@ -57,8 +57,19 @@ NSTATE = 20
     RIGID_W1, RIGID_W2,  # I1/rb1, I2/rb2: weights of the torsional rigid-body coordinate
     RIGID_INV_MASS,      # 1 / (I1/rb1^2 + I2/rb2^2)
     INV_RB1, INV_RB2,
-    NPARAM,
-) = range(61)
+    DAMPING_FORM,      # DAMPING_CONSTANT or DAMPING_STUDY (below)
+    INV_DAMPING_TORQUE_STEP,  # 1 / torque step (1/(N m)) of the damping table
+    BACK_PHASE,        # back flanks: gear 1 roll (less ROLL_REF) at zero nominal angle (rad)
+    DAMPING_TABLE,     # first of N_DAMPING entries: constant form's c_m (N s/m) at |T1| = 0, step, ...
+) = range(64)
+N_DAMPING = 21
+NPARAM = DAMPING_TABLE + N_DAMPING
+
+# Mesh damping forms (P[DAMPING_FORM], MODEL.md §7.2, README): constant over the mesh cycle,
+# c_m = 2 zeta_m sqrt(kbar m_e) with kbar the loaded mean mesh stiffness at the input torque
+# (tabulated over |T1|, constant beyond the table); or the study's c = xi sqrt(k~ m1 m2/(m1+m2)).
+DAMPING_CONSTANT = 0.0
+DAMPING_STUDY = 1.0
 
 # Gyroscopic forms (P[GYRO]): none; the standard rotor form, which couples the rocking rates;
 # the study's form, which acts on each rocking rate like damping (MODEL.md §5, README).
@@ -68,20 +79,24 @@ GYRO_STUDY = 2.0
 
 # Output channels, one row per recorded sample.
 (
-    OUT_FORCE,         # mesh force F_m (N); < 0 back-side contact, 0 separation
+    OUT_FORCE,         # mesh force F_m (N); < 0 back-side contact, 0 separation; a flank only pushes
     OUT_DTE,           # dynamic transmission error Delta (m)
     OUT_STIFFNESS,     # effective mesh stiffness k~ (N/m)
     OUT_BACKLASH,      # dynamic backlash b~ (m)
     OUT_PRESSURE,      # dynamic pressure angle alpha (rad)
     OUT_CENTER,        # dynamic centre distance L (m)
     OUT_CASE,          # contact case: 0 none, +-1..5 drive / back side (MODEL.md §4)
-    OUT_DEFLECTION,    # elastic mesh deflection f(b~, Delta) (m)
+    OUT_DEFLECTION,    # elastic mesh deflection f(b~, Delta) (m); 0 in the gap
+    OUT_ATE,           # angular transmission error rb1 thz1 + rb2 thz2 (m along the line of action)
+    OUT_BEARING_X1, OUT_BEARING_Y1,  # force on gear 1's bearing, kx x1 + cx dx1/dt, ... (N)
+    OUT_BEARING_X2, OUT_BEARING_Y2,  # the same for gear 2 (N)
     NOUT,
-) = range(9)
+) = range(14)
 # Internal mesh values after the outputs, used by the stepper to locate mesh events.
-MESH_SHIFT = NOUT       # roll shift of the moving line of action, Phi - Phi_ref (rad)
-MESH_ROLL_START = NOUT + 1  # gear 1 roll at the start of action, current centre distance (rad)
-NMESH = NOUT + 2
+MESH_PHASE = NOUT       # gear 1 roll of the flanks in contact less ROLL_REF, unwrapped (rad)
+MESH_DIRECTION = NOUT + 1  # d(phase)/d(nominal angle): +1 drive flanks, -1 back flanks
+MESH_ROLL_START = NOUT + 2  # gear 1 roll at the start of action, current centre distance (rad)
+NMESH = NOUT + 3
 
 # Kernel status codes.
 STATUS_OK = 0

@@ -18,11 +18,13 @@ from scipy.optimize import brentq
 from ..config import StudyConfig, load_config, parse_config
 from ..core import layout as lay
 from ..core.kernel import derivatives, nominal_rotation
-from ..core.mesh import MAX_PAIRS
+from ..core.mesh import MAX_PAIRS, pairs_in_contact, wrap_positive
 from .geometry import GearGeometry, involute
 from .stiffness import StiffnessTable, tabulate_pair_stiffness
 
 GYRO_CODES = {"none": lay.GYRO_NONE, "standard": lay.GYRO_STANDARD, "study": lay.GYRO_STUDY}
+DAMPING_CODES = {"constant": lay.DAMPING_CONSTANT, "study": lay.DAMPING_STUDY}
+DAMPING_TABLE_MAX_TORQUE = 10000.0  # N m: the constant mesh damping is tabulated over |T1| up to this
 BLOWUP_LIMIT = 0.01  # m: a DTE or bearing displacement of 10 mm is no longer a gear mesh
 
 
@@ -80,6 +82,7 @@ class GearPair:
         rel = cfg.relief(relief)
         params = _pack(cfg, geo, table, rel, constant_stiffness)
         pair = cls(cfg, relief, geo, table, params, dt=0.0)
+        _pack_damping_table(pair)
         dt = cfg.solver.time_step if cfg.solver.time_step != "auto" else pair.auto_time_step()
         object.__setattr__(pair, "dt", float(dt))
         return pair
@@ -105,11 +108,36 @@ class GearPair:
         return float(np.mean(self.mesh_stiffness_curve(samples, periods=1.0)[1]))
 
     def mean_loaded_stiffness(self, torque: float, samples: int = 240) -> float:
-        """Mean effective mesh stiffness (N/m) over a mesh period under input torque (N m),
-        with the relief loaded (load sharing); the unloaded mean at zero torque."""
-        if torque <= 0 or self.params[lay.K_CONST] > 0.0:
-            return self.mean_mesh_stiffness()
-        return float(np.mean(self.mesh_stiffness_curve(samples, periods=1.0, load=torque / self.geometry.rb1)[1]))
+        """Mean effective mesh stiffness kbar (N/m) over a mesh period under input torque
+        ``torque`` (N m): the secant stiffness F/delta of the load sharing at F = |T1|/rb1,
+        at the nominal geometry (MODEL.md §7.2's "mean mesh stiffness at the operating load").
+
+        At zero torque, the limit of vanishing load: the pairs with no relief in play.
+        (The bearings' static deflection moves the mesh position by under 0.1 % of a pitch,
+        which is left out; :meth:`mesh_stiffness_curve` with ``load`` includes it.)
+        """
+        if self.params[lay.K_CONST] > 0.0:
+            return float(self.params[lay.K_CONST])
+        force = abs(torque) / self.geometry.rb1
+        p, values = self.params, self.table.values
+        k, relief, zone = np.empty(MAX_PAIRS), np.empty(MAX_PAIRS), np.empty(MAX_PAIRS)
+        total = 0.0
+        for a in np.linspace(0.0, self.geometry.angular_pitch1, samples, endpoint=False):
+            roll = p[lay.ROLL_REF] + wrap_positive(a, p[lay.PITCH1], p[lay.INV_PITCH1])
+            n = pairs_in_contact(roll, p[lay.ROLL_REF], p, values, k, relief, zone)
+            total += _shared_stiffness(k[:n], relief[:n], force)
+        return total / samples
+
+    def mesh_damping_coefficient(self, mean_stiffness: float) -> float:
+        """Constant-form mesh damping c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at mean mesh
+        stiffness ``mean_stiffness`` (N/m); m_e = 1/(rb1^2/Iz1 + rb2^2/Iz2) (MODEL.md §7.2)."""
+        return 2.0 * self.config.mesh.damping_ratio * math.sqrt(mean_stiffness * self.mesh_equivalent_mass)
+
+    @property
+    def mesh_equivalent_mass(self) -> float:
+        """m_e = 1/(rb1^2/Iz1 + rb2^2/Iz2) (kg): the torsional mass along the line of action."""
+        p = self.params
+        return 1.0 / (p[lay.RB1] ** 2 / p[lay.IZ1] + p[lay.RB2] ** 2 / p[lay.IZ2])
 
     def mesh_stiffness_curve(self, samples: int = 2000, periods: float = 2.0, load: float | None = None):
         """Mesh stiffness over ``periods`` mesh periods of gear 1 rotation, static.
@@ -166,7 +194,7 @@ class GearPair:
         y = np.zeros(lay.NSTATE)
         if force == 0.0:
             return y
-        ca0, sa0 = math.cos(p[lay.ALPHA_T]), math.sin(p[lay.ALPHA_T])
+        ca0 = math.cos(p[lay.ALPHA_T])
         tau = p[lay.TAU]
         side = math.copysign(1.0, force)
         sin_a = math.sin(geo.working_pressure_angle)
@@ -175,9 +203,9 @@ class GearPair:
         y[lay.Y1] = -force * ca0 / p[lay.KB1]
         y[lay.Y2] = force * ca0 / p[lay.KB2]
         y[lay.TX1] = force * tau * ca0 / p[lay.KR1]
-        y[lay.TY1] = -force * tau * sa0 / p[lay.KR1]
+        y[lay.TY1] = -force * side * tau * sin_a / p[lay.KR1]
         y[lay.TX2] = -force * tau * ca0 / p[lay.KR2]
-        y[lay.TY2] = force * tau * sa0 / p[lay.KR2]
+        y[lay.TY2] = force * side * tau * sin_a / p[lay.KR2]
         # Torsion shared so that the rigid-body mode is not excited: I1 thz1/rb1 = I2 thz2/rb2.
         share1 = 1.0 / (geo.rb1 + geo.rb2 * (p[lay.IZ1] * geo.rb2) / (p[lay.IZ2] * geo.rb1))
 
@@ -197,31 +225,36 @@ class GearPair:
     def mesh_gradient(self) -> np.ndarray:
         """df/dq (10,) of the drive-side mesh deflection at the nominal geometry (m/m, m/rad)."""
         p = self.params
-        ca0, sa0 = math.cos(p[lay.ALPHA_T]), math.sin(p[lay.ALPHA_T])
+        ca0 = math.cos(p[lay.ALPHA_T])
         sin_a = math.sin(self.geometry.working_pressure_angle)
         tau = p[lay.TAU]
         g = np.zeros(lay.NQ)
         g[lay.X1], g[lay.X2] = sin_a, -sin_a
         g[lay.Y1], g[lay.Y2] = ca0, -ca0
         g[lay.TX1], g[lay.TX2] = -tau * ca0, tau * ca0
-        g[lay.TY1], g[lay.TY2] = tau * sa0, -tau * sa0
+        g[lay.TY1], g[lay.TY2] = tau * sin_a, -tau * sin_a  # through b~(L): L at the load point
         g[lay.TZ1], g[lay.TZ2] = self.geometry.rb1, self.geometry.rb2
         return g
 
-    def linear_matrices(self, speed: float = 0.0, mesh_stiffness: float | None = None):
+    def linear_matrices(self, speed: float = 0.0, mesh_stiffness: float | None = None, torque: float = 0.0):
         """Mass, damping, gyroscopic and stiffness matrices (10x10, SI) of the linearized system.
 
-        Linearized about the loaded mesh at ``mesh_stiffness`` (default: the mean), without
-        eccentricity; gyroscopic terms in the configured form at gear 1 speed ``speed`` (rad/s).
+        Linearized about the loaded mesh at ``mesh_stiffness`` (N/m; default: the mean
+        loaded mesh stiffness at input torque ``torque``, N m), without eccentricity;
+        gyroscopic terms in the configured form at gear 1 speed ``speed`` (rad/s). The mesh
+        damping is the configured form's at that stiffness.
         """
         p = self.params
-        k_m = self.mean_mesh_stiffness() if mesh_stiffness is None else mesh_stiffness
+        k_m = self.mean_loaded_stiffness(torque) if mesh_stiffness is None else mesh_stiffness
         g = self.mesh_gradient()
         M = np.diag([p[lay.M1], p[lay.M1], p[lay.IR1], p[lay.IR1], p[lay.IZ1],
                      p[lay.M2], p[lay.M2], p[lay.IR2], p[lay.IR2], p[lay.IZ2]])
         K = np.diag([p[lay.KB1], p[lay.KB1], p[lay.KR1], p[lay.KR1], 0.0,
                      p[lay.KB2], p[lay.KB2], p[lay.KR2], p[lay.KR2], 0.0]) + k_m * np.outer(g, g)
-        c_m = p[lay.MESH_XI] * math.sqrt(k_m * p[lay.MESH_MASS])
+        if p[lay.DAMPING_FORM] == lay.DAMPING_STUDY:
+            c_m = p[lay.MESH_XI] * math.sqrt(k_m * p[lay.MESH_MASS])
+        else:
+            c_m = self.mesh_damping_coefficient(k_m)
         C = np.diag([p[lay.CB1], p[lay.CB1], p[lay.CR1], p[lay.CR1], 0.0,
                      p[lay.CB2], p[lay.CB2], p[lay.CR2], p[lay.CR2], 0.0]) + c_m * np.outer(g, g)
         G = np.zeros((lay.NQ, lay.NQ))
@@ -235,6 +268,37 @@ class GearPair:
                 G[tx, tx] += iz * abs(spin)
                 G[ty, ty] += iz * abs(spin)
         return M, C, G, K
+
+
+def _shared_stiffness(k: np.ndarray, relief: np.ndarray, force: float) -> float:
+    """Secant stiffness F/delta (N/m) of pairs (stiffness k_i, relief P_i) sharing force F (N):
+    sum k_i max(0, delta - P_i) = F, solved exactly (piecewise linear in delta); F -> 0: the
+    pairs with no relief."""
+    order = np.argsort(relief)
+    k, relief = k[order], relief[order]
+    if force <= 0.0:
+        return float(k[relief <= 0.0].sum())
+    k_sum, kp_sum = 0.0, 0.0
+    for i in range(len(k)):
+        k_sum += k[i]
+        kp_sum += k[i] * relief[i]
+        delta = (force + kp_sum) / k_sum  # pairs 0..i carry load
+        if i == len(k) - 1 or delta <= relief[i + 1]:
+            return force / delta
+    return 0.0
+
+
+def _pack_damping_table(pair: GearPair) -> None:
+    """The constant-form mesh damping c_m(|T1|) (N s/m) at N_DAMPING torques 0..DAMPING_TABLE_MAX_TORQUE.
+
+    kbar depends on the operating load, and the twin sees the torque change online, so the
+    kernel interpolates this table at the input torque of each evaluation (README, "Mesh damping").
+    """
+    p = pair.params
+    step = DAMPING_TABLE_MAX_TORQUE / (lay.N_DAMPING - 1)
+    p[lay.INV_DAMPING_TORQUE_STEP] = 1.0 / step
+    for i in range(lay.N_DAMPING):
+        p[lay.DAMPING_TABLE + i] = pair.mesh_damping_coefficient(pair.mean_loaded_stiffness(i * step))
 
 
 def _evaluate(y, angle1, torque1, params, table) -> np.ndarray:
@@ -276,6 +340,11 @@ def _pack(cfg: StudyConfig, geo: GearGeometry, table: StiffnessTable, relief, k_
     p[lay.CR1], p[lay.CR2] = 2 * zeta * math.sqrt(kr1 * ir1), 2 * zeta * math.sqrt(kr2 * ir2)
     p[lay.MESH_XI] = mesh.damping_ratio
     p[lay.MESH_MASS] = m1 * m2 / (m1 + m2)
+    p[lay.DAMPING_FORM] = DAMPING_CODES[mesh.damping_form]
+    # Back flanks: roll = 2 (alpha_2 + alpha) - (drive roll) mod p (README, "Back flanks"),
+    # alpha_2 = pi/(2 z1) + inv(alpha_t) the half tooth angle at gear 1's base circle.
+    alpha2 = math.pi / (2 * geo.z1) + involute(gp.pressure_angle)
+    p[lay.BACK_PHASE] = 2.0 * alpha2 + 2.0 * gp.pressure_angle - 2.0 * geo.roll_start
     p[lay.GYRO] = GYRO_CODES[mesh.gyroscopic]
     p[lay.RATIO] = geo.z1 / geo.z2
     p[lay.PITCH1] = geo.angular_pitch1

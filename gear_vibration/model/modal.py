@@ -1,4 +1,10 @@
-"""Linearized modal analysis of the 10-DOF gear pair at mean mesh stiffness."""
+"""Linearized modal analysis of the 10-DOF gear pair at its loaded mean mesh stiffness.
+
+Natural frequencies and mass-normalised shapes of the undamped system; damping ratios from
+the eigenvalues of the damped, gyroscopic first-order system; and each mode's energy shares,
+which name it (MODEL.md §7, "Names"): strain energy in the mesh spring, the bearings and the
+rocking supports, and kinetic energy in the torsion.
+"""
 
 from __future__ import annotations
 
@@ -11,43 +17,68 @@ from ..core import layout as lay
 
 DOF_NAMES = ("x1", "y1", "thx1", "thy1", "thz1", "x2", "y2", "thx2", "thy2", "thz2")
 _TORSION = (lay.TZ1, lay.TZ2)
+_BEARINGS = (lay.X1, lay.Y1, lay.X2, lay.Y2)
+_ROCKING = (lay.TX1, lay.TY1, lay.TX2, lay.TY2)
 
 
 @dataclass(frozen=True)
 class ModalResult:
     """Undamped natural frequencies (Hz, ascending, rigid-body mode removed) and mode shapes.
 
-    ``shapes[:, i]`` is mass-normalised; ``torsional_fraction[i]`` is the share of the
-    mode's kinetic energy in thz1 and thz2; ``mesh_fraction[i]`` the share of its strain
-    energy in the mesh spring. ``eigenvalues`` (1/s) are those of the damped, gyroscopic
-    first-order system at gear 1 speed ``speed`` (rad/s).
+    ``shapes[:, i]`` is mass-normalised. Energy shares of mode i: ``torsional_fraction`` of
+    its kinetic energy in thz1 and thz2; ``mesh_fraction``, ``bearing_fraction`` and
+    ``rocking_fraction`` of its strain energy in the mesh spring, the bearings and the
+    rocking supports (they sum to 1). ``damping_ratios[i]`` = -Re(lambda)/|lambda| of the
+    damped eigenvalue lambda whose eigenvector matches shape i best; ``labels[i]`` names the
+    mode by its dominant strain energy ("mesh", "bearing", "rocking"), with "-torsion" when
+    most of its kinetic energy is torsional. ``eigenvalues`` (1/s) are those of the damped,
+    gyroscopic first-order system at gear 1 speed ``speed`` (rad/s), linearized at
+    ``mesh_stiffness`` (N/m), the loaded mean at input torque ``torque`` (N m) by default.
     """
 
     frequencies: np.ndarray
     shapes: np.ndarray
     torsional_fraction: np.ndarray
     mesh_fraction: np.ndarray
+    bearing_fraction: np.ndarray
+    rocking_fraction: np.ndarray
+    damping_ratios: np.ndarray
+    labels: tuple
     eigenvalues: np.ndarray
     mesh_stiffness: float
     speed: float
+    torque: float = 0.0
 
     def lowest_torsional(self, threshold: float = 0.5) -> float:
         """Lowest frequency (Hz) of a mode whose kinetic energy is mostly torsional."""
         idx = np.flatnonzero(self.torsional_fraction > threshold)
         return float(self.frequencies[idx[0]]) if idx.size else float("nan")
 
+    @property
+    def mesh_mode(self) -> int:
+        """Index of the mesh mode: the mode with the largest share of strain energy in the mesh."""
+        return int(np.argmax(self.mesh_fraction))
+
     def table(self) -> str:
-        lines = ["mode  f (Hz)    torsional  mesh-energy  dominant dof"]
+        lines = ["mode  f (Hz)    zeta    torsional  mesh  bearings  rocking  name"]
         for i, f in enumerate(self.frequencies):
-            dom = DOF_NAMES[int(np.argmax(np.abs(self.shapes[:, i])))]
-            lines.append(f"{i + 1:4d}  {f:8.1f}  {self.torsional_fraction[i]:9.2f}  {self.mesh_fraction[i]:11.2f}  {dom}")
+            lines.append(f"{i + 1:4d}  {f:8.1f}  {self.damping_ratios[i]:6.4f}  {self.torsional_fraction[i]:9.2f}"
+                         f"  {self.mesh_fraction[i]:4.2f}  {self.bearing_fraction[i]:8.2f}  {self.rocking_fraction[i]:7.2f}"
+                         f"  {self.labels[i]}")
         return "\n".join(lines)
 
 
-def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None) -> ModalResult:
-    """Natural frequencies and modes of ``pair`` linearized at ``mesh_stiffness`` (N/m)."""
-    M, C, G, K = pair.linear_matrices(speed, mesh_stiffness)
-    k_m = pair.mean_mesh_stiffness() if mesh_stiffness is None else mesh_stiffness
+def _label(mesh: float, bearing: float, rocking: float, torsion: float) -> str:
+    name = ("mesh", "bearing", "rocking")[int(np.argmax([mesh, bearing, rocking]))]
+    return name + "-torsion" if torsion > 0.5 and name != "mesh" else name
+
+
+def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None, torque: float = 0.0) -> ModalResult:
+    """Natural frequencies, damping ratios and modes of ``pair`` at gear 1 speed ``speed``
+    (rad/s), linearized at ``mesh_stiffness`` (N/m; default: the design's mean loaded mesh
+    stiffness at input torque ``torque``, N m)."""
+    k_m = pair.mean_loaded_stiffness(torque) if mesh_stiffness is None else mesh_stiffness
+    M, C, G, K = pair.linear_matrices(speed, k_m)
     w2, shapes = scipy.linalg.eigh(K, M)
     order = np.argsort(w2)
     w2, shapes = w2[order], shapes[:, order]
@@ -58,19 +89,37 @@ def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None
     kinetic = shapes**2 * np.diag(M)[:, None]
     torsional = kinetic[list(_TORSION)].sum(axis=0) / kinetic.sum(axis=0)
     g = pair.mesh_gradient()
-    mesh_energy = k_m * (g @ shapes) ** 2 / w2
+    support = shapes**2 * np.diag(K - k_m * np.outer(g, g))[:, None]  # diagonal supports
+    mesh_energy = k_m * (g @ shapes) ** 2 / w2  # strain energy shares: shapes are mass-normalised
+    bearing = support[list(_BEARINGS)].sum(axis=0) / w2
+    rocking = support[list(_ROCKING)].sum(axis=0) / w2
     n = lay.NQ
     A = np.zeros((2 * n, 2 * n))
     Minv = np.linalg.inv(M)
     A[:n, n:] = np.eye(n)
     A[n:, :n] = -Minv @ K
     A[n:, n:] = -Minv @ (C + G)
+    eigenvalues, vectors = np.linalg.eig(A)
+    # Damping ratio of each undamped mode: from the damped eigenvalue (upper half plane)
+    # whose displacement eigenvector is most nearly parallel to the mode (mass-weighted MAC).
+    upper = np.flatnonzero(eigenvalues.imag > 1e-9 * np.abs(eigenvalues).max())
+    disp = vectors[:n, upper]
+    mac = np.abs(shapes.T @ M @ disp) ** 2 / (
+        np.einsum("ij,ij->j", np.conj(disp), M @ disp).real[None, :] * np.einsum("ij,ij->j", shapes, M @ shapes)[:, None])
+    match = upper[np.argmax(mac, axis=1)]
+    lam = eigenvalues[match]
+    zeta = -lam.real / np.abs(lam)
     return ModalResult(
         frequencies=np.sqrt(w2) / (2 * np.pi),
         shapes=shapes,
         torsional_fraction=torsional,
         mesh_fraction=mesh_energy,
-        eigenvalues=np.linalg.eigvals(A),
+        bearing_fraction=bearing,
+        rocking_fraction=rocking,
+        damping_ratios=zeta,
+        labels=tuple(_label(m, b, r, t) for m, b, r, t in zip(mesh_energy, bearing, rocking, torsional)),
+        eigenvalues=eigenvalues,
         mesh_stiffness=k_m,
         speed=speed,
+        torque=torque,
     )

@@ -1,7 +1,9 @@
 """Tooth pair stiffness by the potential energy method, tabulated along the path of contact.
 
-Each tooth is a non-uniform cantilever clamped at the base circle (or at the root circle
-where that lies above the base circle) whose section follows the involute:
+Each tooth is a non-uniform cantilever clamped at its root circle: its section follows the
+involute above the base circle and, where the root circle lies below the base circle (gear 1
+here: r_f1 = 97.5 mm, r_b1 = 98.67 mm), the radial flank of the same half angle alpha_2
+between the two (MODEL.md §7, smaller items):
 
 * bending, shear and axial compression: Yang & Lin (1987) in the form of Tian (2004),
   integrated by Gauss-Legendre quadrature;
@@ -72,11 +74,14 @@ def tooth_compliance(
     youngs_modulus: float,
     poisson_ratio: float,
     bore_radius: float,
+    root_segment: bool = True,
 ) -> ToothCompliance:
     """Compliance of one tooth loaded on its involute at roll angle ``roll`` (rad).
 
     ``roll`` is tan(alpha_m) of the contact point on this tooth (its distance from the
-    base-circle tangent point over the base radius).
+    base-circle tangent point over the base radius). ``root_segment=False`` leaves out the
+    segment between a root circle below the base circle and the base circle (the first
+    implementation's cantilever, about 3 % stiffer; kept to reproduce its figures).
     """
     E, B, nu = youngs_modulus, face_width, poisson_ratio
     alpha2 = math.pi / (2 * z) + involute(pressure_angle)  # half tooth angle at the base circle
@@ -100,10 +105,22 @@ def tooth_compliance(
     shear = np.sum(w * 1.2 * (1.0 + nu) * arm * ca * c1**2 / section) / (E * B)
     axial = np.sum(w * arm * ca * s1**2 / (2.0 * section)) / (E * B)
 
-    # Fillet foundation: where the line of action crosses the centre line, above r_f.
     r_c = base_radius * math.sqrt(1.0 + roll * roll)
     polar = alpha2 - involute(math.atan(roll))
-    y_c, h_c = r_c * math.cos(polar), r_c * math.sin(polar)
+    y_c, h_c = r_c * math.cos(polar), r_c * math.sin(polar)  # load point: along, across the centre line
+    if root_segment and root_radius < base_radius:
+        # Radial flank from the root circle up to the base circle: half thickness x tan(alpha_2)
+        # at x along the centre line; moment F [cos(alpha_1) (y_c - x) - sin(alpha_1) h_c].
+        x_lo, x_hi = root_radius * math.cos(alpha2), base_radius * math.cos(alpha2)
+        x = 0.5 * (x_hi - x_lo) * _GAUSS_X + 0.5 * (x_hi + x_lo)
+        wx = 0.5 * (x_hi - x_lo) * _GAUSS_W
+        h = x * math.tan(alpha2)
+        moment_arm = c1 * (y_c - x) - s1 * h_c
+        bending += float(np.sum(wx * moment_arm**2 * 3.0 / (2.0 * h**3))) / (E * B)
+        shear += float(np.sum(wx * 1.2 * (1.0 + nu) * c1**2 / h)) / (E * B)
+        axial += float(np.sum(wx * s1**2 / (2.0 * h))) / (E * B)
+
+    # Fillet foundation: where the line of action crosses the centre line, above r_f.
     u_f = y_c - h_c * math.tan(alpha1) - root_radius
     s_f = 2.0 * root_radius * theta_f
     h_f = root_radius / bore_radius
@@ -137,9 +154,10 @@ class StiffnessTable:
         return np.interp(roll1, self.rolls, self.values)
 
 
-def pair_stiffness(geo: GearGeometry, gp, roll1: float) -> float:
+def pair_stiffness(geo: GearGeometry, gp, roll1: float, root_segment: bool = True) -> float:
     """Stiffness (N/m) of one tooth pair whose contact point has gear 1's roll ``roll1``."""
     common = dict(
+        root_segment=root_segment,
         pressure_angle=gp.pressure_angle,
         face_width=gp.face_width,
         youngs_modulus=gp.youngs_modulus,
@@ -153,7 +171,8 @@ def pair_stiffness(geo: GearGeometry, gp, roll1: float) -> float:
     return 1.0 / (1.0 / k_h + t1.total + t2.total)
 
 
-def tabulate_pair_stiffness(geo: GearGeometry, gp, points: int = 1201, margin: float = 0.02) -> StiffnessTable:
+def tabulate_pair_stiffness(geo: GearGeometry, gp, points: int = 1201, margin: float = 0.02,
+                            root_segment: bool = True) -> StiffnessTable:
     """Tabulate k_s over the path of contact, widened by ``margin`` of its length each side.
 
     The margin covers the shift of the start of action when the centre distance moves.
@@ -162,5 +181,5 @@ def tabulate_pair_stiffness(geo: GearGeometry, gp, points: int = 1201, margin: f
     lo = geo.roll_start - margin * span
     hi = geo.roll_end + margin * span
     rolls = np.linspace(lo, hi, points)
-    values = np.array([pair_stiffness(geo, gp, r) for r in rolls])
+    values = np.array([pair_stiffness(geo, gp, r, root_segment) for r in rolls])
     return StiffnessTable(roll_start=lo, roll_step=(hi - lo) / (points - 1), values=values)

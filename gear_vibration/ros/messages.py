@@ -16,7 +16,7 @@ def stamp(seconds: float) -> Time:
 
 
 def block_message(block, start: float, frame: str) -> MeshPredictionBlock:
-    """A MeshPredictionBlock of an online.Block whose twin started at ``start`` (s, clock time)."""
+    """A MeshPredictionBlock of a twin Block whose twin started at ``start`` (s, clock time)."""
     msg = MeshPredictionBlock()
     msg.header.stamp = stamp(start + block.start_time)
     msg.header.frame_id = frame
@@ -27,6 +27,13 @@ def block_message(block, start: float, frame: str) -> MeshPredictionBlock:
     msg.dte = block.dte.tolist()
     msg.mesh_stiffness = block.stiffness.tolist()
     msg.contact_state = block.case.tolist()
+    msg.mesh_deflection = block.deflection.tolist()
+    msg.transmission_error = block.ate.tolist()
+    msg.transmission_error_gear2 = (block.ate_angle2 * 1e6).tolist()
+    msg.bearing_force_x1 = block.bearing_x1.tolist()
+    msg.bearing_force_y1 = block.bearing_y1.tolist()
+    msg.bearing_force_x2 = block.bearing_x2.tolist()
+    msg.bearing_force_y2 = block.bearing_y2.tolist()
     return msg
 
 
@@ -46,6 +53,15 @@ def summary_message(s: dict, at: float, frame: str, *, real_time_factor: float, 
     msg.separation_fraction = s["separation_fraction"]
     msg.back_contact_fraction = s["back_contact_fraction"]
     msg.mesh_order_amplitudes = [float(a) for a in s["orders"]]
+    orders = s["channel_orders"]
+    msg.transmission_error_rms = s["ate_rms"]
+    msg.transmission_error_gear2_rms = s["ate_angle2_rms"] * 1e6
+    msg.transmission_error_order_amplitudes = [float(a) for a in orders["ate"]]
+    msg.mesh_deflection_order_amplitudes = [float(a) for a in orders["deflection"]]
+    msg.bearing_force_x1_order_amplitudes = [float(a) for a in orders["bearing_x1"]]
+    msg.bearing_force_y1_order_amplitudes = [float(a) for a in orders["bearing_y1"]]
+    msg.bearing_force_x2_order_amplitudes = [float(a) for a in orders["bearing_x2"]]
+    msg.bearing_force_y2_order_amplitudes = [float(a) for a in orders["bearing_y2"]]
     msg.real_time_factor = min(real_time_factor, 1e9)
     msg.overruns = overruns
     msg.rejected_inputs = rejected

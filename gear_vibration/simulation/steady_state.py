@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..analysis.measures import RIG_CHANNELS, ate_angle, rig_statistics
 from ..core import layout as lay
 from ..model.gear_pair import GearPair
 from ..units import RPM
@@ -25,7 +26,10 @@ class SimulationResult:
     ``time`` (s) from the start of the record; ``force`` mesh force (N); ``dte`` (m);
     ``stiffness`` effective mesh stiffness (N/m); ``backlash`` dynamic backlash (m);
     ``pressure_angle`` (rad); ``center_distance`` (m); ``case`` contact case (MODEL.md §4,
-    sign = side, 0 = no contact); ``deflection`` elastic mesh deflection (m).
+    sign = side, 0 = no contact or flanks parting); ``deflection`` elastic mesh deflection (m).
+    What a rig measures: ``ate`` the angular transmission error rb1 thz1 + rb2 thz2 as shaft
+    encoders report it (m along the line of action; ``ate_angle2`` the same as gear 2's angle,
+    rad); ``bearing_x1`` ... ``bearing_y2`` the force on each gear's bearing (N).
     ``speed`` is gear 1 speed (rad/s), ``torque`` the input torque (N m).
     ``status`` is "ok" or "blowup"; ``steady`` says whether the settling criterion was met.
     """
@@ -43,6 +47,12 @@ class SimulationResult:
     center_distance: np.ndarray
     case: np.ndarray
     deflection: np.ndarray
+    ate: np.ndarray
+    bearing_x1: np.ndarray
+    bearing_y1: np.ndarray
+    bearing_x2: np.ndarray
+    bearing_y2: np.ndarray
+    base_radius2: float
     mesh_frequency: float
     status: str = "ok"
     message: str = ""
@@ -54,14 +64,30 @@ class SimulationResult:
     def success(self) -> bool:
         return self.status == "ok"
 
+    @property
+    def ate_angle2(self) -> np.ndarray:
+        """Angular transmission error as gear 2's angle (rad)."""
+        return ate_angle(self.ate, self.base_radius2)
+
+    def channels(self) -> dict:
+        """The rig channels (analysis.measures.RIG_CHANNELS) by name, SI."""
+        return {name: getattr(self, name) for name in RIG_CHANNELS}
+
+    CSV_HEADER = ("time_s,mesh_force_N,dte_m,mesh_stiffness_N_per_m,backlash_m,pressure_angle_rad,center_distance_m,"
+                  "contact_case,mesh_deflection_m,ate_m,ate_gear2_urad,bearing_x1_N,bearing_y1_N,bearing_x2_N,"
+                  "bearing_y2_N")
+
     def table(self) -> np.ndarray:
-        """Columns: time, force, dte, stiffness, backlash, pressure angle, centre distance, case."""
+        """Columns of :attr:`CSV_HEADER`: time, force, dte, stiffness, backlash, pressure angle,
+        centre distance, case, then what a rig measures (deflection, ATE in m and in urad of
+        gear 2, bearing forces)."""
         return np.column_stack([self.time, self.force, self.dte, self.stiffness, self.backlash,
-                                self.pressure_angle, self.center_distance, self.case])
+                                self.pressure_angle, self.center_distance, self.case, self.deflection,
+                                self.ate, self.ate_angle2 * 1e6, self.bearing_x1, self.bearing_y1,
+                                self.bearing_x2, self.bearing_y2])
 
     def save_csv(self, path) -> None:
-        header = "time_s,mesh_force_N,dte_m,mesh_stiffness_N_per_m,backlash_m,pressure_angle_rad,center_distance_m,contact_case"
-        np.savetxt(path, self.table(), delimiter=",", header=header, comments="")
+        np.savetxt(path, self.table(), delimiter=",", header=self.CSV_HEADER, comments="")
 
     def format_summary(self) -> str:
         s = self.summary
@@ -79,12 +105,17 @@ class SimulationResult:
                 f"mean mesh stiffness: {s['mean_stiffness']:.4g} N/m",
                 f"separation: {s['separation_fraction'] * 100:.2f} % of the time; "
                 f"back-side contact: {s['back_contact_fraction'] * 100:.2f} %",
+                f"angular transmission error: {s['ate_p2p'] * 1e6:.3f} um peak-to-peak "
+                f"({s['ate_p2p'] / self.base_radius2 * 1e6:.2f} urad of gear 2), rms {s['ate_rms'] * 1e6:.3f} um",
+                f"bearing force, peak-to-peak: gear 1 x {s['bearing_x1_p2p']:.1f} N, y {s['bearing_y1_p2p']:.1f} N; "
+                f"gear 2 x {s['bearing_x2_p2p']:.1f} N, y {s['bearing_y2_p2p']:.1f} N",
             ]
         return "\n".join(lines)
 
 
-def summarize(force, dte, stiffness, case, nominal_force: float) -> dict:
-    """Mean and peak-to-peak mesh force (N), DTE rms about its mean (m), contact fractions."""
+def summarize(force, dte, stiffness, case, nominal_force: float, channels: dict | None = None) -> dict:
+    """Mean and peak-to-peak mesh force (N), DTE rms about its mean (m), contact fractions;
+    with ``channels`` (rig channels by name) their mean, peak-to-peak and rms too."""
     return {
         "mean_force": float(np.mean(force)),
         "nominal_force": float(nominal_force),
@@ -94,7 +125,7 @@ def summarize(force, dte, stiffness, case, nominal_force: float) -> dict:
         "mean_stiffness": float(np.mean(stiffness)),
         "separation_fraction": float(np.mean(case == 0)),
         "back_contact_fraction": float(np.mean(case < 0)),
-    }
+    } | (rig_statistics(channels) if channels else {})
 
 
 def simulate(
@@ -167,7 +198,10 @@ def simulate(
         force=rows[:, lay.OUT_FORCE], dte=rows[:, lay.OUT_DTE], stiffness=rows[:, lay.OUT_STIFFNESS],
         backlash=rows[:, lay.OUT_BACKLASH], pressure_angle=rows[:, lay.OUT_PRESSURE],
         center_distance=rows[:, lay.OUT_CENTER], case=rows[:, lay.OUT_CASE],
-        deflection=rows[:, lay.OUT_DEFLECTION], mesh_frequency=f_mesh, steady=steady,
+        deflection=rows[:, lay.OUT_DEFLECTION], ate=rows[:, lay.OUT_ATE],
+        bearing_x1=rows[:, lay.OUT_BEARING_X1], bearing_y1=rows[:, lay.OUT_BEARING_Y1],
+        bearing_x2=rows[:, lay.OUT_BEARING_X2], bearing_y2=rows[:, lay.OUT_BEARING_Y2],
+        base_radius2=pair.geometry.rb2, mesh_frequency=f_mesh, steady=steady,
         settle_time=stepper.time - n * block.sample_period,
     )
     if block.blown_up:
@@ -175,5 +209,6 @@ def simulate(
         result.message = "the state diverged (non-finite or beyond the blow-up limit)"
         result.steady = False
     else:
-        result.summary = summarize(result.force, result.dte, result.stiffness, result.case, nominal)
+        result.summary = summarize(result.force, result.dte, result.stiffness, result.case, nominal,
+                                   result.channels())
     return result

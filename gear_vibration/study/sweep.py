@@ -18,13 +18,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..analysis.spectrum import mesh_order_amplitudes
+from ..analysis.measures import RIG_CHANNELS, channel_orders
 from ..units import RPM
 
 N_ORDERS = 5
+# What a rig measures, besides the mesh force: column stem and SI unit of each channel.
+RIG_COLUMNS = {name: (name, unit.lower()) for name, (_, unit) in RIG_CHANNELS.items() if name != "force"}
 COLUMNS = (["relief", "speed_rpm", "torque_nm", "mean_force_n", "p2p_force_n", "dte_rms_m", "separation_fraction",
             "back_contact_fraction", "steady", "settle_time_s", "status"]
-           + [f"order{k}_n" for k in range(1, N_ORDERS + 1)])
+           + [f"order{k}_n" for k in range(1, N_ORDERS + 1)]
+           + [f"{stem}_p2p_{unit}" for stem, unit in RIG_COLUMNS.values()]
+           + ["ate_rms_m"]
+           + [f"{stem}_order{k}_{unit}" for stem, unit in RIG_COLUMNS.values() for k in range(1, N_ORDERS + 1)])
 
 
 @dataclass(frozen=True)
@@ -59,17 +64,21 @@ def run_point(config: str, point: Point) -> dict:
            "steady": bool(r.steady), "settle_time_s": r.settle_time, "status": r.status}
     if r.success:
         s = r.summary
-        orders = mesh_order_amplitudes(r.force, r.time[1] - r.time[0], r.mesh_frequency, N_ORDERS)
+        orders = channel_orders(r.channels(), r.time[1] - r.time[0], r.mesh_frequency, N_ORDERS)
         row.update(mean_force_n=s["mean_force"], p2p_force_n=s["p2p_force"], dte_rms_m=s["dte_rms"],
                    separation_fraction=s["separation_fraction"], back_contact_fraction=s["back_contact_fraction"],
-                   **{f"order{k + 1}_n": float(a) for k, a in enumerate(orders)})
+                   ate_rms_m=s["ate_rms"],
+                   **{f"order{k + 1}_n": float(a) for k, a in enumerate(orders["force"])})
+        for name, (stem, unit) in RIG_COLUMNS.items():
+            row[f"{stem}_p2p_{unit}"] = s[f"{name}_p2p"]
+            row.update({f"{stem}_order{k + 1}_{unit}": float(a) for k, a in enumerate(orders[name])})
     else:
         row.update({c: float("nan") for c in COLUMNS if c not in row})
     return row
 
 
 def _key(config: str, point: Point) -> str:
-    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v1").encode())
+    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v2").encode())
     return h.hexdigest()[:24]
 
 

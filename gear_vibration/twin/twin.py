@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..analysis.measures import RIG_CHANNELS, ate_angle, channel_orders
 from ..analysis.spectrum import mesh_order_amplitudes
 from ..core import layout as lay
 from ..model.gear_pair import GearPair
@@ -76,8 +77,16 @@ class Block:
     force: np.ndarray        # N
     dte: np.ndarray          # m
     stiffness: np.ndarray    # N/m
-    case: np.ndarray         # int8 contact case
+    case: np.ndarray         # int8 contact case (0: no contact or flanks parting)
     blown_up: bool = False
+    # What a rig measures (analysis.measures.RIG_CHANNELS):
+    deflection: np.ndarray = field(default_factory=lambda: np.empty(0))  # m, elastic mesh deflection
+    ate: np.ndarray = field(default_factory=lambda: np.empty(0))          # m, rb1 thz1 + rb2 thz2
+    ate_angle2: np.ndarray = field(default_factory=lambda: np.empty(0))   # rad, the same as gear 2's angle
+    bearing_x1: np.ndarray = field(default_factory=lambda: np.empty(0))   # N, force on gear 1's bearing
+    bearing_y1: np.ndarray = field(default_factory=lambda: np.empty(0))   # N
+    bearing_x2: np.ndarray = field(default_factory=lambda: np.empty(0))   # N, force on gear 2's bearing
+    bearing_y2: np.ndarray = field(default_factory=lambda: np.empty(0))   # N
 
 
 class OnlineTwin:
@@ -160,13 +169,18 @@ class OnlineTwin:
                 force=rows[:, lay.OUT_FORCE].copy(), dte=rows[:, lay.OUT_DTE].copy(),
                 stiffness=rows[:, lay.OUT_STIFFNESS].copy(),
                 case=np.nan_to_num(rows[:, lay.OUT_CASE]).astype(np.int8), blown_up=result.blown_up,
+                **{name: rows[:, column].copy() for name, (column, _) in RIG_CHANNELS.items() if name != "force"},
             )
+            block.ate_angle2 = ate_angle(block.ate, self.pair.geometry.rb2)
             if result.blown_up:
                 # samples after the blow-up are NaN: report them as no prediction (0 force, no contact)
                 bad = ~np.isfinite(block.force)
                 block.force[bad] = 0.0
                 block.dte[bad] = 0.0
                 block.stiffness[bad] = 0.0
+                for name in RIG_CHANNELS:
+                    getattr(block, name)[bad] = 0.0
+                block.ate_angle2[bad] = 0.0
                 self._window.clear()
             else:
                 self._window.append(block)
@@ -199,7 +213,8 @@ class OnlineTwin:
     def _summarize(self, window) -> dict:
         if not window:
             return {}
-        force = np.concatenate([b.force for b in window])
+        channels = {name: np.concatenate([getattr(b, name) for b in window]) for name in RIG_CHANNELS}
+        force = channels["force"]
         dte = np.concatenate([b.dte for b in window])
         case = np.concatenate([b.case for b in window])
         speed = float(np.mean([b.speed for b in window]))
@@ -215,4 +230,10 @@ class OnlineTwin:
             "separation_fraction": float(np.mean(case == 0)),
             "back_contact_fraction": float(np.mean(case < 0)),
             "orders": mesh_order_amplitudes(force, self.sample_period, f_mesh, self.n_orders),
+            # what a rig measures: ATE rms (m, and rad of gear 2) and mesh-order amplitudes
+            # of the ATE (m), the mesh deflection (m) and each bearing force (N)
+            "ate_rms": float(channels["ate"].std()),
+            "ate_angle2_rms": float(ate_angle(channels["ate"], self.pair.geometry.rb2).std()),
+            "channel_orders": channel_orders({k: v for k, v in channels.items() if k != "force"},
+                                             self.sample_period, f_mesh, self.n_orders),
         }

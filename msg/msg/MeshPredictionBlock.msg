@@ -10,3 +10,12 @@ float64[] dte                # m, dynamic transmission error along the line of a
                              #   (0.2 mm nominal), back flanks below minus it
 float64[] mesh_stiffness     # N/m, effective mesh stiffness (load sharing between pairs)
 int8[] contact_state         # 0 no contact; +1..+5 drive-side case of MODEL.md §4; -1..-5 back side
+# What a test rig measures (MODEL.md §7; README "What a rig measures"):
+float64[] mesh_deflection    # m, elastic mesh deflection f(b~, Delta) along the line of action; 0 in the gap
+float64[] transmission_error # m, angular transmission error rb1 thz1 + rb2 thz2 along the line of action,
+                             #   as a pair of shaft encoders reports it (zero: flanks centred in the gap)
+float64[] transmission_error_gear2  # urad, the same as gear 2's angle (transmission_error / rb2)
+float64[] bearing_force_x1   # N, force on gear 1's bearing along x (centre line, gear 1 -> gear 2)
+float64[] bearing_force_y1   # N, force on gear 1's bearing along y (z cross x, z along gear 1's spin)
+float64[] bearing_force_x2   # N, force on gear 2's bearing along x
+float64[] bearing_force_y2   # N, force on gear 2's bearing along y

@@ -15,3 +15,12 @@ float64 real_time_factor             # simulated s per wall s of kernel computat
 uint64 overruns                      # blocks finished after their real-time deadline (total)
 uint64 rejected_inputs               # input messages rejected (total, all reasons)
 uint64 blowups                       # numerical blow-ups detected and recovered (total)
+# What a test rig measures, over the window (amplitudes of mesh orders 1, 2, ...):
+float64 transmission_error_rms                   # m, angular transmission error about its mean
+float64 transmission_error_gear2_rms             # urad, the same as gear 2's angle
+float64[] transmission_error_order_amplitudes    # m
+float64[] mesh_deflection_order_amplitudes       # m
+float64[] bearing_force_x1_order_amplitudes      # N
+float64[] bearing_force_y1_order_amplitudes      # N
+float64[] bearing_force_x2_order_amplitudes      # N
+float64[] bearing_force_y2_order_amplitudes      # N
