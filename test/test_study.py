@@ -8,7 +8,7 @@ import pytest
 
 from gear_vibration.analysis.curves import resonance_speeds
 from gear_vibration.model.modal import modal_analysis
-from gear_vibration.model.gear_pair import GearPair
+from gear_vibration.model.gear_pair import GearPair, with_changes
 from gear_vibration.study.sweep import Point, run_sweep, speed_points
 
 
@@ -49,7 +49,12 @@ def test_speed_sweep_peaks_where_mesh_harmonics_meet_natural_frequencies(config)
     stiffness varies by about +-25 % over a mesh period (parametric excitation) and contact
     loss near a peak softens the mesh (peaks lean to lower speed); the 25 r/min step adds
     about 1 %.
+
+    Run with the study's mesh damping (MODEL.md §7.2): its lighter damping of the mesh mode
+    keeps the peaks sharp. With the default constant form (zeta 0.077 on the mesh mode) the
+    2nd-order mesh-mode peak stands only about 1.2 times above its window's edges.
     """
+    config = with_changes(config, {"mesh.damping_form": "study"})
     pair = GearPair.from_config(config, "long")
     modes = modal_analysis(pair, mesh_stiffness=pair.mean_loaded_stiffness(2500.0))
     f_torsion = modes.lowest_torsional()
@@ -76,8 +81,10 @@ def test_speed_sweep_peaks_where_mesh_harmonics_meet_natural_frequencies(config)
 def test_report_writes_every_figure_and_table(config, tmp_path):
     from gear_vibration.study.report import run_report
 
-    findings = run_report(config, tmp_path, speed_step=1250.0, torque_step=2500.0, workers=2, progress=False)
-    names = ["speed_sweep", "torque_sweep", "resonance_map", "stiffness"]
+    findings = run_report(config, tmp_path, speed_step=1250.0, torque_step=2500.0, workers=2, progress=False,
+                          sensitivity_points=[(2500.0, 2500.0)])
+    names = ["speed_sweep", "torque_sweep", "resonance_map", "stiffness", "sensitivity_tornado",
+             "frequencies_vs_bearing_stiffness"]
     for tag in ("1000rpm_2500Nm", "2500rpm_2500Nm", "5000rpm_2500Nm", "2500rpm_400Nm", "2500rpm_1600Nm",
                 "2500rpm_5000Nm"):
         names += [f"time_{tag}", f"spectrum_{tag}"]
@@ -92,3 +99,15 @@ def test_report_writes_every_figure_and_table(config, tmp_path):
     speed = pd.read_csv(tmp_path / "speed_sweep.csv")
     assert len(speed) == 3 * 5 and set(speed["relief"]) == {"none", "short", "long"}
     assert set(findings) >= {"speed_crossings", "torque_crossings", "optimal_torque", "resonances", "peaks"}
+    # the sensitivity study ranks the five unknowns and names the one that moves the force most
+    sens = findings["sensitivity"]
+    assert [e["unknown"] for e in sens["ranked"]][0] == sens["most_influential"]
+    assert {e["unknown"] for e in sens["ranked"]} == {"face width", "bearing stiffness", "mesh damping ratio",
+                                                      "relief amount", "rocking stiffness"}
+    for e in sens["ranked"]:  # the default value reproduces the default configuration's point
+        at_default = e["p2p_force_n"]["2500rpm_2500Nm"][e["values"].index(e["default"])]
+        assert at_default == pytest.approx(sens["baseline_p2p_force_n"][0], abs=0.2)
+    swings = [max(e["swing_of_default"]) for e in sens["ranked"]]
+    assert swings == sorted(swings, reverse=True) and swings[0] > 0.05
+    # the rig channels are in the sweep table
+    assert {"ate_p2p_m", "ate_order1_m", "deflection_order2_m", "bearing_y1_order1_n"} <= set(speed.columns)

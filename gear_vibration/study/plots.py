@@ -154,3 +154,55 @@ def plot_resonance_map(table, frequencies, z1: int, path, orders=(1, 2, 3, 4, 5)
                  f"markers: order amplitude, relief {g['relief'].iloc[0]}", fontsize=9)
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def plot_tornado(sensitivity: dict, path) -> Path:
+    """Tornado chart: per unknown, the range of the peak-to-peak mesh force over the unknown's
+    range, relative to the default configuration, one bar per operating point."""
+    entries = sensitivity["unknowns"][::-1]  # most influential on top
+    points = sensitivity["points"]
+    fig, ax = plt.subplots(figsize=(10, 1.1 * len(entries) + 1.5))
+    height = 0.8 / len(points)
+    colours = ["tab:blue", "tab:orange", "tab:green", "tab:red"]
+    for i, e in enumerate(entries):
+        for j, (n, t) in enumerate(points):
+            base = sensitivity["baseline_p2p_n"][j]
+            rel = (np.asarray(e["p2p_n"][j]) / base - 1.0) * 100.0
+            y = i + (j - (len(points) - 1) / 2) * height
+            ax.barh(y, rel.max() - rel.min(), left=rel.min(), height=height * 0.9, color=colours[j % 4],
+                    label=f"{n:.0f} r/min, {t:.0f} N m" if i == 0 else None)
+    ax.axvline(0.0, color="k", linewidth=0.8)
+    ax.set_yticks(range(len(entries)))
+    ax.set_yticklabels([f"{e['name']}\n{e['labels'][0]} .. {e['labels'][-1]} (default {e['default']})"
+                        for e in entries], fontsize=8)
+    ax.set_xlabel("peak-to-peak mesh force relative to the default configuration (%)")
+    ax.set_title(f"Sensitivity of the peak-to-peak mesh force to the study's open quantities "
+                 f"(relief {sensitivity['design']})", fontsize=10)
+    ax.grid(alpha=0.3, axis="x")
+    ax.legend(fontsize=8, loc="lower right")
+    return _save(fig, path)
+
+
+def plot_frequencies_vs_bearing_stiffness(data: dict, path) -> Path:
+    """Linearized natural frequencies against the bearing stiffness; marker colour: the mode's
+    share of strain energy in the mesh; the mesh mode and the pure torsional mesh frequency."""
+    kb = np.asarray(data["bearing_stiffness_n_per_m"])
+    freqs = np.asarray(data["frequencies_hz"])
+    share = np.asarray(data["mesh_fraction"])
+    fig, ax = plt.subplots(figsize=(9, 5.5))
+    for i in range(freqs.shape[1]):
+        ax.plot(kb / 1e9, freqs[:, i], color="0.7", linewidth=0.8, zorder=1)
+    sc = ax.scatter(np.repeat(kb / 1e9, freqs.shape[1]), freqs.ravel(), c=share.ravel(), cmap="viridis", vmin=0,
+                    vmax=1, s=14, zorder=2)
+    ax.plot(kb / 1e9, data["mesh_mode_hz"], color="tab:red", linewidth=1.5, label="mesh mode (most mesh strain energy)")
+    ax.axhline(data["torsional_mesh_hz"], color="tab:red", linestyle=":",
+               label=f"pure torsional mesh frequency sqrt(kbar/m_e)/2pi = {data['torsional_mesh_hz']:.0f} Hz")
+    ax.set_xscale("log")
+    ax.set_xlabel("bearing stiffness kx = ky, both gears (GN/m)")
+    ax.set_ylabel("natural frequency (Hz)")
+    ax.set_title(f"Natural frequencies against bearing stiffness (kbar = {data['mesh_stiffness_n_per_m'] / 1e6:.0f} N/um)",
+                 fontsize=10)
+    fig.colorbar(sc, ax=ax, label="share of strain energy in the mesh")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    return _save(fig, path)

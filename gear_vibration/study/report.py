@@ -16,12 +16,16 @@ from ..model.modal import modal_analysis
 from ..model.gear_pair import GearPair
 from ..simulation.steady_state import simulate
 from ..units import RPM
+from .sensitivity import frequencies_against_bearing_stiffness, run_sensitivity
 from .sweep import run_sweep, speed_points, torque_points
 
 SWEEP_TORQUE = 2500.0   # N m, speed sweep
 SWEEP_SPEED = 2500.0    # r/min, torque sweep
 SPEEDS = (1000.0, 2500.0, 5000.0)
 TORQUES = (400.0, 1600.0, 5000.0)
+SENSITIVITY_POINTS = ((1000.0, 2500.0), (2500.0, 2500.0), (5000.0, 2500.0))  # (r/min, N m)
+SENSITIVITY_DESIGN = "long"
+BEARING_RANGE = np.geomspace(2e8, 2e10, 25)  # N/m, natural frequencies against bearing stiffness
 
 
 def _curves(table, x):
@@ -56,8 +60,13 @@ def analyse(cfg, speed_table, torque_table) -> dict:
             "p2p_force_n": round(float(np.interp(best[0], g["torque_nm"], g["p2p_force_n"])), 1)}
     for relief in reliefs:
         pair = GearPair.from_config(cfg, relief)
-        k = pair.mean_loaded_stiffness(SWEEP_TORQUE)
-        modes = modal_analysis(pair, mesh_stiffness=k)
+        modes = modal_analysis(pair, torque=SWEEP_TORQUE)  # at the design's loaded mean stiffness
+        k = modes.mesh_stiffness
+        findings.setdefault("modes", {})[relief] = [
+            {"frequency_hz": round(float(f), 1), "damping_ratio": round(float(z), 4), "name": name,
+             "mesh_strain": round(float(m), 3), "torsional_kinetic": round(float(t), 3)}
+            for f, z, name, m, t in zip(modes.frequencies, modes.damping_ratios, modes.labels, modes.mesh_fraction,
+                                        modes.torsional_fraction)]
         # the modes a mesh excitation drives: those with a share of their strain energy in the mesh
         driven = [float(f) for f, m in zip(modes.frequencies, modes.mesh_fraction) if m > 0.05]
         res = resonance_speeds(driven, pair.geometry.z1, orders=(1, 2, 3), max_speed=float(speed_table["speed_rpm"].max()))
@@ -95,8 +104,11 @@ def _operating_points(cfg, out: Path) -> dict:
 
 
 def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float = 100.0, scheduler=None,
-               workers=None, progress: bool = True) -> dict:
-    """Run the whole study into ``out``; return the findings (also in findings.json)."""
+               workers=None, progress: bool = True, sensitivity_points=SENSITIVITY_POINTS) -> dict:
+    """Run the whole study into ``out``; return the findings (also in findings.json).
+
+    ``sensitivity_points``: the (r/min, N m) operating points of the sensitivity study.
+    """
     from . import plots
 
     t0 = time.perf_counter()
@@ -125,6 +137,14 @@ def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float =
         "stiffness": plots.plot_stiffness(GearPair.from_config(cfg, reliefs[0]), out / "stiffness.png"),
     }
     figures.update(_operating_points(cfg, out))
+    design = SENSITIVITY_DESIGN if SENSITIVITY_DESIGN in cfg.reliefs else reliefs[-1]
+    sens = run_sensitivity(cfg, sensitivity_points, design, scheduler=scheduler, cache_dir=out / "cache",
+                           workers=workers, progress=progress)
+    freq = frequencies_against_bearing_stiffness(cfg, design, SWEEP_TORQUE, BEARING_RANGE)
+    figures["sensitivity_tornado"] = plots.plot_tornado(sens, out / "sensitivity_tornado.png")
+    figures["frequencies_vs_bearing_stiffness"] = plots.plot_frequencies_vs_bearing_stiffness(
+        freq, out / "frequencies_vs_bearing_stiffness.png")
+    findings["sensitivity"] = _sensitivity_findings(sens, freq)
     findings["unsettled_points"] = {
         "speed_sweep": speed_table.loc[~speed_table["steady"].astype(bool), ["relief", "speed_rpm"]].values.tolist(),
         "torque_sweep": torque_table.loc[~torque_table["steady"].astype(bool), ["relief", "torque_nm"]].values.tolist(),
@@ -133,6 +153,25 @@ def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float =
     (out / "findings.json").write_text(json.dumps(findings, indent=2, default=float))
     _index(out, figures, findings, speed_table, torque_table)
     return findings
+
+
+def _sensitivity_findings(sens: dict, freq: dict) -> dict:
+    """What a user reads off the sensitivity study: which unknown moves the force most."""
+    ranked = [{"unknown": e["name"], "values": e["labels"], "default": e["default"],
+               "p2p_force_n": {f"{n:.0f}rpm_{t:.0f}Nm": [round(v, 1) for v in e["p2p_n"][j]]
+                               for j, (n, t) in enumerate(sens["points"])},
+               "swing_of_default": [round(s, 3) for s in e["swing"]]} for e in sens["unknowns"]]
+    kb = freq["bearing_stiffness_n_per_m"]
+    return {
+        "design": sens["design"],
+        "baseline_p2p_force_n": [round(b, 1) for b in sens["baseline_p2p_n"]],
+        "ranked": ranked,
+        "most_influential": sens["most_influential"],
+        "summary": f"{sens['most_influential']} moves the peak-to-peak mesh force most: by up to "
+                   f"{max(sens['unknowns'][0]['swing']) * 100:.0f} % of its default value over its range",
+        "mesh_mode_hz_vs_bearing_stiffness": {f"{k:.3g}": round(f, 1) for k, f in zip(kb, freq["mesh_mode_hz"])},
+        "torsional_mesh_hz": round(freq["torsional_mesh_hz"], 1),
+    }
 
 
 def _index(out: Path, figures: dict, findings: dict, speed_table, torque_table) -> None:

@@ -99,22 +99,36 @@ def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_d
     ``scheduler``: address of a Dask scheduler; default: a local cluster with one
     single-threaded worker process per core (numba's kernel is serial).
     """
+    return run_tasks([(cfg, p) for p in points], scheduler=scheduler, cache_dir=cache_dir, workers=workers,
+                     progress=progress)
+
+
+def run_tasks(tasks: list, *, scheduler: str | None = None, cache_dir: Path | None = None,
+              workers: int | None = None, progress: bool = True, desc: str = "sweep") -> pd.DataFrame:
+    """Run (configuration, point) tasks on one Dask cluster, cached like :func:`run_sweep`:
+    a sweep over several configurations (the sensitivity study) in one go."""
     from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
-    config = config_json(cfg)
+    configs = {}
+    jobs = []
+    for cfg, p in tasks:
+        key = id(cfg)
+        if key not in configs:
+            configs[key] = config_json(cfg)
+        jobs.append((configs[key], p))
     cache = Path(cache_dir) if cache_dir else None
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
     rows: dict[int, dict] = {}
     todo = []
-    for i, p in enumerate(points):
+    for i, (config, p) in enumerate(jobs):
         f = cache / f"{_key(config, p)}.json" if cache else None
         if f is not None and f.exists():
             rows[i] = json.loads(f.read_text())
         else:
             todo.append(i)
-    bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="pt", disable=not progress)
+    bar = tqdm(total=len(jobs), initial=len(rows), desc=desc, unit="pt", disable=not progress)
     if todo:
         cluster = None
         if scheduler:
@@ -124,17 +138,17 @@ def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_d
                                    processes=True, dashboard_address=None)
             client = Client(cluster)
         try:
-            futures = {client.submit(run_point, config, points[i], pure=False): i for i in todo}
+            futures = {client.submit(run_point, *jobs[i], pure=False): i for i in todo}
             for fut in as_completed(futures):
                 i = futures[fut]
                 row = fut.result()
                 rows[i] = row
                 if cache:
-                    (cache / f"{_key(config, points[i])}.json").write_text(json.dumps(row))
+                    (cache / f"{_key(*jobs[i])}.json").write_text(json.dumps(row))
                 bar.update(1)
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
     bar.close()
-    return pd.DataFrame([rows[i] for i in range(len(points))], columns=COLUMNS)
+    return pd.DataFrame([rows[i] for i in range(len(jobs))], columns=COLUMNS)
