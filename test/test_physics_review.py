@@ -186,3 +186,81 @@ def test_rig_outputs_reach_the_csv(config, tmp_path):
     np.testing.assert_allclose(table["bearing_y2_N"], r.bearing_y2, rtol=1e-9)
     np.testing.assert_allclose(table["mesh_deflection_m"], r.deflection, rtol=1e-9)
     assert r.summary["ate_p2p"] == pytest.approx(np.ptp(r.ate))
+
+
+def _eccentric_energy(pair, y, torque):
+    """Kinetic energy of eccentric gears (mass centre at e from the axis, Iz about it), supports,
+    mesh (constant stiffness) and the work of the torques, at zero nominal speed."""
+    p = pair.params
+    q, v = y[:lay.NQ], y[lay.NQ:]
+    energy = 0.0
+    for base, m, ir, iz, kb, kr, e, psi in ((0, p[lay.M1], p[lay.IR1], p[lay.IZ1], p[lay.KB1], p[lay.KR1], p[lay.ECC1],
+                                             p[lay.PSI1]),
+                                            (5, p[lay.M2], p[lay.IR2], p[lay.IZ2], p[lay.KB2], p[lay.KR2], p[lay.ECC2],
+                                             p[lay.PSI2])):
+        phi, spin = psi + q[base + 4], v[base + 4]
+        vx, vy = v[base] - e * math.sin(phi) * spin, v[base + 1] + e * math.cos(phi) * spin
+        energy += 0.5 * m * (vx**2 + vy**2) + 0.5 * iz * spin**2 + 0.5 * ir * (v[base + 2] ** 2 + v[base + 3] ** 2)
+        energy += 0.5 * kb * (q[base] ** 2 + q[base + 1] ** 2) + 0.5 * kr * (q[base + 2] ** 2 + q[base + 3] ** 2)
+    f = pair.mesh_outputs(y)[lay.OUT_DEFLECTION]
+    energy += 0.5 * p[lay.K_CONST] * f**2
+    return energy - torque * q[lay.TZ1] - torque * p[lay.RB2] / p[lay.RB1] * q[lay.TZ2]
+
+
+def test_eccentric_mesh_terms_conserve_energy(linear_config):
+    """Undamped, constant mesh stiffness, eccentric gears at rest (so the system is autonomous):
+    the eccentricity's terms in Delta and L and their torques are the gradient of the mesh
+    potential, so the energy of a free vibration stays constant over 10 000 steps."""
+    cfg = with_changes(linear_config, {"gear_pair.eccentricity": (0.05e-3, 0.05e-3),
+                                       "gear_pair.eccentricity_phase": (math.radians(50.0), math.radians(-70.0))})
+    base = GearPair.from_config(cfg, "none")
+    pair = GearPair.from_config(cfg, "none", constant_stiffness=base.mean_mesh_stiffness())
+    stepper = Stepper(pair, TORQUE)
+    y = stepper.state.copy()
+    # the lowest torsional mode, 2 um of mesh deflection (a high mode would lose energy to
+    # RK4's own damping, ~(omega dt)^6/144 per step, and hide what is tested)
+    modes = modal_analysis(pair)
+    i = int(np.flatnonzero(modes.torsional_fraction > 0.5)[0])
+    shape = modes.shapes[:, i] * 2e-6 / (pair.mesh_gradient() @ modes.shapes[:, i])
+    y[:lay.NQ] += shape
+    stepper.state = y
+    e0 = _eccentric_energy(pair, stepper.state, TORQUE)
+    e_rest = _eccentric_energy(pair, pair.static_state(TORQUE), TORQUE)
+    drift = []
+    for _ in range(100):
+        stepper.step(100, 0.0, TORQUE, stride=100)
+        drift.append(_eccentric_energy(pair, stepper.state, TORQUE) - e0)
+    assert abs(e0 - e_rest) > 0
+    # observed: 3e-6 of the vibration energy, oscillating, not growing; leaving out the
+    # eccentric torque -F e cos(phi) cos(alpha_t) would miss ~F e theta ~ 3 % of it
+    assert np.max(np.abs(drift)) / abs(e0 - e_rest) < 1e-5
+
+
+def test_twin_publishes_what_a_rig_measures(config):
+    """The online twin's blocks carry the rig channels, its summary their mesh-order
+    amplitudes, and these agree with the steady-state run's at the same operating point;
+    the ROS messages carry them with their units (ATE of gear 2 in urad)."""
+    from gear_vibration.analysis.spectrum import mesh_order_amplitudes
+    from gear_vibration.ros.messages import block_message, summary_message
+    from gear_vibration.twin.twin import OnlineTwin
+
+    cfg = with_changes(config, {"gear_pair.eccentricity": (0.0, 0.0)})
+    pair = GearPair.from_config(cfg, "long")
+    speed = 2500 * RPM
+    twin = OnlineTwin(pair, summary_window=0.1, initial_torque=TORQUE)
+    twin.start(speed, TORQUE)
+    for _ in range(int(0.3 / twin.block_duration)):
+        block = twin.advance(speed, TORQUE)
+    s = twin.summary()
+    steady = simulate(pair, speed, TORQUE)
+    f_mesh = pair.mesh_frequency(speed)
+    for name in ("ate", "deflection", "bearing_x1", "bearing_y2"):
+        reference = mesh_order_amplitudes(getattr(steady, name), steady.time[1] - steady.time[0], f_mesh, 3)
+        np.testing.assert_allclose(s["channel_orders"][name][:2], reference[:2], rtol=0.03, err_msg=name)
+    assert np.all(np.isfinite(block.ate)) and block.bearing_y1.shape == block.force.shape
+    msg = block_message(block, 0.0, "pair/long")
+    np.testing.assert_allclose(msg.transmission_error_gear2, block.ate / pair.geometry.rb2 * 1e6, rtol=1e-12)
+    np.testing.assert_array_equal(msg.bearing_force_x2, block.bearing_x2)
+    summary = summary_message(s, 1.0, "pair/long", real_time_factor=1.0, overruns=0, rejected=0, blowups=0)
+    np.testing.assert_allclose(summary.transmission_error_order_amplitudes, s["channel_orders"]["ate"])
+    assert summary.transmission_error_gear2_rms == pytest.approx(s["ate_rms"] / pair.geometry.rb2 * 1e6)
