@@ -85,7 +85,7 @@ GYRO_STUDY = 2.0
     OUT_BACKLASH,      # dynamic backlash b~ (m)
     OUT_PRESSURE,      # dynamic pressure angle alpha (rad)
     OUT_CENTER,        # dynamic centre distance L (m)
-    OUT_CASE,          # contact case: 0 none, +-1..5 drive / back side (MODEL.md §4)
+    OUT_CASE,          # contact case: 0 no contact or flanks parting, +-1..5 drive / back side (MODEL.md §4)
     OUT_DEFLECTION,    # elastic mesh deflection f(b~, Delta) (m); 0 in the gap
     OUT_ATE,           # angular transmission error rb1 thz1 + rb2 thz2 (m along the line of action)
     OUT_BEARING_X1, OUT_BEARING_Y1,  # force on gear 1's bearing, kx x1 + cx dx1/dt, ... (N)

@@ -190,11 +190,13 @@ def plot_frequencies_vs_bearing_stiffness(data: dict, path) -> Path:
     freqs = np.asarray(data["frequencies_hz"])
     share = np.asarray(data["mesh_fraction"])
     fig, ax = plt.subplots(figsize=(9, 5.5))
-    for i in range(freqs.shape[1]):
+    for i in range(freqs.shape[1]):  # the i-th lowest frequency (modes exchange names where they cross)
         ax.plot(kb / 1e9, freqs[:, i], color="0.7", linewidth=0.8, zorder=1)
     sc = ax.scatter(np.repeat(kb / 1e9, freqs.shape[1]), freqs.ravel(), c=share.ravel(), cmap="viridis", vmin=0,
                     vmax=1, s=14, zorder=2)
-    ax.plot(kb / 1e9, data["mesh_mode_hz"], color="tab:red", linewidth=1.5, label="mesh mode (most mesh strain energy)")
+    # markers, not a line: which mode carries the most mesh strain changes with the bearings
+    ax.plot(kb / 1e9, data["mesh_mode_hz"], color="tab:red", linestyle="none", marker="o", markersize=9,
+            markerfacecolor="none", label="mesh mode (most mesh strain energy)")
     ax.axhline(data["torsional_mesh_hz"], color="tab:red", linestyle=":",
                label=f"pure torsional mesh frequency sqrt(kbar/m_e)/2pi = {data['torsional_mesh_hz']:.0f} Hz")
     ax.set_xscale("log")
