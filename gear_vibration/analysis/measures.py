@@ -33,8 +33,10 @@ def ate_angle(ate, base_radius2: float):
 
 def channel_orders(channels: dict, sample_period: float, mesh_frequency: float, n_orders: int) -> dict:
     """Mesh-order amplitudes (each channel's unit) of orders 1..n_orders of every channel."""
-    return {name: mesh_order_amplitudes(values, sample_period, mesh_frequency, n_orders)
-            for name, values in channels.items()}
+    names = list(channels)
+    amplitudes = mesh_order_amplitudes(np.vstack([np.asarray(channels[k], dtype=np.float64) for k in names]),
+                                       sample_period, mesh_frequency, n_orders)
+    return dict(zip(names, amplitudes))
 
 
 def rig_statistics(channels: dict) -> dict:

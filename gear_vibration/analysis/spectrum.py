@@ -11,17 +11,23 @@ def mesh_order_amplitudes(signal, sample_period: float, mesh_frequency: float, n
     The record is cut to the largest whole number of mesh periods it holds and each order is
     the projection on exp(-2 pi i k f_mesh t): exact for a periodic signal recorded over whole
     periods (no window, no leakage). Returns zeros when less than one mesh period is given.
+    A 2-D ``signal`` (channels, samples) gives one row of amplitudes per channel, sharing the
+    projection (one complex exponential per sample, its powers for the higher orders).
     """
     x = np.asarray(signal, dtype=np.float64)
-    if mesh_frequency <= 0 or x.size < 2:
-        return np.zeros(n_orders)
+    shape = x.shape[:-1] + (n_orders,)
+    if mesh_frequency <= 0 or x.shape[-1] < 2:
+        return np.zeros(shape)
     per_period = 1.0 / (mesh_frequency * sample_period)
-    periods = int(np.floor(x.size / per_period + 1e-9))
+    periods = int(np.floor(x.shape[-1] / per_period + 1e-9))
     if periods < 1:
-        return np.zeros(n_orders)
+        return np.zeros(shape)
     n = int(round(periods * per_period))
-    x = x[:n] - x[:n].mean()
+    x = x[..., :n] - x[..., :n].mean(axis=-1, keepdims=True)
     t = np.arange(n) * sample_period
-    orders = np.arange(1, n_orders + 1)
-    phase = np.exp(-2j * np.pi * mesh_frequency * np.outer(orders, t))
-    return 2.0 * np.abs(phase @ x) / n
+    base = np.exp(-2j * np.pi * mesh_frequency * t)
+    phase = np.empty((n_orders, n), dtype=np.complex128)
+    phase[0] = base
+    for k in range(1, n_orders):
+        phase[k] = phase[k - 1] * base
+    return 2.0 * np.abs(x @ phase.T) / n
