@@ -17,14 +17,19 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..analysis.spectrum import mesh_order_amplitudes
+from ..analysis.measures import RIG_CHANNELS, channel_orders
 from ..cluster import ClusterOptions, dask_client
 from ..units import RPM
 
 N_ORDERS = 5
+# What a rig measures, besides the mesh force: column stem and SI unit of each channel.
+RIG_COLUMNS = {name: (name, unit.lower()) for name, (_, unit) in RIG_CHANNELS.items() if name != "force"}
 COLUMNS = (["relief", "speed_rpm", "torque_nm", "mean_force_n", "p2p_force_n", "dte_rms_m", "separation_fraction",
             "back_contact_fraction", "steady", "settle_time_s", "status"]
-           + [f"order{k}_n" for k in range(1, N_ORDERS + 1)])
+           + [f"order{k}_n" for k in range(1, N_ORDERS + 1)]
+           + [f"{stem}_p2p_{unit}" for stem, unit in RIG_COLUMNS.values()]
+           + ["ate_rms_m"]
+           + [f"{stem}_order{k}_{unit}" for stem, unit in RIG_COLUMNS.values() for k in range(1, N_ORDERS + 1)])
 
 
 @dataclass(frozen=True)
@@ -59,17 +64,21 @@ def run_point(config: str, point: Point) -> dict:
            "steady": bool(r.steady), "settle_time_s": r.settle_time, "status": r.status}
     if r.success:
         s = r.summary
-        orders = mesh_order_amplitudes(r.force, r.time[1] - r.time[0], r.mesh_frequency, N_ORDERS)
+        orders = channel_orders(r.channels(), r.time[1] - r.time[0], r.mesh_frequency, N_ORDERS)
         row.update(mean_force_n=s["mean_force"], p2p_force_n=s["p2p_force"], dte_rms_m=s["dte_rms"],
                    separation_fraction=s["separation_fraction"], back_contact_fraction=s["back_contact_fraction"],
-                   **{f"order{k + 1}_n": float(a) for k, a in enumerate(orders)})
+                   ate_rms_m=s["ate_rms"],
+                   **{f"order{k + 1}_n": float(a) for k, a in enumerate(orders["force"])})
+        for name, (stem, unit) in RIG_COLUMNS.items():
+            row[f"{stem}_p2p_{unit}"] = s[f"{name}_p2p"]
+            row.update({f"{stem}_order{k + 1}_{unit}": float(a) for k, a in enumerate(orders[name])})
     else:
         row.update({c: float("nan") for c in COLUMNS if c not in row})
     return row
 
 
 def _key(config: str, point: Point) -> str:
-    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v1").encode())
+    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v2").encode())
     return h.hexdigest()[:24]
 
 
@@ -91,32 +100,48 @@ def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_d
     certificates), or just a ``scheduler`` address; default: a local cluster of ``workers``
     single-threaded worker processes, one per core (numba's kernel is serial).
     """
-    cluster = cluster or ClusterOptions(scheduler=scheduler, workers=workers)
+    return run_tasks([(cfg, p) for p in points], scheduler=scheduler, cache_dir=cache_dir, workers=workers,
+                     progress=progress, cluster=cluster)
+
+
+def run_tasks(tasks: list, *, scheduler: str | None = None, cache_dir: Path | None = None,
+              workers: int | None = None, progress: bool = True, desc: str = "sweep",
+              cluster: ClusterOptions | None = None) -> pd.DataFrame:
+    """Run (configuration, point) tasks on one Dask cluster, cached like :func:`run_sweep`:
+    a sweep over several configurations (the sensitivity study) in one go."""
     from dask.distributed import as_completed
     from tqdm import tqdm
 
-    config = config_json(cfg)
+    cluster = cluster or ClusterOptions(scheduler=scheduler, workers=workers)
+
+    configs = {}
+    jobs = []
+    for cfg, p in tasks:
+        key = id(cfg)
+        if key not in configs:
+            configs[key] = config_json(cfg)
+        jobs.append((configs[key], p))
     cache = Path(cache_dir) if cache_dir else None
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
     rows: dict[int, dict] = {}
     todo = []
-    for i, p in enumerate(points):
+    for i, (config, p) in enumerate(jobs):
         f = cache / f"{_key(config, p)}.json" if cache else None
         if f is not None and f.exists():
             rows[i] = json.loads(f.read_text())
         else:
             todo.append(i)
-    bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="pt", disable=not progress)
+    bar = tqdm(total=len(jobs), initial=len(rows), desc=desc, unit="pt", disable=not progress)
     if todo:
         with dask_client(cluster) as client:
-            futures = {client.submit(run_point, config, points[i], pure=False): i for i in todo}
+            futures = {client.submit(run_point, *jobs[i], pure=False): i for i in todo}
             for fut in as_completed(futures):
                 i = futures[fut]
                 row = fut.result()
                 rows[i] = row
                 if cache:
-                    (cache / f"{_key(config, points[i])}.json").write_text(json.dumps(row))
+                    (cache / f"{_key(*jobs[i])}.json").write_text(json.dumps(row))
                 bar.update(1)
     bar.close()
-    return pd.DataFrame([rows[i] for i in range(len(points))], columns=COLUMNS)
+    return pd.DataFrame([rows[i] for i in range(len(jobs))], columns=COLUMNS)
