@@ -25,3 +25,18 @@
     rrd_path: ""               # e.g. results/twin.rrd
     rerun_connect: ""          # e.g. rerun+http://127.0.0.1:9876/proxy
     inject_blowup_after: 0.0   # s; fault injection for tests, 0 = never
+    # Measured vibration signal, compared with the twin in mesh orders (README: residuals).
+    measured_topic: ""         # empty: no measured signal, no residuals
+    measured_type: "gear_vibration_msgs/msg/SampledSignal"  # pkg/msg/Type, e.g. std_msgs/msg/Float64MultiArray
+    measured_field: "data"     # number (one sample per message) or array (a block of samples)
+    measured_period_field: "sample_period"  # field of the sample period, s; empty: measured_sample_period
+    measured_sample_period: 0.0  # s, for arrays without a period field
+    measured_output: "dte"     # mesh_force | dte | mesh_stiffness
+    measured_unit: "m"         # unit after the gain: N, kN (force); m, mm, um (DTE); N/m
+    measured_gain: 1.0         # raw value * gain = value in measured_unit
+    residual_sidebands: 4      # gear 1 shaft-order sidebands on each side of each mesh order
+    residual_warn: 0.04        # relative residual: WARN above (same pair: < 0.02, README)
+    residual_error: 0.15       # relative residual: ERROR above
+    residual_clear: 0.8        # a level clears below 0.8 x its threshold ...
+    residual_raise_after: 2    # windows in a row above a threshold raise it
+    residual_clear_after: 2    # ... for this many windows in a row

@@ -8,6 +8,8 @@ find_package(std_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/MeshPredictionBlock.msg"
   "msg/VibrationSummary.msg"
+  "msg/SampledSignal.msg"
+  "msg/VibrationResidual.msg"
   DEPENDENCIES std_msgs
 )
 

@@ -169,3 +169,34 @@ def test_rejected_inputs_are_counted_by_the_gate_and_never_reach_a_block():
 def test_rules_refuse_an_unknown_gap_policy():
     with pytest.raises(ValueError, match="gap 'wait': allowed hold or restart"):
         TimelineRules(block_duration=B, summary_period=0.5, gap="wait")
+
+
+# -- the measured signal: a third kind, cut by the same rule ------------------------------------
+
+def test_measured_blocks_are_taken_by_the_block_whose_end_they_arrive_by():
+    from gear_vibration.twin.timeline import MEASURED
+
+    tl = _timeline()
+    _feed_both(tl, 0.0)
+    tl.feed(MEASURED, 0.5 * B, "a")
+    tl.feed(MEASURED, B, "b")            # exactly at the first block's end: in
+    tl.feed(MEASURED, B + 1e-9, "c")     # just after: next block
+    first = tl.next_block(5 * B)         # asked late, the cut is still the block's end
+    assert first.measured == ("a", "b")
+    assert tl.next_block(5 * B).measured == ("c",)
+    assert tl.next_block(5 * B).measured == ()
+
+
+def test_measured_blocks_steer_nothing_and_are_not_inputs():
+    from gear_vibration.twin.timeline import MEASURED
+
+    tl = _timeline(stale_after=0.1, max_gap=0.2, gap="restart")
+    tl.feed(MEASURED, 0.0, "early")      # before the start: waits for the first block
+    assert tl.next_block(1.0) is None and tl.state is TimelineState.WAITING  # no speed, no torque: no start
+    _feed_both(tl, 1.0)
+    assert tl.next_block(1.0 + B).measured == ("early",)
+    for k in range(2, 20):               # a measured stream alone is silence for the timeline
+        tl.feed(MEASURED, 1.0 + k * B - 1e-3, k)
+    plans = _run_until(tl, 1.0 + 20 * B)
+    assert tl.counters.restarts == 1 and tl.gate.accepted == 2 and tl.gate.total_rejected == 0
+    assert [m for p in plans for m in p.measured] == list(range(2, 2 + len(plans)))

@@ -142,7 +142,8 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k, relief, zo
     shift = (alpha - P[ALPHA_T]) - gamma
     roll_newest = P[ROLL_REF] + wrap_positive(angle1 + shift, P[PITCH1], P[INV_PITCH1])
     roll_start = (L * sin_a - P[TIP2_REACH]) * P[INV_RB1]
-    n = pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone)
+    tooth_newest = math.floor((angle1 + shift) * P[INV_PITCH1])  # which tooth of gear 1 (per-tooth faults)
+    n = pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_newest)
 
     # Dead-zone force law with load sharing (MODEL.md §4).
     side = 0.0

@@ -57,6 +57,10 @@ NSTATE = 20
     INV_RB1, INV_RB2,
     NPARAM,
 ) = range(61)
+# Optional, after the parameters: one stiffness factor per tooth of gear 1 (a seeded tooth
+# fault: 0.6 = a tooth 40 % softer). P[TOOTH_FACTORS + i] scales every pair that tooth i of
+# gear 1 is in; a vector of NPARAM entries has none (all teeth alike).
+TOOTH_FACTORS = NPARAM
 
 # Output channels, one row per recorded sample.
 (

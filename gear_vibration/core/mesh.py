@@ -17,6 +17,7 @@ from .layout import (
     RELIEF_LEN,
     ROLL_END,
     TABLE_ROLL0,
+    TOOTH_FACTORS,
 )
 
 MAX_PAIRS = 4  # pairs j = -1..2 around the newest one are checked; at most 2 touch
@@ -40,12 +41,15 @@ def table_stiffness(roll, P, table):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone):
+def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_newest=0.0):
     """Fill stiffness, relief and relief zone of each tooth pair in contact; return their count.
 
     ``roll_newest`` is gear 1's roll of the pair that entered last (reference geometry),
     ``roll_start`` the roll at the start of action for the current centre distance. The
     relief grows linearly from 0 at ``RELIEF_LEN`` from a tip to ``RELIEF_AMT`` at the tip.
+    ``tooth_newest`` counts gear 1's pitches turned (a whole number): the pair j pitches
+    further along the line of action is tooth ``tooth_newest - j`` of gear 1, whose stiffness
+    factor (``TOOTH_FACTORS``, if packed) scales its stiffness.
     """
     if P[K_CONST] > 0.0:
         k[0] = P[K_CONST]
@@ -57,12 +61,16 @@ def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone):
     roll_end = P[ROLL_END]
     length = P[RELIEF_LEN]
     amount = P[RELIEF_AMT]
+    n_teeth = P.shape[0] - TOOTH_FACTORS  # 0: no per-tooth factors
     n = 0
     for j in range(-1, 3):
         roll = roll_newest + j * pitch
         if roll < roll_start or roll > roll_end:
             continue
         k[n] = table_stiffness(roll, P, table)
+        if n_teeth > 0:
+            tooth = tooth_newest - j
+            k[n] *= P[TOOTH_FACTORS + int(tooth - n_teeth * math.floor(tooth / n_teeth))]
         relief[n] = 0.0
         zone[n] = ZONE_NONE
         if length > 0.0:

@@ -8,6 +8,7 @@ linearized matrices of the 10-DOF system.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -83,6 +84,30 @@ class GearPair:
         dt = cfg.solver.time_step if cfg.solver.time_step != "auto" else pair.auto_time_step()
         object.__setattr__(pair, "dt", float(dt))
         return pair
+
+    def with_tooth_stiffness(self, factors: dict[int, float]) -> "GearPair":
+        """This pair with seeded tooth faults: ``{tooth of gear 1: stiffness factor}``.
+
+        Factor 0.6 is a tooth 40 % softer (a crack, a pit): every pair that tooth is in
+        carries 0.6 times the tabulated single-pair stiffness. The factors are packed after
+        the kernel's parameters (``layout.TOOTH_FACTORS``); teeth not named keep 1.
+        """
+        z1 = self.geometry.z1
+        teeth = np.ones(z1)
+        for tooth, factor in factors.items():
+            if not 0 <= int(tooth) < z1:
+                raise ValueError(f"tooth {tooth}: gear 1 has teeth 0..{z1 - 1}")
+            if not 0.0 < float(factor) <= 10.0:
+                raise ValueError(f"tooth {tooth} stiffness factor {factor}: allowed 0 < factor <= 10")
+            teeth[int(tooth)] = float(factor)
+        params = np.concatenate([self.params[:lay.TOOTH_FACTORS], teeth])
+        return dataclasses.replace(self, params=params)
+
+    @property
+    def tooth_stiffness(self) -> np.ndarray:
+        """Stiffness factor of each tooth of gear 1 (ones without seeded faults)."""
+        extra = self.params[lay.TOOTH_FACTORS:]
+        return extra.copy() if extra.size else np.ones(self.geometry.z1)
 
     # -- characteristic figures ---------------------------------------------------------
     def mesh_frequency(self, speed: float) -> float:

@@ -56,12 +56,33 @@ PARAMETERS = {
     "rerun_connect": Parameter("gRPC URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy"),
     "inject_blowup_after": Parameter("fault injection for tests: poison the state once after this much "
                                      "simulated time, s (0: never)", (0.0, 1.0e6)),
+    # measured vibration signal and residuals (twin/residual.py); measured_topic empty: none
+    "measured_topic": Parameter("topic of a measured vibration signal to compare with the twin; empty: none"),
+    "measured_type": Parameter("its message type, pkg/msg/Type (imported by name), e.g. "
+                               "gear_vibration_msgs/msg/SampledSignal or std_msgs/msg/Float64MultiArray"),
+    "measured_field": Parameter("field path of the samples in the message: a number (one sample per "
+                                "message) or an array (a block of samples), e.g. data or wrench.force.x"),
+    "measured_period_field": Parameter("field path of the sample period (s) of an array; empty: "
+                                       "measured_sample_period"),
+    "measured_sample_period": Parameter("sample period of an array without a period field, s", (0.0, 1.0)),
+    "measured_output": Parameter("twin output the measured signal corresponds to: mesh_force | dte | "
+                                 "mesh_stiffness"),
+    "measured_unit": Parameter("unit of the measured values after the gain: N, kN, m, mm, um, rad, ..."),
+    "measured_gain": Parameter("factor applied to the raw measured values (sensor sensitivity)", (-1.0e12, 1.0e12)),
+    "residual_sidebands": Parameter("sidebands at the gear 1 shaft frequency on each side of a mesh "
+                                    "order compared", (0, 20)),
+    "residual_warn": Parameter("relative residual above which /diagnostics says WARN", (0.001, 100.0)),
+    "residual_error": Parameter("relative residual above which /diagnostics says ERROR", (0.001, 100.0)),
+    "residual_clear": Parameter("a level clears below this fraction of its threshold (hysteresis)", (0.05, 1.0)),
+    "residual_raise_after": Parameter("windows in a row above a threshold that raise its level", (1, 100)),
+    "residual_clear_after": Parameter("windows in a row below the clear level that lower it", (1, 100)),
 }
 
 CHOICES = {
     "input_type": ("float64", "joint_state"),
     "speed_unit": ("rpm", "rad/s"),
     "gap": ("hold", "restart"),
+    "measured_output": ("mesh_force", "dte", "mesh_stiffness"),
 }
 
 
@@ -99,6 +120,13 @@ class TwinSettings:
     gap: str                    # hold | restart
     max_gap: float              # s
     inject_blowup_after: float  # s
+    measured_output: str        # twin output the measured signal stands for (twin/residual.py)
+    residual_sidebands: int
+    residual_warn: float        # relative
+    residual_error: float       # relative
+    residual_clear: float       # fraction of a threshold below which its level clears
+    residual_raise_after: int   # windows
+    residual_clear_after: int   # windows
 
     @classmethod
     def from_parameters(cls, params: dict, **overrides) -> "TwinSettings":

@@ -20,6 +20,10 @@ bit for bit) and so that each rule can be tested with a simulated clock:
   rather than fall further behind (the skipped time is not simulated).
 * **Summaries** every ``summary_period`` of simulated time; **fault injection** once after
   ``inject_blowup_after`` seconds of simulated time.
+* **Measured signal.** Blocks of a measured vibration signal (kind ``MEASURED``) are queued
+  beside the inputs and cut by the same rule: a block takes every measured block received up
+  to its end (:attr:`BlockPlan.measured`). They steer nothing; the residual tracker
+  (:mod:`.residual`) compares them with the predictions.
 
 The timeline never reads a clock: it is fed ``(kind, receive_time, value)`` and asked, at a
 time it is told, for the next block that is due. It plans; :meth:`OnlineTwin.run
@@ -36,7 +40,7 @@ from dataclasses import dataclass
 
 from .gate import InputGate
 
-SPEED, TORQUE = 0, 1  # input kinds
+SPEED, TORQUE, MEASURED = 0, 1, 2  # input kinds
 
 
 class TimelineState(enum.Enum):
@@ -75,6 +79,7 @@ class BlockPlan:
     inject_blowup: bool      # poison the state before this block (fault injection)
     summary: bool            # a summary is due after this block
     rejected: int            # inputs the gate had rejected when the block was planned
+    measured: tuple = ()     # measured-signal blocks received up to ``end`` (kind MEASURED), in order
 
 
 @dataclass
@@ -98,6 +103,7 @@ class Timeline:
         self.counters = TimelineCounters()
         self.state = TimelineState.WAITING
         self._pending = deque()   # accepted inputs not yet taken: (receive time s, kind, value)
+        self._measured = deque()  # measured-signal blocks not yet taken: (receive time s, block)
         self._current = [None, None]  # speed (rad/s), torque (N m)
         self._last_input = None   # receive time (s) of the last accepted input taken
         self._origin = None       # clock time of the segment's t = 0; None: no segment running
@@ -108,9 +114,17 @@ class Timeline:
         self._gap_open = False
 
     # -- inputs -------------------------------------------------------------------------------
-    def feed(self, kind: int, receive_time: float, value: float, age: float | None = None) -> bool:
+    def feed(self, kind: int, receive_time: float, value, age: float | None = None) -> bool:
         """Gate one input (``kind`` SPEED in rad/s or TORQUE in N m, received at ``receive_time``
-        s on the clock, ``age`` s old if stamped) and queue it if accepted."""
+        s on the clock, ``age`` s old if stamped) and queue it if accepted.
+
+        ``kind`` MEASURED queues ``value`` (a block of measured samples, see
+        :class:`~gear_vibration.twin.residual.MeasuredBlock`) for the block that ends at or after
+        ``receive_time``; it is not gated and does not count as an input (silence and gaps are
+        the speed's and torque's)."""
+        if kind == MEASURED:
+            self._measured.append((receive_time, value))
+            return True
         ok = self.gate.speed(value, age) if kind == SPEED else self.gate.torque(value, age)
         if ok:
             self._pending.append((receive_time, kind, value))
@@ -124,6 +138,12 @@ class Timeline:
             self._gap_open = False
             if stop_when_known and None not in self._current:
                 return
+
+    def _take_measured(self, until: float) -> tuple:
+        taken = []
+        while self._measured and self._measured[0][0] <= until:
+            taken.append(self._measured.popleft()[1])
+        return tuple(taken)
 
     # -- blocks -------------------------------------------------------------------------------
     @property
@@ -177,13 +197,14 @@ class Timeline:
                   and self._elapsed >= rules.inject_blowup_after)
         self._injected |= inject
         self._take(end)
+        measured = self._take_measured(end)
         self._elapsed += rules.block_duration
         summary = self._elapsed >= self._next_summary
         if summary:
             self._next_summary = self._elapsed + rules.summary_period
         plan = BlockPlan(end=end, origin=self._origin, speed=self._current[0], torque=self._current[1],
                          join=self._join, inject_blowup=inject, summary=summary,
-                         rejected=self.gate.total_rejected)
+                         rejected=self.gate.total_rejected, measured=measured)
         self._join = None
         self.counters.blocks += 1
         return plan

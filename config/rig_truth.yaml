@@ -1,0 +1,14 @@
+# The simulated rig's "truth": the gear pair its measured vibration signal comes from, and the
+# sensor. As shipped it is the twin's own pair (config/gear_pair.yaml, relief of node.yaml):
+# the residual then measures sensor noise and the loop's timing only. Seed faults to see the
+# twin notice them (gear-vibration rig --measured --truth this-file, or --fault-tooth 0:0.6).
+truth:
+  config_file: ""           # gear pair YAML; empty: the package's config/gear_pair.yaml
+  relief: ""                # relief design; empty: the twin's (config/node.yaml)
+  changes: {}               # dotted config paths, e.g. {gear_pair.eccentricity: [0.15 mm, 0.05 mm]}
+  tooth_stiffness: {}       # seeded tooth faults {tooth of gear 1: stiffness factor}, e.g. {0: 0.6}
+sensor:
+  output: dte               # twin output the sensor measures: mesh_force | dte | mesh_stiffness
+  sample_rate: 10000.0      # Hz
+  noise: 0.0                # relative Gaussian noise: std / std of the signal over a block
+  seed: 1                   # noise seed (a run is reproducible)

@@ -1,0 +1,442 @@
+"""Measured vs predicted vibration: order tracking over the summary window, residuals, alarm.
+
+The twin predicts a signal (mesh force, DTE, ...) that a rig sensor measures. Comparing the
+two sample by sample is hopeless (the twin's rotation angle is not the machine's, and the
+speed changes in a run-up); comparing their **mesh-order spectra** over the same revolutions
+is not:
+
+* **Angle.** Gear 1's angle ``theta(t)`` is the integral of the speed the twin was driven
+  with (the measured speed, first-order hold over each block, exactly as the twin ramps it).
+  Measured and predicted samples are both placed on that angle.
+* **Window.** The twin's summary window on the timeline (clock time), cut to the common span
+  of both signals and then to the largest whole number ``R`` of gear 1 revolutions in it.
+* **Orders.** In gear 1 shaft orders ``q`` (mesh order ``k`` is ``q = k z1``), each signal's
+  complex amplitude is its Fourier integral over the ``R`` revolutions in the angle domain,
+  ``c_q = 1/(pi R) * sum_i (x_i - mean) exp(-i q theta_i) dtheta_i`` with ``dtheta_i =
+  omega(t_i) dt``: the angle resampling done as an exact quadrature over the samples, so
+  there is no interpolation loss, and for a signal periodic in angle over whole revolutions
+  the orders do not leak into each other whatever the speed did. Amplitudes are the rms over
+  the one-revolution segments (see :attr:`OrderSpectrum.amplitudes`), phases those of the
+  whole span. The orders used are the mesh
+  orders ``k = 1..mesh_orders`` and their sidebands ``k z1 +- s``, ``s = 1..residual_sidebands``
+  (modulation at the gear 1 shaft frequency: eccentricity, a damaged tooth). Orders above 0.4
+  of either signal's sample rate at the window's top speed are left out (aliasing).
+* **Residual.** ``|A_meas - A_pred| / |A_pred|`` over the orders (relative rms), split into
+  the mesh orders and the sidebands (same denominator, so ``residual^2 = mesh^2 +
+  sideband^2``); per order the ratio ``A_meas / A_pred`` and the magnitude-squared coherence
+  over the ``R`` one-revolution segments (1: the two signals keep a fixed phase relation at
+  that order; a constant angle offset between the twin and the machine does not lower it).
+* **Alarm.** :class:`ResidualAlarm`: WARN above ``residual_warn``, ERROR above
+  ``residual_error``, with hysteresis (raise after ``raise_after`` windows above, clear after
+  ``clear_after`` windows below ``clear_ratio`` times the threshold).
+
+**Timing of measured samples.** A block of samples whose message carries a header stamp is
+placed at the stamp (time of its first sample) plus ``i * sample_period``; without one, the
+receive time is the time of its last sample. The receive time decides, as for speed and
+torque, which twin block takes the samples (:class:`~.timeline.Timeline`, kind MEASURED), so
+the replay of a recording reproduces the node's residuals exactly.
+
+No ROS here: the node and the replay feed :class:`ResidualTracker` with the timeline's plans
+and the twin's blocks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Twin outputs a measured signal can stand for: name -> (Block attribute, SI unit). A new twin
+# output (angular transmission error, bearing forces) is one line here.
+OUTPUTS = {
+    "mesh_force": ("force", "N"),
+    "dte": ("dte", "m"),
+    "mesh_stiffness": ("stiffness", "N/m"),
+}
+
+# Units a measured signal may come in: name -> (SI unit, factor to SI).
+UNITS = {
+    "N": ("N", 1.0), "kN": ("N", 1e3),
+    "m": ("m", 1.0), "mm": ("m", 1e-3), "um": ("m", 1e-6),
+    "rad": ("rad", 1.0), "mrad": ("rad", 1e-3), "urad": ("rad", 1e-6),
+    "N/m": ("N/m", 1.0), "N/um": ("N/m", 1e6),
+}
+
+MIN_REVOLUTIONS = 2      # coherence needs at least two one-revolution segments
+NYQUIST_MARGIN = 0.4     # orders above this fraction of a sample rate are left out
+OK, WARN, ERROR = 0, 1, 2  # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
+
+
+def si_scale(output: str, unit: str, gain: float = 1.0) -> float:
+    """Factor from a sensor's raw values (``unit`` after ``gain``) to the SI unit of ``output``."""
+    if output not in OUTPUTS:
+        raise ValueError(f"measured output {output!r}: allowed {', '.join(OUTPUTS)}")
+    if unit not in UNITS:
+        raise ValueError(f"measured unit {unit!r}: allowed {', '.join(UNITS)}")
+    si, factor = UNITS[unit]
+    if si != OUTPUTS[output][1]:
+        allowed = [u for u, (s, _) in UNITS.items() if s == OUTPUTS[output][1]]
+        raise ValueError(f"measured unit {unit!r} is not a unit of {output}: allowed {', '.join(allowed)}")
+    if not math.isfinite(gain) or gain == 0.0:
+        raise ValueError(f"measured gain {gain!r}: allowed a finite, non-zero number")
+    return gain * factor
+
+
+@dataclass(frozen=True)
+class MeasuredBlock:
+    """Samples of the measured signal: clock times (s) and values (SI)."""
+
+    times: np.ndarray
+    values: np.ndarray
+
+
+def measured_block(values, receive_time: float, sample_period: float = 0.0, stamp: float | None = None,
+                   scale: float = 1.0) -> MeasuredBlock:
+    """The samples of one message, timed by the module's rule: the header ``stamp`` (s, time of
+    the first sample) if there is one (> 0), else ``receive_time`` (s) is the last sample's;
+    ``sample_period`` (s) apart. Non-finite samples are dropped."""
+    x = np.asarray(values, dtype=np.float64).ravel() * scale
+    n = x.size
+    if n > 1 and not sample_period > 0.0:
+        raise ValueError(f"{n} samples in one message need a sample period > 0 s, got {sample_period!r}")
+    first = stamp if stamp is not None and stamp > 0.0 else receive_time - (n - 1) * sample_period
+    t = first + np.arange(n) * sample_period
+    keep = np.isfinite(x)
+    return MeasuredBlock(times=t[keep], values=x[keep])
+
+
+@dataclass(frozen=True)
+class OrderSpectrum:
+    """Complex order amplitudes of one signal: ``coefficients`` over the whole span (signal
+    units), ``segments`` (R, n_orders) one revolution each."""
+
+    coefficients: np.ndarray
+    segments: np.ndarray
+
+    @property
+    def amplitudes(self) -> np.ndarray:
+        """Order amplitudes (signal units): rms over the one-revolution segments.
+
+        Power-averaged, not the modulus of ``coefficients``: a slow drift of the tracked angle
+        against the machine's (the speed arrives a few ms late, so in a run-up the angle runs
+        off by acceleration x lag x time) turns the phase over the window and would shrink a
+        coherent average; within one revolution it does not matter. Exact orders stay exact:
+        each segment is a whole revolution."""
+        return np.sqrt(np.mean(np.abs(self.segments) ** 2, axis=0))
+
+
+def angle_spectrum(theta, values, dtheta, start: float, revolutions: int, shaft_orders) -> OrderSpectrum:
+    """Order amplitudes of samples at gear 1 angles ``theta`` (rad), each standing for the angle
+    step ``dtheta`` (rad), over ``revolutions`` whole revolutions from angle ``start``.
+
+    ``c_q = 1/(pi R) sum (x - mean) exp(-i q theta) dtheta``: the Fourier integral over the
+    revolutions (amplitude A of ``A cos(q theta + phi)`` is ``|c_q|``, phase ``arg c_q = phi``).
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    x = np.asarray(values, dtype=np.float64)
+    w = np.asarray(dtheta, dtype=np.float64)
+    span = 2.0 * math.pi * revolutions
+    inside = (theta >= start) & (theta < start + span)
+    theta, x, w = theta[inside] - start, x[inside], w[inside]
+    q = np.asarray(shaft_orders, dtype=np.float64)
+    if x.size == 0:
+        zeros = np.zeros(q.size, complex)
+        return OrderSpectrum(zeros, np.zeros((revolutions, q.size), complex))
+    x = x - np.sum(x * w) / np.sum(w)
+    terms = np.exp(-1j * np.outer(theta, q)) * (x * w)[:, None]
+    rev = np.minimum((theta / (2.0 * math.pi)).astype(np.int64), revolutions - 1)
+    segments = np.zeros((revolutions, q.size), complex)
+    np.add.at(segments, rev, terms)
+    segments /= math.pi  # one revolution each
+    return OrderSpectrum(segments.sum(axis=0) / revolutions, segments)
+
+
+def coherence(a: OrderSpectrum, b: OrderSpectrum) -> np.ndarray:
+    """Magnitude-squared coherence per order over the one-revolution segments (0..1)."""
+    cross = np.abs(np.sum(a.segments * np.conj(b.segments), axis=0)) ** 2
+    power = np.sum(np.abs(a.segments) ** 2, axis=0) * np.sum(np.abs(b.segments) ** 2, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(power > 0, cross / np.where(power > 0, power, 1.0), 0.0)
+
+
+def order_set(z1: int, mesh_orders: int, sidebands: int):
+    """Shaft orders of gear 1 compared, and which of them are sidebands: mesh order k is
+    shaft order k z1, its sidebands k z1 +- s (s = 1..sidebands)."""
+    orders, side = [], []
+    for k in range(1, mesh_orders + 1):
+        for s in range(-sidebands, sidebands + 1):
+            if k * z1 + s > 0:
+                orders.append(k * z1 + s)
+                side.append(s != 0)
+    return np.asarray(orders, dtype=np.int64), np.asarray(side, dtype=bool)
+
+
+@dataclass
+class Residual:
+    """Measured vs predicted over one window (see the module docstring); SI."""
+
+    end: float                   # s, clock time at the end of the summary window
+    output: str
+    unit: str
+    valid: bool
+    window: float = 0.0          # s analysed
+    revolutions: int = 0
+    speed: float = 0.0           # rad/s, mean over the analysed span
+    measured_samples: int = 0
+    orders: np.ndarray = field(default_factory=lambda: np.zeros(0))  # mesh orders
+    sideband: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    measured: np.ndarray = field(default_factory=lambda: np.zeros(0))    # amplitudes, unit
+    predicted: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    measured_phase: np.ndarray = field(default_factory=lambda: np.zeros(0))   # rad
+    predicted_phase: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    coherence: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    residual: float = 0.0
+    mesh_residual: float = 0.0
+    sideband_residual: float = 0.0
+    coherence_mean: float = 0.0
+    level: int = OK              # after the alarm's hysteresis
+
+    @property
+    def ratio(self) -> np.ndarray:
+        a_m, a_p = self.measured, self.predicted
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(a_p > 0, a_m / np.where(a_p > 0, a_p, 1.0), 0.0)
+
+
+def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: int, mesh_orders: int,
+            sidebands: int, output: str, unit: str) -> Residual:
+    """Order-track both signals over the window ``[end - window, end]`` (clock s).
+
+    ``speed_knots``: (clock times, gear 1 speeds rad/s) of the speed the twin ran at, linear
+    between knots; ``predicted``, ``measured``: (times s, values SI, sample period s).
+    """
+    t_k, w_k = (np.asarray(a, dtype=np.float64) for a in speed_knots)
+    (t_p, x_p, sp_p), (t_m, x_m, sp_m) = predicted, measured
+    invalid = Residual(end=end, output=output, unit=unit, valid=False)
+    start = max(end - window, t_k[0] if t_k.size else end)
+    sel_p = (t_p >= start) & (t_p <= end)
+    sel_m = (t_m >= start) & (t_m <= end)
+    if sel_p.sum() < 2 or sel_m.sum() < 2 or t_k.size < 2:
+        return invalid
+    t_p, x_p, t_m, x_m = t_p[sel_p], x_p[sel_p], t_m[sel_m], x_m[sel_m]
+    lo, hi = max(t_p[0], t_m[0]), min(t_p[-1], t_m[-1])
+    if hi <= lo:
+        return invalid
+    # gear 1's angle: the integral of the piecewise-linear speed (trapezoids between knots)
+    theta_k = np.concatenate([[0.0], np.cumsum(0.5 * (w_k[1:] + w_k[:-1]) * np.diff(t_k))])
+
+    def angle(t):
+        i = np.clip(np.searchsorted(t_k, t, side="right") - 1, 0, t_k.size - 2)
+        h = t - t_k[i]
+        w0 = w_k[i]
+        slope = (w_k[i + 1] - w0) / (t_k[i + 1] - t_k[i])
+        return theta_k[i] + w0 * h + 0.5 * slope * h * h
+
+    def speed(t):
+        return np.interp(t, t_k, w_k)
+
+    th_lo, th_hi = angle(np.array([lo, hi]))
+    revolutions = int(math.floor((th_hi - th_lo) / (2.0 * math.pi) + 1e-9))
+    if revolutions < MIN_REVOLUTIONS:
+        return invalid
+    q, side = order_set(z1, mesh_orders, sidebands)
+    top_speed = float(np.max(speed(np.linspace(lo, hi, 64))))
+    f_limit = NYQUIST_MARGIN / max(sp_p, sp_m)
+    keep = q * top_speed / (2.0 * math.pi) < f_limit
+    q, side = q[keep], side[keep]
+    if q.size == 0:
+        return invalid
+    th_p, th_m = angle(t_p), angle(t_m)
+    spec_p = angle_spectrum(th_p, x_p, speed(t_p) * sp_p, th_lo, revolutions, q)
+    spec_m = angle_spectrum(th_m, x_m, speed(t_m) * sp_m, th_lo, revolutions, q)
+    grid = np.linspace(lo, hi, 2049)
+    theta_grid = angle(grid)
+    mid_times = np.interp(th_lo + 2.0 * math.pi * (np.arange(revolutions) + 0.5), theta_grid, grid)
+    offset = _speed_offset(spec_m, spec_p, q, side, mid_times)
+    if offset:
+        # the machine turns faster than the tracked angle by a steady offset: follow it
+        th_m = th_m + offset * (t_m - lo)
+        spec_m = angle_spectrum(th_m, x_m, (speed(t_m) + offset) * sp_m, th_lo, revolutions, q)
+    a_p, a_m = spec_p.amplitudes, spec_m.amplitudes
+    norm = math.sqrt(float(np.sum(a_p**2)))
+    diff2 = (a_m - a_p) ** 2
+    coh = coherence(spec_m, spec_p)
+    # clock time at the end of the whole revolutions (the angle inverted on a fine grid)
+    t_hi = float(np.interp(th_lo + 2.0 * math.pi * revolutions, theta_grid, grid))
+    n_meas = int(np.sum((th_m >= th_lo) & (th_m < th_lo + 2.0 * math.pi * revolutions)))
+    if norm <= 0.0:
+        return invalid
+    return Residual(
+        end=end, output=output, unit=unit, valid=True, window=t_hi - lo, revolutions=revolutions,
+        speed=2.0 * math.pi * revolutions / (t_hi - lo), measured_samples=n_meas,
+        orders=q / z1, sideband=side, measured=a_m, predicted=a_p, measured_phase=np.angle(spec_m.coefficients),
+        predicted_phase=np.angle(spec_p.coefficients), coherence=coh,
+        residual=math.sqrt(float(diff2.sum())) / norm,
+        mesh_residual=math.sqrt(float(diff2[~side].sum())) / norm,
+        sideband_residual=math.sqrt(float(diff2[side].sum())) / norm,
+        coherence_mean=float(np.sum(coh * a_p**2) / np.sum(a_p**2)),
+    )
+
+
+def _speed_offset(measured: OrderSpectrum, predicted: OrderSpectrum, q, side, mid_times) -> float:
+    """Steady speed offset (rad/s) of the machine's angle against the tracked one.
+
+    The speed reaches the twin a few ms late, so in a run-up the tracked angle falls behind
+    the machine's by acceleration x lag x time. The strongest mesh order shows it as a phase
+    that drifts linearly in time against the prediction, revolution after revolution; the
+    least-squares slope of that phase over the revolutions' mid-times (s) gives the offset.
+    Nothing is corrected with fewer than three revolutions, or when the order does not keep
+    a phase relation (a revolution-to-revolution phase step above 2 rad).
+    """
+    mesh = np.flatnonzero(~side)
+    if mesh.size == 0 or measured.segments.shape[0] < 3:
+        return 0.0
+    i = mesh[np.argmax(predicted.amplitudes[mesh])]
+    phase = np.unwrap(np.angle(measured.segments[:, i] * np.conj(predicted.segments[:, i])))
+    if np.abs(np.diff(phase)).max() > 2.0:
+        return 0.0
+    slope = float(np.polyfit(np.asarray(mid_times) - mid_times[0], phase, 1)[0])  # rad/s of order q[i]
+    return slope / float(q[i])
+
+
+class ResidualAlarm:
+    """OK / WARN / ERROR from the residual of each window, with hysteresis.
+
+    A level is raised once the residual has been above its threshold for ``raise_after``
+    windows in a row, and lowered once it has been below ``clear_ratio`` times that threshold
+    for ``clear_after`` windows in a row; a residual between the two (the dead band) keeps the
+    level. Windows without a residual (None) change nothing.
+    """
+
+    def __init__(self, warn: float, error: float, clear_ratio: float = 0.8, raise_after: int = 2,
+                 clear_after: int = 2):
+        if not 0.0 < warn < error:
+            raise ValueError(f"residual thresholds warn {warn!r}, error {error!r}: allowed 0 < warn < error")
+        if not 0.0 < clear_ratio <= 1.0:
+            raise ValueError(f"residual clear ratio {clear_ratio!r}: allowed 0 < ratio <= 1")
+        self.thresholds = (warn, error)
+        self.clear_ratio = clear_ratio
+        self.raise_after, self.clear_after = max(1, raise_after), max(1, clear_after)
+        self.level = OK
+        self._above = 0   # windows in a row above the next level's threshold
+        self._below = 0   # windows in a row below the current level's clear threshold
+        self.raised = 0   # times a level was raised
+
+    def update(self, residual: float | None) -> int:
+        if residual is None or not math.isfinite(residual):
+            return self.level
+        warn, error = self.thresholds
+        target = ERROR if residual > error else WARN if residual > warn else OK
+        if target > self.level:
+            self._above += 1
+            self._below = 0
+            if self._above >= self.raise_after:
+                self.level, self._above = target, 0
+                self.raised += 1
+            return self.level
+        self._above = 0
+        if self.level > OK and residual < self.clear_ratio * self.thresholds[self.level - 1]:
+            self._below += 1
+            if self._below >= self.clear_after:
+                # down to the level the residual is in (ERROR may clear to WARN or to OK)
+                self.level = WARN if self.level == ERROR and residual > warn else OK
+                self._below = 0
+        else:
+            self._below = 0
+        return self.level
+
+
+class ResidualTracker:
+    """Keeps the window's predicted and measured samples and the speed the twin ran at; after
+    each summary it compares them (:func:`compare`) and runs the alarm.
+
+    Fed by the node and the replay alike with ``(plan, block, summary)`` in block order.
+    """
+
+    def __init__(self, *, z1: int, output: str, unit: str, mesh_orders: int, sidebands: int,
+                 alarm: ResidualAlarm, block_duration: float, window: float, measured_sample_period: float = 0.0):
+        if output not in OUTPUTS:
+            raise ValueError(f"measured output {output!r}: allowed {', '.join(OUTPUTS)}")
+        self.z1, self.output, self.unit = z1, output, unit
+        self.attribute = OUTPUTS[output][0]
+        self.mesh_orders, self.sidebands = mesh_orders, sidebands
+        self.alarm = alarm
+        self.block_duration = block_duration
+        self.keep = window + 2.0 * block_duration  # s of history beyond the newest block
+        self.measured_sample_period = measured_sample_period
+        self._knots = deque()      # (clock time s, speed rad/s)
+        self._predicted = deque()  # (times, values) per block
+        self._measured = deque()   # MeasuredBlock
+        self._origin = None
+        self.last: Residual | None = None
+        self.windows = 0
+
+    def add(self, plan, block, summary: dict | None) -> Residual | None:
+        """One twin block (and the summary after it, if any); the residual when one was due."""
+        if block.blown_up or plan.join is not None or plan.origin != self._origin:
+            # a new segment, a skip ahead or a reset state: the angle history starts again
+            self._knots.clear()
+            self._predicted.clear()
+            self._origin = plan.origin
+        end = plan.origin + block.end_time
+        if not self._knots:
+            start_speed = plan.join[0] if plan.join is not None else block.speed
+            self._knots.append((end - self.block_duration, start_speed))
+        self._knots.append((end, block.speed))
+        if not block.blown_up:
+            n = len(block.force)
+            times = plan.origin + block.start_time + np.arange(n) * block.sample_period
+            self._predicted.append((times, np.asarray(getattr(block, self.attribute), dtype=np.float64),
+                                    block.sample_period))
+        self._measured.extend(plan.measured)
+        self._trim(end)
+        if summary is None:
+            return None
+        result = self.compare(end, summary["window"])
+        result.level = self.alarm.update(result.residual if result.valid else None)
+        self.last = result
+        self.windows += 1
+        return result
+
+    def compare(self, end: float, window: float) -> Residual:
+        knots = np.asarray(self._knots, dtype=np.float64).reshape(-1, 2)
+        if self._predicted:
+            t_p = np.concatenate([p[0] for p in self._predicted])
+            x_p = np.concatenate([p[1] for p in self._predicted])
+            sp_p = self._predicted[-1][2]
+        else:
+            t_p = x_p = np.zeros(0)
+            sp_p = self.block_duration
+        if self._measured:
+            t_m = np.concatenate([m.times for m in self._measured])
+            x_m = np.concatenate([m.values for m in self._measured])
+        else:
+            t_m = x_m = np.zeros(0)
+        order = np.argsort(t_m, kind="stable")
+        t_m, x_m = t_m[order], x_m[order]
+        sp_m = self.measured_sample_period or (float(np.median(np.diff(t_m))) if t_m.size > 1 else sp_p)
+        return compare(end, window, (knots[:, 0], knots[:, 1]), (t_p, x_p, sp_p), (t_m, x_m, sp_m), z1=self.z1,
+                       mesh_orders=self.mesh_orders, sidebands=self.sidebands, output=self.output, unit=self.unit)
+
+    def _trim(self, end: float) -> None:
+        oldest = end - self.keep
+        while len(self._knots) > 2 and self._knots[1][0] < oldest:
+            self._knots.popleft()
+        while self._predicted and self._predicted[0][0][-1] < oldest:
+            self._predicted.popleft()
+        while self._measured and (self._measured[0].times.size == 0 or self._measured[0].times[-1] < oldest):
+            self._measured.popleft()
+
+
+def build_tracker(settings, twin, measured_sample_period: float = 0.0) -> ResidualTracker:
+    """The residual tracker of ``twin`` as ``settings`` (:class:`~.settings.TwinSettings`) ask:
+    the node, the replay and the tests build it here, so that they compare the same way."""
+    alarm = ResidualAlarm(settings.residual_warn, settings.residual_error, settings.residual_clear,
+                          settings.residual_raise_after, settings.residual_clear_after)
+    return ResidualTracker(z1=twin.pair.geometry.z1, output=settings.measured_output,
+                           unit=OUTPUTS[settings.measured_output][1], mesh_orders=twin.n_orders,
+                           sidebands=settings.residual_sidebands, alarm=alarm, block_duration=twin.block_duration,
+                           window=settings.summary_window,
+                           measured_sample_period=measured_sample_period)

@@ -1,0 +1,127 @@
+"""The simulated rig's "truth": a gear pair of its own (optionally with seeded faults) and a sensor.
+
+The rig publishes speed and torque like telemetry; with a truth it also publishes what a
+sensor on the real machine would measure: the chosen twin output (``dte``, ``mesh_force``,
+...) of *this* pair, driven by the same speed and torque, sampled at the sensor rate, plus
+seeded Gaussian noise. Faults it can seed (``config/rig_truth.yaml``):
+
+* a tooth of gear 1 with reduced stiffness (``tooth_stiffness: {0: 0.6}``: tooth 0 40 %
+  softer), through :meth:`GearPair.with_tooth_stiffness` (the kernel scales every pair that
+  tooth is in);
+* any configuration change by dotted path (``changes: {gear_pair.eccentricity: [0.15 mm,
+  0.05 mm]}``: larger eccentricity).
+
+The truth is stepped by an :class:`~gear_vibration.twin.twin.OnlineTwin` of its own, so a
+sensor output means the same Block attribute as in the twin (:data:`.residual.OUTPUTS`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..config import DEFAULT_CONFIG, ConfigError, load_config
+from ..model.gear_pair import GearPair, with_changes
+from .residual import OUTPUTS
+from .twin import OnlineTwin
+
+DEFAULT_TRUTH = DEFAULT_CONFIG.parent / "rig_truth.yaml"
+
+
+@dataclass(frozen=True)
+class TruthSpec:
+    """What ``config/rig_truth.yaml`` holds (SI)."""
+
+    config_file: str = ""
+    relief: str = ""
+    changes: dict = field(default_factory=dict)
+    tooth_stiffness: dict = field(default_factory=dict)   # {tooth of gear 1: factor}
+    output: str = "dte"
+    sample_rate: float = 10000.0                           # Hz
+    noise: float = 0.0                                     # std / std of the signal over a block
+    seed: int = 1
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, **overrides) -> "TruthSpec":
+        path = Path(path) if path else DEFAULT_TRUTH
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+            truth, sensor = data.get("truth") or {}, data.get("sensor") or {}
+            values = {**truth, **sensor}
+            unknown = set(values) - set(cls.__dataclass_fields__)
+            if unknown:
+                raise ConfigError(f"{path}: unknown truth settings {sorted(unknown)}")
+            spec = cls(**{k: v for k, v in values.items() if v is not None})
+        except FileNotFoundError:
+            raise ConfigError(f"truth file {path} does not exist") from None
+        except (yaml.YAMLError, AttributeError, TypeError) as exc:
+            raise ConfigError(f"{path} must hold truth: and sensor: sections ({exc})") from None
+        spec = cls(**{**spec.__dict__, **{k: v for k, v in overrides.items() if v is not None}})
+        spec.check()
+        return spec
+
+    def check(self) -> None:
+        if self.output not in OUTPUTS:
+            raise ConfigError(f"truth sensor output {self.output!r}: allowed {', '.join(OUTPUTS)}")
+        if not 100.0 <= self.sample_rate <= 200000.0:
+            raise ConfigError(f"truth sensor sample_rate {self.sample_rate!r} Hz: allowed 100 .. 200000")
+        if not 0.0 <= self.noise <= 1.0:
+            raise ConfigError(f"truth sensor noise {self.noise!r}: allowed 0 .. 1 (relative)")
+
+    def pairs(self, relief: str) -> tuple[GearPair, GearPair]:
+        """The truth without and with its seeded faults (``relief`` unless the file names one)."""
+        cfg = load_config(self.config_file or None)
+        if self.changes:
+            try:
+                cfg = with_changes(cfg, self.changes)
+            except KeyError as exc:
+                raise ConfigError(f"truth changes: {exc.args[0]}") from None
+        healthy = GearPair.from_config(cfg, self.relief or relief)
+        if not self.tooth_stiffness:
+            return healthy, healthy
+        try:
+            return healthy, healthy.with_tooth_stiffness({int(k): float(v) for k, v in self.tooth_stiffness.items()})
+        except ValueError as exc:
+            raise ConfigError(f"truth tooth_stiffness: {exc}") from None
+
+
+class TruthSensor:
+    """The truth pair stepped block by block under the rig's speed and torque; each block gives
+    the sensor's samples (SI) with noise. ``faulty`` per block switches the seeded faults on."""
+
+    def __init__(self, spec: TruthSpec, healthy: GearPair, faulty: GearPair, block_duration: float):
+        self.spec = spec
+        self.healthy, self.faulty = healthy, faulty
+        self.model = OnlineTwin(healthy, block_duration, spec.sample_rate, summary_window=block_duration)
+        self.attribute = OUTPUTS[spec.output][0]
+        self.rng = np.random.default_rng(spec.seed)
+        self.started = False
+
+    @property
+    def sample_period(self) -> float:
+        return self.model.sample_period
+
+    @property
+    def block_duration(self) -> float:
+        return self.model.block_duration
+
+    def start(self, speed: float, torque: float) -> None:
+        """Join the machine at ``speed`` (rad/s) and ``torque`` (N m): static equilibrium."""
+        self.model.start(speed, torque)
+        self.started = True
+
+    def block(self, speed: float, torque: float, faulty: bool = False) -> np.ndarray:
+        """The next block's samples (SI): the truth ramps to ``speed`` (rad/s), ``torque`` (N m);
+        the first sample is one sample period into the block."""
+        if not self.started:
+            self.start(speed, torque)
+        # the faults live in the packed parameters: the state carries over unchanged
+        self.model.stepper.pair = self.faulty if faulty else self.healthy
+        block = self.model.advance(speed, torque)
+        x = np.asarray(getattr(block, self.attribute), dtype=np.float64).copy()
+        if self.spec.noise > 0.0:
+            x += self.spec.noise * float(np.std(x)) * self.rng.standard_normal(x.size)
+        return x
