@@ -200,3 +200,74 @@ def test_a_late_speed_in_a_run_up_is_followed_not_taken_for_a_residual():
     drift = Z1 * acc * lag * 0.5  # rad of mesh-order phase run off over the window
     assert drift > 1.0
     assert r.residual < 0.01 and r.coherence_mean > 0.99
+
+
+# -- a seeded tooth fault, in the physics ---------------------------------------------------------
+
+def test_a_softer_tooth_scales_the_stiffness_only_while_it_is_in_mesh():
+    from gear_vibration.model.gear_pair import GearPair
+
+    pair = GearPair.from_config(None, "none")
+    faulty = pair.with_tooth_stiffness({0: 0.6})
+    z1 = pair.geometry.z1
+    _, healthy_k = pair.mesh_stiffness_curve(samples=z1 * 60, periods=z1)
+    _, faulty_k = faulty.mesh_stiffness_curve(samples=z1 * 60, periods=z1)
+    ratio = faulty_k / healthy_k
+    assert ratio.min() == pytest.approx(0.6, abs=1e-12)  # single-pair contact of tooth 0
+    affected = np.mean(ratio < 1.0 - 1e-12)
+    # tooth 0 is in mesh for contact-ratio pitches of the z1 in a revolution
+    assert affected == pytest.approx(pair.geometry.contact_ratio / z1, abs=2.0 / 60 / z1)
+    assert np.array_equal(pair.with_tooth_stiffness({}).mesh_stiffness_curve(200, 2.0)[1],
+                          pair.mesh_stiffness_curve(200, 2.0)[1])
+    with pytest.raises(ValueError, match="gear 1 has teeth 0..34"):
+        pair.with_tooth_stiffness({35: 0.5})
+
+
+# -- the whole loop on a simulated clock: truth sensor, timeline, twin, residuals ----------------
+
+def _loop(noise, tooth_stiffness, speed_of, duration, faulty_between=(0.0, 0.0)):
+    from support.residual_loop import run_loop
+
+    from gear_vibration.model.gear_pair import GearPair
+    from gear_vibration.twin.settings import TwinSettings
+    from gear_vibration.twin.truth import TruthSensor, TruthSpec
+    from gear_vibration.twin.twin import build_twin
+
+    settings = TwinSettings.defaults()
+    twin, timeline = build_twin(GearPair.from_config(None, settings.relief), settings)
+    spec = TruthSpec.load(None, noise=noise, tooth_stiffness=tooth_stiffness)
+    truth = TruthSensor(spec, *spec.pairs(settings.relief), twin.block_duration)
+    return settings, run_loop(twin, timeline, settings, truth, speed_of, 2500.0, duration,
+                              faulty_between=faulty_between)
+
+
+def test_loop_same_pair_with_2_percent_noise_stays_under_5_percent_through_a_run_up():
+    from support.residual_loop import speed_ramp
+
+    from gear_vibration.units import RPM
+
+    settings, results = _loop(0.02, {}, speed_ramp(600 * RPM, 1800 * RPM, 6.0), 6.5)
+    valid = [r for r in results if r.valid]
+    assert len(valid) >= 11
+    assert max(r.residual for r in valid) < min(0.05, settings.residual_warn)
+    assert all(r.level == OK for r in results)
+    assert min(r.coherence_mean for r in valid) > 0.9
+
+
+def test_loop_a_tooth_40_percent_softer_warns_within_three_windows_and_clears():
+    from gear_vibration.units import RPM
+
+    settings, results = _loop(0.02, {0: 0.6}, lambda t: 1200 * RPM, 8.0, faulty_between=(2.0, 5.0))
+    t0 = 1000.0
+    fault_on, fault_off = t0 + 2.0, t0 + 5.0
+    before = [r for r in results if r.valid and r.end <= fault_on]
+    during = [r for r in results if r.end > fault_on + 0.5 and r.end <= fault_off]
+    after = [r for r in results if r.end > fault_off]
+    assert all(r.level == OK and r.residual < settings.residual_warn for r in before)
+    # the windows after the fault came on: above residual_warn from the first whole one, and
+    # mostly in the sidebands at the shaft frequency around the mesh orders
+    first = [r for r in results if r.end > fault_on][:3]
+    assert any(r.level == WARN for r in first)
+    assert all(r.residual > settings.residual_warn and r.sideband_residual > r.mesh_residual for r in during)
+    assert after[-1].level == OK and after[-1].residual < settings.residual_clear * settings.residual_warn
+    assert [r.level for r in after].index(OK) <= 2  # cleared within the hysteresis' windows

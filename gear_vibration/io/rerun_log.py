@@ -28,6 +28,7 @@ def blueprint() -> rrb.Blueprint:
             rrb.TimeSeriesView(origin="/mesh/force_kN", name="Mesh force"),
             rrb.TimeSeriesView(origin="/mesh/dte_um", name="Dynamic transmission error"),
             rrb.TimeSeriesView(origin="/mesh/stiffness_N_per_um", name="Mesh stiffness"),
+            rrb.TimeSeriesView(origin="/residual", name="Measured vs predicted, mesh orders"),
         ),
         collapse_panels=True,
     )
@@ -69,3 +70,26 @@ class RerunLog:
         self.rec.flush()
         self.rec.disconnect()
 
+    # -- measured vs predicted (twin/residual.py): one series per mesh order and signal ----------
+    def log_residual(self, stamp_ns: int, orders, measured, predicted, residual: float, unit: str) -> None:
+        """One window's mesh-order amplitudes (``unit``), measured beside predicted, and the
+        relative residual; sidebands are in the message and the MCAP, not plotted."""
+        if not getattr(self, "_residual_series", None):
+            self._residual_series = set()
+        stamps = np.asarray([stamp_ns], dtype=np.int64)
+        for order, m, p in zip(orders, measured, predicted):
+            if abs(order - round(order)) > 1e-9:
+                continue
+            k = int(round(order))
+            for kind, value, colour in (("measured", m, [214, 39, 40]), ("predicted", p, [31, 119, 180])):
+                entity = f"residual/order_{k}/{kind}"
+                if entity not in self._residual_series:
+                    self.rec.log(entity, rr.SeriesLines(names=f"mesh order {k} {kind} ({unit})", colors=[colour]),
+                                 static=True)
+                    self._residual_series.add(entity)
+                self._send(entity, stamps, [value])
+        if "residual/relative" not in self._residual_series:
+            self.rec.log("residual/relative", rr.SeriesLines(names="relative residual", colors=[0, 0, 0]),
+                         static=True)
+            self._residual_series.add("residual/relative")
+        self._send("residual/relative", stamps, [residual])

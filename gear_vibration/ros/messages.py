@@ -51,3 +51,30 @@ def summary_message(s: dict, at: float, frame: str, *, real_time_factor: float, 
     msg.rejected_inputs = rejected
     msg.blowups = blowups
     return msg
+
+
+# -- measured vs predicted (twin/residual.py) ------------------------------------------------------
+RESIDUAL_TYPE = "gear_vibration_msgs/msg/VibrationResidual"
+
+
+def residual_message(r, frame: str):
+    """A VibrationResidual of a twin.residual.Residual (SI; stamped at the window's end)."""
+    from gear_vibration_msgs.msg import VibrationResidual
+
+    msg = VibrationResidual()
+    msg.header.stamp = stamp(r.end)
+    msg.header.frame_id = frame
+    msg.output, msg.unit, msg.valid = r.output, r.unit, bool(r.valid)
+    msg.window, msg.revolutions, msg.speed = float(r.window), float(r.revolutions), float(r.speed)
+    msg.measured_samples = int(r.measured_samples)
+    msg.orders = [float(v) for v in r.orders]
+    msg.measured_amplitude = [float(v) for v in r.measured]
+    msg.predicted_amplitude = [float(v) for v in r.predicted]
+    msg.measured_phase = [float(v) for v in r.measured_phase]
+    msg.predicted_phase = [float(v) for v in r.predicted_phase]
+    msg.amplitude_ratio = [float(v) for v in r.ratio]
+    msg.coherence = [float(v) for v in r.coherence]
+    msg.residual, msg.mesh_residual = float(r.residual), float(r.mesh_residual)
+    msg.sideband_residual, msg.coherence_mean = float(r.sideband_residual), float(r.coherence_mean)
+    msg.level = int(r.level)
+    return msg

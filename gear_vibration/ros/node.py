@@ -26,16 +26,18 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
-from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
+from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationResidual, VibrationSummary
 
 from ..config import DEFAULT_NODE_PARAMS, ConfigError, load_config
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
 from ..model.gear_pair import GearPair
 from ..twin.settings import CHOICES, NODE_NAME, PARAMETERS, Parameter, TwinSettings, node_parameters
-from ..twin.timeline import SPEED, TORQUE, TimelineState
+from ..twin.residual import build_tracker, si_scale
+from ..twin.timeline import MEASURED, SPEED, TORQUE, TimelineState
 from ..twin.twin import build_twin
 from ..units import RPM
-from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
+from .measured import MeasuredSource, message_type
+from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
 
 DEFAULT_PARAMS = DEFAULT_NODE_PARAMS
 
@@ -107,6 +109,10 @@ class TwinNode(Node):
         else:
             self.create_subscription(JointState, self.p["joint_topic"], self._on_joint_state, qos_profile_sensor_data)
             inputs = [(self.p["joint_topic"], "sensor_msgs/msg/JointState")]
+        # the measured vibration signal (optional): compared with the twin in mesh orders
+        self.residual = None
+        if self.p["measured_topic"]:
+            self._setup_measured(settings, inputs)
         if self.bag:
             for topic, type_name in inputs:
                 self.bag.add_topic(topic, type_name, QOS_BEST_EFFORT)
@@ -135,6 +141,37 @@ class TwinNode(Node):
             samples.append((TORQUE, msg.effort[i]))
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         self._receive(self.p["joint_topic"], msg, samples, stamp if stamp > 0 else None)
+
+    def _setup_measured(self, settings: TwinSettings, inputs: list) -> None:
+        """Subscribe to the measured signal (reliable: a lost block of samples is a hole in a
+        window) and publish the residuals."""
+        msg_type = message_type(self.p["measured_type"])
+        self.measured = MeasuredSource(
+            field=self.p["measured_field"], period_field=self.p["measured_period_field"],
+            sample_period=self.p["measured_sample_period"],
+            scale=si_scale(settings.measured_output, self.p["measured_unit"], self.p["measured_gain"]))
+        self.residual = build_tracker(settings, self.twin, self.p["measured_sample_period"])
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.create_subscription(msg_type, self.p["measured_topic"], self._on_measured, reliable)
+        self.pub_residual = self.create_publisher(VibrationResidual,
+                                                  "~/residual", QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+        self.topics["residual"] = self.pub_residual.topic_name
+        self.published["residual"] = 0
+        if self.bag:
+            self.bag.add_topic(self.topics["residual"], RESIDUAL_TYPE, QOS_RELIABLE)
+            self.bag.add_topic(self.p["measured_topic"], self.p["measured_type"], QOS_RELIABLE)
+
+    def _on_measured(self, msg) -> None:
+        with self.lock:
+            ns = self.get_clock().now().nanoseconds
+            try:
+                block = self.measured.block(msg, ns * 1e-9)
+            except (ValueError, IndexError, TypeError) as exc:
+                self.get_logger().warn(f"measured signal on {self.p['measured_topic']}: {exc}", throttle_duration_sec=5.0)
+                return
+            self.timeline.feed(MEASURED, ns * 1e-9, block)
+        if self.bag:
+            self.bag.write(self.p["measured_topic"], serialize_message(msg), ns)
 
     def _receive(self, topic: str, msg, samples, stamp) -> None:
         """Feed a message's speed and torque samples to the timeline at their receive time; the
@@ -179,6 +216,16 @@ class TwinNode(Node):
                                       blowups=self.twin.blowups)
                 self._publish(self.pub_summary, self.topics["summary"], msg)
                 self.published["summary"] += 1
+            if self.residual is not None:
+                self._publish_residual(self.residual.add(plan, block, summary))
+
+    def _publish_residual(self, r) -> None:
+        if r is None:
+            return
+        self._publish(self.pub_residual, self.topics["residual"], residual_message(r, self.frame))
+        self.published["residual"] += 1
+        if self.rerun and r.valid:
+            self.rerun.log_residual(int(round(r.end * 1e9)), r.orders, r.measured, r.predicted, r.residual, r.unit)
 
     def _publish(self, publisher, topic: str, msg) -> None:
         publisher.publish(msg)
@@ -208,9 +255,25 @@ class TwinNode(Node):
             "published_predictions": str(self.published["prediction"]),
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        msg = DiagnosticArray(status=[status])
+        msg = DiagnosticArray(status=[status] + ([self._residual_status()] if self.residual is not None else []))
         msg.header.stamp = self.get_clock().now().to_msg()
         self._publish(self.pub_diag, "/diagnostics", msg)
+
+    def _residual_status(self) -> DiagnosticStatus:
+        """The residual alarm's level (its rules and hysteresis live in twin/residual.py)."""
+        r, alarm = self.residual.last, self.residual.alarm
+        status = DiagnosticStatus(name="gear_vibration: residual", hardware_id=self.frame)
+        status.level = bytes([alarm.level])
+        words = {0: "measured matches the twin", 1: "measured departs from the twin (residual_warn)",
+                 2: "measured departs far from the twin (residual_error)"}
+        status.message = words[alarm.level] if r is not None else "no residual yet"
+        values = {"output": self.residual.output, "windows": str(self.residual.windows),
+                  "raised": str(alarm.raised)}
+        if r is not None:
+            values.update(valid=str(r.valid), residual=f"{r.residual:.4f}", mesh_residual=f"{r.mesh_residual:.4f}",
+                          sideband_residual=f"{r.sideband_residual:.4f}", coherence=f"{r.coherence_mean:.3f}")
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        return status
 
     def close(self) -> None:
         """Stop the twin's thread and close the files (MCAP footer, Rerun flush)."""

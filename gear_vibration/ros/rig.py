@@ -5,6 +5,14 @@ at constant torque, then holds; ``constant`` holds both. Values are std_msgs/Flo
 /rig/speed and /rig/torque (sensor-data QoS), or sensor_msgs/JointState with ``--joint-state``.
 
 Run: ``gear-vibration rig --profile runup --speed 5000 --torque 2500 --ramp 30 --duration 35``.
+
+With ``--measured`` the rig also publishes what a sensor on the machine measures, on
+/rig/measured (gear_vibration_msgs/SampledSignal, one block of samples per 25 ms, stamped with
+its first sample's time): the sensor output of a "truth" gear pair (``--truth``, default
+config/rig_truth.yaml: the twin's own pair) under the same speed and torque, with seeded
+faults (``--fault-tooth 0:0.6`` from ``--fault-from`` to ``--fault-until`` s) and sensor noise
+(``--measured-noise``, seeded). The truth is stepped on its own thread (the kernel releases
+the GIL) so that speed and torque keep their rate.
 """
 
 from __future__ import annotations
@@ -37,7 +45,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, help="relative Gaussian noise on both signals")
     p.add_argument("--joint-state", action="store_true", help="publish sensor_msgs/JointState on /joint_states")
     p.add_argument("--seed", type=int, default=1)
+    m = p.add_argument_group("measured signal (a truth pair and a sensor)")
+    m.add_argument("--measured", action="store_true", help="also publish /rig/measured from the truth pair")
+    m.add_argument("--truth", default=None, help="truth file (default config/rig_truth.yaml)")
+    m.add_argument("--fault-tooth", action="append", default=[], metavar="TOOTH:FACTOR",
+                   help="seed a tooth of gear 1 with this stiffness factor, e.g. 0:0.6 (40 %% softer)")
+    m.add_argument("--fault-from", type=float, default=0.0, help="s: the seeded faults act from this time ...")
+    m.add_argument("--fault-until", type=float, default=float("inf"), help="... until this time, s")
+    m.add_argument("--measured-noise", type=float, default=None, help="relative sensor noise (default: truth file)")
+    m.add_argument("--measured-output", default=None, help="twin output measured (default: truth file)")
     return p
+
+
+def _truth_sensor(args):
+    """The truth sensor the options ask for, or an error line."""
+    from ..twin.settings import node_parameters
+    from ..twin.truth import TruthSensor, TruthSpec
+
+    faults = {}
+    for spec in args.fault_tooth:
+        tooth, _, factor = spec.partition(":")
+        try:
+            faults[int(tooth)] = float(factor)
+        except ValueError:
+            raise ValueError(f"--fault-tooth {spec!r}: allowed TOOTH:FACTOR, e.g. 0:0.6") from None
+    spec = TruthSpec.load(args.truth, noise=args.measured_noise, output=args.measured_output, seed=args.seed,
+                          **({"tooth_stiffness": faults} if faults else {}))
+    healthy, faulty = spec.pairs(node_parameters()["relief"])
+    return TruthSensor(spec, healthy, faulty, 0.025)
 
 
 def main(argv=None) -> int:
@@ -47,6 +82,15 @@ def main(argv=None) -> int:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
 
+    truth = None
+    if args.measured:
+        from ..config import ConfigError
+
+        try:
+            truth = _truth_sensor(args)
+        except (ConfigError, ValueError) as exc:
+            print(f"gear-vibration rig: {exc}", file=sys.stderr)
+            return 2
     rclpy.init()
     node = rclpy.create_node("gear_vibration_rig")
     rng = np.random.default_rng(args.seed)
@@ -57,7 +101,10 @@ def main(argv=None) -> int:
         pub_torque = node.create_publisher(Float64, "/rig/torque", qos_profile_sensor_data)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    sensor = _SensorThread(node, truth, args) if truth else None
     t0 = time.monotonic()
+    if sensor:
+        sensor.start(t0, time.time())
     period = 1.0 / args.rate
     k = 0
     try:
@@ -83,15 +130,75 @@ def main(argv=None) -> int:
                 pub_torque.publish(Float64(data=float(torque)))
             if k == 0:
                 print(f"rig: first sample at {time.time():.6f} (epoch s)", flush=True)
+            if sensor:
+                sensor.due(t)
             k += 1
             time.sleep(max(0.0, t0 + k * period - time.monotonic()))
     except KeyboardInterrupt:
         pass
     finally:
+        if sensor:
+            sensor.stop()
         node.destroy_node()
         rclpy.try_shutdown()
-    print(f"rig: published {k} samples per topic", flush=True)
+    print(f"rig: published {k} samples per topic" + (f", {sensor.published} measured blocks" if sensor else ""),
+          flush=True)
     return 0
+
+
+
+class _SensorThread:
+    """Steps the truth pair block by block as rig time passes and publishes each block of
+    sensor samples once it is over (a sensor delivers what it has measured)."""
+
+    def __init__(self, node, truth, args):
+        import queue
+        import threading
+
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        from gear_vibration_msgs.msg import SampledSignal
+
+        self.msg_type = SampledSignal
+        self.pub = node.create_publisher(SampledSignal, "/rig/measured",
+                                         QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        self.truth, self.args = truth, args
+        self.jobs = queue.Queue()
+        self.thread = threading.Thread(target=self._run, name="rig_truth", daemon=True)
+        self.next_block = 0
+        self.published = 0
+
+    def start(self, t0_monotonic: float, t0_epoch: float) -> None:
+        a = self.args
+        self.t0_epoch = t0_epoch
+        self.truth.start(profile_value(a.profile, 0.0, a.start, a.speed, a.ramp) * math.pi / 30, a.torque)
+        self.thread.start()
+
+    def due(self, t: float) -> None:
+        """Rig time ``t`` (s): queue every truth block that has ended."""
+        B = self.truth.block_duration
+        while (self.next_block + 1) * B <= t:
+            self.jobs.put(self.next_block)
+            self.next_block += 1
+
+    def _run(self) -> None:
+        from ..ros.messages import stamp
+
+        a, B = self.args, self.truth.block_duration
+        while (j := self.jobs.get()) is not None:
+            start, end = j * B, (j + 1) * B
+            speed = profile_value(a.profile, end, a.start, a.speed, a.ramp) * math.pi / 30
+            faulty = a.fault_from <= start < a.fault_until
+            x = self.truth.block(speed, a.torque, faulty)
+            msg = self.msg_type(sample_period=self.truth.sample_period, data=x.tolist())
+            msg.header.stamp = stamp(self.t0_epoch + start + self.truth.sample_period)
+            msg.header.frame_id = "truth/faulty" if faulty and self.truth.faulty is not self.truth.healthy else "truth"
+            self.pub.publish(msg)
+            self.published += 1
+
+    def stop(self) -> None:
+        self.jobs.put(None)
+        self.thread.join(timeout=10.0)
 
 
 if __name__ == "__main__":

@@ -66,6 +66,7 @@ UNITS = {
 
 MIN_REVOLUTIONS = 2      # coherence needs at least two one-revolution segments
 NYQUIST_MARGIN = 0.4     # orders above this fraction of a sample rate are left out
+MIN_COVERAGE = 0.98      # measured samples must cover this share of the analysed span
 OK, WARN, ERROR = 0, 1, 2  # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
 
 
@@ -266,8 +267,8 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
     # clock time at the end of the whole revolutions (the angle inverted on a fine grid)
     t_hi = float(np.interp(th_lo + 2.0 * math.pi * revolutions, theta_grid, grid))
     n_meas = int(np.sum((th_m >= th_lo) & (th_m < th_lo + 2.0 * math.pi * revolutions)))
-    if norm <= 0.0:
-        return invalid
+    if norm <= 0.0 or n_meas * sp_m < MIN_COVERAGE * (t_hi - lo):
+        return invalid  # nothing predicted, or measured samples missing (a lost message)
     return Residual(
         end=end, output=output, unit=unit, valid=True, window=t_hi - lo, revolutions=revolutions,
         speed=2.0 * math.pi * revolutions / (t_hi - lo), measured_samples=n_meas,
