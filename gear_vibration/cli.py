@@ -127,7 +127,11 @@ def cmd_replay(args) -> int:
                         speed_unit=args.speed_unit, torque_unit=args.torque_unit, rrd_path=args.rrd,
                         config_path=args.config, relief=args.relief, block_rate=args.block_rate,
                         output_rate=args.output_rate, max_gap=args.max_gap, gap=args.gap,
-                        max_speed=args.max_speed * RPM, max_torque=args.max_torque, progress=not args.quiet)
+                        max_speed=args.max_speed * RPM, max_torque=args.max_torque, progress=not args.quiet,
+                        measured=Source.parse(args.measured) if args.measured else None,
+                        measured_period_field=args.measured_period_field,
+                        measured_sample_period=args.measured_sample_period, measured_unit=args.measured_unit,
+                        measured_gain=args.measured_gain, measured_output=args.measured_output)
     except (BagError, ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -204,6 +208,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-torque", type=float, default=defaults["max_torque"], help="N m; above: rejected")
     p.add_argument("--max-gap", type=float, default=defaults["max_gap"], help="s without input that counts as a gap")
     p.add_argument("--gap", choices=["hold", "restart"], default=defaults["gap"])
+    p.add_argument("--measured", default=None, metavar="TOPIC[:FIELD]",
+                   help="measured vibration signal to compare with the twin, e.g. /rig/measured (field data: "
+                        "a number or an array); residuals go to /gear_vibration/residual")
+    p.add_argument("--measured-period-field", default=None,
+                   help=f"field of the sample period, s (default {defaults['measured_period_field']!r}; '' for none)")
+    p.add_argument("--measured-sample-period", type=float, default=None, help="s, arrays without a period field")
+    p.add_argument("--measured-output", default=defaults["measured_output"],
+                   help="twin output measured: mesh_force, dte, mesh_stiffness")
+    p.add_argument("--measured-unit", default=None, help=f"unit after the gain (default {defaults['measured_unit']})")
+    p.add_argument("--measured-gain", type=float, default=None, help="raw value * gain = value in the unit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_replay)
 

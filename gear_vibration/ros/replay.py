@@ -18,6 +18,7 @@ Recording defects, as ``--help`` states:
 
 from __future__ import annotations
 
+import heapq
 import math
 import queue
 import sys
@@ -31,10 +32,12 @@ from ..config import load_config
 from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, iter_decoded, recorded_topics
 from ..model.gear_pair import GearPair
 from ..units import RPM
-from ..twin.settings import TwinSettings
-from ..twin.timeline import SPEED, Timeline
+from ..twin.residual import build_tracker, si_scale
+from ..twin.settings import TwinSettings, node_parameters
+from ..twin.timeline import MEASURED, SPEED, TORQUE, Timeline
 from ..twin.twin import build_twin
-from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
+from .measured import MeasuredSource
+from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
 
 SPEED_UNITS = {"rpm": RPM, "rad/s": 1.0}
 TORQUE_UNITS = {"N*m": 1.0, "kN*m": 1000.0}
@@ -67,6 +70,7 @@ class ReplayReport:
     rejected: dict = field(default_factory=dict)
     blowups: int = 0
     missing_field: int = 0
+    residuals: int = 0
     output: str = ""
 
     def format(self) -> str:
@@ -78,7 +82,8 @@ class ReplayReport:
             f"recording: {self.out_of_order} out of order, {self.duplicates} duplicates, {self.gaps} gaps "
             f"({self.restarts} restarts), {self.missing_field} messages without the field",
             f"predictions: {self.blocks} blocks, {self.summaries} summaries, {self.blowups} blow-ups -> {self.output}",
-        ])
+        ] + ([f"measured: {self.inputs['measured']} messages, {self.residuals} residual windows"]
+             if "measured" in self.inputs else []))
 
 
 def _check_sources(path, sources: dict) -> dict:
@@ -140,10 +145,33 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
     return times[keep], kinds[keep], values[keep], raw
 
 
+def load_measured(path, source: Source, reader: MeasuredSource, report: ReplayReport):
+    """The measured signal's blocks as the node fed them: (log time ns, MeasuredBlock) in
+    time order, and the raw messages to copy."""
+    blocks, raw = [], []
+    for topic, t_ns, msg, data in iter_decoded(path, {source.topic}):
+        raw.append((topic, t_ns, data))
+        try:
+            blocks.append((t_ns, reader.block(msg, t_ns * 1e-9)))
+        except IndexError:
+            report.missing_field += 1
+        except BagError as exc:
+            raise BagError(f"{source.topic}: {exc}") from None
+    blocks.sort(key=lambda b: b[0])
+    report.inputs["measured"] = len(blocks)
+    return blocks, raw
+
+
 def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit: str = "rpm",
            torque_unit: str = "N*m", rrd_path=None, config_path=None, progress: bool = True,
-           **settings) -> ReplayReport:
+           measured: Source | None = None, measured_period_field: str | None = None,
+           measured_sample_period: float | None = None, measured_unit: str | None = None,
+           measured_gain: float | None = None, **settings) -> ReplayReport:
     """Replay ``input_path`` into ``output_path`` (rosbag2 MCAP); returns the counts.
+
+    ``measured``: the measured vibration signal's topic and field, compared with the twin as
+    the node does (residuals on /gear_vibration/residual); ``measured_*`` default, like the
+    settings, from ``config/node.yaml``.
 
     ``settings``: any field of :class:`~gear_vibration.twin.settings.TwinSettings` in SI
     (``relief``, ``block_rate``, ``gap``, ``max_gap``, ``max_speed`` in rad/s, ...); the rest
@@ -161,20 +189,39 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     settings = TwinSettings.defaults(**settings)
     if settings.gap not in ("hold", "restart"):
         raise ValueError(f"gap {settings.gap!r}: allowed hold or restart")
+    reader = None
+    if measured is not None:
+        params = node_parameters()
+        unit = measured_unit or params["measured_unit"]
+        gain = params["measured_gain"] if measured_gain is None else measured_gain
+        period = params["measured_sample_period"] if measured_sample_period is None else measured_sample_period
+        reader = MeasuredSource(field=measured.field,
+                                period_field=params["measured_period_field"] if measured_period_field is None
+                                else measured_period_field,
+                                sample_period=period, scale=si_scale(settings.measured_output, unit, gain))
 
     wall0 = _time.perf_counter()
     report = ReplayReport(output=str(output_path))
-    topics = _check_sources(input_path, {"speed": speed, "torque": torque})
+    sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
+    topics = _check_sources(input_path, sources)
     times, kinds, values, raw = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
                                             TORQUE_UNITS[torque_unit], report)
+    measured_blocks = []
+    if reader is not None:
+        measured_blocks, measured_raw = load_measured(input_path, measured, reader, report)
+        raw.extend(measured_raw)
     pair = GearPair.from_config(load_config(config_path), settings.relief)
     frame = f"{pair.geometry.z1}x{pair.geometry.z2}/{settings.relief}"
     twin, timeline = build_twin(pair, settings)
+    tracker = build_tracker(settings, twin, reader.sample_period) if reader is not None else None
     bag = Rosbag2McapWriter(Path(output_path))
     pred_topic, summ_topic = "/gear_vibration/prediction", "/gear_vibration/summary"
     bag.add_topic(pred_topic, PREDICTION_TYPE, QOS_RELIABLE)
     bag.add_topic(summ_topic, SUMMARY_TYPE, QOS_RELIABLE)
-    for t in {speed.topic, torque.topic}:
+    resid_topic = "/gear_vibration/residual"
+    if tracker is not None:
+        bag.add_topic(resid_topic, RESIDUAL_TYPE, QOS_RELIABLE)
+    for t in {s.topic for s in sources.values()}:
         rt = topics[t]
         bag.add_topic(t, rt.type_name, rt.qos, definition=rt.definition, hash_string=rt.hash_string or "unknown")
     rerun = None
@@ -195,8 +242,14 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 for topic, t_ns, data in item:
                     bag.write(topic, data, t_ns)
                 continue
-            plan, block, summary, rtf, blowups = item
+            plan, block, summary, rtf, blowups, residual = item
             log_ns = int(round(plan.end * 1e9))
+            if residual is not None:
+                bag.write(resid_topic, serialize_message(residual_message(residual, frame)), log_ns)
+                report.residuals += 1
+                if rerun and residual.valid:
+                    rerun.log_residual(int(round(residual.end * 1e9)), residual.orders, residual.measured,
+                                       residual.predicted, residual.residual, residual.unit)
             msg = block_message(block, plan.origin, frame)
             bag.write(pred_topic, serialize_message(msg), log_ns)
             if rerun:
@@ -221,7 +274,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
         bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
         chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
-        for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report):
+        for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report, measured_blocks):
             results = twin.run(plans)
             for plan, (block, summary) in zip(plans, results):
                 first = raw_i
@@ -231,7 +284,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                     out.put(("raw", raw[first:raw_i]))
                 # Serializing and writing run on another thread while the kernel (GIL
                 # released) computes the next chunk.
-                out.put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups)))
+                residual = tracker.add(plan, block, summary) if tracker is not None else None
+                out.put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups, residual)))
                 report.blocks += 1
                 report.simulated += twin.block_duration
                 bar.update(twin.block_duration)
@@ -250,13 +304,20 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     return report
 
 
-def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, report: ReplayReport):
+def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, report: ReplayReport,
+                       measured=()):
     """The timeline driven by the recording: the clock stands at each block's end in turn (a
     replay is never late), and every input recorded up to that end has been fed. Yields the
-    planned blocks in lists of ``chunk``, up to one block past the last input."""
+    planned blocks in lists of ``chunk``, up to one block past the last input.
+
+    ``measured``: (log time ns, MeasuredBlock) of the measured signal, fed in time order with
+    the inputs (kind MEASURED)."""
     plans = []
     block = timeline.rules.block_duration
-    for t_ns, kind, value in zip(times.tolist(), kinds.tolist(), values.tolist()):
+    events = zip(times.tolist(), kinds.tolist(), values.tolist())
+    if measured:
+        events = heapq.merge(events, ((t, MEASURED, b) for t, b in measured), key=lambda e: e[0])
+    for t_ns, kind, value in events:
         t = t_ns * 1e-9
         while (end := timeline.next_end()) is not None and end < t:
             plan = timeline.next_block(end)
@@ -266,7 +327,8 @@ def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, rep
             if len(plans) == chunk:
                 yield plans
                 plans = []
-        report.inputs["speed" if kind == SPEED else "torque"] += 1
+        if kind in (SPEED, TORQUE):
+            report.inputs["speed" if kind == SPEED else "torque"] += 1
         timeline.feed(kind, t, value)
     t_last = times[-1] * 1e-9
     while (end := timeline.next_end()) is not None and end <= t_last + block:
