@@ -98,11 +98,12 @@ def _check_sources(path, sources: dict) -> dict:
 def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_scale: float, report: ReplayReport):
     """Time-ordered input samples: arrays of log time (ns), kind (0 speed, 1 torque), value (SI).
 
-    Also the raw messages, to copy the inputs used into the output bag.
+    Also the raw messages, to copy the inputs used into the output bag, and each sample's
+    header stamp (s; NaN without one): the node feeds a stamped input with its age.
     """
     sources = {"speed": speed, "torque": torque}
     wanted = {speed.topic, torque.topic}
-    times, kinds, values, raw = [], [], [], []
+    times, kinds, values, raw, stamps = [], [], [], [], []
     last = {}
     checked = set()
     for topic, t_ns, msg, data in iter_decoded(path, wanted):
@@ -126,6 +127,9 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
             last[key] = max(t_ns, last.get(key, t_ns))
             scale = speed_scale if kind == 0 else torque_scale
             times.append(t_ns)
+            header = getattr(msg, "header", None)
+            stamp = header.stamp.sec + header.stamp.nanosec * 1e-9 if header is not None else 0.0
+            stamps.append(stamp if stamp > 0 else math.nan)
             kinds.append(kind)
             values.append(value * scale if math.isfinite(value) else value)
     if not times:
@@ -133,8 +137,9 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
     times = np.asarray(times, dtype=np.int64)
     kinds = np.asarray(kinds, dtype=np.int8)
     values = np.asarray(values, dtype=np.float64)
+    stamps = np.asarray(stamps, dtype=np.float64)
     order = np.lexsort((np.arange(len(times)), times))  # stable: later in the file wins a tie
-    times, kinds, values = times[order], kinds[order], values[order]
+    times, kinds, values, stamps = times[order], kinds[order], values[order], stamps[order]
     # duplicates: same kind at the same log time -> keep the last
     keep = np.ones(len(times), bool)
     for kind in (0, 1):
@@ -142,7 +147,7 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
         dup = idx[:-1][times[idx[1:]] == times[idx[:-1]]]
         keep[dup] = False
     report.duplicates = int((~keep).sum())
-    return times[keep], kinds[keep], values[keep], raw
+    return times[keep], kinds[keep], values[keep], raw, stamps[keep]
 
 
 def load_measured(path, source: Source, reader: MeasuredSource, report: ReplayReport):
@@ -204,7 +209,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     report = ReplayReport(output=str(output_path))
     sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
     topics = _check_sources(input_path, sources)
-    times, kinds, values, raw = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
+    times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
                                             TORQUE_UNITS[torque_unit], report)
     measured_blocks = []
     if reader is not None:
@@ -274,7 +279,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
         bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
         chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
-        for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report, measured_blocks):
+        for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report, measured_blocks, stamps):
             results = twin.run(plans)
             for plan, (block, summary) in zip(plans, results):
                 first = raw_i
@@ -305,19 +310,21 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
 
 
 def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, report: ReplayReport,
-                       measured=()):
+                       measured=(), stamps=None):
     """The timeline driven by the recording: the clock stands at each block's end in turn (a
     replay is never late), and every input recorded up to that end has been fed. Yields the
     planned blocks in lists of ``chunk``, up to one block past the last input.
 
     ``measured``: (log time ns, MeasuredBlock) of the measured signal, fed in time order with
-    the inputs (kind MEASURED)."""
+    the inputs (kind MEASURED). ``stamps``: each input's header stamp (s, NaN: none), fed as
+    its age like the node does."""
     plans = []
     block = timeline.rules.block_duration
-    events = zip(times.tolist(), kinds.tolist(), values.tolist())
+    stamps = stamps.tolist() if stamps is not None else [math.nan] * len(times)
+    events = zip(times.tolist(), kinds.tolist(), values.tolist(), stamps)
     if measured:
-        events = heapq.merge(events, ((t, MEASURED, b) for t, b in measured), key=lambda e: e[0])
-    for t_ns, kind, value in events:
+        events = heapq.merge(events, ((t, MEASURED, b, math.nan) for t, b in measured), key=lambda e: e[0])
+    for t_ns, kind, value, stamp in events:
         t = t_ns * 1e-9
         while (end := timeline.next_end()) is not None and end < t:
             plan = timeline.next_block(end)
@@ -329,7 +336,7 @@ def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, rep
                 plans = []
         if kind in (SPEED, TORQUE):
             report.inputs["speed" if kind == SPEED else "torque"] += 1
-        timeline.feed(kind, t, value)
+        timeline.feed(kind, t, value, t - stamp if stamp == stamp else None)
     t_last = times[-1] * 1e-9
     while (end := timeline.next_end()) is not None and end <= t_last + block:
         plan = timeline.next_block(end)

@@ -5,9 +5,14 @@ two sample by sample is hopeless (the twin's rotation angle is not the machine's
 speed changes in a run-up); comparing their **mesh-order spectra** over the same revolutions
 is not:
 
-* **Angle.** Gear 1's angle ``theta(t)`` is the integral of the speed the twin was driven
-  with (the measured speed, first-order hold over each block, exactly as the twin ramps it).
-  Measured and predicted samples are both placed on that angle.
+* **Angle.** Gear 1's angle ``theta(t)`` is the integral of the measured speed over time.
+  The predicted samples go on the angle the twin turned through (the speed it was driven
+  with: the measured speed, first-order hold over each block, exactly as the twin ramps
+  it); the measured samples on the angle of the speed samples at their sample times (their
+  stamps when the speed messages carry a header, e.g. sensor_msgs/JointState; else their
+  receive times), linear between samples: a tachometer of the machine. A constant offset
+  between the two angles changes phases only; a steady drift (a speed that arrives late) is
+  followed (:func:`_speed_offset`).
 * **Window.** The twin's summary window on the timeline (clock time), cut to the common span
   of both signals and then to the largest whole number ``R`` of gear 1 revolutions in it.
 * **Orders.** In gear 1 shaft orders ``q`` (mesh order ``k`` is ``q = k z1``), each signal's
@@ -206,14 +211,39 @@ class Residual:
             return np.where(a_p > 0, a_m / np.where(a_p > 0, a_p, 1.0), 0.0)
 
 
+def _rotation(t_k, w_k):
+    """Gear 1's angle (rad, 0 at t_k[0]) and speed (rad/s) as functions of clock time, for a
+    speed linear between the knots (t_k s, w_k rad/s): the integral in closed form."""
+    theta_k = np.concatenate([[0.0], np.cumsum(0.5 * (w_k[1:] + w_k[:-1]) * np.diff(t_k))])
+
+    def angle(t):
+        i = np.clip(np.searchsorted(t_k, t, side="right") - 1, 0, t_k.size - 2)
+        h = t - t_k[i]
+        slope = (w_k[i + 1] - w_k[i]) / (t_k[i + 1] - t_k[i])
+        return theta_k[i] + w_k[i] * h + 0.5 * slope * h * h
+
+    return angle, lambda t: np.interp(t, t_k, w_k)
+
+
+def _knots(times, speeds):
+    """Speed knots in strictly increasing time (a later sample at the same time wins)."""
+    t, w = np.asarray(times, dtype=np.float64), np.asarray(speeds, dtype=np.float64)
+    order = np.argsort(t, kind="stable")
+    t, w = t[order], w[order]
+    keep = np.append(np.diff(t) > 0, True)
+    return t[keep], w[keep]
+
+
 def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: int, mesh_orders: int,
-            sidebands: int, output: str, unit: str) -> Residual:
+            sidebands: int, output: str, unit: str, measured_speed=None) -> Residual:
     """Order-track both signals over the window ``[end - window, end]`` (clock s).
 
     ``speed_knots``: (clock times, gear 1 speeds rad/s) of the speed the twin ran at, linear
-    between knots; ``predicted``, ``measured``: (times s, values SI, sample period s).
+    between knots: the predicted signal's angle. ``measured_speed``: (sample times, speeds) of
+    the measured speed, the measured signal's angle (a tachometer); None: the twin's knots.
+    ``predicted``, ``measured``: (times s, values SI, sample period s).
     """
-    t_k, w_k = (np.asarray(a, dtype=np.float64) for a in speed_knots)
+    t_k, w_k = _knots(*speed_knots)
     (t_p, x_p, sp_p), (t_m, x_m, sp_m) = predicted, measured
     invalid = Residual(end=end, output=output, unit=unit, valid=False)
     start = max(end - window, t_k[0] if t_k.size else end)
@@ -225,48 +255,42 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
     lo, hi = max(t_p[0], t_m[0]), min(t_p[-1], t_m[-1])
     if hi <= lo:
         return invalid
-    # gear 1's angle: the integral of the piecewise-linear speed (trapezoids between knots)
-    theta_k = np.concatenate([[0.0], np.cumsum(0.5 * (w_k[1:] + w_k[:-1]) * np.diff(t_k))])
-
-    def angle(t):
-        i = np.clip(np.searchsorted(t_k, t, side="right") - 1, 0, t_k.size - 2)
-        h = t - t_k[i]
-        w0 = w_k[i]
-        slope = (w_k[i + 1] - w0) / (t_k[i + 1] - t_k[i])
-        return theta_k[i] + w0 * h + 0.5 * slope * h * h
-
-    def speed(t):
-        return np.interp(t, t_k, w_k)
-
-    th_lo, th_hi = angle(np.array([lo, hi]))
-    revolutions = int(math.floor((th_hi - th_lo) / (2.0 * math.pi) + 1e-9))
+    angle_p, speed_p = _rotation(t_k, w_k)
+    angle_m, speed_m = angle_p, speed_p
+    if measured_speed is not None:
+        t_s, w_s = _knots(*measured_speed)
+        if t_s.size >= 2 and t_s[0] <= lo and t_s[-1] >= hi:
+            angle_m, speed_m = _rotation(t_s, w_s)
+    th_lo, th_hi = angle_p(np.array([lo, hi]))
+    thm_lo, thm_hi = angle_m(np.array([lo, hi]))
+    revolutions = int(math.floor(min(th_hi - th_lo, thm_hi - thm_lo) / (2.0 * math.pi) + 1e-9))
     if revolutions < MIN_REVOLUTIONS:
         return invalid
     q, side = order_set(z1, mesh_orders, sidebands)
-    top_speed = float(np.max(speed(np.linspace(lo, hi, 64))))
+    top_speed = float(np.max(speed_p(np.linspace(lo, hi, 64))))
     f_limit = NYQUIST_MARGIN / max(sp_p, sp_m)
     keep = q * top_speed / (2.0 * math.pi) < f_limit
     q, side = q[keep], side[keep]
     if q.size == 0:
         return invalid
-    th_p, th_m = angle(t_p), angle(t_m)
-    spec_p = angle_spectrum(th_p, x_p, speed(t_p) * sp_p, th_lo, revolutions, q)
-    spec_m = angle_spectrum(th_m, x_m, speed(t_m) * sp_m, th_lo, revolutions, q)
+    th_p, th_m = angle_p(t_p), angle_m(t_m)
+    spec_p = angle_spectrum(th_p, x_p, speed_p(t_p) * sp_p, th_lo, revolutions, q)
+    spec_m = angle_spectrum(th_m, x_m, speed_m(t_m) * sp_m, thm_lo, revolutions, q)
     grid = np.linspace(lo, hi, 2049)
-    theta_grid = angle(grid)
+    theta_grid = angle_p(grid)
     mid_times = np.interp(th_lo + 2.0 * math.pi * (np.arange(revolutions) + 0.5), theta_grid, grid)
     offset = _speed_offset(spec_m, spec_p, q, side, mid_times)
     if offset:
         # the machine turns faster than the tracked angle by a steady offset: follow it
         th_m = th_m + offset * (t_m - lo)
-        spec_m = angle_spectrum(th_m, x_m, (speed(t_m) + offset) * sp_m, th_lo, revolutions, q)
+        spec_m = angle_spectrum(th_m, x_m, (speed_m(t_m) + offset) * sp_m, thm_lo, revolutions, q)
     a_p, a_m = spec_p.amplitudes, spec_m.amplitudes
     norm = math.sqrt(float(np.sum(a_p**2)))
     diff2 = (a_m - a_p) ** 2
     coh = coherence(spec_m, spec_p)
     # clock time at the end of the whole revolutions (the angle inverted on a fine grid)
     t_hi = float(np.interp(th_lo + 2.0 * math.pi * revolutions, theta_grid, grid))
-    n_meas = int(np.sum((th_m >= th_lo) & (th_m < th_lo + 2.0 * math.pi * revolutions)))
+    n_meas = int(np.sum((th_m >= thm_lo) & (th_m < thm_lo + 2.0 * math.pi * revolutions)))
     if norm <= 0.0 or n_meas * sp_m < MIN_COVERAGE * (t_hi - lo):
         return invalid  # nothing predicted, or measured samples missing (a lost message)
     return Residual(
@@ -370,6 +394,7 @@ class ResidualTracker:
         self._knots = deque()      # (clock time s, speed rad/s)
         self._predicted = deque()  # (times, values) per block
         self._measured = deque()   # MeasuredBlock
+        self._speeds = deque()     # (sample time s, speed rad/s): the measured signal's tachometer
         self._origin = None
         self.last: Residual | None = None
         self.windows = 0
@@ -392,6 +417,7 @@ class ResidualTracker:
             self._predicted.append((times, np.asarray(getattr(block, self.attribute), dtype=np.float64),
                                     block.sample_period))
         self._measured.extend(plan.measured)
+        self._speeds.extend(plan.speeds)
         self._trim(end)
         if summary is None:
             return None
@@ -418,8 +444,10 @@ class ResidualTracker:
         order = np.argsort(t_m, kind="stable")
         t_m, x_m = t_m[order], x_m[order]
         sp_m = self.measured_sample_period or (float(np.median(np.diff(t_m))) if t_m.size > 1 else sp_p)
+        speeds = np.asarray(self._speeds, dtype=np.float64).reshape(-1, 2)
         return compare(end, window, (knots[:, 0], knots[:, 1]), (t_p, x_p, sp_p), (t_m, x_m, sp_m), z1=self.z1,
-                       mesh_orders=self.mesh_orders, sidebands=self.sidebands, output=self.output, unit=self.unit)
+                       mesh_orders=self.mesh_orders, sidebands=self.sidebands, output=self.output, unit=self.unit,
+                       measured_speed=(speeds[:, 0], speeds[:, 1]) if len(speeds) >= 2 else None)
 
     def _trim(self, end: float) -> None:
         oldest = end - self.keep
@@ -429,6 +457,8 @@ class ResidualTracker:
             self._predicted.popleft()
         while self._measured and (self._measured[0].times.size == 0 or self._measured[0].times[-1] < oldest):
             self._measured.popleft()
+        while len(self._speeds) > 2 and self._speeds[1][0] < oldest:
+            self._speeds.popleft()
 
 
 def build_tracker(settings, twin, measured_sample_period: float = 0.0) -> ResidualTracker:

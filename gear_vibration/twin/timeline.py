@@ -80,6 +80,7 @@ class BlockPlan:
     summary: bool            # a summary is due after this block
     rejected: int            # inputs the gate had rejected when the block was planned
     measured: tuple = ()     # measured-signal blocks received up to ``end`` (kind MEASURED), in order
+    speeds: tuple = ()       # (sample time s, speed rad/s) of the speed inputs taken (stamp if stamped)
 
 
 @dataclass
@@ -102,7 +103,8 @@ class Timeline:
         self.gate = gate
         self.counters = TimelineCounters()
         self.state = TimelineState.WAITING
-        self._pending = deque()   # accepted inputs not yet taken: (receive time s, kind, value)
+        self._pending = deque()   # accepted inputs not yet taken: (receive time s, kind, value, sample time s)
+        self._speeds = []         # (sample time s, speed rad/s) taken since the last block
         self._measured = deque()  # measured-signal blocks not yet taken: (receive time s, block)
         self._current = [None, None]  # speed (rad/s), torque (N m)
         self._last_input = None   # receive time (s) of the last accepted input taken
@@ -127,13 +129,17 @@ class Timeline:
             return True
         ok = self.gate.speed(value, age) if kind == SPEED else self.gate.torque(value, age)
         if ok:
-            self._pending.append((receive_time, kind, value))
+            # a stamped input's sample time is its stamp (receive time - age): the residual
+            # tracker integrates the speed on it (twin/residual.py)
+            self._pending.append((receive_time, kind, value, receive_time - age if age is not None else receive_time))
         return ok
 
     def _take(self, until: float | None, stop_when_known: bool = False) -> None:
         while self._pending and (until is None or self._pending[0][0] <= until):
-            t, kind, value = self._pending.popleft()
+            t, kind, value, sampled = self._pending.popleft()
             self._current[kind] = value
+            if kind == SPEED:
+                self._speeds.append((sampled, value))
             self._last_input = t
             self._gap_open = False
             if stop_when_known and None not in self._current:
@@ -198,13 +204,14 @@ class Timeline:
         self._injected |= inject
         self._take(end)
         measured = self._take_measured(end)
+        speeds, self._speeds = tuple(self._speeds), []
         self._elapsed += rules.block_duration
         summary = self._elapsed >= self._next_summary
         if summary:
             self._next_summary = self._elapsed + rules.summary_period
         plan = BlockPlan(end=end, origin=self._origin, speed=self._current[0], torque=self._current[1],
                          join=self._join, inject_blowup=inject, summary=summary,
-                         rejected=self.gate.total_rejected, measured=measured)
+                         rejected=self.gate.total_rejected, measured=measured, speeds=speeds)
         self._join = None
         self.counters.blocks += 1
         return plan

@@ -1,0 +1,150 @@
+"""The measured-vs-predicted loop over real DDS: the twin node and the simulated rig as
+processes, the rig publishing a truth sensor; and the offline replay of the node's recording.
+
+Speed and torque come stamped (sensor_msgs/JointState): the measured signal's angle is
+integrated from the speed at its stamps, which a busy machine does not jitter. The gear pair of these runs is the shipped one with a coarser time step (solver settings
+only; twin and truth share it), so that two real-time kernels fit on a shared test machine;
+``max_lag`` is long so that a busy machine makes the node late (overruns) but never skip,
+which the replay could not reproduce.
+"""
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosgraph import ROOT, listener, new_domain, start, stop, wait_for_log
+
+from gear_vibration.cli import main as cli_main
+
+SHARED_CONFIG = Path(ROOT) / "config" / "gear_pair.yaml"
+
+
+def _coarse_config(tmp_path) -> Path:
+    """The shipped pair with a step for 2000 r/min and 20 steps per highest period (~13 us)."""
+    text = SHARED_CONFIG.read_text()
+    text = text.replace("max_speed: 5000 rpm", "max_speed: 2000 rpm")
+    text = text.replace("steps_per_highest_period: 40", "steps_per_highest_period: 20")
+    path = tmp_path / "pair.yaml"
+    path.write_text(text)
+    return path
+
+
+def _truth_file(tmp_path, config: Path) -> Path:
+    path = tmp_path / "truth.yaml"
+    path.write_text(f"truth:\n  config_file: {config}\nsensor:\n  output: dte\n  sample_rate: 10000.0\n"
+                    f"  noise: 0.02\n  seed: 3\n")
+    return path
+
+
+def _run(tmp_path, rig_args, duration):
+    """Node and rig on a private domain; returns (residual messages, diagnostics, mcap path)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from gear_vibration_msgs.msg import VibrationResidual
+
+    config = _coarse_config(tmp_path)
+    mcap = tmp_path / "twin.mcap"
+    domain = new_domain()
+    with listener(domain) as ls:
+        residuals = []
+        ls.node.create_subscription(VibrationResidual, "/gear_vibration/residual", residuals.append,
+                                    QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        node = start(["node", "--ros-args", "-p", f"config_file:={config}", "-p", "measured_topic:=/rig/measured",
+                      "-p", f"mcap_path:={mcap}", "-p", "max_lag:=30.0", "-p", "input_type:=joint_state",
+                      "-p", "speed_unit:=rad/s"], domain, tmp_path / "node.log")
+        try:
+            assert wait_for_log(tmp_path / "node.log", "twin of", 120), (tmp_path / "node.log").read_text()
+            time.sleep(1.0)
+            rig = start(["rig", "--joint-state", "--measured", "--truth", str(_truth_file(tmp_path, config)), "--duration",
+                         str(duration), *rig_args], domain, tmp_path / "rig.log")
+            rig.wait(timeout=duration + 120)
+            # the node may be late on a busy machine: let it work through what it received
+            ls.wait_for(lambda: residuals and residuals[-1].header.stamp.sec > 0
+                        and not any(r.valid for r in residuals[-3:]), timeout=60)
+        finally:
+            rc = stop(node, timeout=60)
+        assert rc == 0, (tmp_path / "node.log").read_text()[-3000:]
+        diags = [s for d in ls.diagnostics for s in d.status if s.name == "gear_vibration: residual"]
+        return residuals, diags, mcap
+
+
+def _level(status) -> int:
+    return status.level[0] if isinstance(status.level, bytes) else int(status.level)
+
+
+@pytest.mark.slow
+def test_same_pair_with_2_percent_noise_stays_under_5_percent_over_a_run_up_and_replays_exactly(tmp_path):
+    residuals, diags, mcap = _run(tmp_path, ["--profile", "runup", "--start", "600", "--speed", "1800",
+                                             "--ramp", "8", "--torque", "2500"], 9.0)
+    valid = [r for r in residuals if r.valid]
+    assert len(valid) >= 10, [(r.valid, r.residual) for r in residuals]
+    speeds = [r.speed * 30 / math.pi for r in valid]
+    assert max(speeds) - min(speeds) > 500 and max(speeds) > 1500  # the windows span the run-up
+    assert max(r.residual for r in valid) < 0.05, [round(r.residual, 4) for r in valid]
+    assert all(r.level == 0 for r in residuals)
+    assert diags and all(_level(s) == 0 for s in diags)  # no WARN on /diagnostics
+
+    # the replay of the node's recording gives the same residual messages (same windows)
+    out = tmp_path / "replay.mcap"
+    assert cli_main(["replay", str(mcap), "-o", str(out), "--config", str(_coarse_config(tmp_path)),
+                     "--speed", "/joint_states:velocity[0]", "--torque", "/joint_states:effort[0]",
+                     "--speed-unit", "rad/s", "--measured", "/rig/measured", "-q"]) == 0
+    node_msgs = _read_residuals(mcap)
+    replay_msgs = _read_residuals(out)
+    assert len(replay_msgs) >= len(valid)
+    for stamp, r in replay_msgs.items():
+        n = node_msgs[stamp]  # every window of the replay is one of the node's
+        assert (r.valid, r.revolutions, r.measured_samples, r.level) == (n.valid, n.revolutions, n.measured_samples, n.level)
+        for name in ("orders", "measured_amplitude", "predicted_amplitude", "coherence", "amplitude_ratio"):
+            np.testing.assert_allclose(getattr(r, name), getattr(n, name), rtol=1e-9, atol=0)
+        for name in ("residual", "mesh_residual", "sideband_residual", "window", "speed"):
+            assert getattr(r, name) == pytest.approx(getattr(n, name), rel=1e-9, abs=0), name
+
+
+def _read_residuals(path) -> dict:
+    from rclpy.serialization import deserialize_message
+
+    from gear_vibration.io.bag import iter_raw
+    from gear_vibration_msgs.msg import VibrationResidual
+
+    out = {}
+    for _, _, data in iter_raw(path, ["/gear_vibration/residual"]):
+        m = deserialize_message(data, VibrationResidual)
+        out[(m.header.stamp.sec, m.header.stamp.nanosec)] = m
+    return out
+
+
+@pytest.mark.slow
+def test_a_tooth_40_percent_softer_raises_warn_within_three_windows_and_clears(tmp_path):
+    fault_from, fault_until = 3.0, 6.5
+    residuals, diags, _ = _run(tmp_path, ["--profile", "constant", "--speed", "1200", "--torque", "2500",
+                                          "--fault-tooth", "0:0.6", "--fault-from", str(fault_from),
+                                          "--fault-until", str(fault_until)], 11.0)
+    rig_log = (tmp_path / "rig.log").read_text()
+    t0 = float(rig_log.split("first sample at ")[1].split()[0])
+    end = [r.header.stamp.sec + r.header.stamp.nanosec * 1e-9 - t0 for r in residuals]
+    valid = [(e, r) for e, r in zip(end, residuals) if r.valid]
+    before = [r for e, r in valid if e < fault_from]
+    after_on = [r for e, r in zip(end, residuals) if e > fault_from + 0.5][:3]  # the first three windows of the fault
+    during = [r for e, r in valid if fault_from + 0.5 < e <= fault_until]
+    late = [r for e, r in valid if e > fault_until + 1.5]
+    assert before and all(r.residual < 0.04 for r in before)
+    assert any(r.level == 1 for r in after_on), [(round(r.residual, 3), r.level) for r in after_on]
+    assert all(r.residual > 0.04 and r.sideband_residual > r.mesh_residual for r in during)
+    assert any(_level(s) == 1 for s in diags)  # /diagnostics says WARN
+    assert late and late[-1].level == 0 and _level(diags[-1]) == 0  # back to the same pair: cleared
+
+
+def test_replay_refuses_a_bag_without_the_measured_topic_with_its_listing(tmp_path, capsys):
+    from support.telemetry import write_rig_bag
+
+    bag = write_rig_bag(tmp_path / "rig.mcap", lambda t: 1200.0, lambda t: 2500.0, 1.0)
+    rc = cli_main(["replay", str(bag), "-o", str(tmp_path / "out.mcap"), "--measured", "/rig/measured", "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "has no topic /rig/measured; it holds:" in err
+    for topic in ("/rig/speed  [std_msgs/msg/Float64]  200 messages", "/rig/torque", "/chatter", "/rig/temperature"):
+        assert topic in err
+    assert "Traceback" not in err and not (tmp_path / "out.mcap").exists()
