@@ -3,6 +3,12 @@
 Starts ``gear-vibration node`` and ``gear-vibration rig`` as separate processes on a private
 DDS domain (loopback only), lets the rig ramp from 0 to 5000 r/min at 2500 N m, stops the
 node with SIGINT so it closes its files, then reads the MCAP back and prints a summary.
+
+With ``--measured`` the rig also publishes a truth sensor (its DTE, 2 % noise by default),
+optionally with a seeded soft tooth (``--fault-tooth 0:0.6 --fault-from 4 --fault-until 8``),
+speed and torque come stamped (sensor_msgs/JointState), and the node compares the measured
+signal with its prediction: the residual of every window is printed, and ``--figure`` draws
+measured vs predicted order amplitudes (README: residuals).
 """
 
 from __future__ import annotations
@@ -23,6 +29,9 @@ from ..twin.settings import node_parameters
 from ..units import RPM
 
 ROOT = Path(__file__).resolve().parents[2]
+# s the node may lag with --measured (two real-time kernels on one host) before it skips ahead;
+# the demo waits as long after the rig stops
+LATE_NODE_LAG = 10.0
 
 
 def _spawn(args, env, log):
@@ -73,6 +82,15 @@ def main(argv=None) -> int:
     p.add_argument("--hold", type=float, default=5.0, help="time at the final speed, s")
     p.add_argument("--relief", default=node_parameters()["relief"], help="relief design (default from config/node.yaml)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default results/demo-<time>)")
+    p.add_argument("--start", type=float, default=0.0, help="rig speed at the start, r/min")
+    p.add_argument("--config", type=Path, default=None, help="gear pair YAML of the twin and the truth")
+    m = p.add_argument_group("measured signal")
+    m.add_argument("--measured", action="store_true", help="the rig publishes a truth sensor; the node compares")
+    m.add_argument("--fault-tooth", action="append", default=[], metavar="TOOTH:FACTOR", help="e.g. 0:0.6")
+    m.add_argument("--fault-from", type=float, default=0.0, help="s")
+    m.add_argument("--fault-until", type=float, default=float("inf"), help="s")
+    m.add_argument("--measured-noise", type=float, default=0.02, help="relative sensor noise")
+    m.add_argument("--figure", type=Path, default=None, help="PNG of measured vs predicted order amplitudes")
     args = p.parse_args(argv)
 
     out = args.out or ROOT / "results" / f"demo-{datetime.now():%Y%m%d-%H%M%S}"
@@ -81,24 +99,39 @@ def main(argv=None) -> int:
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(100, 200)), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                ROS_LOCALHOST_ONLY="1", PYTHONUNBUFFERED="1")
     print(f"starting the twin node (relief {args.relief}) ...", flush=True)
-    node = _spawn(["node", "--ros-args", "-p", f"mcap_path:={mcap}", "-p", f"rrd_path:={rrd}",
-                   "-p", f"relief:={args.relief}"], env, out / "node.log")
+    node_args = ["node", "--ros-args", "-p", f"mcap_path:={mcap}", "-p", f"rrd_path:={rrd}",
+                 "-p", f"relief:={args.relief}"]
+    rig_extra = []
+    if args.config:
+        node_args += ["-p", f"config_file:={args.config.resolve()}"]
+    if args.measured:
+        node_args += ["-p", "measured_topic:=/rig/measured", "-p", "input_type:=joint_state", "-p", "speed_unit:=rad/s",
+                      "-p", f"max_lag:={LATE_NODE_LAG}"]
+        rig_extra = ["--joint-state", "--measured", "--measured-noise", str(args.measured_noise),
+                     "--fault-from", str(args.fault_from), "--fault-until", str(args.fault_until)]
+        rig_extra += [a for f in args.fault_tooth for a in ("--fault-tooth", f)]
+        if args.config:
+            rig_extra += ["--truth-config", str(args.config.resolve())]
+    node = _spawn(node_args, env, out / "node.log")
     try:
         if not wait_for_log(out / "node.log", "twin of", 120):
             print((out / "node.log").read_text(), file=sys.stderr)
             return 1
         time.sleep(1.0)
         total = args.ramp + args.hold
-        print(f"rig: run-up 0 -> {args.speed:.0f} r/min in {args.ramp:.0f} s at {args.torque:.0f} N m, "
+        print(f"rig: run-up {args.start:.0f} -> {args.speed:.0f} r/min in {args.ramp:.0f} s at {args.torque:.0f} N m, "
               f"then {args.hold:.0f} s hold", flush=True)
-        rig = _spawn(["rig", "--profile", "runup", "--speed", str(args.speed), "--torque", str(args.torque),
-                      "--ramp", str(args.ramp), "--duration", str(total)], env, out / "rig.log")
+        rig = _spawn(["rig", "--profile", "runup", "--start", str(args.start), "--speed", str(args.speed),
+                      "--torque", str(args.torque), "--ramp", str(args.ramp), "--duration", str(total), *rig_extra],
+                     env, out / "rig.log")
         t0 = time.time()
         while rig.poll() is None:
             time.sleep(1.0)
             print(f"\r  {time.time() - t0:5.1f} / {total:.0f} s", end="", flush=True)
         print()
         time.sleep(0.5)
+        if args.measured:  # a busy machine makes the node late: it catches up within max_lag
+            time.sleep(LATE_NODE_LAG)
     finally:
         if node.poll() is None:
             node.send_signal(signal.SIGINT)
@@ -109,7 +142,56 @@ def main(argv=None) -> int:
     print(f"MCAP (ros2 bag info / Foxglove): {mcap}")
     print(f"Rerun recording (rerun {rrd}): {rrd}")
     print(summarize_mcap(mcap))
+    if args.measured:
+        t0 = float((out / "rig.log").read_text().split("first sample at ")[1].split()[0])
+        windows = read_residuals(mcap, t0)
+        print(format_residuals(windows))
+        if args.figure and windows:
+            from ..study.plots import plot_residual_orders
+
+            params = node_parameters()
+            valid = [i for i, w in enumerate(windows) if w["valid"]]
+            healthy = [i for i in valid if windows[i]["time"] < args.fault_from] or valid[:1]
+            faulty = [i for i in valid if args.fault_from + 1.0 < windows[i]["time"] < args.fault_until]
+            marks = [healthy[-1]] + ([faulty[len(faulty) // 2]] if faulty and args.fault_tooth else [])
+            shown = [windows[i] for i in valid]
+            index = {i: k for k, i in enumerate(valid)}
+            plot_residual_orders(shown, args.figure, params["residual_warn"], params["residual_error"],
+                                 marks=[index[i] for i in marks])
+            print(f"figure: {args.figure}")
     return 0 if rc == 0 else 1
+
+
+def read_residuals(mcap: Path, t0: float = 0.0) -> list[dict]:
+    """The node's residual windows from its MCAP (time from ``t0`` s, epoch)."""
+    from rclpy.serialization import deserialize_message
+
+    from gear_vibration_msgs.msg import VibrationResidual
+
+    from ..io.bag import iter_raw
+
+    out = []
+    for _, _, data in iter_raw(mcap, ["/gear_vibration/residual"]):
+        m = deserialize_message(data, VibrationResidual)
+        out.append({"time": m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 - t0, "valid": m.valid,
+                    "speed": m.speed, "orders": list(m.orders), "measured": list(m.measured_amplitude),
+                    "predicted": list(m.predicted_amplitude), "residual": m.residual,
+                    "mesh_residual": m.mesh_residual, "sideband_residual": m.sideband_residual,
+                    "coherence": m.coherence_mean, "level": int(m.level), "unit": m.unit})
+    return out
+
+
+def format_residuals(windows: list[dict]) -> str:
+    lines = [f"{'t (s)':>7} {'r/min':>7} {'residual':>9} {'mesh':>7} {'sidebands':>9} {'coherence':>9}  level"]
+    for w in windows:
+        if w["valid"]:
+            lines.append(f"{w['time']:7.2f} {w['speed'] / RPM:7.0f} {w['residual']:9.4f} {w['mesh_residual']:7.4f} "
+                         f"{w['sideband_residual']:9.4f} {w['coherence']:9.3f}  {('OK', 'WARN', 'ERROR')[w['level']]}")
+    valid = [w for w in windows if w["valid"]]
+    if valid:
+        lines.append(f"residual windows: {len(valid)}, max residual {max(w['residual'] for w in valid):.4f}, "
+                     f"WARN or above in {sum(w['level'] > 0 for w in valid)}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -54,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--fault-until", type=float, default=float("inf"), help="... until this time, s")
     m.add_argument("--measured-noise", type=float, default=None, help="relative sensor noise (default: truth file)")
     m.add_argument("--measured-output", default=None, help="twin output measured (default: truth file)")
+    m.add_argument("--truth-config", default=None, help="gear pair YAML of the truth (default: truth file's)")
     return p
 
 
@@ -70,6 +71,7 @@ def _truth_sensor(args):
         except ValueError:
             raise ValueError(f"--fault-tooth {spec!r}: allowed TOOTH:FACTOR, e.g. 0:0.6") from None
     spec = TruthSpec.load(args.truth, noise=args.measured_noise, output=args.measured_output, seed=args.seed,
+                          config_file=args.truth_config,
                           **({"tooth_stiffness": faults} if faults else {}))
     healthy, faulty = spec.pairs(node_parameters()["relief"])
     return TruthSensor(spec, healthy, faulty, 0.025)

@@ -154,3 +154,40 @@ def plot_resonance_map(table, frequencies, z1: int, path, orders=(1, 2, 3, 4, 5)
                  f"markers: order amplitude, relief {g['relief'].iloc[0]}", fontsize=9)
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def plot_residual_orders(windows: list[dict], path, warn: float, error: float, marks=()) -> Path:
+    """Measured vs predicted mesh-order amplitudes of chosen windows, and the residual over time.
+
+    ``windows``: one dict per residual window (time s, orders, measured, predicted, residual,
+    sideband_residual, level, unit); ``marks``: indices of the windows whose spectra are drawn
+    (e.g. one healthy, one with the fault); ``warn``, ``error``: the thresholds (relative).
+    """
+    marks = list(marks) or [len(windows) - 1]
+    fig, axes = plt.subplots(len(marks) + 1, 1, figsize=(9, 3.0 * (len(marks) + 1)))
+    for ax, i in zip(axes, marks):
+        w = windows[i]
+        orders = np.asarray(w["orders"])
+        width = 0.4 * (float(np.min(np.diff(np.sort(orders)))) if orders.size > 1 else 1.0)
+        ax.bar(orders - width / 2, w["predicted"], width, label="predicted (twin)", color="tab:blue")
+        ax.bar(orders + width / 2, w["measured"], width, label="measured (rig)", color="tab:red")
+        ax.set_yscale("log")
+        ax.set_xlabel("mesh order (sidebands at the gear 1 shaft frequency: k +- s/z1)")
+        ax.set_ylabel(f"amplitude ({w['unit']})")
+        ax.set_title(f"t = {w['time']:.1f} s, {w['speed'] / RPM:.0f} r/min: residual {w['residual']:.3f} "
+                     f"(sidebands {w['sideband_residual']:.3f}), level {('OK', 'WARN', 'ERROR')[w['level']]}")
+        ax.legend(loc="upper right")
+        ax.grid(True, which="both", alpha=0.3)
+    ax = axes[-1]
+    t = [w["time"] for w in windows]
+    ax.plot(t, [w["residual"] for w in windows], "k.-", label="residual")
+    ax.plot(t, [w["sideband_residual"] for w in windows], ".-", color="tab:orange", label="of which sidebands")
+    ax.axhline(warn, color="tab:orange", ls="--", label="residual_warn")
+    ax.axhline(error, color="tab:red", ls="--", label="residual_error")
+    for i in marks:
+        ax.axvline(windows[i]["time"], color="0.6", lw=0.8)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("relative residual")
+    ax.legend(loc="upper right")
+    ax.grid(True, alpha=0.3)
+    return _save(fig, path)
