@@ -88,12 +88,21 @@ def test_same_pair_with_2_percent_noise_stays_under_5_percent_over_a_run_up_and_
 
     # the replay of the node's recording gives the same residual messages (same windows)
     out = tmp_path / "replay.mcap"
+    rrd = tmp_path / "replay.rrd"
     assert cli_main(["replay", str(mcap), "-o", str(out), "--config", str(_coarse_config(tmp_path)),
                      "--speed", "/joint_states:velocity[0]", "--torque", "/joint_states:effort[0]",
-                     "--speed-unit", "rad/s", "--measured", "/rig/measured", "-q"]) == 0
+                     "--speed-unit", "rad/s", "--measured", "/rig/measured", "--rrd", str(rrd), "-q"]) == 0
     node_msgs = _read_residuals(mcap)
     replay_msgs = _read_residuals(out)
     assert len(replay_msgs) >= len(valid)
+    # Rerun, read back with rerun's own reader: measured beside predicted per mesh order, and
+    # the residual, one row per valid window (+ the static series style)
+    from support.rerun_read import read_series
+
+    rows = read_series(rrd)
+    n_valid = sum(m.valid for m in replay_msgs.values())
+    for entity in ("/residual/order_1/measured", "/residual/order_1/predicted", "/residual/relative"):
+        assert rows[entity] == n_valid + 1, (entity, rows.get(entity))
     for stamp, r in replay_msgs.items():
         n = node_msgs[stamp]  # every window of the replay is one of the node's
         assert (r.valid, r.revolutions, r.measured_samples, r.level) == (n.valid, n.revolutions, n.measured_samples, n.level)
@@ -148,3 +157,43 @@ def test_replay_refuses_a_bag_without_the_measured_topic_with_its_listing(tmp_pa
     for topic in ("/rig/speed  [std_msgs/msg/Float64]  200 messages", "/rig/torque", "/chatter", "/rig/temperature"):
         assert topic in err
     assert "Traceback" not in err and not (tmp_path / "out.mcap").exists()
+
+
+@pytest.mark.parametrize("args, words", [
+    (["-p", "measured_type:=no_such_pkg/msg/Signal"], ["measured_type 'no_such_pkg/msg/Signal': not found"]),
+    (["-p", "measured_unit:=um", "-p", "measured_output:=mesh_force"],
+     ["measured unit 'um' is not a unit of mesh_force: allowed N, kN"]),
+    (["-p", "residual_warn:=0.5", "-p", "residual_error:=0.2"], ["warn 0.5, error 0.2: allowed 0 < warn < error"]),
+])
+def test_bad_measured_parameters_refuse_to_start_with_one_line(tmp_path, args, words):
+    node = start(["node", "--ros-args", "-p", "measured_topic:=/rig/measured", *args], new_domain(),
+                 tmp_path / "node.log")
+    assert node.wait(timeout=60) == 2
+    log = (tmp_path / "node.log").read_text()
+    refusals = [line for line in log.splitlines() if "refusing to start" in line]
+    assert len(refusals) == 1 and all(w in refusals[0] for w in words), log
+    assert "Traceback" not in log
+
+
+def test_measured_samples_from_any_message_type_by_name_and_field_path():
+    from gear_vibration.io.bag import BagError
+    from gear_vibration.ros.measured import MeasuredSource, message_type
+
+    signal_type = message_type("gear_vibration_msgs/msg/SampledSignal")
+    msg = signal_type(sample_period=1e-3, data=[1.0, 2.0, 3.0])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 100, 500_000_000
+    block = MeasuredSource(field="data", period_field="sample_period", scale=1e-6).block(msg, 200.0)
+    assert block.times == pytest.approx([100.5, 100.501, 100.502])  # stamped: the first sample's time
+    assert block.values == pytest.approx([1e-6, 2e-6, 3e-6])
+
+    array = message_type("std_msgs/msg/Float64MultiArray")(data=[4.0, 5.0])
+    block = MeasuredSource(field="data", sample_period=0.01).block(array, 7.0)
+    assert block.times == pytest.approx([6.99, 7.0])  # no header: received with its last sample
+
+    scalar = message_type("std_msgs/Float64")(data=9.5)
+    block = MeasuredSource(field="data").block(scalar, 3.0)
+    assert block.times.tolist() == [3.0] and block.values.tolist() == [9.5]
+    with pytest.raises(BagError, match="no field 'sample_period'"):
+        MeasuredSource(field="data", period_field="sample_period").block(array, 1.0)
+    with pytest.raises(ValueError, match="allowed the form pkg/msg/Type"):
+        message_type("Float64")

@@ -18,17 +18,19 @@ from ..twin.residual import MeasuredBlock, measured_block
 _PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
 
 
-def message_type(name: str):
-    """The message class of ``pkg/msg/Type`` (or ``pkg/Type``), imported by name."""
+def message_type(name: str, what: str = "message type"):
+    """The message class of ``pkg/msg/Type`` (or ``pkg/Type``), imported by name; errors name
+    it as ``what`` (e.g. the parameter that gave it)."""
     parts = name.split("/")
     if len(parts) == 2:
         parts = [parts[0], "msg", parts[1]]
     if len(parts) != 3 or not all(parts):
-        raise ValueError(f"message type {name!r}: allowed the form pkg/msg/Type")
+        raise ValueError(f"{what} {name!r}: allowed the form pkg/msg/Type")
     try:
         return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
     except (ImportError, AttributeError):
-        raise ValueError(f"message type {name!r}: not found (is its package built and sourced?)") from None
+        raise ValueError(f"{what} {name!r}: not found (allowed: a message type whose package is built "
+                         f"and sourced)") from None
 
 
 def field_object(msg, path: str):

@@ -145,7 +145,7 @@ class TwinNode(Node):
     def _setup_measured(self, settings: TwinSettings, inputs: list) -> None:
         """Subscribe to the measured signal (reliable: a lost block of samples is a hole in a
         window) and publish the residuals."""
-        msg_type = message_type(self.p["measured_type"])
+        msg_type = message_type(self.p["measured_type"], "measured_type")
         self.measured = MeasuredSource(
             field=self.p["measured_field"], period_field=self.p["measured_period_field"],
             sample_period=self.p["measured_sample_period"],
