@@ -200,3 +200,15 @@ def test_measured_blocks_steer_nothing_and_are_not_inputs():
     plans = _run_until(tl, 1.0 + 20 * B)
     assert tl.counters.restarts == 1 and tl.gate.accepted == 2 and tl.gate.total_rejected == 0
     assert [m for p in plans for m in p.measured] == list(range(2, 2 + len(plans)))
+
+
+def test_each_block_carries_the_speed_samples_it_took_at_their_sample_times():
+    tl = _timeline()
+    tl.feed(SPEED, 1.0, 100.0, age=0.004)   # stamped: sampled 4 ms before it was received
+    tl.feed(TORQUE, 1.0, 500.0)
+    tl.feed(SPEED, 1.01, 110.0)              # unstamped: its receive time
+    tl.feed(SPEED, 1.0 + 2 * B, 120.0)
+    first = tl.next_block(1.0 + B)
+    times, values = zip(*first.speeds)
+    assert times == pytest.approx((0.996, 1.01)) and values == (100.0, 110.0)  # the join's sample, then the block's
+    assert tl.next_block(1.0 + 2 * B).speeds == ((1.0 + 2 * B, 120.0),)

@@ -16,6 +16,7 @@ import yaml
 
 from ..config import DEFAULT_NODE_PARAMS, ConfigError
 from ..units import RPM
+from .residual import OUTPUTS
 
 NODE_NAME = "gear_vibration"
 
@@ -65,8 +66,8 @@ PARAMETERS = {
     "measured_period_field": Parameter("field path of the sample period (s) of an array; empty: "
                                        "measured_sample_period"),
     "measured_sample_period": Parameter("sample period of an array without a period field, s", (0.0, 1.0)),
-    "measured_output": Parameter("twin output the measured signal corresponds to: mesh_force | dte | "
-                                 "mesh_stiffness"),
+    "measured_output": Parameter("twin output the measured signal corresponds to: "
+                                 + " | ".join(OUTPUTS)),
     "measured_unit": Parameter("unit of the measured values after the gain: N, kN, m, mm, um, rad, ..."),
     "measured_gain": Parameter("factor applied to the raw measured values (sensor sensitivity)", (-1.0e12, 1.0e12)),
     "residual_sidebands": Parameter("sidebands at the gear 1 shaft frequency on each side of a mesh "
@@ -82,7 +83,7 @@ CHOICES = {
     "input_type": ("float64", "joint_state"),
     "speed_unit": ("rpm", "rad/s"),
     "gap": ("hold", "restart"),
-    "measured_output": ("mesh_force", "dte", "mesh_stiffness"),
+    "measured_output": tuple(OUTPUTS),
 }
 
 
