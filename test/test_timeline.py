@@ -207,8 +207,8 @@ def test_each_block_carries_the_speed_samples_it_took_at_their_sample_times():
     tl.feed(SPEED, 1.0, 100.0, age=0.004)   # stamped: sampled 4 ms before it was received
     tl.feed(TORQUE, 1.0, 500.0)
     tl.feed(SPEED, 1.01, 110.0)              # unstamped: its receive time
-    tl.feed(SPEED, 1.0 + 2 * B, 120.0)
+    tl.feed(SPEED, 1.0 + 1.5 * B, 120.0)
     first = tl.next_block(1.0 + B)
     times, values = zip(*first.speeds)
     assert times == pytest.approx((0.996, 1.01)) and values == (100.0, 110.0)  # the join's sample, then the block's
-    assert tl.next_block(1.0 + 2 * B).speeds == ((1.0 + 2 * B, 120.0),)
+    assert tl.next_block(1.0 + 2 * B).speeds == ((1.0 + 1.5 * B, 120.0),)
