@@ -33,8 +33,10 @@ def _coarse_config(tmp_path) -> Path:
 
 def _truth_file(tmp_path, config: Path) -> Path:
     path = tmp_path / "truth.yaml"
-    path.write_text(f"truth:\n  config_file: {config}\nsensor:\n  output: dte\n  sample_rate: 10000.0\n"
-                    f"  noise: 0.02\n  seed: 3\n")
+    shipped = (Path(ROOT) / "config" / "rig_truth.yaml").read_text()
+    text = shipped.replace('config_file: ""', f'config_file: "{config}"').replace("noise: 0.0 ", "noise: 0.02")
+    assert f'config_file: "{config}"' in text and "noise: 0.02" in text
+    path.write_text(text)
     return path
 
 
@@ -127,10 +129,10 @@ def _read_residuals(path) -> dict:
 
 @pytest.mark.slow
 def test_a_tooth_40_percent_softer_raises_warn_within_three_windows_and_clears(tmp_path):
-    fault_from, fault_until = 3.0, 6.5
+    fault_from, fault_until = 5.0, 8.5  # DDS discovery on a busy host can take 3 s
     residuals, diags, _ = _run(tmp_path, ["--profile", "constant", "--speed", "1200", "--torque", "2500",
                                           "--fault-tooth", "0:0.6", "--fault-from", str(fault_from),
-                                          "--fault-until", str(fault_until)], 11.0)
+                                          "--fault-until", str(fault_until)], 13.0)
     rig_log = (tmp_path / "rig.log").read_text()
     t0 = float(rig_log.split("first sample at ")[1].split()[0])
     end = [r.header.stamp.sec + r.header.stamp.nanosec * 1e-9 - t0 for r in residuals]

@@ -44,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=200.0, help="messages per second per topic, Hz")
     p.add_argument("--noise", type=float, default=0.0, help="relative Gaussian noise on both signals")
     p.add_argument("--joint-state", action="store_true", help="publish sensor_msgs/JointState on /joint_states")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=None,
+                   help="noise seed (default 1; for the truth sensor, default: the truth file's)")
     m = p.add_argument_group("measured signal (a truth pair and a sensor)")
     m.add_argument("--measured", action="store_true", help="also publish /rig/measured from the truth pair")
     m.add_argument("--truth", default=None, help="truth file (default config/rig_truth.yaml)")
@@ -95,7 +96,7 @@ def main(argv=None) -> int:
             return 2
     rclpy.init()
     node = rclpy.create_node("gear_vibration_rig")
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(1 if args.seed is None else args.seed)
     if args.joint_state:
         pub = node.create_publisher(JointState, "/joint_states", qos_profile_sensor_data)
     else:

@@ -17,7 +17,7 @@ sensor output means the same Block attribute as in the twin (:data:`.residual.OU
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,16 +33,16 @@ DEFAULT_TRUTH = DEFAULT_CONFIG.parent / "rig_truth.yaml"
 
 @dataclass(frozen=True)
 class TruthSpec:
-    """What ``config/rig_truth.yaml`` holds (SI)."""
+    """What ``config/rig_truth.yaml`` holds (SI); the file is the one source of its defaults."""
 
-    config_file: str = ""
-    relief: str = ""
-    changes: dict = field(default_factory=dict)
-    tooth_stiffness: dict = field(default_factory=dict)   # {tooth of gear 1: factor}
-    output: str = "dte"
-    sample_rate: float = 10000.0                           # Hz
-    noise: float = 0.0                                     # std / std of the signal over a block
-    seed: int = 1
+    config_file: str        # gear pair YAML; "": the package's
+    relief: str             # "": the twin's
+    changes: dict           # dotted config paths -> values
+    tooth_stiffness: dict   # {tooth of gear 1: factor}
+    output: str             # a twin output (residual.OUTPUTS)
+    sample_rate: float      # Hz
+    noise: float            # std / std of the signal over a block
+    seed: int
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides) -> "TruthSpec":
@@ -51,15 +51,17 @@ class TruthSpec:
             data = yaml.safe_load(path.read_text()) or {}
             truth, sensor = data.get("truth") or {}, data.get("sensor") or {}
             values = {**truth, **sensor}
+            values = {k: ({} if v is None and k in ("changes", "tooth_stiffness") else v) for k, v in values.items()}
+            values.update({k: v for k, v in overrides.items() if v is not None})
             unknown = set(values) - set(cls.__dataclass_fields__)
-            if unknown:
-                raise ConfigError(f"{path}: unknown truth settings {sorted(unknown)}")
-            spec = cls(**{k: v for k, v in values.items() if v is not None})
+            missing = set(cls.__dataclass_fields__) - set(values)
+            if unknown or missing:
+                raise ConfigError(f"{path}: unknown truth settings {sorted(unknown)}, missing {sorted(missing)}")
+            spec = cls(**values)
         except FileNotFoundError:
             raise ConfigError(f"truth file {path} does not exist") from None
         except (yaml.YAMLError, AttributeError, TypeError) as exc:
             raise ConfigError(f"{path} must hold truth: and sensor: sections ({exc})") from None
-        spec = cls(**{**spec.__dict__, **{k: v for k, v in overrides.items() if v is not None}})
         spec.check()
         return spec
 
