@@ -7,8 +7,6 @@ The rig publishes speed and torque every ``1 / rate`` s and one block of truth s
 
 from __future__ import annotations
 
-import numpy as np
-
 from gear_vibration.twin.residual import build_tracker, measured_block
 from gear_vibration.twin.timeline import MEASURED, SPEED, TORQUE
 
@@ -53,5 +51,3 @@ def run_loop(twin, timeline, settings, truth, speed_of, torque: float, duration:
 def speed_ramp(start: float, stop: float, ramp: float):
     return lambda t: start + (stop - start) * min(max(t / ramp, 0.0), 1.0)
 
-
-__all__ = ["run_loop", "speed_ramp", "np"]
