@@ -35,7 +35,7 @@
     measured_unit: "m"         # unit after the gain: N, kN (force); m, mm, um (DTE); N/m
     measured_gain: 1.0         # raw value * gain = value in measured_unit
     residual_sidebands: 4      # gear 1 shaft-order sidebands on each side of each mesh order
-    residual_warn: 0.04        # relative residual: WARN above (same pair: < 0.02, README)
+    residual_warn: 0.045       # relative residual: WARN above (same pair: < 0.036, README)
     residual_error: 0.15       # relative residual: ERROR above
     residual_clear: 0.8        # a level clears below 0.8 x its threshold ...
     residual_raise_after: 2    # windows in a row above a threshold raise it

@@ -17,6 +17,7 @@ import pytest
 from rosgraph import ROOT, listener, new_domain, start, stop, wait_for_log
 
 from gear_vibration.cli import main as cli_main
+from gear_vibration.twin.settings import node_parameters
 
 SHARED_CONFIG = Path(ROOT) / "config" / "gear_pair.yaml"
 
@@ -141,9 +142,10 @@ def test_a_tooth_40_percent_softer_raises_warn_within_three_windows_and_clears(t
     after_on = [r for e, r in zip(end, residuals) if e > fault_from + 0.5][:3]  # the first three windows of the fault
     during = [r for e, r in valid if fault_from + 0.5 < e <= fault_until]
     late = [r for e, r in valid if e > fault_until + 1.5]
-    assert before and all(r.residual < 0.04 for r in before)
+    warn = node_parameters()["residual_warn"]
+    assert before and all(r.residual < warn for r in before)
     assert any(r.level == 1 for r in after_on), [(round(r.residual, 3), r.level) for r in after_on]
-    assert all(r.residual > 0.04 and r.sideband_residual > r.mesh_residual for r in during)
+    assert all(r.residual > warn and r.sideband_residual > r.mesh_residual for r in during)
     assert any(_level(s) == 1 for s in diags)  # /diagnostics says WARN
     assert late and late[-1].level == 0 and _level(diags[-1]) == 0  # back to the same pair: cleared
 
