@@ -192,7 +192,11 @@ def cmd_replay(args) -> int:
     kwargs = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque), speed_unit=args.speed_unit,
                   torque_unit=args.torque_unit, config_path=args.config, relief=args.relief,
                   block_rate=args.block_rate, output_rate=args.output_rate, max_gap=args.max_gap,
-                  max_hold=args.max_hold, gap=args.gap, max_speed=args.max_speed * RPM, max_torque=args.max_torque)
+                  max_hold=args.max_hold, gap=args.gap, max_speed=args.max_speed * RPM, max_torque=args.max_torque,
+                  measured=Source.parse(args.measured) if args.measured else None,
+                  measured_period_field=args.measured_period_field, measured_sample_period=args.measured_sample_period,
+                  measured_unit=args.measured_unit, measured_gain=args.measured_gain,
+                  measured_output=args.measured_output)
     if args.segments or len(args.input) > 1 or any(_is_collection(p) for p in args.input):
         return _replay_at_scale(args, kwargs)
     report = replay(args.input[0], args.output, rrd_path=args.rrd, progress=not args.quiet, **kwargs)
@@ -345,6 +349,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-hold", type=parameter("max_hold", "s"), default=defaults["max_hold"],
                    help="s a hold lasts at most; longer silence restarts the twin at the next input")
     p.add_argument("--gap", choices=["hold", "restart"], default=defaults["gap"])
+    p.add_argument("--measured", default=None, metavar="TOPIC[:FIELD]",
+                   help="measured vibration signal to compare with the twin, e.g. /rig/measured (field data: "
+                        "a number or an array); residuals go to /gear_vibration/residual")
+    p.add_argument("--measured-period-field", default=None,
+                   help=f"field of the sample period, s (default {defaults['measured_period_field']!r}; '' for none)")
+    p.add_argument("--measured-sample-period", type=float, default=None, help="s, arrays without a period field")
+    p.add_argument("--measured-output", default=defaults["measured_output"],
+                   help="twin output measured: mesh_force, dte, mesh_stiffness")
+    p.add_argument("--measured-unit", default=None, help=f"unit after the gain (default {defaults['measured_unit']})")
+    p.add_argument("--measured-gain", type=float, default=None, help="raw value * gain = value in the unit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_replay)
 

@@ -11,6 +11,8 @@ find_package(Python3 REQUIRED COMPONENTS Interpreter Development.Module NumPy)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/MeshPredictionBlock.msg"
   "msg/VibrationSummary.msg"
+  "msg/SampledSignal.msg"
+  "msg/VibrationResidual.msg"
   DEPENDENCIES std_msgs
 )
 

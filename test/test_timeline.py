@@ -189,3 +189,46 @@ def test_a_hold_never_outlasts_max_hold_and_the_next_inputs_restart():
     _feed_both(tl, 0.95)
     later = _run_until(tl, 1.9)  # 0.95 s after the last input: still held
     assert later[-1].end == pytest.approx(1.9, abs=B) and tl.counters.hold_limits == 0
+
+
+# -- the measured signal: a third kind, cut by the same rule ------------------------------------
+
+def test_measured_blocks_are_taken_by_the_block_whose_end_they_arrive_by():
+    from gear_vibration.twin.timeline import MEASURED
+
+    tl = _timeline()
+    _feed_both(tl, 0.0)
+    tl.feed(MEASURED, 0.5 * B, "a")
+    tl.feed(MEASURED, B, "b")            # exactly at the first block's end: in
+    tl.feed(MEASURED, B + 1e-9, "c")     # just after: next block
+    first = tl.next_block(5 * B)         # asked late, the cut is still the block's end
+    assert first.measured == ("a", "b")
+    assert tl.next_block(5 * B).measured == ("c",)
+    assert tl.next_block(5 * B).measured == ()
+
+
+def test_measured_blocks_steer_nothing_and_are_not_inputs():
+    from gear_vibration.twin.timeline import MEASURED
+
+    tl = _timeline(stale_after=0.1, max_gap=0.2, gap="restart")
+    tl.feed(MEASURED, 0.0, "early")      # before the start: waits for the first block
+    assert tl.next_block(1.0) is None and tl.state is TimelineState.WAITING  # no speed, no torque: no start
+    _feed_both(tl, 1.0)
+    assert tl.next_block(1.0 + B).measured == ("early",)
+    for k in range(2, 20):               # a measured stream alone is silence for the timeline
+        tl.feed(MEASURED, 1.0 + k * B - 1e-3, k)
+    plans = _run_until(tl, 1.0 + 20 * B)
+    assert tl.counters.restarts == 1 and tl.gate.accepted == 2 and tl.gate.total_rejected == 0
+    assert [m for p in plans for m in p.measured] == list(range(2, 2 + len(plans)))
+
+
+def test_each_block_carries_the_speed_samples_it_took_at_their_sample_times():
+    tl = _timeline()
+    tl.feed(SPEED, 1.0, 100.0, age=0.004)   # stamped: sampled 4 ms before it was received
+    tl.feed(TORQUE, 1.0, 500.0)
+    tl.feed(SPEED, 1.01, 110.0)              # unstamped: its receive time
+    tl.feed(SPEED, 1.0 + 1.5 * B, 120.0)
+    first = tl.next_block(1.0 + B)
+    times, values = zip(*first.speeds)
+    assert times == pytest.approx((0.996, 1.01)) and values == (100.0, 110.0)  # the join's sample, then the block's
+    assert tl.next_block(1.0 + 2 * B).speeds == ((1.0 + 1.5 * B, 120.0),)

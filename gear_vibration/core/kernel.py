@@ -36,7 +36,7 @@ from .layout import (
     INV_M1, INV_M2, INV_PITCH1, INV_RB1, INV_RB2, IZ1, IZ2, KB1, KB2, KR1, KR2, K_CONST, MESH_MASS,
     MESH_DIRECTION, MESH_PHASE, MESH_ROLL_START, MESH_XI, N_DAMPING, OUT_ATE, OUT_BEARING_X1, OUT_BEARING_X2, OUT_BEARING_Y1, OUT_BEARING_Y2, BACK_PHASE, DAMPING_FORM, DAMPING_STUDY, DAMPING_TABLE, INV_DAMPING_TORQUE_STEP, NMESH, NOUT, NQ, NSTATE, OUT_BACKLASH, OUT_CASE, OUT_CENTER,
     OUT_DEFLECTION, OUT_DTE, OUT_FORCE, OUT_PRESSURE, OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2,
-    RIGID_INV_MASS, RIGID_W1, RIGID_W2, ROLL_END, ROLL_REF, SIN_AT, STATUS_BLOWUP, STATUS_OK, TAU,
+    RIGID_INV_MASS, RIGID_W1, RIGID_W2, ROLL_END, ROLL_REF, STATUS_BLOWUP, STATUS_OK, TAU,
     TIP2_REACH, TX1, TX2, TY1, TY2, TZ1, TZ2, VTX1, VTX2, VTY1, VTY2, VTZ1, VTZ2, VX1, VX2, VY1, VY2,
     WRAP1, X1, X2, Y1, Y2,
 )
@@ -168,7 +168,11 @@ def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, reli
         direction = 1.0
     roll_newest = P[ROLL_REF] + wrap_positive(phase, P[PITCH1], P[INV_PITCH1])
     roll_start = (L * sin_a - P[TIP2_REACH]) * P[INV_RB1]
-    n_pairs = pairs_in_contact(roll_newest, roll_start, P, table, k_pairs, relief, zone)
+    # Which tooth of gear 1 the newest pair is (pitches turned), for per-tooth factors
+    # (seeded faults). On the back flanks the count follows the back phase: a soft tooth is
+    # soft there too, but which back contact is that tooth is not matched to the drive side.
+    tooth_newest = math.floor(phase * P[INV_PITCH1])
+    n_pairs = pairs_in_contact(roll_newest, roll_start, P, table, k_pairs, relief, zone, tooth_newest)
     return phase, direction, roll_start, n_pairs
 
 

@@ -76,6 +76,10 @@ DAMPING_STUDY = 1.0
 GYRO_NONE = 0.0
 GYRO_STANDARD = 1.0
 GYRO_STUDY = 2.0
+# Optional, after the parameters: one stiffness factor per tooth of gear 1 (a seeded tooth
+# fault: 0.6 = a tooth 40 % softer). P[TOOTH_FACTORS + i] scales every pair that tooth i of
+# gear 1 is in; a vector of NPARAM entries has none (all teeth alike).
+TOOTH_FACTORS = NPARAM
 
 # Output channels, one row per recorded sample.
 (

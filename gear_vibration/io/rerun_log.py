@@ -81,6 +81,7 @@ def blueprint(pair=None) -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="/mesh/stiffness_N_per_um", name="Mesh stiffness (N/um)"),
                 rrb.TimeSeriesView(origin="/contact", name="Contact: case, separated and back-side %",
                                    plot_legend=rrb.PlotLegend(corner="RightTop")),
+                rrb.TimeSeriesView(origin="/residual", name="Measured vs predicted: mesh orders and residual"),
             ),
             rrb.Vertical(
                 rrb.Horizontal(*gear_views),
@@ -220,6 +221,7 @@ class RerunLog:
         self._waterfall_t0 = None
         self._last_summary_ns = None
         self._waterfall_ticks = 0
+        self._styled: set[str] = set()  # series whose style was logged (residuals, made on demand)
         self.closed = False
         self._outbox: queue.Queue = queue.Queue(maxsize=4)  # a faster producer (the replay) waits
         self._sender = threading.Thread(target=self._send_loop, name="rerun_sender", daemon=True)
@@ -438,3 +440,25 @@ class RerunLog:
         vectors = np.array([_mm(self._u * 0.010 * sh) for sh in shares]).reshape(-1, 2)
         self._add("gear/contacts", stamp_ns, positions=points, labels=labels, radii=0.3 + 1.2 * shares)
         self._add("gear/loads", stamp_ns, positions=points, vectors=vectors, labels=[""] * len(points))
+
+    # -- measured vs predicted (twin/residual.py): one series per mesh order and signal ----------
+    def log_residual(self, stamp_ns: int, orders, measured, predicted, residual: float, unit: str) -> None:
+        """One window's mesh-order amplitudes (``unit``), measured beside predicted, and the
+        relative residual; sidebands are in the message and the MCAP, not plotted."""
+        stamp_ns = int(stamp_ns)
+        for order, m, p in zip(orders, measured, predicted):
+            if abs(order - round(order)) > 1e-9:
+                continue
+            k = int(round(order))
+            for kind, value, colour in (("measured", m, [214, 39, 40]), ("predicted", p, [31, 119, 180])):
+                entity = f"residual/order_{k}/{kind}"
+                self._style_once(entity, f"mesh order {k} {kind} ({unit})", colour)
+                self._add(entity, stamp_ns, scalars=np.array([value]))
+        self._style_once("residual/relative", "relative residual", [0, 0, 0])
+        self._add("residual/relative", stamp_ns, scalars=np.array([residual]))
+        self._maybe_flush(stamp_ns)
+
+    def _style_once(self, entity: str, name: str, colour) -> None:
+        if entity not in self._styled:
+            self.rec.log(entity, rr.SeriesLines(names=name, colors=[colour]), static=True)
+            self._styled.add(entity)

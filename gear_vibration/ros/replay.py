@@ -26,6 +26,7 @@ replay within a second; Ctrl-C finalizes what was written and re-raises Keyboard
 from __future__ import annotations
 
 import contextlib
+import heapq
 import math
 import queue
 import signal
@@ -38,14 +39,16 @@ import numpy as np
 
 from ..config import load_config
 from ..errors import OutputError, UserError
-from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, open_bag
+from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, iter_decoded, open_bag
 from ..io.paths import AtomicOutput, PathLock, check_distinct, check_writable, is_regular_target
 from ..model.gear_pair import GearPair
 from ..units import RPM
-from ..twin.settings import TwinSettings
-from ..twin.timeline import SPEED, Timeline
+from ..twin.residual import build_tracker, si_scale
+from ..twin.settings import TwinSettings, node_parameters
+from ..twin.timeline import MEASURED, SPEED, TORQUE, Timeline
 from ..twin.twin import build_twin
-from .messages import PREDICTION_TYPE, SUMMARY_TYPE, block_message, summary_message
+from .measured import MeasuredSource
+from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
 
 SPEED_UNITS = {"rpm": RPM, "rad/s": 1.0}
 TORQUE_UNITS = {"N*m": 1.0, "kN*m": 1000.0}
@@ -79,6 +82,7 @@ class ReplayReport:
     blowups: int = 0
     missing_field: int = 0
     hold_limits: int = 0
+    residuals: int = 0
     input_warning: str | None = None
     output: str = ""
     mean_force: float = 0.0       # N: mean mesh force over all blocks written
@@ -106,7 +110,8 @@ class ReplayReport:
             f"recording: {self.out_of_order} out of order, {self.duplicates} duplicates, {self.gaps} gaps "
             f"({self.restarts} restarts, {self.hold_limits} after max_hold), {self.missing_field} messages without the field",
             f"predictions: {self.blocks} blocks, {self.summaries} summaries, {self.blowups} blow-ups -> {self.output}",
-        ])
+        ] + ([f"measured: {self.inputs['measured']} messages, {self.residuals} residual windows"]
+             if "measured" in self.inputs else []))
 
     def why_nothing(self) -> str:
         """The reasons counted, for a replay that produced no block."""
@@ -129,13 +134,15 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
                 reader=None):
     """Time-ordered input samples: arrays of log time (ns), kind (0 speed, 1 torque), value (SI).
 
-    Also the raw messages, to copy the inputs used into the output bag. ``reader``: an open
-    :func:`~gear_vibration.io.bag.open_bag` reader of ``path`` (default: opened here).
+    Also the raw messages, to copy the inputs used into the output bag, and each sample's
+    header stamp (s; NaN without one): the node feeds a stamped input with its age.
+    ``reader``: an open :func:`~gear_vibration.io.bag.open_bag` reader of ``path`` (default:
+    opened here).
     """
     reader = reader if reader is not None else open_bag(path)
     sources = {"speed": speed, "torque": torque}
     wanted = {speed.topic, torque.topic}
-    times, kinds, values, raw = [], [], [], []
+    times, kinds, values, raw, stamps = [], [], [], [], []
     last = {}
     checked = set()
     for topic, t_ns, msg, data in reader.messages(wanted):
@@ -159,6 +166,9 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
             last[key] = max(t_ns, last.get(key, t_ns))
             scale = speed_scale if kind == 0 else torque_scale
             times.append(t_ns)
+            header = getattr(msg, "header", None)
+            stamp = header.stamp.sec + header.stamp.nanosec * 1e-9 if header is not None else 0.0
+            stamps.append(stamp if stamp > 0 else math.nan)
             kinds.append(kind)
             values.append(value * scale if math.isfinite(value) else value)
     report.input_warning = reader.warning()
@@ -169,8 +179,9 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
     times = np.asarray(times, dtype=np.int64)
     kinds = np.asarray(kinds, dtype=np.int8)
     values = np.asarray(values, dtype=np.float64)
+    stamps = np.asarray(stamps, dtype=np.float64)
     order = np.lexsort((np.arange(len(times)), times))  # stable: later in the file wins a tie
-    times, kinds, values = times[order], kinds[order], values[order]
+    times, kinds, values, stamps = times[order], kinds[order], values[order], stamps[order]
     # duplicates: same kind at the same log time -> keep the last
     keep = np.ones(len(times), bool)
     for kind in (0, 1):
@@ -178,13 +189,32 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
         dup = idx[:-1][times[idx[1:]] == times[idx[:-1]]]
         keep[dup] = False
     report.duplicates = int((~keep).sum())
-    return times[keep], kinds[keep], values[keep], raw
+    return times[keep], kinds[keep], values[keep], raw, stamps[keep]
+
+
+def load_measured(path, source: Source, reader: MeasuredSource, report: ReplayReport):
+    """The measured signal's blocks as the node fed them: (log time ns, MeasuredBlock) in
+    time order, and the raw messages to copy."""
+    blocks, raw = [], []
+    for topic, t_ns, msg, data in iter_decoded(path, {source.topic}):
+        raw.append((topic, t_ns, data))
+        try:
+            blocks.append((t_ns, reader.block(msg, t_ns * 1e-9)))
+        except IndexError:
+            report.missing_field += 1
+        except BagError as exc:
+            raise BagError(f"{source.topic}: {exc}") from None
+    blocks.sort(key=lambda b: b[0])
+    report.inputs["measured"] = len(blocks)
+    return blocks, raw
 
 
 def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit: str = "rpm",
            torque_unit: str = "N*m", rrd_path=None, config_path=None, progress: bool = True,
            window: tuple[float, float] | None = None, warmup: float | None = None,
-           **settings) -> ReplayReport:
+           measured: Source | None = None, measured_period_field: str | None = None,
+           measured_sample_period: float | None = None, measured_unit: str | None = None,
+           measured_gain: float | None = None, **settings) -> ReplayReport:
     """Replay ``input_path`` (rosbag2 .mcap, bag folder or .db3) into ``output_path``
     (``*.mcap``: one file; any other path: a new bag folder, see io.bag.bag_layout); returns
     the counts.
@@ -194,6 +224,10 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     kernel, so the blocks and the mesh phase are the serial replay's); the kernel starts
     ``warmup`` s before t0 (default :func:`default_warmup`) from static equilibrium, and the
     blocks of the warm-up are not written.
+
+    ``measured``: the measured vibration signal's topic and field, compared with the twin as
+    the node does (residuals on /gear_vibration/residual); ``measured_*`` default, like the
+    settings, from ``config/node.yaml``.
 
     ``settings``: any field of :class:`~gear_vibration.twin.settings.TwinSettings` in SI
     (``relief``, ``block_rate``, ``gap``, ``max_gap``, ``max_speed`` in rad/s, ...); the rest
@@ -209,6 +243,16 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     if torque_unit not in TORQUE_UNITS:
         raise UserError(f"torque unit {torque_unit!r}: allowed {', '.join(TORQUE_UNITS)}")
     settings = TwinSettings.defaults(**settings)
+    measured_reader = None
+    if measured is not None:
+        params = node_parameters()
+        unit = measured_unit or params["measured_unit"]
+        gain = params["measured_gain"] if measured_gain is None else measured_gain
+        period = params["measured_sample_period"] if measured_sample_period is None else measured_sample_period
+        measured_reader = MeasuredSource(field=measured.field,
+                                         period_field=params["measured_period_field"] if measured_period_field is None
+                                         else measured_period_field,
+                                         sample_period=period, scale=si_scale(settings.measured_output, unit, gain))
 
     wall0 = _time.perf_counter()
     report = ReplayReport(output=str(output_path))
@@ -218,14 +262,21 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     if rrd_path:
         check_writable(rrd_path, "--rrd")
     reader = open_bag(input_path)
-    topics = _check_sources(input_path, reader.topics, {"speed": speed, "torque": torque})
+    sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
+    topics = _check_sources(input_path, reader.topics, sources)
     pair = GearPair.from_config(load_config(config_path), settings.relief)
-    times, kinds, values, raw = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
+    times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
                                             TORQUE_UNITS[torque_unit], report, reader)
     if report.input_warning:
         print(report.input_warning, file=sys.stderr)
+    measured_blocks = []
+    if measured_reader is not None:
+        measured_blocks, measured_raw = load_measured(input_path, measured, measured_reader, report)
+        raw.extend(measured_raw)
     frame = f"{pair.geometry.z1}x{pair.geometry.z2}/{settings.relief}"
     twin, timeline = build_twin(pair, settings)
+    tracker = build_tracker(settings, twin, measured_reader.sample_period) if measured_reader is not None else None
+    resid_topic = "/gear_vibration/residual"
 
     # A node recording to the same file holds its lock: refused, not overwritten.
     locks, targets = [], []
@@ -241,7 +292,9 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
         pred_topic, summ_topic = "/gear_vibration/prediction", "/gear_vibration/summary"
         bag.add_topic(pred_topic, PREDICTION_TYPE, QOS_RELIABLE)
         bag.add_topic(summ_topic, SUMMARY_TYPE, QOS_RELIABLE)
-        for t in {speed.topic, torque.topic}:
+        if tracker is not None:
+            bag.add_topic(resid_topic, RESIDUAL_TYPE, QOS_RELIABLE)
+        for t in {s.topic for s in sources.values()}:
             rt = topics[t]
             bag.add_topic(t, rt.type_name, rt.qos, definition=rt.definition, hash_string=rt.hash_string or "unknown")
         rerun = None
@@ -269,8 +322,14 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 for topic, t_ns, data in item:
                     bag.write(topic, data, t_ns)
                 continue
-            plan, block, summary, rtf, blowups = item
+            plan, block, summary, rtf, blowups, residual = item
             log_ns = int(round(plan.end * 1e9))
+            if residual is not None:
+                bag.write(resid_topic, serialize_message(residual_message(residual, frame)), log_ns)
+                report.residuals += 1
+                if rerun and residual.valid:
+                    rerun.log_residual(int(round(residual.end * 1e9)), residual.orders, residual.measured,
+                                       residual.predicted, residual.residual, residual.unit)
             msg = block_message(block, plan.origin, frame)
             bag.write(pred_topic, serialize_message(msg), log_ns)
             if rerun:
@@ -320,7 +379,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
             t0, t1 = window if window is not None else (-math.inf, math.inf)
             warm_from = t0 - (warmup if warmup is not None else default_warmup(pair))
             computing = window is None
-            for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report):
+            for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report, measured_blocks, stamps):
                 if failure:
                     raise failure[0]
                 if plans[0].end > t1:
@@ -347,7 +406,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                         put(("raw", raw[first:raw_i]))
                     # Serializing and writing run on another thread while the kernel (GIL
                     # released) computes the next chunk.
-                    put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups)))
+                    residual = tracker.add(plan, block, summary) if tracker is not None else None
+                    put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups, residual)))
                     report.blocks += 1
                     report.simulated += twin.block_duration
                     report.add_block(block)
@@ -419,13 +479,22 @@ def default_warmup(pair, tolerance: float = 1e-3) -> float:
     return float(math.log(1.0 / tolerance) / sigma.min())
 
 
-def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, report: ReplayReport):
+def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, report: ReplayReport,
+                       measured=(), stamps=None):
     """The timeline driven by the recording: the clock stands at each block's end in turn (a
     replay is never late), and every input recorded up to that end has been fed. Yields the
-    planned blocks in lists of ``chunk``, up to one block past the last input."""
+    planned blocks in lists of ``chunk``, up to one block past the last input.
+
+    ``measured``: (log time ns, MeasuredBlock) of the measured signal, fed in time order with
+    the inputs (kind MEASURED). ``stamps``: each input's header stamp (s, NaN: none), fed as
+    its age like the node does."""
     plans = []
     block = timeline.rules.block_duration
-    for t_ns, kind, value in zip(times.tolist(), kinds.tolist(), values.tolist()):
+    stamps = stamps.tolist() if stamps is not None else [math.nan] * len(times)
+    events = zip(times.tolist(), kinds.tolist(), values.tolist(), stamps)
+    if measured:
+        events = heapq.merge(events, ((t, MEASURED, b, math.nan) for t, b in measured), key=lambda e: e[0])
+    for t_ns, kind, value, stamp in events:
         t = t_ns * 1e-9
         while (end := timeline.next_end()) is not None and end < t:
             plan = timeline.next_block(end)
@@ -435,8 +504,9 @@ def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, rep
             if len(plans) == chunk:
                 yield plans
                 plans = []
-        report.inputs["speed" if kind == SPEED else "torque"] += 1
-        timeline.feed(kind, t, value)
+        if kind in (SPEED, TORQUE):
+            report.inputs["speed" if kind == SPEED else "torque"] += 1
+        timeline.feed(kind, t, value, t - stamp if stamp == stamp else None)
     t_last = times[-1] * 1e-9
     while (end := timeline.next_end()) is not None and end <= t_last + block:
         plan = timeline.next_block(end)
