@@ -37,7 +37,7 @@
   <exec_depend>python3-pandas</exec_depend>
   <exec_depend>python3-psutil</exec_depend>
   <exec_depend>mcap-ros2-support</exec_depend>  <!-- a pip key -->
-  <!-- No rosdep key (install them with pip; versions in requirements.txt): Pint, mcap,
+  <!-- No rosdep key (install them with pip; versions in requirements.txt): Pint, mcap, rosbags,
        rerun-sdk, pyarrow, dask, distributed, zstandard, lz4. pydantic must be 2.x. -->
 
   <test_depend>python3-pytest</test_depend>

@@ -32,7 +32,7 @@
     measured_field: "data"     # number (one sample per message) or array (a block of samples)
     measured_period_field: "sample_period"  # field of the sample period, s; empty: measured_sample_period
     measured_sample_period: 0.0  # s, for arrays without a period field
-    measured_output: "dte"     # mesh_force | dte | mesh_stiffness
+    measured_output: "dte"     # mesh_force | dte | mesh_stiffness | transmission_error | bearing_force_x1 ... (twin/residual.py)
     measured_unit: "m"         # unit after the gain: N, kN (force); m, mm, um (DTE); N/m
     measured_gain: 1.0         # raw value * gain = value in measured_unit
     residual_sidebands: 4      # gear 1 shaft-order sidebands on each side of each mesh order

@@ -8,7 +8,7 @@ truth:
   changes: {}               # dotted config paths, e.g. {gear_pair.eccentricity: [0.15 mm, 0.05 mm]}
   tooth_stiffness: {}       # seeded tooth faults {tooth of gear 1: stiffness factor}, e.g. {0: 0.6}
 sensor:
-  output: dte               # twin output the sensor measures: mesh_force | dte | mesh_stiffness
+  output: dte               # twin output the sensor measures: mesh_force | dte | mesh_stiffness | transmission_error | bearing_force_x1 ... (twin/residual.py)
   sample_rate: 10000.0      # Hz
   noise: 0.0                # relative Gaussian noise: std / std of the signal over a block
   seed: 1                   # noise seed (a run is reproducible)

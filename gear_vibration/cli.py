@@ -356,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"field of the sample period, s (default {defaults['measured_period_field']!r}; '' for none)")
     p.add_argument("--measured-sample-period", type=float, default=None, help="s, arrays without a period field")
     p.add_argument("--measured-output", default=defaults["measured_output"],
-                   help="twin output measured: mesh_force, dte, mesh_stiffness")
+                   help="twin output measured (default from config/node.yaml): mesh_force, dte, mesh_stiffness, transmission_error, transmission_error_angle2, mesh_deflection, bearing_force_x1/y1/x2/y2")
     p.add_argument("--measured-unit", default=None, help=f"unit after the gain (default {defaults['measured_unit']})")
     p.add_argument("--measured-gain", type=float, default=None, help="raw value * gain = value in the unit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -18,6 +18,7 @@ from scipy.optimize import brentq
 
 from ..config import StudyConfig, load_config, parse_config
 from ..core import layout as lay
+from ..errors import UserError
 from ..core.kernel import derivatives, nominal_rotation
 from ..core.mesh import MAX_PAIRS, pairs_in_contact, wrap_positive
 from .geometry import GearGeometry, involute
@@ -99,9 +100,9 @@ class GearPair:
         teeth = np.ones(z1)
         for tooth, factor in factors.items():
             if not 0 <= int(tooth) < z1:
-                raise ValueError(f"tooth {tooth}: gear 1 has teeth 0..{z1 - 1}")
+                raise UserError(f"tooth {tooth}: gear 1 has teeth 0..{z1 - 1}")
             if not 0.0 < float(factor) <= 10.0:
-                raise ValueError(f"tooth {tooth} stiffness factor {factor}: allowed 0 < factor <= 10")
+                raise UserError(f"tooth {tooth} stiffness factor {factor}: allowed 0 < factor <= 10")
             teeth[int(tooth)] = float(factor)
         params = np.concatenate([self.params[:lay.TOOTH_FACTORS], teeth])
         return dataclasses.replace(self, params=params)

@@ -12,6 +12,7 @@ import importlib
 import re
 from dataclasses import dataclass
 
+from ..errors import UserError
 from ..io.bag import BagError
 from ..twin.residual import MeasuredBlock, measured_block
 
@@ -25,11 +26,11 @@ def message_type(name: str, what: str = "message type"):
     if len(parts) == 2:
         parts = [parts[0], "msg", parts[1]]
     if len(parts) != 3 or not all(parts):
-        raise ValueError(f"{what} {name!r}: allowed the form pkg/msg/Type")
+        raise UserError(f"{what} {name!r}: allowed the form pkg/msg/Type")
     try:
         return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
     except (ImportError, AttributeError):
-        raise ValueError(f"{what} {name!r}: not found (allowed: a message type whose package is built "
+        raise UserError(f"{what} {name!r}: not found (allowed: a message type whose package is built "
                          f"and sourced)") from None
 
 

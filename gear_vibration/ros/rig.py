@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 from ..arguments import Parser, number
+from ..errors import UserError
 
 
 def profile_value(profile: str, t: float, start: float, speed: float, ramp: float) -> float:
@@ -74,7 +75,7 @@ def _truth_sensor(args):
         try:
             faults[int(tooth)] = float(factor)
         except ValueError:
-            raise ValueError(f"--fault-tooth {spec!r}: allowed TOOTH:FACTOR, e.g. 0:0.6") from None
+            raise UserError(f"--fault-tooth {spec!r}: allowed TOOTH:FACTOR, e.g. 0:0.6") from None
     spec = TruthSpec.load(args.truth, noise=args.measured_noise, output=args.measured_output, seed=args.seed,
                           config_file=args.truth_config,
                           **({"tooth_stiffness": faults} if faults else {}))

@@ -53,12 +53,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import UserError
+
 # Twin outputs a measured signal can stand for: name -> (Block attribute, SI unit). A new twin
 # output (angular transmission error, bearing forces) is one line here.
 OUTPUTS = {
     "mesh_force": ("force", "N"),
     "dte": ("dte", "m"),
     "mesh_stiffness": ("stiffness", "N/m"),
+    # what a rig measures (analysis/measures.py RIG_CHANNELS)
+    "transmission_error": ("ate", "m"),         # shaft encoders, along the line of action
+    "transmission_error_angle2": ("ate_angle2", "rad"),  # the same as gear 2's angle
+    "mesh_deflection": ("deflection", "m"),
+    "bearing_force_x1": ("bearing_x1", "N"),   # load cells at gear 1's and gear 2's bearings
+    "bearing_force_y1": ("bearing_y1", "N"),
+    "bearing_force_x2": ("bearing_x2", "N"),
+    "bearing_force_y2": ("bearing_y2", "N"),
 }
 
 # Units a measured signal may come in: name -> (SI unit, factor to SI).
@@ -78,15 +88,15 @@ OK, WARN, ERROR = 0, 1, 2  # diagnostic levels (diagnostic_msgs/DiagnosticStatus
 def si_scale(output: str, unit: str, gain: float = 1.0) -> float:
     """Factor from a sensor's raw values (``unit`` after ``gain``) to the SI unit of ``output``."""
     if output not in OUTPUTS:
-        raise ValueError(f"measured output {output!r}: allowed {', '.join(OUTPUTS)}")
+        raise UserError(f"measured output {output!r}: allowed {', '.join(OUTPUTS)}")
     if unit not in UNITS:
-        raise ValueError(f"measured unit {unit!r}: allowed {', '.join(UNITS)}")
+        raise UserError(f"measured unit {unit!r}: allowed {', '.join(UNITS)}")
     si, factor = UNITS[unit]
     if si != OUTPUTS[output][1]:
         allowed = [u for u, (s, _) in UNITS.items() if s == OUTPUTS[output][1]]
-        raise ValueError(f"measured unit {unit!r} is not a unit of {output}: allowed {', '.join(allowed)}")
+        raise UserError(f"measured unit {unit!r} is not a unit of {output}: allowed {', '.join(allowed)}")
     if not math.isfinite(gain) or gain == 0.0:
-        raise ValueError(f"measured gain {gain!r}: allowed a finite, non-zero number")
+        raise UserError(f"measured gain {gain!r}: allowed a finite, non-zero number")
     return gain * factor
 
 
@@ -106,7 +116,7 @@ def measured_block(values, receive_time: float, sample_period: float = 0.0, stam
     x = np.asarray(values, dtype=np.float64).ravel() * scale
     n = x.size
     if n > 1 and not sample_period > 0.0:
-        raise ValueError(f"{n} samples in one message need a sample period > 0 s, got {sample_period!r}")
+        raise UserError(f"{n} samples in one message need a sample period > 0 s, got {sample_period!r}")
     first = stamp if stamp is not None and stamp > 0.0 else receive_time - (n - 1) * sample_period
     t = first + np.arange(n) * sample_period
     keep = np.isfinite(x)
@@ -338,9 +348,9 @@ class ResidualAlarm:
     def __init__(self, warn: float, error: float, clear_ratio: float = 0.8, raise_after: int = 2,
                  clear_after: int = 2):
         if not 0.0 < warn < error:
-            raise ValueError(f"residual thresholds warn {warn!r}, error {error!r}: allowed 0 < warn < error")
+            raise UserError(f"residual thresholds warn {warn!r}, error {error!r}: allowed 0 < warn < error")
         if not 0.0 < clear_ratio <= 1.0:
-            raise ValueError(f"residual clear ratio {clear_ratio!r}: allowed 0 < ratio <= 1")
+            raise UserError(f"residual clear ratio {clear_ratio!r}: allowed 0 < ratio <= 1")
         self.thresholds = (warn, error)
         self.clear_ratio = clear_ratio
         self.raise_after, self.clear_after = max(1, raise_after), max(1, clear_after)
@@ -383,7 +393,7 @@ class ResidualTracker:
     def __init__(self, *, z1: int, output: str, unit: str, mesh_orders: int, sidebands: int,
                  alarm: ResidualAlarm, block_duration: float, window: float, measured_sample_period: float = 0.0):
         if output not in OUTPUTS:
-            raise ValueError(f"measured output {output!r}: allowed {', '.join(OUTPUTS)}")
+            raise UserError(f"measured output {output!r}: allowed {', '.join(OUTPUTS)}")
         self.z1, self.output, self.unit = z1, output, unit
         self.attribute = OUTPUTS[output][0]
         self.mesh_orders, self.sidebands = mesh_orders, sidebands
