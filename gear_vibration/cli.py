@@ -214,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=2000)
     p.add_argument("--plot", type=Path, default=None, help="PNG file")
     p.set_defaults(func=cmd_stiffness)
+    from .study.calibrate import add_parser as add_calibrate
+    add_calibrate(sub)
     return parser
 
 

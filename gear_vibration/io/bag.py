@@ -338,8 +338,8 @@ def iter_decoded(path, topics):
                 raise
 
 
-def field_value(msg, path: str):
-    """Value of a field path such as ``data``, ``velocity[0]`` or ``twist.linear.x``."""
+def _resolve(msg, path: str):
+    """The object at a field path such as ``data``, ``velocity[0]`` or ``twist.linear.x``."""
     value = msg
     for part in path.split("."):
         m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)", part)
@@ -354,6 +354,25 @@ def field_value(msg, path: str):
             if i >= len(value):
                 raise IndexError(i)
             value = value[i]
+    return value
+
+
+def field_value(msg, path: str):
+    """Value of a numeric field path such as ``data``, ``velocity[0]`` or ``twist.linear.x``."""
+    value = _resolve(msg, path)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise BagError(f"field {path!r} is {type(value).__name__}, not a number")
     return float(value)
+
+
+def field_array(msg, path: str):
+    """A numeric array field (``float64[]`` and the like, e.g. ``data`` or ``mesh_force``) as float64."""
+    import numpy as np
+
+    value = _resolve(msg, path)
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+        raise BagError(f"field {path!r} is {type(value).__name__}, not an array of numbers")
+    try:
+        return np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise BagError(f"field {path!r} is not an array of numbers") from None

@@ -83,6 +83,86 @@ def torque_points(reliefs, start: float, stop: float, step: float, speed: float)
     return [Point(r, float(speed), float(t)) for r in reliefs for t in torques]
 
 
+class PointRunner:
+    """Runs (configuration JSON, point) pairs on Dask through the per-point JSON cache.
+
+    One cluster serves every batch until :meth:`close` (a sweep runs one batch; a
+    calibration one per model evaluation). ``scheduler``: address of a Dask scheduler;
+    default: a local cluster, started at the first point not in the cache, with one
+    single-threaded worker process per core (numba's kernel is serial). ``hits`` and
+    ``computed`` count the points read from the cache and run.
+    """
+
+    def __init__(self, *, scheduler: str | None = None, cache_dir: Path | None = None, workers: int | None = None):
+        self.scheduler = scheduler
+        self.workers = workers
+        self.cache = Path(cache_dir) if cache_dir else None
+        if self.cache:
+            self.cache.mkdir(parents=True, exist_ok=True)
+        self.hits = 0
+        self.computed = 0
+        self._client = None
+        self._cluster = None
+
+    def _connect(self):
+        from dask.distributed import Client, LocalCluster
+
+        if self._client is None:
+            if self.scheduler:
+                self._client = Client(self.scheduler)
+            else:
+                self._cluster = LocalCluster(n_workers=self.workers or os.cpu_count() or 1, threads_per_worker=1,
+                                             processes=True, dashboard_address=None)
+                self._client = Client(self._cluster)
+        return self._client
+
+    def run(self, tasks: list[tuple[str, Point]], bar=None) -> list[dict]:
+        """Rows of ``tasks`` in their order; ``bar`` (tqdm) advances by one per point."""
+        from dask.distributed import as_completed
+
+        rows: dict[int, dict] = {}
+        todo = []
+        for i, (config, p) in enumerate(tasks):
+            f = self.cache / f"{_key(config, p)}.json" if self.cache else None
+            if f is not None and f.exists():
+                rows[i] = json.loads(f.read_text())
+            else:
+                todo.append(i)
+        self.hits += len(rows)
+        if bar is not None and rows:
+            bar.update(len(rows))
+        if todo:
+            client = self._connect()
+            futures = {client.submit(run_point, *tasks[i], pure=False): i for i in todo}
+            for fut in as_completed(futures):
+                i = futures[fut]
+                rows[i] = row = fut.result()
+                if self.cache:
+                    # write then rename: a killed run leaves whole files only
+                    f = self.cache / f"{_key(*tasks[i])}.json"
+                    tmp = f.with_suffix(".tmp")
+                    tmp.write_text(json.dumps(row))
+                    os.replace(tmp, f)
+                self.computed += 1
+                if bar is not None:
+                    bar.update(1)
+        return [rows[i] for i in range(len(tasks))]
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_dir: Path | None = None,
               workers: int | None = None, progress: bool = True) -> pd.DataFrame:
     """Run ``points`` (cached ones are read back), return one row per point in their order.
@@ -90,42 +170,10 @@ def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_d
     ``scheduler``: address of a Dask scheduler; default: a local cluster with one
     single-threaded worker process per core (numba's kernel is serial).
     """
-    from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
     config = config_json(cfg)
-    cache = Path(cache_dir) if cache_dir else None
-    if cache:
-        cache.mkdir(parents=True, exist_ok=True)
-    rows: dict[int, dict] = {}
-    todo = []
-    for i, p in enumerate(points):
-        f = cache / f"{_key(config, p)}.json" if cache else None
-        if f is not None and f.exists():
-            rows[i] = json.loads(f.read_text())
-        else:
-            todo.append(i)
-    bar = tqdm(total=len(points), initial=len(rows), desc="sweep", unit="pt", disable=not progress)
-    if todo:
-        cluster = None
-        if scheduler:
-            client = Client(scheduler)
-        else:
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                                   processes=True, dashboard_address=None)
-            client = Client(cluster)
-        try:
-            futures = {client.submit(run_point, config, points[i], pure=False): i for i in todo}
-            for fut in as_completed(futures):
-                i = futures[fut]
-                row = fut.result()
-                rows[i] = row
-                if cache:
-                    (cache / f"{_key(config, points[i])}.json").write_text(json.dumps(row))
-                bar.update(1)
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    bar.close()
-    return pd.DataFrame([rows[i] for i in range(len(points))], columns=COLUMNS)
+    with PointRunner(scheduler=scheduler, cache_dir=cache_dir, workers=workers) as runner, \
+            tqdm(total=len(points), desc="sweep", unit="pt", disable=not progress) as bar:
+        rows = runner.run([(config, p) for p in points], bar)
+    return pd.DataFrame(rows, columns=COLUMNS)

@@ -1,0 +1,71 @@
+"""Times a calibration from scratch (no cache): three parameters on twelve operating points.
+
+Run: ``tools/run python benchmarks/bench_calibrate.py [--workers N]`` — measurements of the
+default pair with face width x 1.4, bearing stiffness x 3 and mesh damping ratio x 0.6 at
+twelve operating points (a speed line at 2500 N m, a torque line at 2500 r/min; p2p force,
+DTE rms and mesh orders 1-3; 2 % noise, seeded), calibrated from the defaults with the
+CLI's defaults (32 screening points, then least squares), one Dask worker process per core.
+Prints the wall time, the model evaluations (steady-state points) and the estimates.
+"""
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from gear_vibration.config import DEFAULT_CONFIG, load_config
+from gear_vibration.model.gear_pair import with_changes
+from gear_vibration.study import calibrate as cal
+from gear_vibration.study.measurements import measurements_from_table
+from gear_vibration.study.sweep import Point, PointRunner, config_json
+
+TARGET_S = 600.0
+POINTS = [(s, 2500.0) for s in (800.0, 1300.0, 1800.0, 2300.0, 2800.0, 3300.0, 3800.0, 4500.0)] + \
+         [(2500.0, t) for t in (500.0, 1200.0, 3500.0, 5000.0)]
+COLUMNS = ["p2p_force_n", "dte_rms_m", "order1_n", "order2_n", "order3_n"]
+FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "mesh.damping_ratio=0.02:0.15"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--workers", type=int, default=os.cpu_count())
+    args = ap.parse_args()
+    cfg = load_config()
+    raw = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    truth = with_changes(cfg, {"gear_pair.face_width": cfg.gear_pair.face_width * 1.4,
+                               "supports.bearing_stiffness": tuple(3 * k for k in cfg.supports.bearing_stiffness),
+                               "mesh.damping_ratio": cfg.mesh.damping_ratio * 0.6})
+    cache = Path(tempfile.mkdtemp(prefix="bench_calibrate_"))
+    with PointRunner(workers=args.workers) as runner:  # the rig: no cache, not timed
+        rows = pd.DataFrame(runner.run([(config_json(truth), Point("none", s, t)) for s, t in POINTS]))
+    rng = np.random.default_rng(1)
+    table = rows[["speed_rpm", "torque_nm"] + COLUMNS].copy()
+    for c in COLUMNS:
+        table[c] *= 1 + 0.02 * rng.standard_normal(len(table))
+    meas = measurements_from_table(table, "synthetic rig")
+    params = cal.parse_fits(FITS, cfg, raw)
+    t0 = time.perf_counter()
+    result = cal.calibrate(cfg, params, meas, workers=args.workers, cache_dir=cache, progress=False)
+    elapsed = time.perf_counter() - t0
+    e, it = result.evaluations, result.iterations
+    print(f"calibration of {len(params)} parameters on {len(POINTS)} points x {len(COLUMNS)} columns, "
+          f"{args.workers} workers on {os.cpu_count()} cores: {elapsed:.1f} s")
+    print(f"model evaluations (steady-state points): {e['computed']} simulated ({e['cache_hits']} cached); "
+          f"screening {result.screening['points']} starts; least_squares {it['nfev']} residual and "
+          f"{it['njev']} Jacobian evaluations; {e['computed'] / elapsed:.2f} points/s")
+    print(f"target under {TARGET_S:.0f} s: {'met' if elapsed < TARGET_S else 'NOT met'} "
+          f"({elapsed / TARGET_S:.2f} of the budget)")
+    truths = [cfg.gear_pair.face_width * 1.4, cfg.supports.bearing_stiffness[0] * 3, cfg.mesh.damping_ratio * 0.6]
+    for row, true in zip(result.parameter_table(), truths):
+        p = next(p for p in params if p.name == row["parameter"])
+        print(f"  {row['parameter']}: {row['estimate']:.5g} {row['unit']} (true {p.display(true):.5g}), "
+              f"95 % [{row['ci95_low']:.4g}, {row['ci95_high']:.4g}]")
+
+
+if __name__ == "__main__":
+    main()

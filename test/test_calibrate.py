@@ -1,0 +1,415 @@
+"""Calibration: parameters recovered from synthetic measurements (a table and a recording),
+with honest intervals; unidentifiable parameters named; Dask and the cache as for sweeps;
+bad input refused in one line."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from gear_vibration.cli import main
+from gear_vibration.config import DEFAULT_CONFIG, load_config
+from gear_vibration.model.gear_pair import GearPair, with_changes
+from gear_vibration.study import calibrate as cal
+from gear_vibration.study.measurements import (Measure, MeasurementError, extract_steady_windows,
+                                               measurements_from_table, read_measurements, reduce_signal)
+from gear_vibration.study.sweep import Point, PointRunner, config_json
+
+ROOT = Path(__file__).resolve().parent.parent
+RAW = yaml.safe_load(DEFAULT_CONFIG.read_text())
+
+# The rig: the default pair with a wider face, stiffer bearings and less mesh damping.
+TRUTH = {"gear_pair.face_width": 1.4, "supports.bearing_stiffness": 3.0, "mesh.damping_ratio": 0.6}
+FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "mesh.damping_ratio=0.02:0.15",
+        "gear_pair.backlash=0.1:0.4"]
+# A speed line through the resonances at 2500 N m and a torque line at 2500 r/min.
+OPERATING_POINTS = [(s, 2500.0) for s in (800.0, 1300.0, 1800.0, 2300.0, 2800.0, 3300.0, 3800.0, 4500.0)] + \
+                   [(2500.0, t) for t in (500.0, 1200.0, 3500.0, 5000.0)]
+COLUMNS = ["p2p_force_n", "dte_rms_m", "order1_n", "order2_n", "order3_n"]
+NOISE = 0.02
+
+
+def truth_config(cfg):
+    changes = {}
+    for path, factor in TRUTH.items():
+        value = cal._dump_value(cfg.model_dump(), path)
+        changes[path] = tuple(v * factor for v in value) if isinstance(value, tuple) else value * factor
+    return with_changes(cfg, changes)
+
+
+@pytest.fixture(scope="module")
+def runner(tmp_path_factory):
+    with PointRunner(workers=2, cache_dir=tmp_path_factory.mktemp("calibration_cache")) as r:
+        yield r
+
+
+@pytest.fixture(scope="module")
+def rig_rows(config, runner):
+    """Steady-state rows of the rig (the perturbed pair) at the operating points."""
+    truth = config_json(truth_config(config))
+    return pd.DataFrame(runner.run([(truth, Point("none", s, t)) for s, t in OPERATING_POINTS]))
+
+
+@pytest.fixture(scope="module")
+def synthetic(config, runner, rig_rows, tmp_path_factory):
+    """Calibration from a CSV of the rig's columns with 2 % noise (seeded), from the defaults."""
+    rng = np.random.default_rng(20261213)
+    table = rig_rows[["speed_rpm", "torque_nm"] + COLUMNS].copy()
+    for c in COLUMNS:
+        table[c] *= 1.0 + NOISE * rng.standard_normal(len(table))
+    path = tmp_path_factory.mktemp("synthetic") / "measurements.csv"
+    table.to_csv(path, index=False)
+    meas = read_measurements(path)
+    params = cal.parse_fits(FITS, config, RAW)
+    return cal.calibrate(config, params, meas, runner=runner, progress=False)
+
+
+def _estimates(result):
+    return {p.name: (v, lo, hi, ok) for p, v, (lo, hi), ok in
+            zip(result.params, result.estimate, result.interval, result.identifiable)}
+
+
+# -- parameters, units, tables: fast ------------------------------------------------------
+def test_fit_paths_take_bounds_in_the_config_files_units(config):
+    fw = cal.parse_fit("gear_pair.face_width=20:40", config, RAW)
+    assert (fw.unit, fw.lower, fw.upper, fw.initial) == ("mm", pytest.approx(0.020), pytest.approx(0.040), 0.024)
+    same = cal.parse_fit("gear_pair.face_width=2 cm:4e-2 m", config, RAW)
+    assert (same.lower, same.upper) == (pytest.approx(0.020), pytest.approx(0.040))
+    k = cal.parse_fit("supports.bearing_stiffness=5e8:5e9", config, RAW)  # a pair, fitted as one
+    k2 = cal.parse_fit("supports.bearing_stiffness[1]=5e8:5e9", config, RAW)
+    both = cal.apply_values(config, [k], [2e9]).supports.bearing_stiffness
+    second = cal.apply_values(config, [k2], [2e9]).supports.bearing_stiffness
+    assert both == (2e9, 2e9) and second == (1e9, 2e9)
+    mass = cal.parse_fit("gear_pair.mass=5:15", config, RAW)  # unequal pair: gear 2 keeps its ratio
+    assert cal.apply_values(config, [mass], [13.0]).gear_pair.mass == pytest.approx((13.0, 13.0 * 10.2 / 6.5))
+    xi = cal.parse_fit("mesh.damping_ratio=0.02:0.2", config, RAW)  # bare number in the file: SI
+    assert (xi.unit, xi.log, xi.scaled(0.07)) == ("", True, pytest.approx(math.log(0.07)))
+    ecc = cal.parse_fit("gear_pair.center_distance_deviation=-0.05:0.05", config, RAW)  # crosses 0: linear
+    assert not ecc.log and ecc.unscaled(ecc.scaled(1e-5)) == pytest.approx(1e-5)
+    assert ecc.quantity(2e-5) == "0.02 mm"
+
+
+def test_measurement_table_checks_columns_sigmas_and_zeros(tmp_path):
+    t = pd.DataFrame({"speed_rpm": [1000.0, 2000.0], "torque_nm": [2500.0, 2500.0], "p2p_force_n": [3e4, 4e4],
+                      "p2p_force_n_sigma": [300.0, 400.0], "dte_rms_m": [2e-5, np.nan], "note": ["a", "b"]})
+    m = measurements_from_table(t, "t")
+    assert m.columns == ["p2p_force_n", "dte_rms_m"] and m.ignored == ["note"]
+    assert np.isnan(m.values[1, 1]) and m.sigma[1, 0] == 400.0 and np.isnan(m.sigma[0, 1])
+    with pytest.raises(MeasurementError, match="p2p_force_n_sigma = 0.0 in row 2"):
+        measurements_from_table(t.assign(p2p_force_n_sigma=[1.0, 0.0]), "t")
+    with pytest.raises(MeasurementError, match="dte_rms_m = 0 in row 1 has no relative scale"):
+        measurements_from_table(t.assign(dte_rms_m=[0.0, 1e-5]), "t")
+    with pytest.raises(MeasurementError, match="missing column torque_nm"):
+        measurements_from_table(t.drop(columns="torque_nm"), "t")
+    with pytest.raises(MeasurementError, match="no measured column"):
+        measurements_from_table(t[["speed_rpm", "torque_nm"]], "t")
+    t.to_parquet(tmp_path / "m.parquet")
+    assert read_measurements(tmp_path / "m.parquet").columns == ["p2p_force_n", "dte_rms_m"]
+
+
+def _cli(args, capsys):
+    code = main(["calibrate"] + [str(a) for a in args])
+    err = capsys.readouterr().err.strip()
+    return code, err
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
+    good = tmp_path / "m.csv"
+    pd.DataFrame({"speed_rpm": [1000.0, 2000.0], "torque_nm": [2500.0] * 2, "p2p_force_n": [3e4, 4e4]}).to_csv(good, index=False)
+    fit = "gear_pair.face_width=20:40"
+    cases = {
+        "gear_pair.face_widht": [good, "--fit", "gear_pair.face_widht=20:40"],
+        "LO < HI": [good, "--fit", "gear_pair.face_width=40:20"],
+        "is int": [good, "--fit", "gear_pair.teeth=30:40"],
+        "not a valid configuration": [good, "--fit", "mesh.damping_ratio=0.1:0.9"],
+        "cannot be read": [tmp_path / "bad.parquet", "--fit", fit],
+        "no such file": [tmp_path / "nothing.csv", "--fit", fit],
+        "missing column torque_nm": [tmp_path / "short.csv", "--fit", fit],
+        "at least one --fit": [good],
+        "relief design 'medium'": [good, "--fit", fit, "--relief", "medium"],
+        "recording": [good, "--fit", fit, "--bag", tmp_path / "none.mcap", "--measure", "p2p_force_n=/rig/f"],
+    }
+    (tmp_path / "bad.parquet").write_bytes(b"PAR1 this is not parquet")
+    pd.DataFrame({"speed_rpm": [1.0], "p2p_force_n": [1.0]}).to_csv(tmp_path / "short.csv", index=False)
+    for expected, args in cases.items():
+        code, err = _cli(args + ["-o", tmp_path / "c.yaml", "-q"], capsys)
+        assert code == 2, (expected, err)
+        assert len(err.splitlines()) == 1 and err.startswith("error:") and expected in err, (expected, err)
+    # the same through a real process: no traceback
+    p = subprocess.run([sys.executable, "-m", "gear_vibration", "calibrate", str(good), "--fit", "gear_pair.nothing=1:2"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+
+
+def test_signal_statistics_match_closed_forms():
+    """p2p, rms about the mean and the amplitude of a mesh order of a two-tone signal."""
+    f_mesh, dt = 1000.0, 1e-5
+    t = np.arange(round(0.02 / dt)) * dt  # 20 whole mesh periods
+    x = 7.0 + 3.0 * np.sin(2 * np.pi * f_mesh * t) + 0.5 * np.cos(2 * np.pi * 3 * f_mesh * t)
+    assert reduce_signal(x, "order1", dt, f_mesh) == pytest.approx(3.0, rel=1e-9)
+    assert reduce_signal(x, "order3", dt, f_mesh) == pytest.approx(0.5, rel=1e-9)
+    assert reduce_signal(x, "rms", dt, f_mesh) == pytest.approx(math.sqrt(3.0 ** 2 / 2 + 0.5 ** 2 / 2), rel=1e-9)
+    assert reduce_signal(x, "mean", dt, f_mesh) == pytest.approx(7.0, rel=1e-9)
+    assert reduce_signal(x, "p2p", dt, f_mesh) == pytest.approx(np.ptp(x))
+    assert Measure.parse("order2_n=/rig/m:mesh_force").statistic(True) == "order2"
+    assert Measure.parse("dte_rms_m=/rig/m:dte").statistic(True) == "rms"
+    assert Measure.parse("p2p_force_n=/rig/summary:mesh_force_peak_to_peak").statistic(False) == "mean"
+
+
+# -- recordings ---------------------------------------------------------------------------
+def write_rig_recording(path, segments, *, block=0.002, rate=200.0, ramp=0.15, scalar_topic=None):
+    """A rosbag2 MCAP as the rig would record it: /rig/speed (r/min), /rig/torque (N m) as
+    Float64 at ``rate`` Hz, and /rig/measured (MeshPredictionBlock: mesh force and DTE
+    blocks with their sample period) while each segment holds.
+
+    ``segments``: (speed r/min, torque N m, hold s, SimulationResult or None); between
+    segments speed and torque ramp linearly for ``ramp`` s. The steady record of each
+    simulation is repeated over the hold (it is periodic over its whole mesh or hunting
+    periods). ``scalar_topic``: also publish each segment's p2p force as a Float64 there.
+    """
+    from gear_vibration_msgs.msg import MeshPredictionBlock
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64
+
+    from gear_vibration.io.bag import QOS_BEST_EFFORT, Rosbag2McapWriter
+
+    bag = Rosbag2McapWriter(Path(path))
+    for topic, kind in (("/rig/speed", "std_msgs/msg/Float64"), ("/rig/torque", "std_msgs/msg/Float64"),
+                        ("/rig/measured", "gear_vibration_msgs/msg/MeshPredictionBlock")):
+        bag.add_topic(topic, kind, QOS_BEST_EFFORT)
+    if scalar_topic:
+        bag.add_topic(scalar_topic, "std_msgs/msg/Float64", QOS_BEST_EFFORT)
+    t0 = 1_700_000_000 * 10**9
+    now, prev = 0.0, None
+
+    def inputs(t, speed, torque):
+        ns = t0 + int(round(t * 1e9))
+        bag.write("/rig/speed", serialize_message(Float64(data=float(speed))), ns)
+        bag.write("/rig/torque", serialize_message(Float64(data=float(torque))), ns + 1000)
+
+    for speed, torque, hold, sim in segments:
+        if prev is not None:
+            for k in range(int(ramp * rate)):
+                a = k / (ramp * rate)
+                inputs(now + k / rate, prev[0] + a * (speed - prev[0]), prev[1] + a * (torque - prev[1]))
+            now += ramp
+        for k in range(int(hold * rate) + 1):
+            inputs(now + k / rate, speed, torque)
+            if scalar_topic and sim is not None and k % 20 == 0:
+                bag.write(scalar_topic, serialize_message(Float64(data=sim.summary["p2p_force"])),
+                          t0 + int(round((now + k / rate) * 1e9)) + 2000)
+        if sim is not None:
+            dt = sim.time[1] - sim.time[0]
+            per_block = max(int(round(block / dt)), 1)
+            n_total = int(hold / dt)
+            reps = np.resize(np.arange(sim.force.size), n_total)  # the periodic record, repeated
+            for start in range(0, n_total - per_block + 1, per_block):
+                idx = reps[start:start + per_block]
+                msg = MeshPredictionBlock(sample_period=float(dt), input_speed=speed * math.pi / 30,
+                                          input_torque=float(torque), mesh_force=sim.force[idx].tolist(),
+                                          dte=sim.dte[idx].tolist())
+                end = now + (start + per_block) * dt  # published when the block is complete
+                bag.write("/rig/measured", serialize_message(msg), t0 + int(round(end * 1e9)) + 3000)
+        now += hold
+        prev = (speed, torque)
+    bag.close()
+    return Path(path)
+
+
+def test_steady_windows_of_a_recording(config, tmp_path):
+    """Windows found where speed and torque hold, transients dropped, statistics of the
+    signal equal the simulation's own summary; a numeric field is averaged as it is."""
+    from gear_vibration.simulation.steady_state import simulate
+    from gear_vibration.units import RPM
+
+    cfg = with_changes(config, {"gear_pair.eccentricity": (0.0, 0.0)})  # short records
+    pair = GearPair.from_config(cfg, "none")
+    segments = []
+    for speed, torque in ((1500.0, 1000.0), (3000.0, 2500.0)):
+        segments.append((speed, torque, 0.4, simulate(pair, speed * RPM, torque)))
+    bag = write_rig_recording(tmp_path / "rig.mcap", [(800.0, 500.0, 0.3, None)] + segments,
+                              scalar_topic="/rig/p2p_force")
+    table = extract_steady_windows(
+        bag, speed="/rig/speed", torque="/rig/torque", z1=35, sample_period="sample_period", settle=0.1,
+        min_duration=0.2, measures=[Measure.parse(s) for s in (
+            "p2p_force_n=/rig/measured:mesh_force", "dte_rms_m=/rig/measured:dte", "order1_n=/rig/measured:mesh_force",
+            "mean_force_n=/rig/p2p_force@mean")])
+    assert list(table["speed_rpm"]) == [800.0, 1500.0, 3000.0] and list(table["torque_nm"]) == [500.0, 1000.0, 2500.0]
+    assert np.isnan(table.loc[0, "p2p_force_n"])  # no signal in the first window
+    from gear_vibration.analysis.spectrum import mesh_order_amplitudes
+
+    for row, (_, _, _, sim) in zip(table.iloc[1:].itertuples(), segments):
+        assert row.p2p_force_n == pytest.approx(sim.summary["p2p_force"], rel=1e-12)
+        assert row.dte_rms_m == pytest.approx(sim.summary["dte_rms"], rel=1e-3)
+        order1 = mesh_order_amplitudes(sim.force, sim.time[1] - sim.time[0], sim.mesh_frequency, 1)[0]
+        assert row.order1_n == pytest.approx(order1, rel=1e-3)
+        assert row.mean_force_n == sim.summary["p2p_force"]  # the numeric field, averaged
+        assert row.t_end_s - row.t_start_s >= 0.2
+    m = measurements_from_table(table, "rig")  # a valid measurement table as written
+    assert m.columns == ["p2p_force_n", "dte_rms_m", "order1_n", "mean_force_n"]
+
+
+# -- the calibration: slow ----------------------------------------------------------------
+@pytest.mark.slow
+def test_synthetic_recovery_with_intervals_and_an_unidentifiable_parameter(config, synthetic, rig_rows, runner):
+    est = _estimates(synthetic)
+    base = cal.parse_fits(FITS, config, RAW)
+    for p in base[:3]:
+        true = p.initial * TRUTH[p.field]
+        v, lo, hi, ok = est[p.name]
+        assert ok and not synthetic.at_bound[base.index(p)], p.name
+        assert abs(v / true - 1) < 0.10, (p.name, v, true)
+        assert lo < true < hi, (p.name, lo, true, hi)
+        assert hi / lo < 1.5, (p.name, lo, hi)  # an interval that says something
+    # The backlash cannot be told from these columns: the drive flank's force law sees
+    # Delta - b only, so b shifts the mean DTE (not a column: dte_rms_m is about the mean)
+    # and nothing else while the back flanks never touch, which they never do here.
+    assert (rig_rows["back_contact_fraction"] == 0).all()
+    _, lo, hi, ok = est["gear_pair.backlash"]
+    assert not ok and any("gear_pair.backlash is not identifiable" in w for w in synthetic.warnings)
+    j = [p.name for p in synthetic.params].index("gear_pair.backlash")
+    flat = int(np.argmin(synthetic.singular_values))
+    assert abs(synthetic.directions[flat, j]) > 0.99
+    assert synthetic.singular_values[flat] < cal.FLAT * synthetic.singular_values.max()
+    # and directly: doubling the backlash at the rig's points changes no column by 1e-3
+    doubled = with_changes(truth_config(config), {"gear_pair.backlash": 2 * config.gear_pair.backlash})
+    rows = pd.DataFrame(runner.run([(config_json(doubled), Point("none", s, t)) for s, t in OPERATING_POINTS]))
+    assert np.max(np.abs(rows[COLUMNS].to_numpy() / rig_rows[COLUMNS].to_numpy() - 1)) < 1e-3
+    # the fit explains the data to the noise level: residual rms about 2 %
+    assert 0.5 * NOISE < math.sqrt(synthetic.residual_variance) < 1.5 * NOISE
+    assert synthetic.cost_after < 0.01 * synthetic.cost_before
+
+
+@pytest.mark.slow
+def test_calibrated_config_and_report(config, synthetic, tmp_path):
+    out = cal.write_config(synthetic, RAW, tmp_path / "calibrated.yaml", "measurements.csv")
+    back = load_config(out)  # what the node, replay and sweeps load
+    for p, v in zip(synthetic.params, synthetic.estimate):
+        got = cal._dump_value(back.model_dump(), p.field)
+        assert (got if not p.is_pair else got[0]) == pytest.approx(v, rel=1e-8)
+    assert back.supports.bearing_stiffness[0] == back.supports.bearing_stiffness[1]
+    text = out.read_text()
+    assert "face_width: " in text and " mm" in text.split("face_width: ")[1].splitlines()[0]
+    assert back.gear_pair.mass == config.gear_pair.mass and back.reliefs == config.reliefs
+    GearPair.from_config(back, "long")  # a usable pair
+    index = cal.write_report(synthetic, tmp_path / "report", out)
+    report = json.loads((tmp_path / "report" / "calibration.json").read_text())
+    assert [r["parameter"] for r in report["parameters"]] == [p.name for p in synthetic.params]
+    assert len(report["correlation"]["matrix"]) == 4 and report["evaluations"]["requested"] > 0
+    html = index.read_text()
+    for c in COLUMNS:
+        png = tmp_path / "report" / f"fit_{c}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.name in html
+    for name in ("residuals.png", "correlation.png", "points.csv"):
+        assert (tmp_path / "report" / name).stat().st_size > 1000 and name in html
+    assert "not identifiable" in html
+    points = pd.read_csv(tmp_path / "report" / "points.csv")
+    assert len(points) == len(OPERATING_POINTS) and {"p2p_force_n_before", "p2p_force_n_after"} <= set(points)
+
+
+@pytest.mark.slow
+def test_recovery_from_a_recording(config, synthetic, tmp_path, capsys):
+    """The rig's recording (speed, torque, mesh force and DTE blocks of the perturbed pair)
+    through the CLI: the extracted table gives the table's estimates within their intervals."""
+    from gear_vibration.simulation.steady_state import simulate
+    from gear_vibration.units import RPM
+
+    pair = GearPair.from_config(truth_config(config), "none")
+    settle = 0.1
+    segments = []
+    for s, t in OPERATING_POINTS:
+        sim = simulate(pair, s * RPM, t)
+        segments.append((s, t, settle + 1.25 * sim.time[-1] + 0.05, sim))
+    bag = write_rig_recording(tmp_path / "rig.mcap", segments)
+    measures = [f"{c}=/rig/measured:{'dte' if c.startswith('dte') else 'mesh_force'}" for c in COLUMNS]
+    args = [tmp_path / "windows.csv", "--bag", bag, "--sample-period", "sample_period", "--settle", settle,
+            "--min-window", 0.1, "-o", tmp_path / "calibrated.yaml", "--cache", tmp_path.parent / "cache", "-q"]
+    for m in measures:
+        args += ["--measure", m]
+    for f in FITS:
+        args += ["--fit", f]
+    code = main(["calibrate"] + [str(a) for a in args])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    windows = pd.read_csv(tmp_path / "windows.csv")
+    assert len(windows) == len(OPERATING_POINTS)
+    assert np.allclose(windows[["speed_rpm", "torque_nm"]].to_numpy(), np.array(OPERATING_POINTS))
+    report = json.loads((tmp_path / "calibrated_report" / "calibration.json").read_text())
+    from_bag = {r["parameter"]: r for r in report["parameters"]}
+    for p, v, (lo, hi), ok in zip(synthetic.params, synthetic.estimate, synthetic.interval, synthetic.identifiable):
+        if not ok:
+            assert not from_bag[p.name]["identifiable"]
+            continue
+        got = from_bag[p.name]["estimate"] * p.factor
+        assert lo < got < hi, (p.name, lo, got, hi)
+    back = load_config(tmp_path / "calibrated.yaml")
+    assert back.gear_pair.face_width == pytest.approx(from_bag["gear_pair.face_width"]["estimate"] * 1e-3, rel=1e-8)
+
+
+# -- Dask and the cache -------------------------------------------------------------------
+SMALL_FITS = ["gear_pair.face_width=18:40", "mesh.damping_ratio=0.02:0.15"]
+SMALL_POINTS = [(1800.0, 2500.0), (2800.0, 2500.0), (2500.0, 1200.0), (2500.0, 5000.0)]
+
+
+@pytest.fixture(scope="module")
+def small_table(config, runner, tmp_path_factory):
+    truth = config_json(truth_config(config))
+    rows = pd.DataFrame(runner.run([(truth, Point("none", s, t)) for s, t in SMALL_POINTS]))
+    path = tmp_path_factory.mktemp("small") / "m.csv"
+    rows[["speed_rpm", "torque_nm", "p2p_force_n", "order1_n"]].to_csv(path, index=False)
+    return path
+
+
+def _small(config, table, **kw):
+    return cal.calibrate(config, cal.parse_fits(SMALL_FITS, config, RAW), read_measurements(table), progress=False,
+                         starts=4, max_iterations=6, **kw)
+
+
+@pytest.fixture(scope="module")
+def small_local(config, small_table):
+    return _small(config, small_table, workers=2)
+
+
+@pytest.mark.slow
+def test_calibration_on_a_scheduler_equals_the_local_run(config, small_table, small_local):
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+        remote = _small(config, small_table, scheduler=cluster.scheduler_address)
+    assert remote.estimate == small_local.estimate
+    assert np.array_equal(remote.predicted_after, small_local.predicted_after)
+    assert remote.evaluations == small_local.evaluations and remote.evaluations["cache_hits"] == 0
+
+
+@pytest.mark.slow
+def test_interrupted_calibration_resumes_from_the_cache(config, small_table, small_local, tmp_path):
+    cache = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "gear_vibration", "calibrate", str(small_table), "--starts", "4",
+           "--max-iterations", "6", "--workers", "1", "--cache", str(cache), "-o", str(tmp_path / "c.yaml"), "-q"]
+    for f in SMALL_FITS:
+        cmd += ["--fit", f]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and len(list(cache.glob("*.json"))) < 12 and proc.poll() is None:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.communicate()
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the run and its workers, at once, as a power cut would
+        proc.wait()
+    done = len(list(cache.glob("*.json")))
+    total = small_local.evaluations["computed"]
+    assert 12 <= done < total
+    resumed = _small(config, small_table, workers=2, cache_dir=cache)
+    assert resumed.evaluations["cache_hits"] == done
+    assert resumed.evaluations["computed"] == total - done
+    assert resumed.estimate == small_local.estimate
