@@ -49,12 +49,14 @@ def main() -> None:
         table[c] *= 1 + 0.02 * rng.standard_normal(len(table))
     meas = measurements_from_table(table, "synthetic rig")
     params = cal.parse_fits(FITS, cfg, raw)
+    load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     result = cal.calibrate(cfg, params, meas, workers=args.workers, cache_dir=cache, progress=False)
     elapsed = time.perf_counter() - t0
     e, it = result.evaluations, result.iterations
     print(f"calibration of {len(params)} parameters on {len(POINTS)} points x {len(COLUMNS)} columns, "
-          f"{args.workers} workers on {os.cpu_count()} cores: {elapsed:.1f} s")
+          f"{args.workers} workers on {os.cpu_count()} cores: {elapsed:.1f} s "
+          f"(load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end)")
     print(f"model evaluations (steady-state points): {e['computed']} simulated ({e['cache_hits']} cached); "
           f"screening {result.screening['points']} starts; least_squares {it['nfev']} residual and "
           f"{it['njev']} Jacobian evaluations; {e['computed'] / elapsed:.2f} points/s")

@@ -166,15 +166,19 @@ def test_signal_statistics_match_closed_forms():
 
 
 # -- recordings ---------------------------------------------------------------------------
-def write_rig_recording(path, segments, *, block=0.002, rate=200.0, ramp=0.15, scalar_topic=None):
-    """A rosbag2 MCAP as the rig would record it: /rig/speed (r/min), /rig/torque (N m) as
-    Float64 at ``rate`` Hz, and /rig/measured (MeshPredictionBlock: mesh force and DTE
-    blocks with their sample period) while each segment holds.
+def write_rig_recording(path, segments, *, settle: float, margin: float = 0.02, rate: float = 200.0,
+                        ramp: float = 0.15, scalar_topic=None):
+    """A rosbag2 MCAP as the rig would record it: /rig/speed (r/min) and /rig/torque (N m)
+    as Float64 at ``rate`` Hz, and /rig/measured (MeshPredictionBlock: mesh force and DTE
+    blocks of one mesh period each, with their sample period) while each segment holds.
 
-    ``segments``: (speed r/min, torque N m, hold s, SimulationResult or None); between
-    segments speed and torque ramp linearly for ``ramp`` s. The steady record of each
-    simulation is repeated over the hold (it is periodic over its whole mesh or hunting
-    periods). ``scalar_topic``: also publish each segment's p2p force as a Float64 there.
+    ``segments``: (speed r/min, torque N m, SimulationResult or None); between segments
+    speed and torque ramp linearly for ``ramp`` s. Each hold lasts ``settle`` plus one
+    steady record of the simulation plus margins: during its first ``settle`` seconds the
+    signal is a transient (the record at 1.5 times its size), which the extraction must
+    drop; then the steady record, once, in whole mesh periods, so that the window's
+    statistics are those of the simulation's own record. ``scalar_topic``: also publish
+    each segment's p2p force as a Float64 there (a numeric field).
     """
     from gear_vibration_msgs.msg import MeshPredictionBlock
     from rclpy.serialization import serialize_message
@@ -191,34 +195,38 @@ def write_rig_recording(path, segments, *, block=0.002, rate=200.0, ramp=0.15, s
     t0 = 1_700_000_000 * 10**9
     now, prev = 0.0, None
 
-    def inputs(t, speed, torque):
-        ns = t0 + int(round(t * 1e9))
-        bag.write("/rig/speed", serialize_message(Float64(data=float(speed))), ns)
-        bag.write("/rig/torque", serialize_message(Float64(data=float(torque))), ns + 1000)
+    def ns(t, offset=0):
+        return t0 + int(round(t * 1e9)) + offset
 
-    for speed, torque, hold, sim in segments:
+    def inputs(t, speed, torque):
+        bag.write("/rig/speed", serialize_message(Float64(data=float(speed))), ns(t))
+        bag.write("/rig/torque", serialize_message(Float64(data=float(torque))), ns(t, 1000))
+
+    def blocks(sim, start, scale, duration, speed, torque):
+        dt = sim.time[1] - sim.time[0]
+        per_block = int(round(1.0 / (sim.mesh_frequency * dt)))  # one mesh period
+        n = sim.force.size if duration is None else min(int(duration / dt) // per_block * per_block, sim.force.size)
+        for b in range(0, n, per_block):
+            msg = MeshPredictionBlock(sample_period=float(dt), input_speed=speed * math.pi / 30,
+                                      input_torque=float(torque), mesh_force=(scale * sim.force[b:b + per_block]).tolist(),
+                                      dte=(scale * sim.dte[b:b + per_block]).tolist())
+            bag.write("/rig/measured", serialize_message(msg), ns(start + (b + per_block) * dt, 3000))  # when complete
+
+    for speed, torque, sim in segments:
         if prev is not None:
             for k in range(int(ramp * rate)):
                 a = k / (ramp * rate)
                 inputs(now + k / rate, prev[0] + a * (speed - prev[0]), prev[1] + a * (torque - prev[1]))
             now += ramp
+        record = sim.time[-1] + (sim.time[1] - sim.time[0]) if sim is not None else 0.2
+        hold = settle + 2 * margin + record + margin
         for k in range(int(hold * rate) + 1):
             inputs(now + k / rate, speed, torque)
             if scalar_topic and sim is not None and k % 20 == 0:
-                bag.write(scalar_topic, serialize_message(Float64(data=sim.summary["p2p_force"])),
-                          t0 + int(round((now + k / rate) * 1e9)) + 2000)
+                bag.write(scalar_topic, serialize_message(Float64(data=sim.summary["p2p_force"])), ns(now + k / rate, 2000))
         if sim is not None:
-            dt = sim.time[1] - sim.time[0]
-            per_block = max(int(round(block / dt)), 1)
-            n_total = int(hold / dt)
-            reps = np.resize(np.arange(sim.force.size), n_total)  # the periodic record, repeated
-            for start in range(0, n_total - per_block + 1, per_block):
-                idx = reps[start:start + per_block]
-                msg = MeshPredictionBlock(sample_period=float(dt), input_speed=speed * math.pi / 30,
-                                          input_torque=float(torque), mesh_force=sim.force[idx].tolist(),
-                                          dte=sim.dte[idx].tolist())
-                end = now + (start + per_block) * dt  # published when the block is complete
-                bag.write("/rig/measured", serialize_message(msg), t0 + int(round(end * 1e9)) + 3000)
+            blocks(sim, now, 1.5, settle - margin, speed, torque)
+            blocks(sim, now + settle + margin, 1.0, None, speed, torque)
         now += hold
         prev = (speed, torque)
     bag.close()
@@ -233,27 +241,26 @@ def test_steady_windows_of_a_recording(config, tmp_path):
 
     cfg = with_changes(config, {"gear_pair.eccentricity": (0.0, 0.0)})  # short records
     pair = GearPair.from_config(cfg, "none")
-    segments = []
-    for speed, torque in ((1500.0, 1000.0), (3000.0, 2500.0)):
-        segments.append((speed, torque, 0.4, simulate(pair, speed * RPM, torque)))
-    bag = write_rig_recording(tmp_path / "rig.mcap", [(800.0, 500.0, 0.3, None)] + segments,
+    segments = [(speed, torque, simulate(pair, speed * RPM, torque)) for speed, torque in ((1500.0, 1000.0), (3000.0, 2500.0))]
+    bag = write_rig_recording(tmp_path / "rig.mcap", [(800.0, 500.0, None)] + segments, settle=0.1,
                               scalar_topic="/rig/p2p_force")
     table = extract_steady_windows(
         bag, speed="/rig/speed", torque="/rig/torque", z1=35, sample_period="sample_period", settle=0.1,
-        min_duration=0.2, measures=[Measure.parse(s) for s in (
+        min_duration=0.05, measures=[Measure.parse(s) for s in (
             "p2p_force_n=/rig/measured:mesh_force", "dte_rms_m=/rig/measured:dte", "order1_n=/rig/measured:mesh_force",
             "mean_force_n=/rig/p2p_force@mean")])
     assert list(table["speed_rpm"]) == [800.0, 1500.0, 3000.0] and list(table["torque_nm"]) == [500.0, 1000.0, 2500.0]
     assert np.isnan(table.loc[0, "p2p_force_n"])  # no signal in the first window
     from gear_vibration.analysis.spectrum import mesh_order_amplitudes
 
-    for row, (_, _, _, sim) in zip(table.iloc[1:].itertuples(), segments):
+    for row, (_, _, sim) in zip(table.iloc[1:].itertuples(), segments):
+        # the transient (1.5 x) dropped, the steady record whole: the simulation's own figures
         assert row.p2p_force_n == pytest.approx(sim.summary["p2p_force"], rel=1e-12)
-        assert row.dte_rms_m == pytest.approx(sim.summary["dte_rms"], rel=1e-3)
+        assert row.dte_rms_m == pytest.approx(sim.summary["dte_rms"], rel=1e-9)
         order1 = mesh_order_amplitudes(sim.force, sim.time[1] - sim.time[0], sim.mesh_frequency, 1)[0]
-        assert row.order1_n == pytest.approx(order1, rel=1e-3)
+        assert row.order1_n == pytest.approx(order1, rel=1e-9)
         assert row.mean_force_n == sim.summary["p2p_force"]  # the numeric field, averaged
-        assert row.t_end_s - row.t_start_s >= 0.2
+        assert row.t_end_s - row.t_start_s >= sim.time[-1]
     m = measurements_from_table(table, "rig")  # a valid measurement table as written
     assert m.columns == ["p2p_force_n", "dte_rms_m", "order1_n", "mean_force_n"]
 
@@ -317,7 +324,7 @@ def test_calibrated_config_and_report(config, synthetic, tmp_path):
 
 
 @pytest.mark.slow
-def test_recovery_from_a_recording(config, synthetic, tmp_path, capsys):
+def test_recovery_from_a_recording(config, synthetic, runner, tmp_path, capsys):
     """The rig's recording (speed, torque, mesh force and DTE blocks of the perturbed pair)
     through the CLI: the extracted table gives the table's estimates within their intervals."""
     from gear_vibration.simulation.steady_state import simulate
@@ -325,14 +332,11 @@ def test_recovery_from_a_recording(config, synthetic, tmp_path, capsys):
 
     pair = GearPair.from_config(truth_config(config), "none")
     settle = 0.1
-    segments = []
-    for s, t in OPERATING_POINTS:
-        sim = simulate(pair, s * RPM, t)
-        segments.append((s, t, settle + 1.25 * sim.time[-1] + 0.05, sim))
-    bag = write_rig_recording(tmp_path / "rig.mcap", segments)
+    segments = [(s, t, simulate(pair, s * RPM, t)) for s, t in OPERATING_POINTS]
+    bag = write_rig_recording(tmp_path / "rig.mcap", segments, settle=settle)
     measures = [f"{c}=/rig/measured:{'dte' if c.startswith('dte') else 'mesh_force'}" for c in COLUMNS]
     args = [tmp_path / "windows.csv", "--bag", bag, "--sample-period", "sample_period", "--settle", settle,
-            "--min-window", 0.1, "-o", tmp_path / "calibrated.yaml", "--cache", tmp_path.parent / "cache", "-q"]
+            "--min-window", 0.05, "-o", tmp_path / "calibrated.yaml", "--cache", runner.cache, "-q"]
     for m in measures:
         args += ["--measure", m]
     for f in FITS:

@@ -14,7 +14,11 @@
   |measured|. A point whose simulation diverges scores :data:`FAILED_RESIDUAL`.
 * **Fit**: ``scipy.optimize.least_squares`` (trust region reflective, bounded) in scaled
   coordinates: log(value) for bounds > 0, (value - LO)/(HI - LO) otherwise, so that a step
-  means the same for a stiffness of 1e9 N/m and a damping ratio of 0.07. Every prediction
+  means the same for a stiffness of 1e9 N/m and a damping ratio of 0.07. It starts from
+  the best of the initial configuration and ``starts`` scrambled Sobol points of the
+  bounds (one batch): the response is resonant, and a model resonance matched to the
+  wrong measured peak is a local minimum that a start from the defaults often falls into
+  (face width x 1.4 and bearing stiffness x 3 from the defaults do). Every prediction
   is the sweep's steady-state point (:func:`gear_vibration.study.sweep.run_point`) on Dask
   through the sweep's :class:`~gear_vibration.study.sweep.PointRunner`: the same per-point
   JSON cache (an interrupted calibration, rerun, follows the same deterministic path and
@@ -361,7 +365,7 @@ class CalibrationResult:
         for j, p in enumerate(self.params):
             lo, hi = self.interval[j]
             rows.append({
-                "parameter": p.name, "unit": p.unit or "SI", "scaling": "log" if p.log else "linear",
+                "parameter": p.name, "unit": p.unit, "scaling": "log" if p.log else "linear",
                 "lower_bound": p.display(p.lower), "upper_bound": p.display(p.upper),
                 "initial": p.display(self.initial[j]), "estimate": p.display(self.estimate[j]),
                 "ci95_low": p.display(lo), "ci95_high": p.display(hi),
@@ -394,8 +398,6 @@ class CalibrationResult:
 
     def point_table(self):
         """Per point and column: measured, predicted before and after, weighted residual after."""
-        import pandas as pd
-
         df = self.measurements.points.copy()
         for j, c in enumerate(self.measurements.columns):
             df[c] = self.measurements.values[:, j]
@@ -591,7 +593,8 @@ def write_config(result: CalibrationResult, raw: dict, path: Path, source: str) 
     for row in result.parameter_table():
         flag = "" if row["identifiable"] else "  NOT IDENTIFIABLE"
         flag += f"  AT {row['at_bound'].upper()} BOUND" if row["at_bound"] else ""
-        lines.append(f"#   {row['parameter']} = {row['estimate']:.6g} {row['unit']} "
+        unit = f" {row['unit']}" if row["unit"] else ""
+        lines.append(f"#   {row['parameter']} = {row['estimate']:.6g}{unit} "
                      f"[{row['ci95_low']:.4g}, {row['ci95_high']:.4g}]{flag}")
     lines.append("# Every other value is the input configuration's. Pairs are [gear 1, gear 2].")
     text = "\n".join(lines) + "\n" + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=120)
@@ -774,7 +777,8 @@ def _run(args) -> int:
     for row in result.parameter_table():
         flags = ("" if row["identifiable"] else "  NOT IDENTIFIABLE") + \
                 (f"  at {row['at_bound']} bound" if row["at_bound"] else "")
-        print(f"  {row['parameter']} = {row['estimate']:.5g} {row['unit']}  95 % [{row['ci95_low']:.4g}, "
+        unit = f" {row['unit']}" if row["unit"] else ""
+        print(f"  {row['parameter']} = {row['estimate']:.5g}{unit}  95 % [{row['ci95_low']:.4g}, "
               f"{row['ci95_high']:.4g}]{flags}")
     for w in result.warnings:
         print(f"warning: {w}")

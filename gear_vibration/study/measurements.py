@@ -233,7 +233,7 @@ def extract_steady_windows(bag, *, speed: str, torque: str, measures: list[Measu
     (rpm or rad/s) and ``torque_unit`` (N*m or kN*m). A window holds while every speed and
     torque sample stays within ``tolerance`` (relative; at least 1 r/min and 1 N m) of the
     window's first one; its first ``settle`` seconds are dropped and what remains must last
-    ``min_duration`` seconds. ``sample_period``: of the array signals, seconds or the name
+    ``min_duration`` seconds. The operating point is the median speed and torque over it. ``sample_period``: of the array signals, seconds or the name
     of a numeric field of the same message (e.g. ``sample_period``). ``z1``: pinion teeth,
     for the mesh orders (f_mesh = z1 n / 60). Times are log (receive) times; an array message
     belongs to the window its log time falls in.
@@ -305,8 +305,8 @@ def extract_steady_windows(bag, *, speed: str, torque: str, measures: list[Measu
         a += settle
         if b - a < min_duration:
             continue
-        sp = _mean_between(inputs["speed"], a, b)
-        tq = _mean_between(inputs["torque"], a, b)
+        sp = _median_between(inputs["speed"], a, b)
+        tq = _median_between(inputs["torque"], a, b)
         row = {"relief": relief, "speed_rpm": sp, "torque_nm": tq}
         f_mesh = z1 * sp / 60.0
         for m in measures:
@@ -370,8 +370,10 @@ def _steady_intervals(speed, torque, tolerance: float):
         yield start, last
 
 
-def _mean_between(series, a: float, b: float) -> float:
+def _median_between(series, a: float, b: float) -> float:
+    # the median: the first samples of the next ramp that are still within the tolerance
+    # band belong to the window but must not pull its operating point
     t = np.asarray(series[0])
     v = np.asarray(series[1])
     inside = (t >= a) & (t <= b)
-    return float(np.mean(v[inside])) if inside.any() else float("nan")
+    return float(np.median(v[inside])) if inside.any() else float("nan")
