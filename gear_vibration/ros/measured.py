@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass
 
 from ..errors import UserError
-from ..io.bag import BagError
+from ..io.bag import BagError, field_object
 from ..twin.residual import MeasuredBlock, measured_block
 
 _PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
@@ -32,21 +32,6 @@ def message_type(name: str, what: str = "message type"):
     except (ImportError, AttributeError):
         raise UserError(f"{what} {name!r}: not found (allowed: a message type whose package is built "
                          f"and sourced)") from None
-
-
-def field_object(msg, path: str):
-    """The object at a field path such as ``data``, ``wrench.force.x`` or ``channels[0].values``."""
-    value = msg
-    for part in path.split("."):
-        m = _PART.fullmatch(part)
-        if not m:
-            raise BagError(f"cannot read field path {path!r}")
-        if not hasattr(value, m.group(1)):
-            raise BagError(f"no field {m.group(1)!r} in {path!r}")
-        value = getattr(value, m.group(1))
-        for idx in re.findall(r"\[(\d+)\]", m.group(2)):
-            value = value[int(idx)]
-    return value
 
 
 def _stamp(msg) -> float | None:

@@ -8,8 +8,10 @@ length), so an interrupted sweep resumes where it stopped and a repeated one is 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -92,6 +94,76 @@ def torque_points(reliefs, start: float, stop: float, step: float, speed: float)
     return [Point(r, float(speed), float(t)) for r in reliefs for t in torques]
 
 
+class PointRunner:
+    """Runs (configuration JSON, point) pairs on Dask through the per-point JSON cache.
+
+    One cluster serves every batch until :meth:`close` (a sweep runs one batch; a
+    calibration one per model evaluation). Where: ``cluster`` (gear_vibration.cluster: local,
+    tcp:// or tls://) or a ``scheduler`` address; default: a local cluster, started at the
+    first point not in the cache, of ``workers`` single-threaded worker processes, one per
+    core (numba's kernel is serial). ``hits`` and
+    ``computed`` count the points read from the cache and run.
+    """
+
+    def __init__(self, *, scheduler: str | None = None, cache_dir: Path | None = None, workers: int | None = None,
+                 cluster: ClusterOptions | None = None):
+        self.cluster = cluster or ClusterOptions(scheduler=scheduler, workers=workers)
+        self.cache = Path(cache_dir) if cache_dir else None
+        if self.cache:
+            self.cache.mkdir(parents=True, exist_ok=True)
+        self.hits = 0
+        self.computed = 0
+        self._client = None
+        self._connection = contextlib.ExitStack()
+
+    def _connect(self):
+        if self._client is None:
+            self._client = self._connection.enter_context(dask_client(self.cluster))
+        return self._client
+
+    def run(self, tasks: list[tuple[str, Point]], bar=None) -> list[dict]:
+        """Rows of ``tasks`` in their order; ``bar`` (tqdm) advances by one per point."""
+        from dask.distributed import as_completed
+
+        rows: dict[int, dict] = {}
+        todo = []
+        for i, (config, p) in enumerate(tasks):
+            f = self.cache / f"{_key(config, p)}.json" if self.cache else None
+            if f is not None and f.exists():
+                rows[i] = json.loads(f.read_text())
+            else:
+                todo.append(i)
+        self.hits += len(rows)
+        if bar is not None and rows:
+            bar.update(len(rows))
+        if todo:
+            client = self._connect()
+            futures = {client.submit(run_point, *tasks[i], pure=False): i for i in todo}
+            for fut in as_completed(futures):
+                i = futures[fut]
+                rows[i] = row = fut.result()
+                if self.cache:
+                    # write then rename: a killed run leaves whole files only
+                    f = self.cache / f"{_key(*tasks[i])}.json"
+                    tmp = f.with_suffix(".tmp")
+                    tmp.write_text(json.dumps(row))
+                    os.replace(tmp, f)
+                self.computed += 1
+                if bar is not None:
+                    bar.update(1)
+        return [rows[i] for i in range(len(tasks))]
+
+    def close(self) -> None:
+        self._connection.close()
+        self._client = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_dir: Path | None = None,
               workers: int | None = None, progress: bool = True, cluster: ClusterOptions | None = None) -> pd.DataFrame:
     """Run ``points`` (cached ones are read back), return one row per point in their order.
@@ -109,10 +181,7 @@ def run_tasks(tasks: list, *, scheduler: str | None = None, cache_dir: Path | No
               cluster: ClusterOptions | None = None) -> pd.DataFrame:
     """Run (configuration, point) tasks on one Dask cluster, cached like :func:`run_sweep`:
     a sweep over several configurations (the sensitivity study) in one go."""
-    from dask.distributed import as_completed
     from tqdm import tqdm
-
-    cluster = cluster or ClusterOptions(scheduler=scheduler, workers=workers)
 
     configs = {}
     jobs = []
@@ -121,27 +190,7 @@ def run_tasks(tasks: list, *, scheduler: str | None = None, cache_dir: Path | No
         if key not in configs:
             configs[key] = config_json(cfg)
         jobs.append((configs[key], p))
-    cache = Path(cache_dir) if cache_dir else None
-    if cache:
-        cache.mkdir(parents=True, exist_ok=True)
-    rows: dict[int, dict] = {}
-    todo = []
-    for i, (config, p) in enumerate(jobs):
-        f = cache / f"{_key(config, p)}.json" if cache else None
-        if f is not None and f.exists():
-            rows[i] = json.loads(f.read_text())
-        else:
-            todo.append(i)
-    bar = tqdm(total=len(jobs), initial=len(rows), desc=desc, unit="pt", disable=not progress)
-    if todo:
-        with dask_client(cluster) as client:
-            futures = {client.submit(run_point, *jobs[i], pure=False): i for i in todo}
-            for fut in as_completed(futures):
-                i = futures[fut]
-                row = fut.result()
-                rows[i] = row
-                if cache:
-                    (cache / f"{_key(*jobs[i])}.json").write_text(json.dumps(row))
-                bar.update(1)
-    bar.close()
-    return pd.DataFrame([rows[i] for i in range(len(jobs))], columns=COLUMNS)
+    with PointRunner(scheduler=scheduler, cache_dir=cache_dir, workers=workers, cluster=cluster) as runner, \
+            tqdm(total=len(jobs), desc=desc, unit="pt", disable=not progress) as bar:
+        rows = runner.run(jobs, bar)
+    return pd.DataFrame(rows, columns=COLUMNS)
