@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import UserError
 from .sweep import COLUMNS
 
 POINT_COLUMNS = ("relief", "speed_rpm", "torque_nm")
