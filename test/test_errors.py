@@ -228,7 +228,8 @@ def test_node_refuses_bad_parameters_in_one_line(tmp_path):
         ("joint_index:=1.5", "parameter joint_index = 1.5: allowed a whole number"),
         ("gap:=wait", "parameter gap = 'wait': allowed hold or restart"),
         ("relief:=medium", "relief design 'medium' is not defined"),
-        (f"mcap_path:={tmp_path}", f"parameter mcap_path = '{tmp_path}' is a folder"),
+        # a folder is a bag folder's name: refused when it holds anything (rosbag2 refuses it too)
+        (f"mcap_path:={tmp_path}", f"parameter mcap_path = '{tmp_path}': bag folder {tmp_path} already exists and is not empty"),
         ("mcap_path:=/proc/none/twin.mcap", "parameter mcap_path = '/proc/none/twin.mcap': cannot create its folder"),
         (f"rrd_path:={DEFAULT_CONFIG}", "rrd_path"),
     ]

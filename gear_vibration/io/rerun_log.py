@@ -215,6 +215,8 @@ class RerunLog:
                  pair=None, n_orders: int = 5, flush_span: float = 1.0):
         self.rec = rr.RecordingStream(application_id)
         self.pair = pair
+        if pair is not None:  # compile the contact drawing now, not on the node's first block
+            contact_pairs(pair, 0.0, 1.0)
         self.flush_span_ns = int(flush_span * 1e9)
         self._buffers: dict[str, _Buffer] = {}
         self._first_buffered = None

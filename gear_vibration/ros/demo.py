@@ -29,14 +29,13 @@ from ..config import load_config
 from ..twin.settings import node_parameters
 from ..units import RPM
 
-ROOT = Path(__file__).resolve().parents[2]
 # s the node may lag with --measured (two real-time kernels on one host) before it skips ahead;
 # the demo waits as long after the rig stops
 LATE_NODE_LAG = 10.0
 
 
 def _spawn(args, env, log):
-    return subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], env=env, cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], env=env,
                             stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -104,7 +103,8 @@ def main(argv=None) -> int:
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         p.error(f"argument --out: {args.out} is a file: allowed a folder")
 
-    out = args.out or ROOT / "results" / f"demo-{datetime.now():%Y%m%d-%H%M%S}"
+    # results/ of the working directory (the checkout for README's command; never the package)
+    out = (args.out or Path("results") / f"demo-{datetime.now():%Y%m%d-%H%M%S}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     mcap, rrd = out / "twin.mcap", out / "twin.rrd"
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(100, 200)), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",

@@ -84,7 +84,10 @@ def _truth_sensor(args):
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # ROS arguments (``ros2 run gear_vibration rig ... --ros-args -r __ns:=/rig2``) go to rclpy
+    ros_args = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
+    args = build_parser().parse_args(argv[:len(argv) - len(ros_args)])
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import JointState
@@ -99,7 +102,7 @@ def main(argv=None) -> int:
         except (ConfigError, ValueError) as exc:
             print(f"gear-vibration rig: {exc}", file=sys.stderr)
             return 2
-    rclpy.init()
+    rclpy.init(args=["gear_vibration_rig", *ros_args])
     node = rclpy.create_node("gear_vibration_rig")
     rng = np.random.default_rng(1 if args.seed is None else args.seed)
     if args.joint_state:

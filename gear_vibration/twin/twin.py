@@ -85,8 +85,11 @@ class OnlineTwin:
         # room for a batch of blocks beyond the window (advance_many, summary_at)
         self._window = deque(maxlen=self._window_blocks + 256)
         self._poison = False
-        # load (or compile) the kernel now, not on the first real-time block
+        # Load (or compile) now, not on the first real-time input, what the twin runs: the
+        # kernel, and the mesh evaluation of the static equilibrium it joins the machine at
+        # (a compile holds the GIL for seconds: a node's callbacks would stall and drop inputs).
         Stepper(pair, initial_torque).step(self.stride, 0.0, initial_torque, self.stride, resync=self.steps)
+        pair.static_state(1000.0, 0.0)
 
     def start(self, speed: float, torque: float) -> None:
         """Join a machine already running at ``speed`` (rad/s) and ``torque`` (N m): static
@@ -138,7 +141,7 @@ class OnlineTwin:
         for plan in plans:
             if plan.join is not None:
                 self.start(*plan.join)
-            self.stepper.angle = (self.stepper.angle + 0.5 * (self.speed + plan.speed) * self.block_duration) % wrap
+            self.stepper.angle = float(ramp_angles(self.stepper.angle, [self.speed, plan.speed], self.block_duration, wrap)[0])
             self.speed, self.torque = plan.speed, plan.torque
             self.time += self.block_duration
             self.stepper.time += self.block_duration
@@ -177,7 +180,7 @@ class OnlineTwin:
             return [self.advance(w, t) for w, t in zip(speeds, torques)]
         per = self.steps // self.stride
         # nominal angle at each block's end: the kernel's speed ramps linearly over a block
-        angles = (saved[1] + np.cumsum(knots_w[:-1] + knots_w[1:]) * 0.5 * self.block_duration) % self.pair.params[lay.WRAP1]
+        angles = ramp_angles(saved[1], knots_w, self.block_duration, self.pair.params[lay.WRAP1])
         blocks = []
         for j in range(k):
             rows = result.rows[j * per:(j + 1) * per]
@@ -258,6 +261,14 @@ class OnlineTwin:
             "channel_orders": channel_orders({k: v for k, v in channels.items() if k != "force"},
                                              self.sample_period, f_mesh, self.n_orders),
         }
+
+
+def ramp_angles(angle: float, knots, block_duration: float, wrap: float) -> np.ndarray:
+    """Gear 1's nominal angle (rad, mod ``wrap``) at each block's end, from ``angle`` at the
+    first knot, the speed (rad/s) ramping linearly between ``knots`` over ``block_duration`` s
+    each, as the kernel integrates it."""
+    knots = np.asarray(knots, dtype=np.float64)
+    return (angle + np.cumsum(knots[:-1] + knots[1:]) * 0.5 * block_duration) % wrap
 
 
 def build_twin(pair: GearPair, settings: TwinSettings) -> tuple[OnlineTwin, Timeline]:
