@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from gear_vibration.core import layout as lay
-from gear_vibration.core.kernel import derivatives, nominal_rotation
 from gear_vibration.model.modal import modal_analysis
 from gear_vibration.model.gear_pair import GearPair, with_changes
 from gear_vibration.simulation.steady_state import simulate
 from gear_vibration.simulation.stepper import Stepper
 from gear_vibration.units import RPM
+from support.kernel import evaluate
 
 TORQUE = 2500.0
 
@@ -23,16 +23,9 @@ def no_ecc(config):
 
 def _jacobian(pair, y0, angle, speed, torque):
     """Central finite-difference Jacobian of the kernel's right-hand side at y0."""
-    p, table = pair.params, pair.table.values
-    rot = np.empty(4)
-    nominal_rotation(angle, p, rot)
-    scratch = [np.empty(4), np.empty(4), np.empty(4)]
-    mesh = np.empty(lay.NMESH)
 
     def f(y):
-        d = np.empty(lay.NSTATE)
-        derivatives(y, angle, rot, speed, 0.0, torque, p, table, *scratch, d, mesh)
-        return d
+        return evaluate(pair, y, angle, speed, torque)[0]
 
     J = np.empty((lay.NSTATE, lay.NSTATE))
     scale = np.concatenate([np.full(10, 1e-9), np.full(10, 1e-6)])

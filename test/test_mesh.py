@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gear_vibration.core import layout as lay
-from gear_vibration.core.kernel import derivatives, nominal_rotation
+from support.kernel import evaluate
 from gear_vibration.model.gear_pair import GearPair, with_changes
 
 
@@ -63,12 +63,7 @@ def mesh_state(pair, u, deflection):
     backlash = p[lay.BACKLASH] + (p[lay.RB1] + p[lay.RB2]) * (
         math.tan(pair.geometry.working_pressure_angle) - pair.geometry.working_pressure_angle - p[lay.INV_ALPHA_T])
     y[lay.TZ1] = (backlash + deflection) / p[lay.RB1]
-    mesh = np.empty(lay.NMESH)
-    rot = np.empty(4)
-    nominal_rotation(angle, p, rot)
-    derivatives(y, angle, rot, 0.0, 0.0, 0.0, p, pair.table.values, np.empty(4), np.empty(4), np.empty(4),
-                np.empty(lay.NSTATE), mesh)
-    return mesh
+    return evaluate(pair, y, angle)[1]
 
 
 @pytest.fixture(scope="module")
@@ -134,13 +129,9 @@ def test_back_side_contact_is_reported_negative(designs):
     # a DTE beyond -b~ presses the back flanks: negative force, negative case
     y = np.zeros(lay.NSTATE)
     y[lay.TZ1] = -(backlash + 30e-6) / p[lay.RB1]
-    out = np.empty(lay.NMESH)
-    rot = np.empty(4)
     # the back flanks have their own phase (README, "Back flanks"): put their newest pair at u
     angle = p[lay.BACK_PHASE] + (pair.geometry.working_pressure_angle - p[lay.ALPHA_T]) - u
-    nominal_rotation(angle, p, rot)
-    derivatives(y, angle, rot, 0.0, 0.0, 0.0, p, pair.table.values, np.empty(4), np.empty(4), np.empty(4),
-                np.empty(lay.NSTATE), out)
+    out = evaluate(pair, y, angle)[1]
     assert out[lay.OUT_CASE] == -1
     assert out[lay.OUT_FORCE] == pytest.approx(-out[lay.OUT_STIFFNESS] * 30e-6, rel=1e-9)
     # inside the dead zone: separation, zero force
