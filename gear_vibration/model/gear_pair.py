@@ -45,8 +45,13 @@ def with_changes(cfg: StudyConfig, changes: dict) -> StudyConfig:
 
 
 @lru_cache(maxsize=16)
+def _cached_geometry(gear_pair) -> GearGeometry:
+    return GearGeometry.from_config(gear_pair)
+
+
+@lru_cache(maxsize=16)
 def _cached_table(gear_pair, points: int) -> StiffnessTable:
-    return tabulate_pair_stiffness(GearGeometry.from_config(gear_pair), gear_pair, points)
+    return tabulate_pair_stiffness(_cached_geometry(gear_pair), gear_pair, points)
 
 
 @dataclass(frozen=True)
@@ -79,15 +84,16 @@ class GearPair:
         """
         cfg = cfg or load_config()
         gp = cfg.gear_pair
-        geo = GearGeometry.from_config(gp)
+        geo = _cached_geometry(gp)  # one geometry per gear pair, shared with its stiffness table
         table = _cached_table(gp, cfg.solver.stiffness_table_points)
         rel = cfg.relief(relief)
         params = _pack(cfg, geo, table, rel, constant_stiffness)
-        pair = cls(cfg, relief, geo, table, params, dt=0.0)
-        _pack_damping_table(pair)
-        dt = cfg.solver.time_step if cfg.solver.time_step != "auto" else pair.auto_time_step()
-        object.__setattr__(pair, "dt", float(dt))
-        return pair
+        # The pair before its time step: its modes and loaded stiffness choose the step and
+        # the damping table (which fills its params), then the finished pair is a copy.
+        mesh_model = cls(cfg, relief, geo, table, params, dt=math.nan)
+        _pack_damping_table(mesh_model)
+        dt = cfg.solver.time_step if cfg.solver.time_step != "auto" else auto_time_step(mesh_model)
+        return dataclasses.replace(mesh_model, dt=float(dt))
 
     def with_tooth_stiffness(self, factors: dict[int, float]) -> "GearPair":
         """This pair with seeded tooth faults: ``{tooth of gear 1: stiffness factor}``.
@@ -189,19 +195,6 @@ class GearPair:
         y = self.static_state(load * self.geometry.rb1, angle1)
         mesh = _evaluate(y, angle1, load * self.geometry.rb1, self.params, self.table.values)
         return mesh[lay.OUT_STIFFNESS]
-
-    def auto_time_step(self) -> float:
-        """RK4 step (s): the finer of two resolutions (README, choice of the time step).
-
-        ``steps_per_highest_period`` steps per period of the highest linearized natural
-        frequency, and ``steps_per_mesh_period`` steps per mesh period at ``max_speed``.
-        """
-        from .modal import modal_analysis  # modal builds on this module
-
-        s = self.config.solver
-        f_high = modal_analysis(self).frequencies.max()
-        mesh_period = 2.0 * math.pi / (s.max_speed * self.geometry.z1)
-        return min(1.0 / (f_high * s.steps_per_highest_period), mesh_period / s.steps_per_mesh_period)
 
     def mesh_outputs(self, state: np.ndarray, angle1: float = 0.0) -> np.ndarray:
         """Mesh outputs (layout.OUT_*) of a state (20,) at gear 1 nominal angle ``angle1`` (rad), at rest."""
@@ -325,6 +318,20 @@ def _pack_damping_table(pair: GearPair) -> None:
     p[lay.INV_DAMPING_TORQUE_STEP] = 1.0 / step
     for i in range(lay.N_DAMPING):
         p[lay.DAMPING_TABLE + i] = pair.mesh_damping_coefficient(pair.mean_loaded_stiffness(i * step))
+
+
+def auto_time_step(pair: GearPair) -> float:
+    """RK4 step (s) for ``pair``: the finer of two resolutions (README, choice of the time step).
+
+    ``steps_per_highest_period`` steps per period of the highest linearized natural
+    frequency, and ``steps_per_mesh_period`` steps per mesh period at ``max_speed``.
+    """
+    from .modal import modal_analysis  # modal builds on this module
+
+    s = pair.config.solver
+    f_high = modal_analysis(pair).frequencies.max()
+    mesh_period = 2.0 * math.pi / (s.max_speed * pair.geometry.z1)
+    return min(1.0 / (f_high * s.steps_per_highest_period), mesh_period / s.steps_per_mesh_period)
 
 
 def _evaluate(y, angle1, torque1, params, table) -> np.ndarray:
