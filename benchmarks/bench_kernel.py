@@ -71,7 +71,7 @@ def _child(tree: Path | None, n_steps: int, repeats: int, env: dict | None = Non
 def compare_with(rev: str, rounds: int, n_steps: int) -> None:
     root = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory(prefix="bench-baseline-") as tmp:
-        archive = subprocess.run(["git", "-C", str(root), "archive", rev, "gear_vibration", "config"],
+        archive = subprocess.run(["git", "-C", str(root), "archive", rev, "gear_vibration", "config", "package.xml", "setup.py"],
                                  capture_output=True, check=True).stdout
         subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
         tree = Path(tmp)

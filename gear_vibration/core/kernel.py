@@ -281,6 +281,14 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, reli
     acceleration (rad/s^2); rot: see :func:`nominal_rotation` at angle1; torque1: input
     torque T1 (N m). k_pairs, relief, zone: scratch of MAX_PAIRS for the pairs in contact.
     """
+    _derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, relief, zone, dydt, mesh, True)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, relief, zone, dydt, mesh, record):
+    """:func:`derivatives`, compiled into each caller (a call passes some 60 words of array
+    descriptors: about a fifth of a step's instructions); ``record`` False skips filling
+    ``mesh`` (the inner RK4 stages, whose mesh values nobody reads)."""
     ratio = P[RATIO]
     e1, e2 = P[ECC1], P[ECC2]
 
@@ -300,22 +308,23 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, reli
     force, stiffness, case = _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs)
     sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads(y, P)
 
-    mesh[OUT_FORCE] = force
-    mesh[OUT_DTE] = dte
-    mesh[OUT_STIFFNESS] = stiffness
-    mesh[OUT_BACKLASH] = backlash
-    mesh[OUT_PRESSURE] = alpha
-    mesh[OUT_CENTER] = L
-    mesh[OUT_CASE] = case
-    mesh[OUT_DEFLECTION] = f
-    mesh[OUT_ATE] = P[RB1] * y[TZ1] + P[RB2] * y[TZ2]
-    mesh[OUT_BEARING_X1] = sx1
-    mesh[OUT_BEARING_Y1] = sy1
-    mesh[OUT_BEARING_X2] = sx2
-    mesh[OUT_BEARING_Y2] = sy2
-    mesh[MESH_PHASE] = phase
-    mesh[MESH_DIRECTION] = direction
-    mesh[MESH_ROLL_START] = roll_start
+    if record:
+        mesh[OUT_FORCE] = force
+        mesh[OUT_DTE] = dte
+        mesh[OUT_STIFFNESS] = stiffness
+        mesh[OUT_BACKLASH] = backlash
+        mesh[OUT_PRESSURE] = alpha
+        mesh[OUT_CENTER] = L
+        mesh[OUT_CASE] = case
+        mesh[OUT_DEFLECTION] = f
+        mesh[OUT_ATE] = P[RB1] * y[TZ1] + P[RB2] * y[TZ2]
+        mesh[OUT_BEARING_X1] = sx1
+        mesh[OUT_BEARING_Y1] = sy1
+        mesh[OUT_BEARING_X2] = sx2
+        mesh[OUT_BEARING_Y2] = sy2
+        mesh[MESH_PHASE] = phase
+        mesh[MESH_DIRECTION] = direction
+        mesh[MESH_ROLL_START] = roll_start
 
     # Generalized forces: mesh, input and load torques, supports, gyroscopic moments (§5).
     qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2 = _mesh_loads(
@@ -414,16 +423,25 @@ WORK_SIZE = WORK_ROT_END + 4                   # float64 scratch run_block needs
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
-def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, stage1, P, table, ws):
-    """One classical RK4 step of length h (s) from y (in place), stage1 = f(y) given.
+def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work):
+    """One classical RK4 step of length h (s) from y (in place), its first slope f(y) given
+    in work's WORK_STAGE1.
 
     Speed is linear from speed_a to speed_b (rad/s) over the step (so the nominal rotation is
-    its exact integral) and torque from torque_a to torque_b (N m). ``ws`` is scratch (see
-    run_block).
+    its exact integral) and torque from torque_a to torque_b (N m). ``work`` is run_block's
+    scratch: one array argument, not ten (call overhead), sliced here.
     """
-    k_pairs, relief, zone = ws[0], ws[1], ws[2]
-    stage2, stage3, stage4, trial, mesh = ws[3], ws[4], ws[5], ws[6], ws[7]
-    rot_mid, rot_end = ws[8], ws[9]
+    k_pairs = work[WORK_PAIR_K:WORK_PAIR_RELIEF]
+    relief = work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE]
+    zone = work[WORK_PAIR_ZONE:WORK_STAGE1]
+    stage1 = work[WORK_STAGE1:WORK_STAGE2]
+    stage2 = work[WORK_STAGE2:WORK_STAGE3]
+    stage3 = work[WORK_STAGE3:WORK_STAGE4]
+    stage4 = work[WORK_STAGE4:WORK_TRIAL]
+    trial = work[WORK_TRIAL:WORK_LAST]
+    mesh = work[WORK_MESH:WORK_ROT]
+    rot_mid = work[WORK_ROT_MID:WORK_ROT_END]
+    rot_end = work[WORK_ROT_END:WORK_SIZE]
     ratio = P[RATIO]
     accel = (speed_b - speed_a) / h
     speed_mid = 0.5 * (speed_a + speed_b)
@@ -432,20 +450,20 @@ def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, stage1, P, tabl
     advance_end = 0.5 * h * (speed_a + speed_b)
     _advance_rotation(rot, advance_mid, ratio, rot_mid)
     _advance_rotation(rot, advance_end, ratio, rot_end)
-    n = y.shape[0]
-    for i in range(n):
+    # the inner stages' mesh values are never read: record=False leaves ``mesh`` alone
+    for i in range(NSTATE):
         trial[i] = y[i] + 0.5 * h * stage1[i]
-    derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
-                stage2, mesh)
-    for i in range(n):
+    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
+                 stage2, mesh, False)
+    for i in range(NSTATE):
         trial[i] = y[i] + 0.5 * h * stage2[i]
-    derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
-                stage3, mesh)
-    for i in range(n):
+    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
+                 stage3, mesh, False)
+    for i in range(NSTATE):
         trial[i] = y[i] + h * stage3[i]
-    derivatives(trial, angle + advance_end, rot_end, speed_b, accel, torque_b, P, table, k_pairs, relief, zone,
-                stage4, mesh)
-    for i in range(n):
+    _derivatives(trial, angle + advance_end, rot_end, speed_b, accel, torque_b, P, table, k_pairs, relief, zone,
+                 stage4, mesh, False)
+    for i in range(NSTATE):
         y[i] += h / 6.0 * (stage1[i] + 2.0 * stage2[i] + 2.0 * stage3[i] + stage4[i])
     for i in range(4):
         rot[i] = rot_end[i]
@@ -546,8 +564,6 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     last = work[WORK_LAST:WORK_MESH]
     mesh = work[WORK_MESH:WORK_ROT]
     rot = work[WORK_ROT:WORK_ROT_MID]
-    ws = (k_pairs, relief, zone, work[WORK_STAGE2:WORK_STAGE3], work[WORK_STAGE3:WORK_STAGE4],
-          work[WORK_STAGE4:WORK_TRIAL], trial, mesh, work[WORK_ROT_MID:WORK_ROT_END], work[WORK_ROT_END:WORK_SIZE])
     wrap = P[WRAP1]
     inv_wrap = 1.0 / wrap
     n_knots = max(speed_knots.shape[0], torque_knots.shape[0])
@@ -559,6 +575,7 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     pending = False
     nominal_rotation(angle1, P, rot)
     seg_a, pos_a = 0, 0  # knot interval and steps into it, kept without integer division
+    to_resync, to_sample = resync, stride  # steps left until the next resync, the next sample
     for step in range(n_steps):
         seg_b, pos_b = (seg_a, pos_a + 1) if pos_a + 1 < spacing else (seg_a + 1, 0)
         speed_a = _knot(speed_knots, seg_a, pos_a, inv_spacing)
@@ -569,7 +586,7 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
         for i in range(NSTATE):
             last[i] = y[i]
         accel = (speed_b - speed_a) * inv_dt
-        derivatives(y, angle1, rot, speed_a, accel, torque_a, P, table, k_pairs, relief, zone, stage1, mesh)
+        _derivatives(y, angle1, rot, speed_a, accel, torque_a, P, table, k_pairs, relief, zone, stage1, mesh, True)
         if pending:
             for c in range(NOUT):
                 out[rows, c] = mesh[c]
@@ -578,14 +595,14 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
 
         split = _mesh_event_split(mesh, speed_a, speed_b, dt, P) if events else math.nan
         if math.isnan(split):
-            angle = _rk4(y, angle1, rot, speed_a, speed_b, torque_a, torque_b, dt, stage1, P, table, ws)
+            angle = _rk4(y, angle1, rot, speed_a, speed_b, torque_a, torque_b, dt, P, table, work)
         else:
             frac = split / dt
             speed_s = speed_a + (speed_b - speed_a) * frac
             torque_s = torque_a + (torque_b - torque_a) * frac
-            angle = _rk4(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, split, stage1, P, table, ws)
+            angle = _rk4(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, split, P, table, work)
             derivatives(y, angle, rot, speed_s, accel, torque_s, P, table, k_pairs, relief, zone, stage1, mesh)
-            angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, dt - split, stage1, P, table, ws)
+            angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, dt - split, P, table, work)
         _remove_rigid_rotation(y, P)
 
         if _blown_up(y, P):
@@ -594,12 +611,18 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             return STATUS_BLOWUP, step, rows, angle1
 
         angle1 = wrap_positive(angle, wrap, inv_wrap)
-        if (step + 1) % resync == 0 or angle1 != angle:
+        to_resync -= 1
+        if to_resync == 0 or angle1 != angle:
             nominal_rotation(angle1, P, rot)
+        if to_resync == 0:
+            to_resync = resync
 
         # A sample is due: the next step's first stage evaluates the mesh at this very state
         # (outputs do not depend on the input rates), so it is written from there.
-        pending = (step + 1) % stride == 0 and rows < out.shape[0]
+        to_sample -= 1
+        if to_sample == 0:
+            to_sample = stride
+            pending = rows < out.shape[0]
     if pending:
         derivatives(y, angle1, rot, speed_knots[-1], 0.0, torque_knots[-1], P, table, k_pairs, relief, zone, trial,
                     mesh)

@@ -1,0 +1,87 @@
+"""The faster kernel computes what the kernel at issue 14's start computed (issue 14, item 1).
+
+The baseline is rebuilt from git, not read from stored arrays: its ``gear_vibration`` and
+``config`` are exported from BASELINE_REV into a temporary folder, and the same scenario
+script (test/support/kernel_runs.py) runs once against that tree and once against this
+checkout, each in its own process. Stored arrays would only show that the kernel still
+matches numbers someone once saved; rebuilding shows it against the old source itself, for
+every scenario the script holds now. The revision is pinned (not ``main``): once this work
+is merged, ``main`` is the new kernel, and comparing it with itself could not fail.
+
+Tolerances (issue 14): states over 10 000 RK4 steps within 1e-12 of each component's range
+(a rounding-level difference: perturbing the start state by 1e-15 relative moves the
+states by up to ~1e-13 of their range over these runs, so rounding differences grow to
+about that; anything the physics changes is far larger), and steady-state summaries within
+1e-9 relative.
+"""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+RUNS = ROOT / "test" / "support" / "kernel_runs.py"
+BASELINE_REV = "edeacf252a447c6f55e732fd6e6f585c4550f4c5"  # main when issue 14's kernel work began
+STATE_TOLERANCE = 1e-12  # of each state component's (output channel's) largest magnitude
+SUMMARY_TOLERANCE = 1e-9  # relative
+
+
+def _record(tree: Path, out: Path) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               NUMBA_CACHE_DIR=str(out.parent / f"numba-{tree.name}"))
+    run = subprocess.run([sys.executable, str(RUNS), str(out)], cwd=tree, env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    data = dict(np.load(out))
+    assert str(data.pop("module")).startswith(str(tree.resolve())), "the run imported another gear_vibration"
+    return data
+
+
+@pytest.fixture(scope="module")
+def old_and_new(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("kernel-equivalence")
+    have = subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", f"{BASELINE_REV}^{{commit}}"],
+                          capture_output=True)
+    if have.returncode:
+        pytest.skip(f"git history with the baseline revision {BASELINE_REV[:12]} is not available")
+    baseline = tmp / "baseline"
+    baseline.mkdir()
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", BASELINE_REV, "gear_vibration", "config", "package.xml", "setup.py"],
+                             capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(baseline)], input=archive, check=True)
+    return _record(baseline, tmp / "old.npz"), _record(ROOT, tmp / "new.npz")
+
+
+def _worst_deviation(old: np.ndarray, new: np.ndarray) -> float:
+    """Largest |new - old| over each column's largest |old| (columns that stay 0 must stay 0)."""
+    assert old.shape == new.shape
+    scale = np.abs(old).max(axis=0)
+    scale = np.where(scale > 0.0, scale, 1.0)
+    return float((np.abs(new - old) / scale).max())
+
+
+@pytest.mark.slow
+def test_states_and_outputs_agree_over_10000_steps(old_and_new):
+    old, new = old_and_new
+    names = sorted(k for k in old if k.startswith("states_"))
+    assert len(names) >= 7 and set(names) == {k for k in new if k.startswith("states_")}
+    for name in names:
+        assert old[name].shape == (100, 20)
+        assert np.all(np.isfinite(old[name]))
+        assert _worst_deviation(old[name], new[name]) <= STATE_TOLERANCE, name
+        outputs = "outputs_" + name[len("states_"):]
+        assert old[outputs].shape[0] == 500
+        assert _worst_deviation(old[outputs], new[outputs]) <= STATE_TOLERANCE, outputs
+
+
+@pytest.mark.slow
+def test_steady_state_summaries_agree_at_1000_and_2500_rpm(old_and_new):
+    old, new = old_and_new
+    keys = sorted(k for k in old if k.startswith("summary_"))
+    assert any(k.startswith("summary_1000_") for k in keys) and any(k.startswith("summary_2500_") for k in keys)
+    assert keys == sorted(k for k in new if k.startswith("summary_"))
+    for key in keys:
+        assert abs(float(new[key]) - float(old[key])) <= SUMMARY_TOLERANCE * abs(float(old[key])), key
