@@ -177,20 +177,24 @@ def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, reli
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_damping(stiffness, torque1, P):
-    """Mesh damping coefficient c (N s/m) (MODEL.md §7.2, layout DAMPING_*).
-
-    Constant form: c_m = 2 zeta_m sqrt(kbar m_e) from the table over |T1| (linear between
-    its points, constant beyond its end); study form: xi sqrt(k~ m1 m2 / (m1 + m2)).
-    """
-    if P[DAMPING_FORM] == DAMPING_STUDY:
-        return P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
+def _constant_mesh_damping(torque1, P):
+    """Constant form's mesh damping coefficient c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at
+    input torque ``torque1`` (N m), from the table over |T1| (linear between its points,
+    constant beyond its end; MODEL.md §7.2, layout DAMPING_*)."""
     u = abs(torque1) * P[INV_DAMPING_TORQUE_STEP]
     if u >= N_DAMPING - 1:
         return P[DAMPING_TABLE + N_DAMPING - 1]
     i = int(u)
     w = u - i
     return P[DAMPING_TABLE + i] * (1.0 - w) + P[DAMPING_TABLE + i + 1] * w
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _torque_terms(torque1, accel1, P):
+    """What a stage needs of the input torque T1 (N m) and gear 1's acceleration (rad/s^2):
+    the load torque T2 (N m) and the constant form's mesh damping c_m (N s/m). Computed
+    once for the RK4 stages that share them, not in each."""
+    return load_torque(torque1, accel1, P), _constant_mesh_damping(torque1, P)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
@@ -205,9 +209,11 @@ def _flank_deflection(dte, ddte, backlash, dbacklash):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs):
+def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs):
     """Force law with load sharing (MODEL.md §4), flanks that only push (§7.1).
 
+    Mesh damping (MODEL.md §7.2, layout DAMPING_*): the constant form's ``constant_damping``
+    (N s/m, :func:`_torque_terms`), or the study form's xi sqrt(k~ m1 m2 / (m1 + m2)).
     Returns (F_m (N), k~ (N/m), contact case (signed, 0: no contact or flanks parting)).
     """
     force = 0.0
@@ -215,7 +221,11 @@ def _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs):
     elastic = side * load_sharing(side * f, k_pairs, relief, n_pairs) if side != 0.0 else 0.0
     if elastic != 0.0:
         stiffness = elastic / f
-        force = elastic + _mesh_damping(stiffness, torque1, P) * df
+        if P[DAMPING_FORM] == DAMPING_STUDY:
+            damping = P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
+        else:
+            damping = constant_damping
+        force = elastic + damping * df
         if force * side > 0.0:
             case = side * contact_case(n_pairs, zone)
         else:  # the damping would pull the parting flanks together: they separate
@@ -281,14 +291,18 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, reli
     acceleration (rad/s^2); rot: see :func:`nominal_rotation` at angle1; torque1: input
     torque T1 (N m). k_pairs, relief, zone: scratch of MAX_PAIRS for the pairs in contact.
     """
-    _derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, relief, zone, dydt, mesh, True)
+    load2, constant_damping = _torque_terms(torque1, accel1, P)
+    _derivatives(y, angle1, rot, speed1, accel1, torque1, load2, constant_damping, P, table, k_pairs, relief, zone,
+                 dydt, mesh, True)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, relief, zone, dydt, mesh, record):
+def _derivatives(y, angle1, rot, speed1, accel1, torque1, load2, constant_damping, P, table, k_pairs, relief, zone,
+                 dydt, mesh, record):
     """:func:`derivatives`, compiled into each caller (a call passes some 60 words of array
-    descriptors: about a fifth of a step's instructions); ``record`` False skips filling
-    ``mesh`` (the inner RK4 stages, whose mesh values nobody reads)."""
+    descriptors), with the torque terms given (``load2``, ``constant_damping``: see
+    :func:`_torque_terms`); ``record`` False skips filling ``mesh`` (the inner RK4 stages,
+    whose mesh values nobody reads)."""
     ratio = P[RATIO]
     e1, e2 = P[ECC1], P[ECC2]
 
@@ -305,7 +319,7 @@ def _derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, rel
     # the flanks in contact, or in the gap the nearer ones
     phase, direction, roll_start, n_pairs = _mesh_position(
         angle1, side < 0.0 or (side == 0.0 and dte < 0.0), L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone)
-    force, stiffness, case = _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs)
+    force, stiffness, case = _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs)
     sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads(y, P)
 
     if record:
@@ -330,7 +344,7 @@ def _derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, rel
     qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2 = _mesh_loads(
         force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P)
     qtz1 += torque1
-    qtz2 += load_torque(torque1, accel1, P)
+    qtz2 += load2
     qx1 -= sx1
     qy1 -= sy1
     qx2 -= sx2
@@ -450,19 +464,24 @@ def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work)
     advance_end = 0.5 * h * (speed_a + speed_b)
     _advance_rotation(rot, advance_mid, ratio, rot_mid)
     _advance_rotation(rot, advance_end, ratio, rot_end)
+    load_mid, damping_mid = _torque_terms(torque_mid, accel, P)  # stages 2 and 3
+    if torque_b == torque_mid:  # constant torque: stage 4 shares them too
+        load_b, damping_b = load_mid, damping_mid
+    else:
+        load_b, damping_b = _torque_terms(torque_b, accel, P)
     # the inner stages' mesh values are never read: record=False leaves ``mesh`` alone
     for i in range(NSTATE):
         trial[i] = y[i] + 0.5 * h * stage1[i]
-    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
-                 stage2, mesh, False)
+    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, load_mid, damping_mid, P, table,
+                 k_pairs, relief, zone, stage2, mesh, False)
     for i in range(NSTATE):
         trial[i] = y[i] + 0.5 * h * stage2[i]
-    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
-                 stage3, mesh, False)
+    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, load_mid, damping_mid, P, table,
+                 k_pairs, relief, zone, stage3, mesh, False)
     for i in range(NSTATE):
         trial[i] = y[i] + h * stage3[i]
-    _derivatives(trial, angle + advance_end, rot_end, speed_b, accel, torque_b, P, table, k_pairs, relief, zone,
-                 stage4, mesh, False)
+    _derivatives(trial, angle + advance_end, rot_end, speed_b, accel, torque_b, load_b, damping_b, P, table,
+                 k_pairs, relief, zone, stage4, mesh, False)
     for i in range(NSTATE):
         y[i] += h / 6.0 * (stage1[i] + 2.0 * stage2[i] + 2.0 * stage3[i] + stage4[i])
     for i in range(4):
@@ -586,7 +605,9 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
         for i in range(NSTATE):
             last[i] = y[i]
         accel = (speed_b - speed_a) * inv_dt
-        _derivatives(y, angle1, rot, speed_a, accel, torque_a, P, table, k_pairs, relief, zone, stage1, mesh, True)
+        load_a, damping_a = _torque_terms(torque_a, accel, P)
+        _derivatives(y, angle1, rot, speed_a, accel, torque_a, load_a, damping_a, P, table, k_pairs, relief, zone,
+                     stage1, mesh, True)
         if pending:
             for c in range(NOUT):
                 out[rows, c] = mesh[c]

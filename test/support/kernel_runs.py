@@ -23,14 +23,17 @@ SUMMARY_SPEEDS_RPM = (1000.0, 2500.0)
 
 
 def _pairs():
-    from gear_vibration.model.gear_pair import GearPair
+    from gear_vibration.config import load_config
+    from gear_vibration.model.gear_pair import GearPair, with_changes
 
     long_relief = GearPair.from_config(relief="long")
+    study = with_changes(load_config(), {"mesh.damping_form": "study", "mesh.gyroscopic": "study"})
     return {
-        "long": long_relief,  # the default pair: eccentric, standard gyroscopic form
+        "long": long_relief,  # the default pair: eccentric, constant mesh damping, standard gyroscopic form
         "short": GearPair.from_config(relief="short"),
         "none": GearPair.from_config(relief="none"),
         "soft_tooth": long_relief.with_tooth_stiffness({3: 0.6}),
+        "study_forms": GearPair.from_config(study, "long"),  # the study's damping and gyroscopic forms
     }
 
 
@@ -72,6 +75,7 @@ def record() -> dict:
         "short_2500": ("short", (2500.0, 2500.0), (TORQUE, TORQUE)),
         "none_5000": ("none", (5000.0, 5000.0), (TORQUE, TORQUE)),
         "soft_tooth_3000": ("soft_tooth", (3000.0, 3000.0), (TORQUE, TORQUE)),
+        "study_forms_2500": ("study_forms", (2500.0, 2500.0), (TORQUE, TORQUE)),
         # run-up and torque ramp: acceleration terms, the damping table between its knots
         "long_ramp": ("long", (2000.0, 4000.0), (TORQUE, 0.4 * TORQUE)),
     }
