@@ -438,12 +438,19 @@ WORK_SIZE = WORK_ROT_END + 4                   # float64 scratch run_block needs
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
 def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work):
+    """:func:`_rk4_stages` as a function of its own: the second part of a step split at a
+    mesh event, a rare path not worth a fourth copy of the stages in run_block."""
+    return _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work):
     """One classical RK4 step of length h (s) from y (in place), its first slope f(y) given
-    in work's WORK_STAGE1.
+    in work's WORK_STAGE1; returns the nominal angle at the step's end (rad).
 
     Speed is linear from speed_a to speed_b (rad/s) over the step (so the nominal rotation is
     its exact integral) and torque from torque_a to torque_b (N m). ``work`` is run_block's
-    scratch: one array argument, not ten (call overhead), sliced here.
+    scratch, sliced here.
     """
     k_pairs = work[WORK_PAIR_K:WORK_PAIR_RELIEF]
     relief = work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE]
@@ -615,13 +622,15 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             pending = False
 
         split = _mesh_event_split(mesh, speed_a, speed_b, dt, P) if events else math.nan
-        if math.isnan(split):
-            angle = _rk4(y, angle1, rot, speed_a, speed_b, torque_a, torque_b, dt, P, table, work)
-        else:
+        # the whole step, or its part up to the event; one call site of the inlined stages
+        h, speed_s, torque_s = dt, speed_b, torque_b
+        if not math.isnan(split):
             frac = split / dt
+            h = split
             speed_s = speed_a + (speed_b - speed_a) * frac
             torque_s = torque_a + (torque_b - torque_a) * frac
-            angle = _rk4(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, split, P, table, work)
+        angle = _rk4_stages(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, h, P, table, work)
+        if not math.isnan(split):  # the rest of the step, from the event
             derivatives(y, angle, rot, speed_s, accel, torque_s, P, table, k_pairs, relief, zone, stage1, mesh)
             angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, dt - split, P, table, work)
         _remove_rigid_rotation(y, P)
