@@ -5,10 +5,13 @@ kernel is serial). The NumPy baseline is the same source run with NUMBA_DISABLE_
 the identical right-hand side and RK4 executed by the interpreter over NumPy arrays and
 floats; it runs in a child process on far fewer steps, and its time per step is extrapolated.
 
-``--baseline REV`` also times the kernel of git revision REV (its ``gear_vibration`` and
-``config`` exported into a temporary folder and imported from there by a child process),
+``--baseline REV`` also times the kernel of git revision REV (its ``gear_vibration``,
+``config``, ``package.xml`` and ``setup.py`` exported into a temporary folder and imported
+from there by a child process),
 alternating the two several times in this one run, because this machine's speed drifts by
 tens of per cent from minute to minute: only ratios measured side by side mean anything.
+It then also counts the instructions per step of both (``perf stat``, where available),
+which the drift does not move.
 """
 
 from __future__ import annotations
@@ -68,6 +71,34 @@ def _child(tree: Path | None, n_steps: int, repeats: int, env: dict | None = Non
     return out
 
 
+def _instructions(tree: Path | None, n_steps: int) -> float | None:
+    """User-space instructions of a child timing n_steps once (``perf stat``), None without perf."""
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
+    try:
+        run = subprocess.run(["perf", "stat", "-x", ",", "-e", "instructions:u", sys.executable,
+                              str(Path(__file__).resolve()), "--child", str(n_steps), "1"],
+                             cwd=tree or Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True)
+    except FileNotFoundError:
+        return None
+    for line in run.stderr.splitlines():
+        fields = line.split(",")
+        if len(fields) > 2 and fields[2].startswith("instructions") and fields[0].strip().isdigit():
+            return float(fields[0])
+    return None
+
+
+def instructions_per_step(tree: Path | None, n_steps: int) -> float | None:
+    """Instructions per RK4 step: the difference of two runs of different length, so that
+    start-up (imports, loading the compiled kernel) cancels. Instruction counts hardly move
+    with the machine's speed drift, unlike times."""
+    short, long = _instructions(tree, 1000), _instructions(tree, n_steps + 1000)
+    if short is None or long is None:
+        return None
+    return (long - short) / n_steps
+
+
 def compare_with(rev: str, rounds: int, n_steps: int) -> None:
     root = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory(prefix="bench-baseline-") as tmp:
@@ -81,12 +112,18 @@ def compare_with(rev: str, rounds: int, n_steps: int) -> None:
         for _ in range(rounds):  # alternate, so that drift hits both alike
             old.append(_child(tree, n_steps, 3)["ns_per_step"])
             new.append(_child(None, n_steps, 3)["ns_per_step"])
+        counts = instructions_per_step(tree, n_steps // 4), instructions_per_step(None, n_steps // 4)
     ratios = [o / n for o, n in zip(old, new)]
     print(f"kernel at {rev} vs this checkout, {rounds} alternating rounds of best-of-3 x {n_steps:,} steps:")
     for k, (o, n, r) in enumerate(zip(old, new, ratios)):
         print(f"  round {k + 1}: {o:7.1f} ns/step (baseline)  {n:7.1f} ns/step (now)  ratio {r:.3f}")
     print(f"  median: baseline {np.median(old):.1f} ns/step, now {np.median(new):.1f} ns/step, "
           f"baseline/now = {np.median(ratios):.3f} (range {min(ratios):.3f}-{max(ratios):.3f})")
+    if None in counts:
+        print("  instructions per step: perf stat not available")
+    else:
+        print(f"  instructions per step (perf stat, user space): baseline {counts[0]:.0f}, now {counts[1]:.0f}, "
+              f"baseline/now = {counts[0] / counts[1]:.3f}")
 
 
 def main() -> None:

@@ -31,8 +31,7 @@ SUMMARY_TOLERANCE = 1e-9  # relative
 
 
 def _record(tree: Path, out: Path) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-               NUMBA_CACHE_DIR=str(out.parent / f"numba-{tree.name}"))
+    env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     run = subprocess.run([sys.executable, str(RUNS), str(out)], cwd=tree, env=env, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-3000:]
     data = dict(np.load(out))
