@@ -177,20 +177,24 @@ def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, reli
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_damping(stiffness, torque1, P):
-    """Mesh damping coefficient c (N s/m) (MODEL.md §7.2, layout DAMPING_*).
-
-    Constant form: c_m = 2 zeta_m sqrt(kbar m_e) from the table over |T1| (linear between
-    its points, constant beyond its end); study form: xi sqrt(k~ m1 m2 / (m1 + m2)).
-    """
-    if P[DAMPING_FORM] == DAMPING_STUDY:
-        return P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
+def _constant_mesh_damping(torque1, P):
+    """Constant form's mesh damping coefficient c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at
+    input torque ``torque1`` (N m), from the table over |T1| (linear between its points,
+    constant beyond its end; MODEL.md §7.2, layout DAMPING_*)."""
     u = abs(torque1) * P[INV_DAMPING_TORQUE_STEP]
     if u >= N_DAMPING - 1:
         return P[DAMPING_TABLE + N_DAMPING - 1]
     i = int(u)
     w = u - i
     return P[DAMPING_TABLE + i] * (1.0 - w) + P[DAMPING_TABLE + i + 1] * w
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _torque_terms(torque1, accel1, P):
+    """What a stage needs of the input torque T1 (N m) and gear 1's acceleration (rad/s^2):
+    the load torque T2 (N m) and the constant form's mesh damping c_m (N s/m). Computed
+    once for the RK4 stages that share them, not in each."""
+    return load_torque(torque1, accel1, P), _constant_mesh_damping(torque1, P)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
@@ -205,9 +209,11 @@ def _flank_deflection(dte, ddte, backlash, dbacklash):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs):
+def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs):
     """Force law with load sharing (MODEL.md §4), flanks that only push (§7.1).
 
+    Mesh damping (MODEL.md §7.2, layout DAMPING_*): the constant form's ``constant_damping``
+    (N s/m, :func:`_torque_terms`), or the study form's xi sqrt(k~ m1 m2 / (m1 + m2)).
     Returns (F_m (N), k~ (N/m), contact case (signed, 0: no contact or flanks parting)).
     """
     force = 0.0
@@ -215,7 +221,11 @@ def _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs):
     elastic = side * load_sharing(side * f, k_pairs, relief, n_pairs) if side != 0.0 else 0.0
     if elastic != 0.0:
         stiffness = elastic / f
-        force = elastic + _mesh_damping(stiffness, torque1, P) * df
+        if P[DAMPING_FORM] == DAMPING_STUDY:
+            damping = P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
+        else:
+            damping = constant_damping
+        force = elastic + damping * df
         if force * side > 0.0:
             case = side * contact_case(n_pairs, zone)
         else:  # the damping would pull the parting flanks together: they separate
@@ -281,6 +291,18 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, reli
     acceleration (rad/s^2); rot: see :func:`nominal_rotation` at angle1; torque1: input
     torque T1 (N m). k_pairs, relief, zone: scratch of MAX_PAIRS for the pairs in contact.
     """
+    load2, constant_damping = _torque_terms(torque1, accel1, P)
+    _derivatives(y, angle1, rot, speed1, accel1, torque1, load2, constant_damping, P, table, k_pairs, relief, zone,
+                 dydt, mesh, True)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _derivatives(y, angle1, rot, speed1, accel1, torque1, load2, constant_damping, P, table, k_pairs, relief, zone,
+                 dydt, mesh, record):
+    """:func:`derivatives`, compiled into each caller (a call passes some 60 words of array
+    descriptors), with the torque terms given (``load2``, ``constant_damping``: see
+    :func:`_torque_terms`); ``record`` False skips filling ``mesh`` (the inner RK4 stages,
+    whose mesh values nobody reads)."""
     ratio = P[RATIO]
     e1, e2 = P[ECC1], P[ECC2]
 
@@ -297,31 +319,32 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, reli
     # the flanks in contact, or in the gap the nearer ones
     phase, direction, roll_start, n_pairs = _mesh_position(
         angle1, side < 0.0 or (side == 0.0 and dte < 0.0), L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone)
-    force, stiffness, case = _mesh_force(side, f, df, torque1, P, k_pairs, relief, zone, n_pairs)
+    force, stiffness, case = _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs)
     sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads(y, P)
 
-    mesh[OUT_FORCE] = force
-    mesh[OUT_DTE] = dte
-    mesh[OUT_STIFFNESS] = stiffness
-    mesh[OUT_BACKLASH] = backlash
-    mesh[OUT_PRESSURE] = alpha
-    mesh[OUT_CENTER] = L
-    mesh[OUT_CASE] = case
-    mesh[OUT_DEFLECTION] = f
-    mesh[OUT_ATE] = P[RB1] * y[TZ1] + P[RB2] * y[TZ2]
-    mesh[OUT_BEARING_X1] = sx1
-    mesh[OUT_BEARING_Y1] = sy1
-    mesh[OUT_BEARING_X2] = sx2
-    mesh[OUT_BEARING_Y2] = sy2
-    mesh[MESH_PHASE] = phase
-    mesh[MESH_DIRECTION] = direction
-    mesh[MESH_ROLL_START] = roll_start
+    if record:
+        mesh[OUT_FORCE] = force
+        mesh[OUT_DTE] = dte
+        mesh[OUT_STIFFNESS] = stiffness
+        mesh[OUT_BACKLASH] = backlash
+        mesh[OUT_PRESSURE] = alpha
+        mesh[OUT_CENTER] = L
+        mesh[OUT_CASE] = case
+        mesh[OUT_DEFLECTION] = f
+        mesh[OUT_ATE] = P[RB1] * y[TZ1] + P[RB2] * y[TZ2]
+        mesh[OUT_BEARING_X1] = sx1
+        mesh[OUT_BEARING_Y1] = sy1
+        mesh[OUT_BEARING_X2] = sx2
+        mesh[OUT_BEARING_Y2] = sy2
+        mesh[MESH_PHASE] = phase
+        mesh[MESH_DIRECTION] = direction
+        mesh[MESH_ROLL_START] = roll_start
 
     # Generalized forces: mesh, input and load torques, supports, gyroscopic moments (§5).
     qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2 = _mesh_loads(
         force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P)
     qtz1 += torque1
-    qtz2 += load_torque(torque1, accel1, P)
+    qtz2 += load2
     qx1 -= sx1
     qy1 -= sy1
     qx2 -= sx2
@@ -414,16 +437,32 @@ WORK_SIZE = WORK_ROT_END + 4                   # float64 scratch run_block needs
 
 
 @njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
-def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, stage1, P, table, ws):
-    """One classical RK4 step of length h (s) from y (in place), stage1 = f(y) given.
+def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work):
+    """:func:`_rk4_stages` as a function of its own: the second part of a step split at a
+    mesh event, a rare path not worth a fourth copy of the stages in run_block."""
+    return _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+def _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work):
+    """One classical RK4 step of length h (s) from y (in place), its first slope f(y) given
+    in work's WORK_STAGE1; returns the nominal angle at the step's end (rad).
 
     Speed is linear from speed_a to speed_b (rad/s) over the step (so the nominal rotation is
-    its exact integral) and torque from torque_a to torque_b (N m). ``ws`` is scratch (see
-    run_block).
+    its exact integral) and torque from torque_a to torque_b (N m). ``work`` is run_block's
+    scratch, sliced here.
     """
-    k_pairs, relief, zone = ws[0], ws[1], ws[2]
-    stage2, stage3, stage4, trial, mesh = ws[3], ws[4], ws[5], ws[6], ws[7]
-    rot_mid, rot_end = ws[8], ws[9]
+    k_pairs = work[WORK_PAIR_K:WORK_PAIR_RELIEF]
+    relief = work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE]
+    zone = work[WORK_PAIR_ZONE:WORK_STAGE1]
+    stage1 = work[WORK_STAGE1:WORK_STAGE2]
+    stage2 = work[WORK_STAGE2:WORK_STAGE3]
+    stage3 = work[WORK_STAGE3:WORK_STAGE4]
+    stage4 = work[WORK_STAGE4:WORK_TRIAL]
+    trial = work[WORK_TRIAL:WORK_LAST]
+    mesh = work[WORK_MESH:WORK_ROT]
+    rot_mid = work[WORK_ROT_MID:WORK_ROT_END]
+    rot_end = work[WORK_ROT_END:WORK_SIZE]
     ratio = P[RATIO]
     accel = (speed_b - speed_a) / h
     speed_mid = 0.5 * (speed_a + speed_b)
@@ -432,20 +471,25 @@ def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, stage1, P, tabl
     advance_end = 0.5 * h * (speed_a + speed_b)
     _advance_rotation(rot, advance_mid, ratio, rot_mid)
     _advance_rotation(rot, advance_end, ratio, rot_end)
-    n = y.shape[0]
-    for i in range(n):
+    load_mid, damping_mid = _torque_terms(torque_mid, accel, P)  # stages 2 and 3
+    if torque_b == torque_mid:  # constant torque: stage 4 shares them too
+        load_b, damping_b = load_mid, damping_mid
+    else:
+        load_b, damping_b = _torque_terms(torque_b, accel, P)
+    # the inner stages' mesh values are never read: record=False leaves ``mesh`` alone
+    for i in range(NSTATE):
         trial[i] = y[i] + 0.5 * h * stage1[i]
-    derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
-                stage2, mesh)
-    for i in range(n):
+    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, load_mid, damping_mid, P, table,
+                 k_pairs, relief, zone, stage2, mesh, False)
+    for i in range(NSTATE):
         trial[i] = y[i] + 0.5 * h * stage2[i]
-    derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, P, table, k_pairs, relief, zone,
-                stage3, mesh)
-    for i in range(n):
+    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, load_mid, damping_mid, P, table,
+                 k_pairs, relief, zone, stage3, mesh, False)
+    for i in range(NSTATE):
         trial[i] = y[i] + h * stage3[i]
-    derivatives(trial, angle + advance_end, rot_end, speed_b, accel, torque_b, P, table, k_pairs, relief, zone,
-                stage4, mesh)
-    for i in range(n):
+    _derivatives(trial, angle + advance_end, rot_end, speed_b, accel, torque_b, load_b, damping_b, P, table,
+                 k_pairs, relief, zone, stage4, mesh, False)
+    for i in range(NSTATE):
         y[i] += h / 6.0 * (stage1[i] + 2.0 * stage2[i] + 2.0 * stage3[i] + stage4[i])
     for i in range(4):
         rot[i] = rot_end[i]
@@ -546,8 +590,6 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     last = work[WORK_LAST:WORK_MESH]
     mesh = work[WORK_MESH:WORK_ROT]
     rot = work[WORK_ROT:WORK_ROT_MID]
-    ws = (k_pairs, relief, zone, work[WORK_STAGE2:WORK_STAGE3], work[WORK_STAGE3:WORK_STAGE4],
-          work[WORK_STAGE4:WORK_TRIAL], trial, mesh, work[WORK_ROT_MID:WORK_ROT_END], work[WORK_ROT_END:WORK_SIZE])
     wrap = P[WRAP1]
     inv_wrap = 1.0 / wrap
     n_knots = max(speed_knots.shape[0], torque_knots.shape[0])
@@ -559,6 +601,7 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     pending = False
     nominal_rotation(angle1, P, rot)
     seg_a, pos_a = 0, 0  # knot interval and steps into it, kept without integer division
+    to_resync, to_sample = resync, stride  # steps left until the next resync, the next sample
     for step in range(n_steps):
         seg_b, pos_b = (seg_a, pos_a + 1) if pos_a + 1 < spacing else (seg_a + 1, 0)
         speed_a = _knot(speed_knots, seg_a, pos_a, inv_spacing)
@@ -569,7 +612,9 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
         for i in range(NSTATE):
             last[i] = y[i]
         accel = (speed_b - speed_a) * inv_dt
-        derivatives(y, angle1, rot, speed_a, accel, torque_a, P, table, k_pairs, relief, zone, stage1, mesh)
+        load_a, damping_a = _torque_terms(torque_a, accel, P)
+        _derivatives(y, angle1, rot, speed_a, accel, torque_a, load_a, damping_a, P, table, k_pairs, relief, zone,
+                     stage1, mesh, True)
         if pending:
             for c in range(NOUT):
                 out[rows, c] = mesh[c]
@@ -577,15 +622,17 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             pending = False
 
         split = _mesh_event_split(mesh, speed_a, speed_b, dt, P) if events else math.nan
-        if math.isnan(split):
-            angle = _rk4(y, angle1, rot, speed_a, speed_b, torque_a, torque_b, dt, stage1, P, table, ws)
-        else:
+        # the whole step, or its part up to the event; one call site of the inlined stages
+        h, speed_s, torque_s = dt, speed_b, torque_b
+        if not math.isnan(split):
             frac = split / dt
+            h = split
             speed_s = speed_a + (speed_b - speed_a) * frac
             torque_s = torque_a + (torque_b - torque_a) * frac
-            angle = _rk4(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, split, stage1, P, table, ws)
+        angle = _rk4_stages(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, h, P, table, work)
+        if not math.isnan(split):  # the rest of the step, from the event
             derivatives(y, angle, rot, speed_s, accel, torque_s, P, table, k_pairs, relief, zone, stage1, mesh)
-            angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, dt - split, stage1, P, table, ws)
+            angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, dt - split, P, table, work)
         _remove_rigid_rotation(y, P)
 
         if _blown_up(y, P):
@@ -594,12 +641,18 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             return STATUS_BLOWUP, step, rows, angle1
 
         angle1 = wrap_positive(angle, wrap, inv_wrap)
-        if (step + 1) % resync == 0 or angle1 != angle:
+        to_resync -= 1
+        if to_resync == 0 or angle1 != angle:
             nominal_rotation(angle1, P, rot)
+        if to_resync == 0:
+            to_resync = resync
 
         # A sample is due: the next step's first stage evaluates the mesh at this very state
         # (outputs do not depend on the input rates), so it is written from there.
-        pending = (step + 1) % stride == 0 and rows < out.shape[0]
+        to_sample -= 1
+        if to_sample == 0:
+            to_sample = stride
+            pending = rows < out.shape[0]
     if pending:
         derivatives(y, angle1, rot, speed_knots[-1], 0.0, torque_knots[-1], P, table, k_pairs, relief, zone, trial,
                     mesh)
