@@ -49,6 +49,9 @@ def build_parser() -> Parser:
                    help="messages per second per topic, Hz")
     p.add_argument("--noise", type=number(0.0, 1.0), default=0.0, help="relative Gaussian noise on both signals")
     p.add_argument("--joint-state", action="store_true", help="publish sensor_msgs/JointState on /joint_states")
+    p.add_argument("--wait-for-twin", type=number(0.0, 600.0, unit="s"), default=10.0,
+                   help="s to wait for a subscriber (the twin) before the profile starts: a run-up is not "
+                        "lost to DDS discovery (0: start at once)")
     p.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=None,
                    help="noise seed (default 1; for the truth sensor, default: the truth file's)")
     m = p.add_argument_group("measured signal (a truth pair and a sensor)")
@@ -112,6 +115,11 @@ def main(argv=None) -> int:
         pub_torque = node.create_publisher(Float64, "/rig/torque", qos_profile_sensor_data)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    # A test rig starts its run-up once the twin listens, so that discovery costs no samples.
+    listened = pub if args.joint_state else pub_speed
+    deadline = time.monotonic() + args.wait_for_twin
+    while listened.get_subscription_count() == 0 and time.monotonic() < deadline and not stop:
+        time.sleep(0.01)
     sensor = _SensorThread(node, truth, args) if truth else None
     t0 = time.monotonic()
     if sensor:
