@@ -59,6 +59,11 @@ def test_recording_verifies_reads_back_exactly_in_about_one_chunk_per_series_per
     first = START_NS + round(blocks[0].start_time * 1e9)
     last = START_NS + round(twin.time * 1e9)
     assert stamps[0] == first and abs(stamps[-1] - last) <= 1 and np.all(np.diff(stamps) > 0)
+    # what a rig measures rides along: the encoders' transmission error and a bearing force
+    for entity, name, factor in (("/rig/ate_um", "ate", 1e6), ("/rig/bearing2_y_kN", "bearing_y2", 1e-3)):
+        t_rig, values = read_component(path, entity, "Scalars:scalars")
+        values = np.concatenate([v for t, v in zip(t_rig, values) if t >= 0])
+        np.testing.assert_allclose(values, np.concatenate([getattr(b, name) for b in blocks]) * factor, rtol=1e-12)
     # inputs once per block, orders and contact fractions once per summary
     rows = read_series(path)
     assert rows["/inputs/speed_rpm"] == len(blocks) + 1  # + the static style

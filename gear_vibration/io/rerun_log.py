@@ -50,7 +50,18 @@ SERIES = {
     "contact/case": ("contact case (0 separated, <0 back side)", [90, 90, 90], "MinMax"),
     "contact/separated_pct": ("separated, % of the summary window", [214, 39, 40], "Average"),
     "contact/back_contact_pct": ("back-side contact, % of the window", [23, 190, 207], "Average"),
+    # what a rig measures (analysis/measures.py): encoders, the mesh deflection, load cells
+    "rig/ate_um": ("transmission error, encoders (um along the line of action)", [44, 160, 44], "MinMax"),
+    "rig/deflection_um": ("elastic mesh deflection (um)", [127, 127, 127], "MinMax"),
+    "rig/bearing1_x_kN": ("bearing force gear 1, x (kN)", [31, 119, 180], "MinMax"),
+    "rig/bearing1_y_kN": ("bearing force gear 1, y (kN)", [174, 199, 232], "MinMax"),
+    "rig/bearing2_x_kN": ("bearing force gear 2, x (kN)", [255, 127, 14], "MinMax"),
+    "rig/bearing2_y_kN": ("bearing force gear 2, y (kN)", [255, 187, 120], "MinMax"),
 }
+# Block fields of the rig channels, with their factor from SI to the series' unit
+RIG_SERIES = {"rig/ate_um": ("ate", 1e6), "rig/deflection_um": ("deflection", 1e6),
+              "rig/bearing1_x_kN": ("bearing_x1", 1e-3), "rig/bearing1_y_kN": ("bearing_y1", 1e-3),
+              "rig/bearing2_x_kN": ("bearing_x2", 1e-3), "rig/bearing2_y_kN": ("bearing_y2", 1e-3)}
 ORDER_COLOURS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
                  [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]]
 # the waterfall's colour scale: log10 of the amplitude in N, dark violet (100 N) to yellow (10 kN)
@@ -81,6 +92,7 @@ def blueprint(pair=None) -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="/mesh/stiffness_N_per_um", name="Mesh stiffness (N/um)"),
                 rrb.TimeSeriesView(origin="/contact", name="Contact: case, separated and back-side %",
                                    plot_legend=rrb.PlotLegend(corner="RightTop")),
+                rrb.TimeSeriesView(origin="/rig", name="What a rig measures: encoders (um), bearing forces (kN)"),
                 rrb.TimeSeriesView(origin="/residual", name="Measured vs predicted: mesh orders and residual"),
             ),
             rrb.Vertical(
@@ -260,6 +272,10 @@ class RerunLog:
         self._add("mesh/dte_um", stamps, scalars=np.asarray(block.dte) * 1e6)
         self._add("mesh/stiffness_N_per_um", stamps, scalars=np.asarray(block.stiffness) / 1e6)
         self._add("contact/case", stamps, scalars=np.asarray(block.case, dtype=np.float64))
+        for entity, (name, factor) in RIG_SERIES.items():
+            values = getattr(block, name, None)
+            if values is not None and len(values) == n:
+                self._add(entity, stamps, scalars=np.asarray(values) * factor)
         self._add("inputs/speed_rpm", end, scalars=np.array([block.speed / RPM]))
         self._add("inputs/torque_nm", end, scalars=np.array([block.torque]))
         if self.pair is not None:
