@@ -18,6 +18,7 @@ process leaves every completed chunk readable.
 
 from __future__ import annotations
 
+import abc
 import json
 import os
 import re
@@ -315,8 +316,8 @@ def _mcap_failure(exc: BaseException) -> bool:
                             zlib.error, lz4_error, UnicodeDecodeError, ValueError, KeyError, MemoryError))
 
 
-class BagReader:
-    """Topics and messages of one recording (see :func:`open_bag`).
+class BagReader(abc.ABC):
+    """Topics and messages of one recording (see :func:`open_bag`): an MCAP file or a rosbag2 bag.
 
     After :meth:`messages` has run to its end, ``damage`` says where and how a damaged or
     cut-off MCAP stopped being readable (None: read whole) and ``recovered`` counts the
@@ -332,12 +333,13 @@ class BagReader:
         self.undecodable = 0
 
     @property
+    @abc.abstractmethod
     def topics(self) -> dict[str, RecordedTopic]:
-        raise NotImplementedError
+        """Every topic of the recording with its type, definition, QoS and message count."""
 
+    @abc.abstractmethod
     def messages(self, topics):
         """(topic, log_time_ns, decoded message, raw CDR bytes) of ``topics``, in file order."""
-        raise NotImplementedError
 
     def warning(self) -> str | None:
         """One line for the user when the recording was not read whole, else None."""
