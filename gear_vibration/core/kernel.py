@@ -28,7 +28,7 @@ and is driven through :func:`run_block`.
 
 import math
 
-from numba import njit
+from .jit import compiled, inlined
 
 from .layout import (
     ACOS_C1, ACOS_C2, ACOS_C3, ALPHA_REF, ALPHA_T, BACKLASH, BLOWUP, CB1, CB2, CD, COS_AT, COS_REF,
@@ -46,7 +46,7 @@ from .mesh import (
 )
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def load_torque(torque1, accel1, P):
     """Load torque T2 (N m) that leaves the torsional rigid-body mode undriven (MODEL.md §5).
 
@@ -55,12 +55,18 @@ def load_torque(torque1, accel1, P):
     return (torque1 - P[IZ1] * accel1) * P[RB2] / P[RB1] - P[IZ2] * accel1 * P[RATIO]
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _rotate(c, s, d):
     """(cos, sin) of (a + d) from those of a; a series for the small d of one RK4 stage."""
-    if abs(d) < 0.05:
-        # Taylor series to d^8 (cos) and d^9 (sin): error < 1e-16 for |d| < 0.05.
-        d2 = d * d
+    d2 = d * d
+    if d2 < 2.5e-5:
+        # |d| < 5e-3, the vibratory angle of a loaded pair (static deflection included) plus
+        # a stage's nominal advance: to d^4 (cos) and d^5 (sin), error < d^6/720 < 2.2e-17,
+        # a tenth of the last bit of cos (about 1), d^7/5040 < 1.6e-20 of sin.
+        cd = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0))
+        sd = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0)))
+    elif d2 < 0.0025:
+        # |d| < 0.05: to d^8 (cos) and d^9 (sin), error < 1e-16.
         cd = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0 + d2 * (-1.0 / 720.0 + d2 * (1.0 / 40320.0))))
         sd = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0 + d2 * (-1.0 / 5040.0 + d2 * (1.0 / 362880.0)))))
     else:
@@ -68,7 +74,7 @@ def _rotate(c, s, d):
     return c * cd - s * sd, s * cd + c * sd
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _acos_near(c, P):
     """acos(c) by its cubic Taylor series about COS_REF (error ~ d^4, below 1e-12 rad for
     the centre distance changes of a running pair); exact acos when far from it."""
@@ -78,16 +84,17 @@ def _acos_near(c, P):
     return P[ALPHA_REF] - d * (P[ACOS_C1] + d * (P[ACOS_C2] + d * P[ACOS_C3]))
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _atan_small(t):
-    """atan(t), by its series for the tiny centre-line angles of a running pair."""
-    if abs(t) > 1e-3:
-        return math.atan(t)
-    t2 = t * t
-    return t * (1.0 + t2 * (-1.0 / 3.0 + t2 * (1.0 / 5.0 - t2 * (1.0 / 7.0))))
+@inlined
+def _asin_small(x):
+    """asin(x), by its series for the tiny centre-line angles of a running pair (error
+    < 35 x^9 / 1152 < 1e-28 for |x| < 1e-3); exact asin beyond."""
+    if abs(x) > 1e-3:
+        return math.asin(x)
+    x2 = x * x
+    return x * (1.0 + x2 * (1.0 / 6.0 + x2 * (3.0 / 40.0 + x2 * (5.0 / 112.0))))
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+@compiled
 def nominal_rotation(angle1, P, rot):
     """rot = [cos, sin] of gear 1's and gear 2's nominal angle plus eccentricity phase."""
     a1 = angle1 + P[PSI1]
@@ -96,7 +103,7 @@ def nominal_rotation(angle1, P, rot):
     rot[2], rot[3] = math.cos(a2), math.sin(a2)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
     """Dynamic centre distance, pressure angle, position angle and backlash (MODEL.md §2).
 
@@ -121,17 +128,20 @@ def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
         cos_a = 1.0 - 1e-12
     sin_a = math.sqrt(1.0 - cos_a * cos_a)
     alpha = _acos_near(cos_a, P)
+    # inv(alpha) - inv(alpha_t) as the small difference of tan and alpha: ill-conditioned
+    # (a rounding of tan moves b~ by ~1e-17 m), but it is the form whose rounding the
+    # kernel's results are compared against (test_kernel_speed_equivalence)
     backlash = P[BACKLASH] + rbsum * (sin_a / cos_a - alpha - P[INV_ALPHA_T])
     dL = cg * du + sg * dv
     dbacklash = sin_a * dL
-    gamma = _atan_small(v / u)
+    gamma = _asin_small(sg)  # = atan(v / u) for u > 0, without a second division
     # dL/dthz_i through the eccentric geometric centres
     dL_tz1 = e1 * (cg * s1 - sg * c1)
     dL_tz2 = e2 * (sg * c2 - cg * s2)
     return L, cg, sg, cos_a, sin_a, alpha, gamma, backlash, dbacklash, dL_tz1, dL_tz2
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P):
     """Delta (m) and dDelta/dt (m/s): the approach of the flanks along the line of action,
     from the middle of the gap (MODEL.md §4, §7.3; the centre-line part is in b~, module
@@ -146,7 +156,7 @@ def _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P):
     return dte, ddte
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone):
     """Where the mesh is (MODEL.md §3, README "Mesh position"): fills the pairs in contact.
 
@@ -176,7 +186,7 @@ def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, reli
     return phase, direction, roll_start, n_pairs
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _constant_mesh_damping(torque1, P):
     """Constant form's mesh damping coefficient c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at
     input torque ``torque1`` (N m), from the table over |T1| (linear between its points,
@@ -189,7 +199,7 @@ def _constant_mesh_damping(torque1, P):
     return P[DAMPING_TABLE + i] * (1.0 - w) + P[DAMPING_TABLE + i + 1] * w
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _torque_terms(torque1, accel1, P):
     """What a stage needs of the input torque T1 (N m) and gear 1's acceleration (rad/s^2):
     the load torque T2 (N m) and the constant form's mesh damping c_m (N s/m). Computed
@@ -197,7 +207,7 @@ def _torque_terms(torque1, accel1, P):
     return load_torque(torque1, accel1, P), _constant_mesh_damping(torque1, P)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _flank_deflection(dte, ddte, backlash, dbacklash):
     """Which flanks close the gap (side +1 drive, -1 back, 0 none), the elastic deflection
     f(b~, Delta) (m) and its rate (m/s) (MODEL.md §4, dead zone of half-width b~)."""
@@ -208,20 +218,24 @@ def _flank_deflection(dte, ddte, backlash, dbacklash):
     return 0.0, 0.0, 0.0
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs):
+@inlined
+def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs, record):
     """Force law with load sharing (MODEL.md §4), flanks that only push (§7.1).
 
     Mesh damping (MODEL.md §7.2, layout DAMPING_*): the constant form's ``constant_damping``
     (N s/m, :func:`_torque_terms`), or the study form's xi sqrt(k~ m1 m2 / (m1 + m2)).
-    Returns (F_m (N), k~ (N/m), contact case (signed, 0: no contact or flanks parting)).
+    Returns (F_m (N), k~ (N/m), contact case (signed, 0: no contact or flanks parting));
+    without ``record`` the constant form leaves k~ 0 (a division nobody reads).
     """
     force = 0.0
     case = 0.0
+    stiffness = 0.0
     elastic = side * load_sharing(side * f, k_pairs, relief, n_pairs) if side != 0.0 else 0.0
     if elastic != 0.0:
-        stiffness = elastic / f
-        if P[DAMPING_FORM] == DAMPING_STUDY:
+        study = P[DAMPING_FORM] == DAMPING_STUDY
+        if record or study:
+            stiffness = elastic / f
+        if study:
             damping = P[MESH_XI] * math.sqrt(stiffness * P[MESH_MASS])
         else:
             damping = constant_damping
@@ -230,12 +244,12 @@ def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs
             case = side * contact_case(n_pairs, zone)
         else:  # the damping would pull the parting flanks together: they separate
             force = 0.0
-    else:  # no contact: report the stiffness the mesh would have at first touch
+    elif record:  # no contact: report the stiffness the mesh would have at first touch
         stiffness = small_deflection_stiffness(k_pairs, relief, n_pairs)
     return force, stiffness, case
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P):
     """Generalized mesh forces Q_k = -F_m df/dq_k, df/dq = dDelta/dq - side db~/dL dL/dq
     (MODEL.md §5, "Signs"), in the order of the coordinates x1..thz2."""
@@ -256,7 +270,7 @@ def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P):
     return qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _support_loads(y, P):
     """Bearing and rocking support forces (N, N m) on each gear, to be subtracted from Q
     (MODEL.md §5, K_i q_i + C_i dq_i/dt; diagonal supports): x1, y1, thx1, thy1, x2, ..."""
@@ -266,7 +280,7 @@ def _support_loads(y, P):
             P[KR2] * y[TX2] + P[CR2] * y[VTX2], P[KR2] * y[TY2] + P[CR2] * y[VTY2])
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _gyroscopic_moments(y, spin1, spin2, P):
     """Gyroscopic moments (N m) to be subtracted from Q_thx1, Q_thy1, Q_thx2, Q_thy2 (MODEL.md §5).
 
@@ -283,7 +297,7 @@ def _gyroscopic_moments(y, spin1, spin2, P):
     return 0.0, 0.0, 0.0, 0.0
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+@compiled
 def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, relief, zone, dydt, mesh):
     """Right-hand side dy/dt of the 20-state system; fills ``mesh`` with the mesh outputs.
 
@@ -292,25 +306,28 @@ def derivatives(y, angle1, rot, speed1, accel1, torque1, P, table, k_pairs, reli
     torque T1 (N m). k_pairs, relief, zone: scratch of MAX_PAIRS for the pairs in contact.
     """
     load2, constant_damping = _torque_terms(torque1, accel1, P)
-    _derivatives(y, angle1, rot, speed1, accel1, torque1, load2, constant_damping, P, table, k_pairs, relief, zone,
+    _derivatives(y, angle1, rot, 0.0, speed1, accel1, torque1, load2, constant_damping, P, table, k_pairs, relief, zone,
                  dydt, mesh, True)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _derivatives(y, angle1, rot, speed1, accel1, torque1, load2, constant_damping, P, table, k_pairs, relief, zone,
-                 dydt, mesh, record):
+@inlined
+def _derivatives(y, angle1, rot, advance1, speed1, accel1, torque1, load2, constant_damping, P, table, k_pairs, relief,
+                 zone, dydt, mesh, record):
     """:func:`derivatives`, compiled into each caller (a call passes some 60 words of array
     descriptors), with the torque terms given (``load2``, ``constant_damping``: see
-    :func:`_torque_terms`); ``record`` False skips filling ``mesh`` (the inner RK4 stages,
-    whose mesh values nobody reads)."""
+    :func:`_torque_terms`); ``rot`` is taken at the nominal angle ``angle1 - advance1`` (rad);
+    ``record`` False skips filling ``mesh`` (the inner RK4 stages, whose mesh values nobody
+    reads)."""
     ratio = P[RATIO]
     e1, e2 = P[ECC1], P[ECC2]
 
     # Total angles, counter-clockwise: gear 2 turns clockwise at speed1 * z1/z2.
     spin1 = speed1 + y[VTZ1]
     spin2 = -speed1 * ratio + y[VTZ2]
-    c1, s1 = _rotate(rot[0], rot[1], y[TZ1])
-    c2, s2 = _rotate(rot[2], rot[3], y[TZ2])
+    # rot is at the nominal angle angle1 - advance1: one rotation by the advance and the
+    # vibratory angle together (the RK4 stages within a step share the step start's rot)
+    c1, s1 = _rotate(rot[0], rot[1], advance1 + y[TZ1])
+    c2, s2 = _rotate(rot[2], rot[3], y[TZ2] - advance1 * ratio)
 
     L, cg, sg, cos_a, sin_a, alpha, gamma, backlash, dbacklash, dL_tz1, dL_tz2 = _centre_geometry(
         y, c1, s1, c2, s2, spin1, spin2, P)
@@ -319,7 +336,7 @@ def _derivatives(y, angle1, rot, speed1, accel1, torque1, load2, constant_dampin
     # the flanks in contact, or in the gap the nearer ones
     phase, direction, roll_start, n_pairs = _mesh_position(
         angle1, side < 0.0 or (side == 0.0 and dte < 0.0), L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone)
-    force, stiffness, case = _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs)
+    force, stiffness, case = _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs, record)
     sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads(y, P)
 
     if record:
@@ -379,7 +396,7 @@ def _derivatives(y, angle1, rot, speed1, accel1, torque1, load2, constant_dampin
     dydt[VTZ2] = ddphi2 + accel1 * ratio
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _knot(values, segment, position, inv_spacing):
     """Input ``position`` steps into knot interval ``segment``, linear between the knots.
 
@@ -394,7 +411,7 @@ def _knot(values, segment, position, inv_spacing):
     return values[segment] + (values[segment + 1] - values[segment]) * (position * inv_spacing)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _remove_rigid_rotation(y, P):
     """Project out the torsional rigid-body mode (thz1/rb1, -thz2/rb2), mass-weighted (§5).
 
@@ -412,7 +429,7 @@ def _remove_rigid_rotation(y, P):
         y[j2] += r * inv_rb2
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _advance_rotation(rot_a, d1, ratio, rot_out):
     """rot at the nominal angle advanced by d1 (rad) of gear 1 from rot_a."""
     rot_out[0], rot_out[1] = _rotate(rot_a[0], rot_a[1], d1)
@@ -431,26 +448,31 @@ WORK_TRIAL = WORK_STAGE4 + NSTATE              # the state at which a stage is e
 WORK_LAST = WORK_TRIAL + NSTATE                # the last good state (blow-up recovery)
 WORK_MESH = WORK_LAST + NSTATE                 # mesh outputs and internal mesh values
 WORK_ROT = WORK_MESH + NMESH                   # cos/sin of the nominal angles: step start,
-WORK_ROT_MID = WORK_ROT + 4                    # mid-step,
-WORK_ROT_END = WORK_ROT_MID + 4                # step end
+WORK_ROT_END = WORK_ROT + 4                    # step end
 WORK_SIZE = WORK_ROT_END + 4                   # float64 scratch run_block needs
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
-def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work):
-    """:func:`_rk4_stages` as a function of its own: the second part of a step split at a
-    mesh event, a rare path not worth a fourth copy of the stages in run_block."""
-    return _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work)
+@compiled
+def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, accel, h, P, table, work):
+    """A whole RK4 step as a function of its own, its first slope included (filling the
+    mesh outputs): the second part of a step split at a mesh event, a rare path not worth a
+    fifth copy of the right-hand side in run_block."""
+    load_a, damping_a = _torque_terms(torque_a, accel, P)
+    _derivatives(y, angle, rot, 0.0, speed_a, accel, torque_a, load_a, damping_a, P, table,
+                 work[WORK_PAIR_K:WORK_PAIR_RELIEF], work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE],
+                 work[WORK_PAIR_ZONE:WORK_STAGE1], work[WORK_STAGE1:WORK_STAGE2], work[WORK_MESH:WORK_ROT], True)
+    return _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, accel, load_a, damping_a, h, P, table, work)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
-def _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table, work):
+@inlined
+def _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, accel, load_a, damping_a, h, P, table, work):
     """One classical RK4 step of length h (s) from y (in place), its first slope f(y) given
     in work's WORK_STAGE1; returns the nominal angle at the step's end (rad).
 
-    Speed is linear from speed_a to speed_b (rad/s) over the step (so the nominal rotation is
-    its exact integral) and torque from torque_a to torque_b (N m). ``work`` is run_block's
-    scratch, sliced here.
+    Speed is linear from speed_a to speed_b (rad/s) over the step, at ``accel`` (rad/s^2), so
+    the nominal rotation is its exact integral; torque is linear from torque_a to torque_b
+    (N m), and (load_a, damping_a) are the torque terms at torque_a (:func:`_torque_terms`).
+    ``work`` is run_block's scratch, sliced here.
     """
     k_pairs = work[WORK_PAIR_K:WORK_PAIR_RELIEF]
     relief = work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE]
@@ -461,33 +483,33 @@ def _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table
     stage4 = work[WORK_STAGE4:WORK_TRIAL]
     trial = work[WORK_TRIAL:WORK_LAST]
     mesh = work[WORK_MESH:WORK_ROT]
-    rot_mid = work[WORK_ROT_MID:WORK_ROT_END]
     rot_end = work[WORK_ROT_END:WORK_SIZE]
     ratio = P[RATIO]
-    accel = (speed_b - speed_a) / h
     speed_mid = 0.5 * (speed_a + speed_b)
     torque_mid = 0.5 * (torque_a + torque_b)
     advance_mid = 0.5 * h * speed_a + 0.125 * h * (speed_b - speed_a)
     advance_end = 0.5 * h * (speed_a + speed_b)
-    _advance_rotation(rot, advance_mid, ratio, rot_mid)
     _advance_rotation(rot, advance_end, ratio, rot_end)
-    load_mid, damping_mid = _torque_terms(torque_mid, accel, P)  # stages 2 and 3
-    if torque_b == torque_mid:  # constant torque: stage 4 shares them too
+    if torque_mid == torque_a:  # constant torque: every stage shares the torque terms
+        load_mid, damping_mid = load_a, damping_a
+    else:  # stages 2 and 3
+        load_mid, damping_mid = _torque_terms(torque_mid, accel, P)
+    if torque_b == torque_mid:
         load_b, damping_b = load_mid, damping_mid
     else:
         load_b, damping_b = _torque_terms(torque_b, accel, P)
     # the inner stages' mesh values are never read: record=False leaves ``mesh`` alone
     for i in range(NSTATE):
         trial[i] = y[i] + 0.5 * h * stage1[i]
-    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, load_mid, damping_mid, P, table,
-                 k_pairs, relief, zone, stage2, mesh, False)
+    _derivatives(trial, angle + advance_mid, rot, advance_mid, speed_mid, accel, torque_mid, load_mid, damping_mid, P,
+                 table, k_pairs, relief, zone, stage2, mesh, False)
     for i in range(NSTATE):
         trial[i] = y[i] + 0.5 * h * stage2[i]
-    _derivatives(trial, angle + advance_mid, rot_mid, speed_mid, accel, torque_mid, load_mid, damping_mid, P, table,
-                 k_pairs, relief, zone, stage3, mesh, False)
+    _derivatives(trial, angle + advance_mid, rot, advance_mid, speed_mid, accel, torque_mid, load_mid, damping_mid, P,
+                 table, k_pairs, relief, zone, stage3, mesh, False)
     for i in range(NSTATE):
         trial[i] = y[i] + h * stage3[i]
-    _derivatives(trial, angle + advance_end, rot_end, speed_b, accel, torque_b, load_b, damping_b, P, table,
+    _derivatives(trial, angle + advance_end, rot, advance_end, speed_b, accel, torque_b, load_b, damping_b, P, table,
                  k_pairs, relief, zone, stage4, mesh, False)
     for i in range(NSTATE):
         y[i] += h / 6.0 * (stage1[i] + 2.0 * stage2[i] + 2.0 * stage3[i] + stage4[i])
@@ -496,7 +518,7 @@ def _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, h, P, table
     return angle + advance_end
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _next_event(phase_a, phase_b, event, pitch, inv_pitch):
     """First phase in (phase_a, phase_b] congruent to ``event`` mod pitch, or NaN if none."""
     lo, hi = (phase_a, phase_b) if phase_b >= phase_a else (phase_b, phase_a)
@@ -508,7 +530,7 @@ def _next_event(phase_a, phase_b, event, pitch, inv_pitch):
     return math.nan
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _time_to_angle(delta, speed_a, speed_b, h):
     """Time (s) after which the nominal angle has advanced ``delta``, speed linear speed_a -> speed_b over h."""
     accel = (speed_b - speed_a) / h
@@ -521,7 +543,7 @@ def _time_to_angle(delta, speed_a, speed_b, h):
     return 2.0 * delta / (speed_a + root)  # the stable form of (-speed_a + root) / accel
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _mesh_event_split(mesh, speed_a, speed_b, dt, P):
     """Time (s) into the step at which a tooth pair enters or leaves contact, or NaN.
 
@@ -545,7 +567,7 @@ def _mesh_event_split(mesh, speed_a, speed_b, dt, P):
     return split
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def _blown_up(y, P):
     """True when the state is non-finite, or its torsional DTE or a bearing displacement
     exceeds P[BLOWUP] (m)."""
@@ -561,7 +583,7 @@ def _blown_up(y, P):
     return abs(y[X2]) > limit or abs(y[Y2]) > limit
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+@compiled
 def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, table, out, work, resync):
     """Advance the state ``y`` (in place) by ``n_steps`` RK4 steps of ``dt`` seconds.
 
@@ -589,7 +611,7 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     trial = work[WORK_TRIAL:WORK_LAST]
     last = work[WORK_LAST:WORK_MESH]
     mesh = work[WORK_MESH:WORK_ROT]
-    rot = work[WORK_ROT:WORK_ROT_MID]
+    rot = work[WORK_ROT:WORK_ROT_END]
     wrap = P[WRAP1]
     inv_wrap = 1.0 / wrap
     n_knots = max(speed_knots.shape[0], torque_knots.shape[0])
@@ -602,6 +624,8 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     nominal_rotation(angle1, P, rot)
     seg_a, pos_a = 0, 0  # knot interval and steps into it, kept without integer division
     to_resync, to_sample = resync, stride  # steps left until the next resync, the next sample
+    torque_terms_at = (math.nan, math.nan)  # (torque, acceleration) of load_a, damping_a
+    load_a, damping_a = 0.0, 0.0
     for step in range(n_steps):
         seg_b, pos_b = (seg_a, pos_a + 1) if pos_a + 1 < spacing else (seg_a + 1, 0)
         speed_a = _knot(speed_knots, seg_a, pos_a, inv_spacing)
@@ -612,9 +636,11 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
         for i in range(NSTATE):
             last[i] = y[i]
         accel = (speed_b - speed_a) * inv_dt
-        load_a, damping_a = _torque_terms(torque_a, accel, P)
-        _derivatives(y, angle1, rot, speed_a, accel, torque_a, load_a, damping_a, P, table, k_pairs, relief, zone,
-                     stage1, mesh, True)
+        if torque_a != torque_terms_at[0] or accel != torque_terms_at[1]:  # steady: as the step before
+            torque_terms_at = (torque_a, accel)
+            load_a, damping_a = _torque_terms(torque_a, accel, P)
+        _derivatives(y, angle1, rot, 0.0, speed_a, accel, torque_a, load_a, damping_a, P, table, k_pairs, relief,
+                     zone, stage1, mesh, True)
         if pending:
             for c in range(NOUT):
                 out[rows, c] = mesh[c]
@@ -629,10 +655,10 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             h = split
             speed_s = speed_a + (speed_b - speed_a) * frac
             torque_s = torque_a + (torque_b - torque_a) * frac
-        angle = _rk4_stages(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, h, P, table, work)
+        angle = _rk4_stages(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, accel, load_a, damping_a, h, P,
+                            table, work)
         if not math.isnan(split):  # the rest of the step, from the event
-            derivatives(y, angle, rot, speed_s, accel, torque_s, P, table, k_pairs, relief, zone, stage1, mesh)
-            angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, dt - split, P, table, work)
+            angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, accel, dt - split, P, table, work)
         _remove_rigid_rotation(y, P)
 
         if _blown_up(y, P):

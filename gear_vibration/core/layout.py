@@ -42,6 +42,7 @@ NSTATE = 20
     TIP2_REACH,        # sqrt(ra2^2 - rb2^2): gear 2's tip point from T2 (m)
     RELIEF_LEN,        # tip relief length along the line of action (m)
     RELIEF_AMT,        # tip relief amount at the tip (m)
+    RELIEF_SLOPE,      # RELIEF_AMT / RELIEF_LEN: relief per m along the line of action (m/m)
     K_CONST,           # > 0: constant mesh stiffness (N/m), one pair, no relief
     TABLE_ROLL0,       # first roll angle of the stiffness table (rad)
     TABLE_DROLL,       # roll step of the stiffness table (rad)
@@ -61,7 +62,7 @@ NSTATE = 20
     INV_DAMPING_TORQUE_STEP,  # 1 / torque step (1/(N m)) of the damping table
     BACK_PHASE,        # back flanks: gear 1 roll (less ROLL_REF) at zero nominal angle (rad)
     DAMPING_TABLE,     # first of N_DAMPING entries: constant form's c_m (N s/m) at |T1| = 0, step, ...
-) = range(64)
+) = range(65)
 N_DAMPING = 21
 NPARAM = DAMPING_TABLE + N_DAMPING
 

@@ -6,15 +6,15 @@ action are gear 1 roll angles (rad); see ``geometry``.
 
 import math
 
-from numba import njit
+from .jit import inlined
 
 from .layout import (
     INV_TABLE_DROLL,
     K_CONST,
     PITCH1,
     RB1,
-    RELIEF_AMT,
     RELIEF_LEN,
+    RELIEF_SLOPE,
     ROLL_END,
     TABLE_ROLL0,
     TOOTH_FACTORS,
@@ -26,7 +26,7 @@ ZONE_GEAR1 = 1  # contact point in gear 1's relief zone (near its tip, end of ac
 ZONE_GEAR2 = 2  # contact point in gear 2's relief zone (near its tip, start of action)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def table_stiffness(roll, P, table):
     """Single-pair stiffness k_s (N/m) at gear 1 roll ``roll`` by linear interpolation."""
     u = (roll - P[TABLE_ROLL0]) * P[INV_TABLE_DROLL]
@@ -40,7 +40,7 @@ def table_stiffness(roll, P, table):
     return table[i] * (1.0 - w) + table[i + 1] * w
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_newest=0.0):
     """Fill stiffness, relief and relief zone of each tooth pair in contact; return their count.
 
@@ -60,7 +60,7 @@ def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_n
     pitch = P[PITCH1]
     roll_end = P[ROLL_END]
     length = P[RELIEF_LEN]
-    amount = P[RELIEF_AMT]
+    slope = P[RELIEF_SLOPE]
     n_teeth = P.shape[0] - TOOTH_FACTORS  # 0: no per-tooth factors
     n = 0
     for j in range(-1, 3):
@@ -71,22 +71,23 @@ def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_n
         if n_teeth > 0:
             tooth = tooth_newest - j
             k[n] *= P[TOOTH_FACTORS + int(tooth - n_teeth * math.floor(tooth / n_teeth))]
-        relief[n] = 0.0
-        zone[n] = ZONE_NONE
+        relief_n, zone_n = 0.0, ZONE_NONE
         if length > 0.0:
             from_tip1 = rb1 * (roll_end - roll)
             from_tip2 = rb1 * (roll - roll_start)
             if from_tip1 < length:
-                relief[n] += amount * (length - from_tip1) / length
-                zone[n] = float(int(zone[n]) | ZONE_GEAR1)
+                relief_n += slope * (length - from_tip1)
+                zone_n |= ZONE_GEAR1
             if from_tip2 < length:
-                relief[n] += amount * (length - from_tip2) / length
-                zone[n] = float(int(zone[n]) | ZONE_GEAR2)
+                relief_n += slope * (length - from_tip2)
+                zone_n |= ZONE_GEAR2
+        relief[n] = relief_n
+        zone[n] = zone_n
         n += 1
     return n
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def load_sharing(deflection, k, relief, n):
     """Mesh force (N) at elastic deflection ``deflection`` (m, >= 0) of the mesh.
 
@@ -101,7 +102,7 @@ def load_sharing(deflection, k, relief, n):
     return force
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def small_deflection_stiffness(k, relief, n):
     """Stiffness (N/m) as the deflection tends to zero: the pairs with no relief in play."""
     total = 0.0
@@ -111,7 +112,7 @@ def small_deflection_stiffness(k, relief, n):
     return total
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def contact_case(n, zone):
     """MODEL.md §4 case number 1..5 from the pairs in contact and their relief zones."""
     if n <= 1:
@@ -128,7 +129,7 @@ def contact_case(n, zone):
     return 5
 
 
-@njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
+@inlined
 def wrap_positive(value, period, inv_period):
     """value mod period in [0, period); inv_period = 1 / period (a multiply, not a divide)."""
     r = value - period * math.floor(value * inv_period)

@@ -386,6 +386,7 @@ def _pack(cfg: StudyConfig, geo: GearGeometry, table: StiffnessTable, relief, k_
     p[lay.TIP2_REACH] = math.sqrt(geo.ra2**2 - geo.rb2**2)
     p[lay.RELIEF_LEN] = 0.0 if k_const else relief.length
     p[lay.RELIEF_AMT] = 0.0 if k_const else relief.amount
+    p[lay.RELIEF_SLOPE] = p[lay.RELIEF_AMT] / p[lay.RELIEF_LEN] if p[lay.RELIEF_LEN] > 0.0 else 0.0
     p[lay.K_CONST] = k_const or 0.0
     p[lay.TABLE_ROLL0] = table.roll_start
     p[lay.TABLE_DROLL] = table.roll_step

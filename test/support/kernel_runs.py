@@ -6,11 +6,17 @@ that kernel computes: states every 100 steps over 10 000 RK4 steps and the sampl
 outputs for several operating conditions, and the steady-state summaries of ``simulate``
 at 1000 and 2500 r/min. The same script runs on both sides, so the comparison sees one
 scenario computed by two kernels and nothing else.
+
+``--starts STARTS.npz`` starts every run from the states in that file (written by
+``--write-starts STARTS.npz``), so that both kernels step from one state. Each side's own
+static equilibrium is a root found to brentq's tolerance (1e-15 m of approach, some 7e-16 rad
+of twist between two kernels that round differently), and a start that differs by that much
+is a different initial condition: its free vibration reaches about 5e-12 of a rate's range
+in 10 000 steps, which would hide what the comparison is for, the stepping.
 """
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -37,13 +43,13 @@ def _pairs():
     }
 
 
-def _run(pair, speed_knots, torque_knots):
-    """STEPS steps in blocks of BLOCK; knots (rad/s, N m) span the whole run, as a stepper
-    driven by one long ramp would see them block by block."""
+def _run(pair, speed_knots, torque_knots, start):
+    """STEPS steps from the state ``start`` in blocks of BLOCK; knots (rad/s, N m) span the
+    whole run, as a stepper driven by one long ramp would see them block by block."""
     from gear_vibration.core import layout as lay
     from gear_vibration.core.kernel import WORK_SIZE, run_block
 
-    y = pair.static_state(float(torque_knots[0]))
+    y = np.array(start, dtype=np.float64)
     work = np.empty(WORK_SIZE)
     out = np.empty((BLOCK // STRIDE, lay.NOUT))
     states, outputs, angle = [], [], 0.0
@@ -62,26 +68,34 @@ def _run(pair, speed_knots, torque_knots):
     return np.array(states), np.concatenate(outputs)
 
 
-def record() -> dict:
+# The scenarios: (pair, speed knots r/min, torque knots N m)
+RUNS = {
+    "long_1000": ("long", (1000.0, 1000.0), (TORQUE, TORQUE)),
+    "long_2500": ("long", (2500.0, 2500.0), (TORQUE, TORQUE)),
+    "long_5000": ("long", (5000.0, 5000.0), (TORQUE, TORQUE)),
+    "short_2500": ("short", (2500.0, 2500.0), (TORQUE, TORQUE)),
+    "none_5000": ("none", (5000.0, 5000.0), (TORQUE, TORQUE)),
+    "soft_tooth_3000": ("soft_tooth", (3000.0, 3000.0), (TORQUE, TORQUE)),
+    "study_forms_2500": ("study_forms", (2500.0, 2500.0), (TORQUE, TORQUE)),
+    # run-up and torque ramp: acceleration terms, the damping table between its knots
+    "long_ramp": ("long", (2000.0, 4000.0), (TORQUE, 0.4 * TORQUE)),
+}
+
+
+def static_states(pairs) -> dict:
+    """Each run's start: its pair's static equilibrium at its first torque."""
+    return {f"start_{name}": pairs[which].static_state(float(torque[0])) for name, (which, _, torque) in RUNS.items()}
+
+
+def record(starts: dict | None = None) -> dict:
     from gear_vibration.simulation.steady_state import simulate
     from gear_vibration.units import RPM
 
     pairs = _pairs()
-    runs = {
-        # (pair, speed knots r/min, torque knots N m)
-        "long_1000": ("long", (1000.0, 1000.0), (TORQUE, TORQUE)),
-        "long_2500": ("long", (2500.0, 2500.0), (TORQUE, TORQUE)),
-        "long_5000": ("long", (5000.0, 5000.0), (TORQUE, TORQUE)),
-        "short_2500": ("short", (2500.0, 2500.0), (TORQUE, TORQUE)),
-        "none_5000": ("none", (5000.0, 5000.0), (TORQUE, TORQUE)),
-        "soft_tooth_3000": ("soft_tooth", (3000.0, 3000.0), (TORQUE, TORQUE)),
-        "study_forms_2500": ("study_forms", (2500.0, 2500.0), (TORQUE, TORQUE)),
-        # run-up and torque ramp: acceleration terms, the damping table between its knots
-        "long_ramp": ("long", (2000.0, 4000.0), (TORQUE, 0.4 * TORQUE)),
-    }
+    starts = static_states(pairs) if starts is None else starts
     result = {}
-    for name, (which, rpm, torque) in runs.items():
-        states, outputs = _run(pairs[which], np.array(rpm) * RPM, np.array(torque))
+    for name, (which, rpm, torque) in RUNS.items():
+        states, outputs = _run(pairs[which], np.array(rpm) * RPM, np.array(torque), starts[f"start_{name}"])
         result[f"states_{name}"] = states
         result[f"outputs_{name}"] = outputs
     for speed in SUMMARY_SPEEDS_RPM:
@@ -92,8 +106,18 @@ def record() -> dict:
 
 
 if __name__ == "__main__":
+    import argparse
+
     import gear_vibration
 
-    data = record()
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--starts", type=Path, help="start every run from the states in this .npz")
+    ap.add_argument("--write-starts", action="store_true", help="only write the runs' start states to OUT")
+    args = ap.parse_args()
+    if args.write_starts:
+        data = static_states(_pairs())
+    else:
+        data = record(dict(np.load(args.starts)) if args.starts else None)
     data["module"] = np.array(str(Path(gear_vibration.__file__).resolve()))
-    np.savez(sys.argv[1], **data)
+    np.savez(args.out, **data)

@@ -1,0 +1,22 @@
+"""The compile options every kernel function shares: ``@compiled`` and ``@inlined``.
+
+* cache: compiled once per machine (and per change of the source), not per process;
+* nogil: the node's executor thread runs Python beside a running kernel;
+* error_model numpy: a division by zero gives inf or nan, caught by the blow-up check,
+  instead of raising from the middle of a step;
+* no NRT: the kernel allocates nothing, so it needs no reference counting;
+* fastmath "contract" only: a * b + c may become one fused multiply-add, rounded once
+  instead of twice (as accurate or better, and fewer instructions on the critical path).
+  Nothing that assumes finite numbers or reorders sums: the blow-up check relies on nan
+  and inf, and the results stay at rounding level of the plain evaluation.
+
+``inlined`` functions are compiled into each caller: a call passes every array as a
+descriptor of several words, which costs more than the small function itself.
+"""
+
+from numba import njit
+
+_OPTIONS = dict(cache=True, nogil=True, error_model="numpy", _nrt=False, fastmath={"contract"})
+
+compiled = njit(**_OPTIONS)
+inlined = njit(**_OPTIONS, inline="always")
