@@ -5,7 +5,11 @@ process (MCAP and Rerun logging on, as in the main job), publishes 5000 r/min an
 from this process at 200 Hz, each torque sample carrying a unique marker (2500 + k * 1e-6 N m),
 and measures, from one run:
 
-* the node's real-time factor (simulated s per s of kernel work) and its overrun count;
+* the node's real-time factor (simulated s per s of kernel work) and its overrun count, against
+  the same twin stand-alone: the same pair, blocks and output rate stepped by an
+  :class:`~gear_vibration.twin.twin.OnlineTwin` in a child process with nothing else to do,
+  timed just before the node starts and again just after it stops (the machine's speed
+  drifts; the two stand-alone figures bracket the node's);
 * latency from publishing an input to receiving the first prediction block whose
   ``input_torque`` is that input's marker (median and 99th percentile);
 * the node process's CPU use (share of one core), from psutil.
@@ -14,7 +18,10 @@ and measures, from one run:
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -27,18 +34,55 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
 from rosgraph import listener, new_domain, start, wait_for_log  # noqa: E402
 
 
+SPEED_RPM, TORQUE, RELIEF = 5000.0, 2500.0, "long"
+
+
+def _standalone_child(seconds: float) -> None:
+    """In the child: step the node's twin (its default settings) at the benchmark's speed and
+    torque for ``seconds`` of wall time; print its real-time factor."""
+    import time as clock
+
+    from gear_vibration.model.gear_pair import GearPair
+    from gear_vibration.twin.settings import TwinSettings
+    from gear_vibration.twin.twin import build_twin
+    from gear_vibration.units import RPM
+
+    twin, _ = build_twin(GearPair.from_config(relief=RELIEF), TwinSettings.defaults(relief=RELIEF))
+    twin.start(SPEED_RPM * RPM, TORQUE)
+    twin.advance(twin.speed, twin.torque)
+    twin.simulated = twin.compute_time = 0.0
+    t0 = clock.perf_counter()
+    while clock.perf_counter() - t0 < seconds:
+        twin.advance(twin.speed, twin.torque)
+    print(json.dumps({"rtf": twin.real_time_factor}))
+
+
+def standalone_twin(seconds: float) -> float:
+    """Real-time factor of the node's twin stepped alone in a child process: simulated s per
+    s of kernel work, counted as the node counts it (OnlineTwin.real_time_factor)."""
+    run = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--standalone-child", str(seconds)],
+                         capture_output=True, text=True, env=dict(os.environ), cwd=Path(__file__).resolve().parents[1])
+    if run.returncode:
+        raise SystemExit(f"stand-alone twin failed:\n{run.stderr[-2000:]}")
+    return json.loads(run.stdout.strip().splitlines()[-1])["rtf"]
+
+
 def main() -> None:
+    if sys.argv[1:2] == ["--standalone-child"]:
+        _standalone_child(float(sys.argv[2]))
+        return
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=200.0)
     args = ap.parse_args()
     from std_msgs.msg import Float64
 
+    alone_before = standalone_twin(10.0)
     tmp = Path(tempfile.mkdtemp(prefix="bench_node_"))
     domain = new_domain()
     with listener(domain) as ls:
         node = start(["node", "--ros-args", "-p", f"mcap_path:={tmp / 'b.mcap'}", "-p", f"rrd_path:={tmp / 'b.rrd'}",
-                      "-p", "relief:=long"], domain, tmp / "node.log")
+                      "-p", f"relief:={RELIEF}"], domain, tmp / "node.log")
         assert wait_for_log(tmp / "node.log", "twin of", 120), (tmp / "node.log").read_text()
         proc = psutil.Process(node.pid)
         speed_pub, torque_pub = ls.publisher(Float64, "/rig/speed"), ls.publisher(Float64, "/rig/torque")
@@ -46,8 +90,8 @@ def main() -> None:
         # warm-up: discovery and the twin's start
         t_end = time.time() + 3.0
         while time.time() < t_end:
-            speed_pub.publish(Float64(data=5000.0))
-            torque_pub.publish(Float64(data=2500.0))
+            speed_pub.publish(Float64(data=SPEED_RPM))
+            torque_pub.publish(Float64(data=TORQUE))
             time.sleep(1 / args.rate)
         cpu0, wall0 = proc.cpu_times(), time.time()
         n_blocks0 = len(ls.blocks)
@@ -55,8 +99,8 @@ def main() -> None:
         t0 = time.time()
         while time.time() - t0 < args.seconds:
             k += 1
-            marker = 2500.0 + k * 1e-6
-            speed_pub.publish(Float64(data=5000.0))
+            marker = TORQUE + k * 1e-6
+            speed_pub.publish(Float64(data=SPEED_RPM))
             sent[round(marker, 9)] = time.time()
             torque_pub.publish(Float64(data=marker))
             time.sleep(max(0.0, t0 + k / args.rate - time.time()))
@@ -68,6 +112,7 @@ def main() -> None:
         received = list(ls.received_at[n_blocks0:])
         node.send_signal(signal.SIGINT)
         node.wait(timeout=30)
+    alone_after = standalone_twin(10.0)
 
     first_use = {}
     for b, t in zip(blocks, received):
@@ -77,9 +122,15 @@ def main() -> None:
     lat = np.array(list(first_use.values()))
     cpu = ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)) / (wall1 - wall0)
     sim = sum(len(b.mesh_force) * b.sample_period for b in blocks)
-    print(f"node at 5000 r/min, 2500 N m, relief long, {args.seconds:.0f} s, MCAP + Rerun on, this 2-core machine")
+    print(f"node at {SPEED_RPM:.0f} r/min, {TORQUE:.0f} N m, relief {RELIEF}, {args.seconds:.0f} s, MCAP + Rerun on, this 2-core machine")
     print(f"  blocks received        : {len(blocks)} ({sim:.1f} s simulated in {wall1 - wall0 + 1:.1f} s wall)")
-    print(f"  real-time factor       : {summaries[-1].real_time_factor:.1f} (simulated s per s of kernel work)")
+    node_rtf = summaries[-1].real_time_factor
+    alone = 0.5 * (alone_before + alone_after)
+    print(f"  real-time factor       : {node_rtf:.2f} (simulated s per s of kernel work)")
+    print(f"  stand-alone twin       : {alone_before:.2f} before, {alone_after:.2f} after the node (same blocks, "
+          f"nothing else running in its process)")
+    print(f"  node / stand-alone     : {node_rtf / alone:.3f} (range {node_rtf / max(alone_before, alone_after):.3f}"
+          f"-{node_rtf / min(alone_before, alone_after):.3f})")
     print(f"  overruns               : {diag.get('overruns')} (skipped {diag.get('skipped_s')} s)")
     print(f"  inputs used / sent     : {len(first_use)} / {len(sent)} (held inputs: one block uses the latest)")
     print(f"  latency input -> block : median {np.median(lat) * 1e3:.1f} ms, p99 {np.percentile(lat, 99) * 1e3:.1f} ms")

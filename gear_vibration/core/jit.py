@@ -10,8 +10,13 @@
   Nothing that assumes finite numbers or reorders sums: the blow-up check relies on nan
   and inf, and the results stay at rounding level of the plain evaluation.
 
-``inlined`` functions are compiled into each caller: a call passes every array as a
-descriptor of several words, which costs more than the small function itself.
+Small functions are ``compiled``: LLVM inlines them into their callers by itself. The few
+it would leave as calls (the right-hand side, the RK4 stages, the mesh position and the
+pairs in contact, the centre geometry, the event split) are ``inlined`` by numba into
+each caller, because a call passes every array as a descriptor of several words, which
+costs more than the work. Numba inlines by copying the callee's IR at each call site, so
+inlining everything (nested) made the first compile take two minutes; this split takes
+about 20 s, for the same machine code in the step loop.
 """
 
 from numba import njit

@@ -46,7 +46,7 @@ from .mesh import (
 )
 
 
-@inlined
+@compiled
 def load_torque(torque1, accel1, P):
     """Load torque T2 (N m) that leaves the torsional rigid-body mode undriven (MODEL.md §5).
 
@@ -55,7 +55,7 @@ def load_torque(torque1, accel1, P):
     return (torque1 - P[IZ1] * accel1) * P[RB2] / P[RB1] - P[IZ2] * accel1 * P[RATIO]
 
 
-@inlined
+@compiled
 def _rotate(c, s, d):
     """(cos, sin) of (a + d) from those of a; a series for the small d of one RK4 stage."""
     d2 = d * d
@@ -74,7 +74,7 @@ def _rotate(c, s, d):
     return c * cd - s * sd, s * cd + c * sd
 
 
-@inlined
+@compiled
 def _acos_near(c, P):
     """acos(c) by its cubic Taylor series about COS_REF (error ~ d^4, below 1e-12 rad for
     the centre distance changes of a running pair); exact acos when far from it."""
@@ -84,7 +84,7 @@ def _acos_near(c, P):
     return P[ALPHA_REF] - d * (P[ACOS_C1] + d * (P[ACOS_C2] + d * P[ACOS_C3]))
 
 
-@inlined
+@compiled
 def _asin_small(x):
     """asin(x), by its series for the tiny centre-line angles of a running pair (error
     < 35 x^9 / 1152 < 1e-28 for |x| < 1e-3); exact asin beyond."""
@@ -141,7 +141,7 @@ def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
     return L, cg, sg, cos_a, sin_a, alpha, gamma, backlash, dbacklash, dL_tz1, dL_tz2
 
 
-@inlined
+@compiled
 def _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P):
     """Delta (m) and dDelta/dt (m/s): the approach of the flanks along the line of action,
     from the middle of the gap (MODEL.md §4, §7.3; the centre-line part is in b~, module
@@ -186,7 +186,7 @@ def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, reli
     return phase, direction, roll_start, n_pairs
 
 
-@inlined
+@compiled
 def _constant_mesh_damping(torque1, P):
     """Constant form's mesh damping coefficient c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at
     input torque ``torque1`` (N m), from the table over |T1| (linear between its points,
@@ -199,7 +199,7 @@ def _constant_mesh_damping(torque1, P):
     return P[DAMPING_TABLE + i] * (1.0 - w) + P[DAMPING_TABLE + i + 1] * w
 
 
-@inlined
+@compiled
 def _torque_terms(torque1, accel1, P):
     """What a stage needs of the input torque T1 (N m) and gear 1's acceleration (rad/s^2):
     the load torque T2 (N m) and the constant form's mesh damping c_m (N s/m). Computed
@@ -207,7 +207,7 @@ def _torque_terms(torque1, accel1, P):
     return load_torque(torque1, accel1, P), _constant_mesh_damping(torque1, P)
 
 
-@inlined
+@compiled
 def _flank_deflection(dte, ddte, backlash, dbacklash):
     """Which flanks close the gap (side +1 drive, -1 back, 0 none), the elastic deflection
     f(b~, Delta) (m) and its rate (m/s) (MODEL.md §4, dead zone of half-width b~)."""
@@ -218,7 +218,7 @@ def _flank_deflection(dte, ddte, backlash, dbacklash):
     return 0.0, 0.0, 0.0
 
 
-@inlined
+@compiled
 def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs, record):
     """Force law with load sharing (MODEL.md §4), flanks that only push (§7.1).
 
@@ -249,7 +249,7 @@ def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs
     return force, stiffness, case
 
 
-@inlined
+@compiled
 def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P):
     """Generalized mesh forces Q_k = -F_m df/dq_k, df/dq = dDelta/dq - side db~/dL dL/dq
     (MODEL.md §5, "Signs"), in the order of the coordinates x1..thz2."""
@@ -270,7 +270,7 @@ def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P):
     return qx1, qy1, qtx1, qty1, qtz1, qx2, qy2, qtx2, qty2, qtz2
 
 
-@inlined
+@compiled
 def _support_loads(y, P):
     """Bearing and rocking support forces (N, N m) on each gear, to be subtracted from Q
     (MODEL.md §5, K_i q_i + C_i dq_i/dt; diagonal supports): x1, y1, thx1, thy1, x2, ..."""
@@ -280,7 +280,7 @@ def _support_loads(y, P):
             P[KR2] * y[TX2] + P[CR2] * y[VTX2], P[KR2] * y[TY2] + P[CR2] * y[VTY2])
 
 
-@inlined
+@compiled
 def _gyroscopic_moments(y, spin1, spin2, P):
     """Gyroscopic moments (N m) to be subtracted from Q_thx1, Q_thy1, Q_thx2, Q_thy2 (MODEL.md §5).
 
@@ -396,7 +396,7 @@ def _derivatives(y, angle1, rot, advance1, speed1, accel1, torque1, load2, const
     dydt[VTZ2] = ddphi2 + accel1 * ratio
 
 
-@inlined
+@compiled
 def _knot(values, segment, position, inv_spacing):
     """Input ``position`` steps into knot interval ``segment``, linear between the knots.
 
@@ -411,7 +411,7 @@ def _knot(values, segment, position, inv_spacing):
     return values[segment] + (values[segment + 1] - values[segment]) * (position * inv_spacing)
 
 
-@inlined
+@compiled
 def _remove_rigid_rotation(y, P):
     """Project out the torsional rigid-body mode (thz1/rb1, -thz2/rb2), mass-weighted (§5).
 
@@ -450,18 +450,6 @@ WORK_MESH = WORK_LAST + NSTATE                 # mesh outputs and internal mesh 
 WORK_ROT = WORK_MESH + NMESH                   # cos/sin of the nominal angles: step start,
 WORK_ROT_END = WORK_ROT + 4                    # step end
 WORK_SIZE = WORK_ROT_END + 4                   # float64 scratch run_block needs
-
-
-@compiled
-def _rk4(y, angle, rot, speed_a, speed_b, torque_a, torque_b, accel, h, P, table, work):
-    """A whole RK4 step as a function of its own, its first slope included (filling the
-    mesh outputs): the second part of a step split at a mesh event, a rare path not worth a
-    fifth copy of the right-hand side in run_block."""
-    load_a, damping_a = _torque_terms(torque_a, accel, P)
-    _derivatives(y, angle, rot, 0.0, speed_a, accel, torque_a, load_a, damping_a, P, table,
-                 work[WORK_PAIR_K:WORK_PAIR_RELIEF], work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE],
-                 work[WORK_PAIR_ZONE:WORK_STAGE1], work[WORK_STAGE1:WORK_STAGE2], work[WORK_MESH:WORK_ROT], True)
-    return _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, accel, load_a, damping_a, h, P, table, work)
 
 
 @inlined
@@ -518,7 +506,7 @@ def _rk4_stages(y, angle, rot, speed_a, speed_b, torque_a, torque_b, accel, load
     return angle + advance_end
 
 
-@inlined
+@compiled
 def _next_event(phase_a, phase_b, event, pitch, inv_pitch):
     """First phase in (phase_a, phase_b] congruent to ``event`` mod pitch, or NaN if none."""
     lo, hi = (phase_a, phase_b) if phase_b >= phase_a else (phase_b, phase_a)
@@ -530,7 +518,7 @@ def _next_event(phase_a, phase_b, event, pitch, inv_pitch):
     return math.nan
 
 
-@inlined
+@compiled
 def _time_to_angle(delta, speed_a, speed_b, h):
     """Time (s) after which the nominal angle has advanced ``delta``, speed linear speed_a -> speed_b over h."""
     accel = (speed_b - speed_a) / h
@@ -567,7 +555,7 @@ def _mesh_event_split(mesh, speed_a, speed_b, dt, P):
     return split
 
 
-@inlined
+@compiled
 def _blown_up(y, P):
     """True when the state is non-finite, or its torsional DTE or a bearing displacement
     exceeds P[BLOWUP] (m)."""
@@ -639,26 +627,34 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
         if torque_a != torque_terms_at[0] or accel != torque_terms_at[1]:  # steady: as the step before
             torque_terms_at = (torque_a, accel)
             load_a, damping_a = _torque_terms(torque_a, accel, P)
-        _derivatives(y, angle1, rot, 0.0, speed_a, accel, torque_a, load_a, damping_a, P, table, k_pairs, relief,
-                     zone, stage1, mesh, True)
-        if pending:
-            for c in range(NOUT):
-                out[rows, c] = mesh[c]
-            rows += 1
-            pending = False
-
-        split = _mesh_event_split(mesh, speed_a, speed_b, dt, P) if events else math.nan
-        # the whole step, or its part up to the event; one call site of the inlined stages
-        h, speed_s, torque_s = dt, speed_b, torque_b
-        if not math.isnan(split):
-            frac = split / dt
-            h = split
-            speed_s = speed_a + (speed_b - speed_a) * frac
-            torque_s = torque_a + (torque_b - torque_a) * frac
-        angle = _rk4_stages(y, angle1, rot, speed_a, speed_s, torque_a, torque_s, accel, load_a, damping_a, h, P,
-                            table, work)
-        if not math.isnan(split):  # the rest of the step, from the event
-            angle = _rk4(y, angle, rot, speed_s, speed_b, torque_s, torque_b, accel, dt - split, P, table, work)
+        # The step, in one part or, split at a mesh event, in two that run through the same
+        # (inlined) right-hand sides: the part from the step's start, then from the event.
+        angle, speed_s, torque_s, load_s, damping_s = angle1, speed_a, torque_a, load_a, damping_a
+        h, speed_e, torque_e = dt, speed_b, torque_b  # the part's length and its end's inputs
+        split = math.nan
+        for part in range(2):
+            _derivatives(y, angle, rot, 0.0, speed_s, accel, torque_s, load_s, damping_s, P, table, k_pairs, relief,
+                         zone, stage1, mesh, True)
+            if part == 0:
+                if pending:
+                    for c in range(NOUT):
+                        out[rows, c] = mesh[c]
+                    rows += 1
+                    pending = False
+                split = _mesh_event_split(mesh, speed_a, speed_b, dt, P) if events else math.nan
+                if not math.isnan(split):
+                    frac = split / dt
+                    h = split
+                    speed_e = speed_a + (speed_b - speed_a) * frac
+                    torque_e = torque_a + (torque_b - torque_a) * frac
+            angle = _rk4_stages(y, angle, rot, speed_s, speed_e, torque_s, torque_e, accel, load_s, damping_s, h, P,
+                                table, work)
+            if part == 1 or math.isnan(split):
+                break
+            # the rest of the step, from the event
+            speed_s, torque_s = speed_e, torque_e
+            load_s, damping_s = _torque_terms(torque_s, accel, P)
+            h, speed_e, torque_e = dt - split, speed_b, torque_b
         _remove_rigid_rotation(y, P)
 
         if _blown_up(y, P):

@@ -6,7 +6,7 @@ action are gear 1 roll angles (rad); see ``geometry``.
 
 import math
 
-from .jit import inlined
+from .jit import compiled, inlined
 
 from .layout import (
     INV_TABLE_DROLL,
@@ -26,7 +26,7 @@ ZONE_GEAR1 = 1  # contact point in gear 1's relief zone (near its tip, end of ac
 ZONE_GEAR2 = 2  # contact point in gear 2's relief zone (near its tip, start of action)
 
 
-@inlined
+@compiled
 def table_stiffness(roll, P, table):
     """Single-pair stiffness k_s (N/m) at gear 1 roll ``roll`` by linear interpolation."""
     u = (roll - P[TABLE_ROLL0]) * P[INV_TABLE_DROLL]
@@ -87,7 +87,7 @@ def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_n
     return n
 
 
-@inlined
+@compiled
 def load_sharing(deflection, k, relief, n):
     """Mesh force (N) at elastic deflection ``deflection`` (m, >= 0) of the mesh.
 
@@ -102,7 +102,7 @@ def load_sharing(deflection, k, relief, n):
     return force
 
 
-@inlined
+@compiled
 def small_deflection_stiffness(k, relief, n):
     """Stiffness (N/m) as the deflection tends to zero: the pairs with no relief in play."""
     total = 0.0
@@ -112,7 +112,7 @@ def small_deflection_stiffness(k, relief, n):
     return total
 
 
-@inlined
+@compiled
 def contact_case(n, zone):
     """MODEL.md §4 case number 1..5 from the pairs in contact and their relief zones."""
     if n <= 1:
@@ -129,7 +129,7 @@ def contact_case(n, zone):
     return 5
 
 
-@inlined
+@compiled
 def wrap_positive(value, period, inv_period):
     """value mod period in [0, period); inv_period = 1 / period (a multiply, not a divide)."""
     r = value - period * math.floor(value * inv_period)
