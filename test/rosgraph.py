@@ -34,6 +34,11 @@ def new_domain() -> int:
     return random.randint(1, 200)
 
 
+def new_domains(count: int) -> list[int]:
+    """``count`` different domains, for graphs that run side by side."""
+    return random.sample(range(1, 201), count)
+
+
 def start(args: list[str], domain: int, log_path) -> subprocess.Popen:
     log = open(log_path, "w")
     return subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], cwd=ROOT, env=graph_env(domain),

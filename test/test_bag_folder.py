@@ -13,7 +13,7 @@ import yaml
 from conftest import ROOT, SHARED
 from gear_vibration.model.gear_pair import GearPair
 from gear_vibration.ros.replay import Source, replay
-from rosgraph import new_domain, start, stop, wait_for_log
+from rosgraph import new_domain, new_domains, start, stop, wait_for_log
 from support.telemetry import write_rig_bag
 
 TORQUE, SPEED = 2500.0, 2000.0
@@ -116,15 +116,24 @@ def test_an_existing_bag_folder_is_refused_in_one_line(tmp_path):
 
 @pytest.mark.slow
 def test_node_writes_folder_and_file_that_rosbags_reads_whole(tmp_path):
-    for output in (tmp_path / "twin_bag", tmp_path / "twin.mcap"):
-        domain = new_domain()
-        log = tmp_path / f"{output.name}.log"
-        node = start(["node", "--ros-args", "-p", f"mcap_path:={output}"], domain, log)
-        assert wait_for_log(log, "twin of", 60), log.read_text()
-        rig = start(["rig", "--profile", "constant", "--speed", str(SPEED), "--torque", str(TORQUE),
-                     "--duration", "3"], domain, tmp_path / "rig.log")
-        assert rig.wait(timeout=30) == 0
-        assert stop(node) == 0
+    outputs = (tmp_path / "twin_bag", tmp_path / "twin.mcap")
+    # The two recordings are independent graphs (a node and a rig each, on domains of their
+    # own): they run side by side, and each is then read and checked on its own.
+    domains = new_domains(len(outputs))
+    logs = [tmp_path / f"{output.name}.log" for output in outputs]
+    nodes = [start(["node", "--ros-args", "-p", f"mcap_path:={output}"], domain, log)
+             for output, domain, log in zip(outputs, domains, logs)]
+    try:
+        for log in logs:
+            assert wait_for_log(log, "twin of", 60), log.read_text()
+        rigs = [start(["rig", "--profile", "constant", "--speed", str(SPEED), "--torque", str(TORQUE),
+                       "--duration", "3"], domain, tmp_path / f"rig{k}.log") for k, domain in enumerate(domains)]
+        for rig in rigs:
+            assert rig.wait(timeout=30) == 0
+    finally:
+        codes = [stop(node) for node in nodes]
+    assert codes == [0, 0], [log.read_text()[-2000:] for log in logs]
+    for output, log in zip(outputs, logs):
         published = {k: int(v) for k, v in re.findall(r"(prediction|summary)=(\d+)", log.read_text())}
         meta, msgs = read_with_rosbags(output)
         if output.suffix != ".mcap":

@@ -61,9 +61,10 @@ def tls_scheduler(tmp_path_factory):
                                    *_tls_args(certs)], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
                                   stderr=open(tmp / "worker.log", "w")))
     yield dict(address=address, certs=certs, tmp=tmp)
-    for p in procs:
+    # the worker first, while its scheduler still answers its goodbye (terminated together,
+    # the worker spends seconds retrying a scheduler that is gone), then the scheduler
+    for p in reversed(procs):
         p.terminate()
-    for p in procs:
         p.wait(timeout=30)
 
 

@@ -193,6 +193,23 @@ def _cli(args, timeout=120, **kw):
                           timeout=timeout, **kw)
 
 
+def _cli_all(commands, timeout=120, **kw):
+    """_cli for several independent commands, run side by side; CompletedProcess of each, in order."""
+    procs = [subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, **kw) for args in commands]
+    try:
+        done = []
+        for args, proc in zip(commands, procs):
+            out, err = proc.communicate(timeout=timeout)
+            done.append(subprocess.CompletedProcess(args, proc.returncode, out, err))
+        return done
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+
+
 def test_as_processes_bad_input_exits_2_without_traceback(files, tmp_path):
     cases = [
         (["replay", str(files / "cut.mcap"), "-o", str(files / "cut.mcap")], "same file as the input"),
@@ -200,8 +217,7 @@ def test_as_processes_bad_input_exits_2_without_traceback(files, tmp_path):
         (["stiffness", "--samples", "0"], "--samples"),
         (["simulate", "--speed", "0.05", "--torque", "100"], "hunting period"),
     ]
-    for args, words in cases:
-        run = _cli(args)
+    for (args, words), run in zip(cases, _cli_all([args for args, _ in cases])):
         assert run.returncode == 2, (args, run.stderr)
         assert "Traceback" not in run.stderr and words in run.stderr, run.stderr
         assert len(run.stderr.strip().splitlines()) == 1, run.stderr
@@ -239,8 +255,9 @@ def test_node_refuses_bad_parameters_in_one_line(tmp_path):
         (["--params-file", str(tmp_path / "none.yaml")], "Couldn't parse params file"),
         (["-p", "block_rate"], "Couldn't parse parameter override rule: '-p block_rate'"),
     ]
-    for arg, words in cases:
-        run = _cli(["node", "--ros-args", *arg], env=env)
+    # each refusal is a node process of its own, independent of the others: start them all,
+    # then read each (on two cores this halves the wall time of ten interpreter start-ups)
+    for (arg, words), run in zip(cases, _cli_all([["node", "--ros-args", *arg] for arg, _ in cases], env=env)):
         assert run.returncode == 2, (arg, run.stderr[-2000:])
         assert "Traceback" not in run.stderr, run.stderr
         refusal = [line for line in run.stderr.splitlines() if "refusing to start" in line]

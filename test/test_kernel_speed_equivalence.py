@@ -30,10 +30,15 @@ STATE_TOLERANCE = 1e-12  # of each state component's (output channel's) largest 
 SUMMARY_TOLERANCE = 1e-9  # relative
 
 
-def _record(tree: Path, out: Path) -> dict:
+def _start_recording(tree: Path, out: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    run = subprocess.run([sys.executable, str(RUNS), str(out)], cwd=tree, env=env, capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr[-3000:]
+    return subprocess.Popen([sys.executable, str(RUNS), str(out)], cwd=tree, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _recorded(run: subprocess.Popen, tree: Path, out: Path) -> dict:
+    _, stderr = run.communicate(timeout=900)
+    assert run.returncode == 0, stderr[-3000:]
     data = dict(np.load(out))
     assert str(data.pop("module")).startswith(str(tree.resolve())), "the run imported another gear_vibration"
     return data
@@ -51,7 +56,17 @@ def old_and_new(tmp_path_factory):
     archive = subprocess.run(["git", "-C", str(ROOT), "archive", BASELINE_REV, "gear_vibration", "config", "package.xml", "setup.py"],
                              capture_output=True, check=True).stdout
     subprocess.run(["tar", "-x", "-C", str(baseline)], input=archive, check=True)
-    return _record(baseline, tmp / "old.npz"), _record(ROOT, tmp / "new.npz")
+    # The two runs are independent processes (each single-threaded, the old one mostly
+    # compiling its kernel from an empty numba cache): run them side by side.
+    old = _start_recording(baseline, tmp / "old.npz")
+    new = _start_recording(ROOT, tmp / "new.npz")
+    try:
+        return _recorded(old, baseline, tmp / "old.npz"), _recorded(new, ROOT, tmp / "new.npz")
+    finally:
+        for run in (old, new):
+            if run.poll() is None:
+                run.kill()
+                run.wait()
 
 
 def _worst_deviation(old: np.ndarray, new: np.ndarray) -> float:

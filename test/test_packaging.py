@@ -187,12 +187,15 @@ def _opt_python_mode() -> str:
 
 
 @pytest.fixture(scope="module")
-def workspace(tmp_path_factory):
+def workspace(tmp_path_factory, pip_copy):
     """A scratch colcon workspace, src/ holding a copy of this repository, built as README says.
 
     Where the machine allows it the build runs in a private mount namespace in which
     /opt/python is an empty tmpfs: the machine-wide links that the wheels' CMake exports
     name are absent, and whatever the build wrote there would be left in it.
+
+    It asks for pip_copy only so that the pip install's first, cold-compiling command runs
+    beside this build and the installed node's own cold start (see pip_copy).
     """
     ws = tmp_path_factory.mktemp("colcon_ws")
     _copy_with_marker(ws / "src" / PACKAGE)
@@ -279,7 +282,9 @@ def test_installed_node_started_as_ros2_run_would_publishes_predictions(workspac
         node = subprocess.Popen([str(exe)], cwd=elsewhere, env=env, stdout=open(log, "w"),
                                 stderr=subprocess.STDOUT, start_new_session=True)
         try:
-            assert wait_for_log(log, "twin of", 120), log.read_text()
+            # an empty numba cache: the node compiles its kernel before "twin of", beside
+            # pip_copy's own cold compile, so allow minutes on a shared two-core machine
+            assert wait_for_log(log, "twin of", 300), log.read_text()
             _feed(ls, seconds=5.0)
         finally:
             assert stop(node) == 0, log.read_text()
@@ -370,66 +375,96 @@ def test_launch_file_names_only_what_the_install_tree_has(workspace):
 # --- 2b. a non-editable pip install outside the checkout --------------------------------------
 
 
-@pytest.mark.slow
-def test_pip_installed_copy_runs_outside_the_checkout(tmp_path):
-    """`pip install .` (not -e) into a fresh venv; run from another directory.
+@pytest.fixture(scope="module")
+def pip_copy(tmp_path_factory):
+    """`pip install .` (not -e) of a marked copy into a fresh venv, and its first command started.
 
     The dependencies come from this checkout's venv (a full install of the pinned wheels
     takes minutes): a .pth path line puts its site-packages after the new venv's own. A
     path line does not run that directory's .pth files, so the checkout's editable install
-    of gear_vibration stays out; the test shows the checkout is unreachable before the
-    install. The messages come from this checkout's colcon install (gear_vibration_msgs is
-    not a pip package).
+    of gear_vibration stays out. The messages come from this checkout's colcon install
+    (gear_vibration_msgs is not a pip package).
+
+    The copy's first `gear-vibration simulate` compiles its kernel from an empty numba
+    cache (a couple of minutes of one core). It is started here, in the background, and
+    read by test_pip_installed_copy_runs_outside_the_checkout; the workspace fixture asks
+    for this one first, so that compile runs while the colcon workspace is built and its
+    node starts (another cold compile), instead of after them.
     """
-    src = _copy_with_marker(tmp_path / "src")
-    venv = tmp_path / "venv"
+    tmp = tmp_path_factory.mktemp("pip_copy")
+    src = _copy_with_marker(tmp / "src")
+    venv = tmp / "venv"
     subprocess.run([getattr(sys, "_base_executable", sys.executable), "-m", "venv", str(venv)], check=True)
     py = venv / "bin" / "python"
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env.update(PATH=f"{venv / 'bin'}{os.pathsep}{env['PATH']}", PIP_DISABLE_PIP_VERSION_CHECK="1")
-    out = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", str(src)], env=env, cwd=tmp_path,
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-3000:]
-    site = Path(_python("import sysconfig; print(sysconfig.get_paths()['purelib'])", env, tmp_path, str(py)))
-    (dist_info,) = site.glob("gear_vibration-*.dist-info")
-    assert json.loads((dist_info / "direct_url.json").read_text()).get("dir_info", {}).get("editable") is not True
+    install = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", str(src)], env=env, cwd=tmp,
+                             capture_output=True, text=True, timeout=600)
+    copy = dict(tmp=tmp, venv=venv, py=py, env=env, install=install, simulate=None)
+    if install.returncode != 0:
+        yield copy  # the test reports it
+        return
+    site = Path(_python("import sysconfig; print(sysconfig.get_paths()['purelib'])", env, tmp, str(py)))
     (site / "zz_checkout_dependencies.pth").write_text(
         str(Path(md.distribution("numpy").locate_file("")).resolve()) + "\n")
     # ROS libraries: this (already bootstrapped) process's library path; the messages
     assert os.environ.get("_ROS_WHEELS_BOOTSTRAP_COMPLETE")
     env["PYTHONPATH"] = os.pathsep.join(p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep)
                                         if p and Path(p).resolve() != ROOT)
-    elsewhere = tmp_path / "elsewhere"
+    elsewhere = tmp / "elsewhere"
     elsewhere.mkdir()
     where = json.loads(_python(
         "import json, gear_vibration, gear_vibration.config as c, gear_vibration.ros.node as n;"
         "print(json.dumps([gear_vibration.__file__, str(c.DEFAULT_CONFIG), str(n.DEFAULT_PARAMS)]))",
         env, elsewhere, str(py)))
+    # the checkout itself is not importable from the new venv: without the installed copy,
+    # gear_vibration is not found at all (asked before anything runs the copy)
+    shutil.move(site / PACKAGE, tmp / "moved")
+    spec_without_copy = _python("import importlib.util; print(importlib.util.find_spec('gear_vibration'))",
+                                env, elsewhere, str(py))
+    shutil.move(tmp / "moved", site / PACKAGE)
+    # gear-vibration simulate, with the marker relief only the installed config defines
+    simulate = subprocess.Popen([str(venv / "bin" / "gear-vibration"), "simulate", "--speed", str(SPEED_RPM),
+                                 "--torque", str(TORQUE), "--relief", MARKER], env=env, cwd=elsewhere,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    copy.update(site=site, elsewhere=elsewhere, where=where, spec_without_copy=spec_without_copy, simulate=simulate)
+    try:
+        yield copy
+    finally:
+        if simulate.poll() is None:  # the test did not read it (deselected, or failed before)
+            simulate.kill()
+            simulate.communicate()
+
+
+@pytest.mark.slow
+def test_pip_installed_copy_runs_outside_the_checkout(pip_copy):
+    """The non-editable install (pip_copy) imports from its venv, not from the checkout, and
+    its `gear-vibration simulate` and its node run from another directory."""
+    assert pip_copy["install"].returncode == 0, pip_copy["install"].stderr[-3000:]
+    venv, site, env, elsewhere = pip_copy["venv"], pip_copy["site"], pip_copy["env"], pip_copy["elsewhere"]
+    (dist_info,) = site.glob("gear_vibration-*.dist-info")
+    assert json.loads((dist_info / "direct_url.json").read_text()).get("dir_info", {}).get("editable") is not True
+    where = pip_copy["where"]
     for path in map(Path, where):
         assert path.resolve().is_relative_to(venv.resolve()), path
         assert not path.resolve().is_relative_to(ROOT), path
     assert Path(where[1]) == venv / "share" / PACKAGE / "config" / "gear_pair.yaml"
-    # the checkout itself is not importable from the new venv: without the installed copy,
-    # gear_vibration is not found at all
-    shutil.move(site / PACKAGE, tmp_path / "moved")
-    assert _python("import importlib.util; print(importlib.util.find_spec('gear_vibration'))",
-                   env, elsewhere, str(py)) == "None"
-    shutil.move(tmp_path / "moved", site / PACKAGE)
+    assert pip_copy["spec_without_copy"] == "None"
 
     # gear-vibration simulate, with the marker relief only the installed config defines
-    out = subprocess.run([str(venv / "bin" / "gear-vibration"), "simulate", "--speed", str(SPEED_RPM),
-                          "--torque", str(TORQUE), "--relief", MARKER], env=env, cwd=elsewhere,
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert f"relief '{MARKER}'" in out.stdout
-    force = float(re.search(r"mean mesh force: ([0-9.]+) N", out.stdout).group(1))
+    simulate = pip_copy["simulate"]
+    stdout, stderr = simulate.communicate(timeout=600)
+    assert simulate.returncode == 0, stdout + stderr
+    assert f"relief '{MARKER}'" in stdout
+    force = float(re.search(r"mean mesh force: ([0-9.]+) N", stdout).group(1))
     assert force == pytest.approx(TORQUE / _rb1(), rel=2e-3)
     assert list(elsewhere.iterdir()) == []  # it wrote nothing into the working directory
 
     # the node (pip puts the ROS executables into bin/), defaults from the installed params file
     env = dict(env, **{k: v for k, v in graph_env(new_domain()).items() if k.startswith("ROS")})
+    tmp = pip_copy["tmp"]
     with listener(int(env["ROS_DOMAIN_ID"])) as ls:
-        log = tmp_path / "node.log"
+        log = tmp / "node.log"
         node = subprocess.Popen([str(venv / "bin" / "twin_node")], cwd=elsewhere, env=env, stdout=open(log, "w"),
                                 stderr=subprocess.STDOUT, start_new_session=True)
         try:
