@@ -256,7 +256,7 @@ def test_node_refuses_bad_parameters_in_one_line(tmp_path):
         (["-p", "block_rate"], "Couldn't parse parameter override rule: '-p block_rate'"),
     ]
     # each refusal is a node process of its own, independent of the others: start them all,
-    # then read each (on two cores this halves the wall time of ten interpreter start-ups)
+    # then read each, so that ten interpreter start-ups share both cores
     for (arg, words), run in zip(cases, _cli_all([["node", "--ros-args", *arg] for arg, _ in cases], env=env)):
         assert run.returncode == 2, (arg, run.stderr[-2000:])
         assert "Traceback" not in run.stderr, run.stderr
