@@ -8,11 +8,23 @@ matches numbers someone once saved; rebuilding shows it against the old source i
 every scenario the script holds now. The revision is pinned (not ``main``): once this work
 is merged, ``main`` is the new kernel, and comparing it with itself could not fail.
 
+Both kernels step from the same start states (computed once, by this checkout): each side's
+own static equilibrium is a root found to brentq's tolerance, and two kernels that round
+differently find roots some 7e-16 rad apart, a different initial condition whose free
+vibration alone reaches ~5e-12 of a rate's range (test/support/kernel_runs.py).
+
 Tolerances (issue 14): states over 10 000 RK4 steps within 1e-12 of each component's range
-(a rounding-level difference: perturbing the start state by 1e-15 relative moves the
-states by up to ~1e-13 of their range over these runs, so rounding differences grow to
-about that; anything the physics changes is far larger), and steady-state summaries within
-1e-9 relative.
+(a rounding-level difference: one ulp on every start component moves the states by
+1.1e-13 of their range over these runs, and a kernel that rounds each product differently
+(fused multiply-adds) by up to 7e-13; anything the physics changes is far larger), the
+sampled outputs likewise, and steady-state summaries within 1e-9 relative.
+
+One output divides by a state function: the secant mesh stiffness k~ = F_el / f. Where the
+deflection f is small (flanks about to part) a difference of f at the 1e-12 of its range
+allowed here becomes a difference of k~ larger by f_max / f, since dk~/df = (k_t - k~) / f
+and |k_t - k~| <= k~'s range (k_t the tangent stiffness). k~ is held to 1e-12 f_max / f
+there (measured: 2e-12 of its range at f = 3.6 % of f_max, 5000 r/min, long relief, where
+f itself agrees to 4.8e-13 of its range).
 """
 
 import os
@@ -28,12 +40,13 @@ RUNS = ROOT / "test" / "support" / "kernel_runs.py"
 BASELINE_REV = "edeacf252a447c6f55e732fd6e6f585c4550f4c5"  # main when issue 14's kernel work began
 STATE_TOLERANCE = 1e-12  # of each state component's (output channel's) largest magnitude
 SUMMARY_TOLERANCE = 1e-9  # relative
+OUT_STIFFNESS, OUT_DEFLECTION = 2, 7  # output columns (core/layout.py at BASELINE_REV and now)
 
 
-def _start_recording(tree: Path, out: Path) -> subprocess.Popen:
+def _start_recording(tree: Path, out: Path, starts: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen([sys.executable, str(RUNS), str(out)], cwd=tree, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, str(RUNS), str(out), "--starts", str(starts)], cwd=tree, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
 def _recorded(run: subprocess.Popen, tree: Path, out: Path) -> dict:
@@ -56,10 +69,15 @@ def old_and_new(tmp_path_factory):
     archive = subprocess.run(["git", "-C", str(ROOT), "archive", BASELINE_REV, "gear_vibration", "config", "package.xml", "setup.py"],
                              capture_output=True, check=True).stdout
     subprocess.run(["tar", "-x", "-C", str(baseline)], input=archive, check=True)
+    starts = tmp / "starts.npz"
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    made = subprocess.run([sys.executable, str(RUNS), str(starts), "--write-starts"], cwd=ROOT, env=env,
+                          capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr[-3000:]
     # The two runs are independent processes (each single-threaded, the old one mostly
     # compiling its kernel from an empty numba cache): run them side by side.
-    old = _start_recording(baseline, tmp / "old.npz")
-    new = _start_recording(ROOT, tmp / "new.npz")
+    old = _start_recording(baseline, tmp / "old.npz", starts)
+    new = _start_recording(ROOT, tmp / "new.npz", starts)
     try:
         return _recorded(old, baseline, tmp / "old.npz"), _recorded(new, ROOT, tmp / "new.npz")
     finally:
@@ -87,8 +105,16 @@ def test_states_and_outputs_agree_over_10000_steps(old_and_new):
         assert np.all(np.isfinite(old[name]))
         assert _worst_deviation(old[name], new[name]) <= STATE_TOLERANCE, name
         outputs = "outputs_" + name[len("states_"):]
-        assert old[outputs].shape[0] == 500
-        assert _worst_deviation(old[outputs], new[outputs]) <= STATE_TOLERANCE, outputs
+        a, b = old[outputs], new[outputs]
+        assert a.shape[0] == 500
+        others = [c for c in range(a.shape[1]) if c != OUT_STIFFNESS]
+        assert _worst_deviation(a[:, others], b[:, others]) <= STATE_TOLERANCE, outputs
+        # k~ = F_el / f, conditioned by f_max / f (module docstring); in the gap (f = 0) it
+        # is the small-deflection stiffness, which does not divide by f
+        f = np.abs(a[:, OUT_DEFLECTION])
+        amplification = np.where(f > 0.0, f.max() / np.where(f > 0.0, f, 1.0), 1.0)
+        deviation = np.abs(b[:, OUT_STIFFNESS] - a[:, OUT_STIFFNESS]) / np.abs(a[:, OUT_STIFFNESS]).max()
+        assert np.all(deviation <= STATE_TOLERANCE * np.maximum(amplification, 1.0)), outputs
 
 
 @pytest.mark.slow
