@@ -5,8 +5,8 @@ synthetic rig bag (Float64 speed and torque at 200 Hz, plus unrelated topics), r
 the node's settings (40 blocks/s, 10 kHz output, relief short) into MCAP, and prints, from
 this one run: the throughput of the whole command and of its stepping loop alone (without
 start-up: config, stiffness table, kernel load, reading the inputs); the twin alone; the same
-bag in two time segments on two local Dask workers; and a folder of ``--fleet`` bags on two
-local workers.
+bag in ``--segments`` time segments on one local Dask worker and on two (their ratio); and a
+folder of ``--fleet`` bags on two local workers.
 """
 
 import argparse
@@ -25,6 +25,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--fleet", type=int, default=10, help="bags in the fleet folder (each --seconds / 5 long)")
+    ap.add_argument("--segments", type=int, default=4, help="time segments of the long bag on the Dask workers")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_replay_"))
     bag = write_rig_bag(tmp / "rig.mcap", lambda t: 5000.0, lambda t: 2500.0, args.seconds)
@@ -54,26 +55,46 @@ def main() -> None:
     print(f"  twin alone    : {alone:.1f} simulated s per wall s (same blocks, no files): the loop runs at "
           f"{report.simulated / max(wall - startup, 1e-9) / alone:.2f} of it")
 
+    from dask.distributed import LocalCluster
+
     from gear_vibration.cluster import ClusterOptions
     from gear_vibration.ros.fleet import replay_many, replay_segments
 
-    two = ClusterOptions(workers=2)
     del src["progress"]
-    t0 = time.perf_counter()
-    segs = replay_segments(bag, tmp / "segments", 2, cluster=two, progress=False, **src)
-    wall2 = time.perf_counter() - t0
-    print(f"  two segments on two local workers: {segs['simulated_s'].sum() / wall2:.1f} simulated s per wall s "
-          f"({wall2:.2f} s wall, cluster start-up included): {wall / wall2:.2f} x the serial command")
     folder = tmp / "fleet"
     folder.mkdir()
     for k in range(args.fleet):
         write_rig_bag(folder / f"rig{k:02d}.mcap", lambda t: 5000.0, lambda t: 2500.0, args.seconds / 5,
                       start_ns=(1_700_000_000 + 1000 * k) * 10**9)
-    t0 = time.perf_counter()
-    table = replay_many([folder], tmp / "fleet_out", cluster=two, progress=False, **src)
-    wall3 = time.perf_counter() - t0
-    print(f"  {args.fleet} bags ({table['simulated_s'].sum():.0f} s of telemetry) on two local workers: {wall3:.1f} s wall, "
-          f"{table['simulated_s'].sum() / wall3:.1f} simulated s per wall s")
+    from gear_vibration.ros.replay import default_warmup
+
+    print(f"  segments start {default_warmup(GearPair.from_config(relief='short')):.3f} s early (warm-up from the damped "
+          "modes), so each computes that much more than its share")
+    rates = {}
+    for workers in (1, 2):
+        # A cluster started and warmed first (workers up, kernel loaded from numba's cache by a
+        # short replay), so that the figures are the replay's throughput; the start-up is
+        # printed on its own (a fleet replay pays it once).
+        t0 = time.perf_counter()
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as lc:
+            options = ClusterOptions(scheduler=lc.scheduler_address)
+            replay_segments(short, tmp / f"warm{workers}", workers, cluster=options, progress=False, **src)
+            started = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            segs = replay_segments(bag, tmp / f"segments{workers}", args.segments, cluster=options, progress=False,
+                                   **src)
+            wall_s = time.perf_counter() - t0
+            rates[workers] = segs["simulated_s"].sum() / wall_s
+            print(f"  {args.segments} segments on {workers} local worker{'s' if workers > 1 else ''}: "
+                  f"{rates[workers]:.1f} simulated s per wall s ({wall_s:.2f} s wall; cluster start-up "
+                  f"{started:.1f} s apart)")
+            if workers == 2:
+                print(f"  two workers / one: {rates[2] / rates[1]:.2f} x")
+                t0 = time.perf_counter()
+                table = replay_many([folder], tmp / "fleet_out", cluster=options, progress=False, **src)
+                wall3 = time.perf_counter() - t0
+                print(f"  {args.fleet} bags ({table['simulated_s'].sum():.0f} s of telemetry) on two local workers: "
+                      f"{wall3:.1f} s wall, {table['simulated_s'].sum() / wall3:.1f} simulated s per wall s")
 
 
 if __name__ == "__main__":

@@ -408,49 +408,48 @@ class McapBagReader(BagReader):
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
         return _topics(summary.channels, summary.schemas, counts)
 
-    def _scan_topics(self):
+    def _message_records(self, schemas: dict, channels: dict):
+        """Message records in file order, up to the damage; the schema and channel records
+        met on the way go into ``schemas`` and ``channels`` (by id)."""
         from mcap.records import Channel, Message, Schema
 
-        schemas, channels, counts = {}, {}, {}
-        damage = self.damage
         for r in self._records():
             if isinstance(r, Schema):
                 schemas[r.id] = r
             elif isinstance(r, Channel):
                 channels[r.id] = r
             elif isinstance(r, Message):
-                counts[r.channel_id] = counts.get(r.channel_id, 0) + 1
+                yield r
+
+    def _scan_topics(self):
+        schemas, channels, counts = {}, {}, {}
+        damage = self.damage
+        for r in self._message_records(schemas, channels):
+            counts[r.channel_id] = counts.get(r.channel_id, 0) + 1
         self.damage = damage  # reported when the messages are read
         return _topics(channels, schemas, counts)
 
     def messages(self, topics):
-        from mcap.records import Channel, Message, Schema
         from mcap_ros2.decoder import DecoderFactory
 
         wanted = set(topics)
         factory = DecoderFactory()
         schemas, channels, decoders = {}, {}, {}
         self.damage, self.recovered, self.undecodable = None, 0, 0
-        for r in self._records():
-            if isinstance(r, Schema):
-                schemas[r.id] = r
-            elif isinstance(r, Channel):
-                channels[r.id] = r
-            elif isinstance(r, Message):
-                self.recovered += 1
-                channel = channels.get(r.channel_id)
-                if channel is None or channel.topic not in wanted:
-                    continue
-                dec = decoders.get(channel.id)
-                if dec is None:
-                    dec = decoders[channel.id] = factory.decoder_for(channel.message_encoding,
-                                                                     schemas.get(channel.schema_id))
-                try:
-                    msg = dec(r.data)
-                except Exception:  # bytes that do not match their schema: counted, skipped
-                    self.undecodable += 1
-                    continue
-                yield channel.topic, r.log_time, msg, r.data
+        for r in self._message_records(schemas, channels):
+            self.recovered += 1
+            channel = channels.get(r.channel_id)
+            if channel is None or channel.topic not in wanted:
+                continue
+            dec = decoders.get(channel.id)
+            if dec is None:
+                dec = decoders[channel.id] = factory.decoder_for(channel.message_encoding, schemas.get(channel.schema_id))
+            try:
+                msg = dec(r.data)
+            except Exception:  # bytes that do not match their schema: counted, skipped
+                self.undecodable += 1
+                continue
+            yield channel.topic, r.log_time, msg, r.data
 
 
 def _qos_yaml(profiles) -> str:
