@@ -559,10 +559,16 @@ def _mesh_event_split(mesh, speed_a, speed_b, dt, P):
 def _blown_up(y, P):
     """True when the state is non-finite, or its torsional DTE or a bearing displacement
     exceeds P[BLOWUP] (m)."""
-    total = 0.0
-    for i in range(NSTATE):
-        total += y[i]
-    if not math.isfinite(total):  # a NaN or inf anywhere makes the sum non-finite
+    # A NaN or inf anywhere makes a sum non-finite. Four partial sums, not one running sum:
+    # a chain of twenty dependent additions would hold the next step's work back until
+    # the check resolves.
+    sum0, sum1, sum2, sum3 = 0.0, 0.0, 0.0, 0.0
+    for i in range(0, NSTATE, 4):  # NSTATE = 20, a multiple of 4
+        sum0 += y[i]
+        sum1 += y[i + 1]
+        sum2 += y[i + 2]
+        sum3 += y[i + 3]
+    if not math.isfinite((sum0 + sum1) + (sum2 + sum3)):
         return True
     limit = P[BLOWUP]
     torsion = P[RB1] * y[TZ1] + P[RB2] * y[TZ2]
