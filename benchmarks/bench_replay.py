@@ -70,6 +70,19 @@ def main() -> None:
 
     print(f"  segments start {default_warmup(GearPair.from_config(relief='short')):.3f} s early (warm-up from the damped "
           "modes), so each computes that much more than its share")
+    import psutil
+
+    def cpu_seconds() -> float:
+        """CPU time (s) of this process and every process below it (scheduler, nannies, workers)."""
+        total = 0.0
+        for proc in [psutil.Process()] + psutil.Process().children(recursive=True):
+            try:
+                times = proc.cpu_times()
+            except psutil.NoSuchProcess:
+                continue
+            total += times.user + times.system
+        return total
+
     rates = {}
     for workers in (1, 2):
         # A cluster started and warmed first (workers up, kernel loaded from numba's cache by a
@@ -80,14 +93,18 @@ def main() -> None:
             options = ClusterOptions(scheduler=lc.scheduler_address)
             replay_segments(short, tmp / f"warm{workers}", workers, cluster=options, progress=False, **src)
             started = time.perf_counter() - t0
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), cpu_seconds()
             segs = replay_segments(bag, tmp / f"segments{workers}", args.segments, cluster=options, progress=False,
                                    **src)
-            wall_s = time.perf_counter() - t0
+            wall_s, cpu_s = time.perf_counter() - t0, cpu_seconds() - cpu0
             rates[workers] = segs["simulated_s"].sum() / wall_s
+            # cores busy: CPU seconds of all the processes per wall second. One worker's kernel
+            # keeps one core busy; its writer thread, the client's reading and planning and the
+            # scheduler run on the other core for free, which two workers must share with kernels.
             print(f"  {args.segments} segments on {workers} local worker{'s' if workers > 1 else ''}: "
-                  f"{rates[workers]:.1f} simulated s per wall s ({wall_s:.2f} s wall; cluster start-up "
-                  f"{started:.1f} s apart)")
+                  f"{rates[workers]:.1f} simulated s per wall s ({wall_s:.2f} s wall, {cpu_s / wall_s:.2f} cores busy, "
+                  f"{cpu_s / segs['simulated_s'].sum():.3f} CPU s per simulated s; cluster start-up {started:.1f} s "
+                  "apart)")
             if workers == 2:
                 print(f"  two workers / one: {rates[2] / rates[1]:.2f} x")
                 t0 = time.perf_counter()

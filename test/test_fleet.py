@@ -6,10 +6,10 @@ import pytest
 from rclpy.serialization import deserialize_message
 
 from gear_vibration.cluster import ClusterOptions
-from gear_vibration.io.bag import iter_raw
+from gear_vibration.io.bag import iter_raw, recorded_time_range_ns
 from gear_vibration.model.gear_pair import GearPair
 from gear_vibration.ros.fleet import expand_inputs, replay_many, replay_segments, segment_windows
-from gear_vibration.ros.replay import Source, default_warmup, replay
+from gear_vibration.ros.replay import Source, default_warmup, plan_segments, read_range, replay, replay_segment
 from support.telemetry import write_rig_bag
 
 SOURCES = dict(speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"))
@@ -63,6 +63,50 @@ def test_segments_equal_the_serial_replay_after_their_warm_up(tmp_path):
                           **SOURCES).output)
     first = min(cold)
     assert abs(np.ptp(cold[first]) / np.ptp(serial[first]) - 1) > 0.005
+
+
+def test_planned_segments_need_no_recording_compute_the_windowed_replay_and_copy_every_input_once(tmp_path):
+    """The client plans from inputs read in time ranges; a worker replays its segment from the
+    plan alone (the recording is gone by then) and computes what the windowed replay
+    computes, to the last bit; the segments' outputs together hold each recorded input once,
+    as the serial output does."""
+    bag = _runup(tmp_path, duration=2.0)
+    serial = replay(bag, tmp_path / "serial.mcap", progress=False, **SOURCES)
+    windows = segment_windows(bag, 3)
+    windowed = _blocks(replay(bag, tmp_path / "w1.mcap", window=windows[1], progress=False, **SOURCES).output)
+    start, end = recorded_time_range_ns(bag)
+    edges = [start, start + (end - start) // 3, start + 2 * (end - start) // 3, end + 1]
+    parts = (read_range(bag, a, b, **SOURCES) for a, b in zip(edges[:-1], edges[1:]))
+    planned = list(plan_segments(bag, windows, parts=parts, **SOURCES))
+    bag.rename(tmp_path / "elsewhere.mcap")
+    reports = [replay_segment(seg, tmp_path / f"p{seg.index}.mcap") for seg in planned]
+    alone = _blocks(tmp_path / "p1.mcap")
+    assert alone.keys() == windowed.keys() and all(np.array_equal(alone[k], windowed[k]) for k in alone)
+    assert sum(r.blocks for r in reports) == serial.blocks
+    assert sum(r.inputs["speed"] for r in reports) == serial.inputs["speed"]
+    for topic in ("/rig/speed", "/rig/torque"):
+        copied = sorted(t for r in reports for _, t, _ in iter_raw(r.output, [topic]))
+        assert copied == sorted(t for _, t, _ in iter_raw(serial.output, [topic]))
+
+
+@pytest.mark.parametrize("form", ["finished", "cut off"])
+def test_inputs_read_in_time_ranges_join_to_the_inputs_read_whole(tmp_path, form):
+    """A finished MCAP is read range by range through its chunk index; one cut off by a
+    killed writer (no index) by a scan up to the damage: either way the ranges join to the
+    very samples a whole read gives, each once."""
+    bag = write_rig_bag(tmp_path / "rig.mcap", lambda t: 3000.0 + 200.0 * t, lambda t: 1500.0, 3.0)
+    if form == "cut off":
+        data = bag.read_bytes()
+        bag.write_bytes(data[: len(data) * 2 // 3])
+    whole = read_range(bag, None, None, **SOURCES)[0]
+    start, end = (int(whole.times[0]), int(whole.times[-1]))
+    edges = [start] + [start + (end - start) * k // 5 + 1 for k in range(1, 5)] + [end + 1]
+    parts = [read_range(bag, a, b, **SOURCES) for a, b in zip(edges[:-1], edges[1:])]
+    assert len(whole.times) > 500 and sum(counts["duplicates"] for _, counts in parts) == 0
+    for name in ("times", "kinds", "values", "stamps"):
+        joined = np.concatenate([getattr(part, name) for part, _ in parts])
+        assert np.array_equal(joined, getattr(whole, name), equal_nan=name == "stamps"), name
+    assert [r[1] for part, _ in parts for r in part.raw] == [r[1] for r in whole.raw]  # each message once
 
 
 @pytest.mark.slow

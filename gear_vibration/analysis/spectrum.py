@@ -30,4 +30,7 @@ def mesh_order_amplitudes(signal, sample_period: float, mesh_frequency: float, n
     phase[0] = base
     for k in range(1, n_orders):
         phase[k] = phase[k - 1] * base
-    return 2.0 * np.abs(x @ phase.T) / n
+    # einsum's own loop, not a BLAS product (x @ phase.T): multithreaded BLAS leaves its
+    # threads spinning for a while after each call, and a twin calls this every summary, so
+    # they would take a core from the kernel (a replay used 1.7 cores instead of 1.0)
+    return 2.0 * np.abs(np.einsum("...n,kn->...k", x, phase)) / n

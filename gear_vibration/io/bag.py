@@ -19,7 +19,9 @@ process leaves every completed chunk readable.
 from __future__ import annotations
 
 import abc
+import contextlib
 import json
+import math
 import os
 import re
 import threading
@@ -338,8 +340,9 @@ class BagReader(abc.ABC):
         """Every topic of the recording with its type, definition, QoS and message count."""
 
     @abc.abstractmethod
-    def messages(self, topics):
-        """(topic, log_time_ns, decoded message, raw CDR bytes) of ``topics``, in file order."""
+    def messages(self, topics, start_ns=None, stop_ns=None):
+        """(topic, log_time_ns, decoded message, raw CDR bytes) of ``topics``, in file order;
+        only the log times in [start_ns, stop_ns) where given."""
 
     def warning(self) -> str | None:
         """One line for the user when the recording was not read whole, else None."""
@@ -429,17 +432,44 @@ class McapBagReader(BagReader):
         self.damage = damage  # reported when the messages are read
         return _topics(channels, schemas, counts)
 
-    def messages(self, topics):
+    def _indexed_messages(self, wanted: set, start_ns, stop_ns):
+        """Message records of ``wanted`` in [start_ns, stop_ns), through the chunk index: only
+        the chunks that hold such messages are read. None for a file without an index."""
+        from mcap.reader import make_reader
+
+        with open(self.path, "rb") as f:
+            reader = make_reader(f)
+            try:
+                summary = reader.get_summary()
+            except Exception as exc:
+                if not _mcap_failure(exc):
+                    raise
+                return None
+            if summary is None or not summary.chunk_indexes:
+                return None
+            return [(summary.schemas.get(ch.schema_id), ch, m) for _, ch, m in reader.iter_messages(
+                topics=list(wanted), log_time_order=False, starting_at=start_ns, ending_before=stop_ns)]
+
+    def messages(self, topics, start_ns=None, stop_ns=None):
         from mcap_ros2.decoder import DecoderFactory
 
         wanted = set(topics)
         factory = DecoderFactory()
         schemas, channels, decoders = {}, {}, {}
         self.damage, self.recovered, self.undecodable = None, 0, 0
-        for r in self._message_records(schemas, channels):
+        records = None
+        if start_ns is not None or stop_ns is not None:
+            indexed = self._indexed_messages(wanted, start_ns, stop_ns)
+            if indexed is not None:
+                for schema, channel, _ in indexed:
+                    schemas[channel.schema_id], channels[channel.id] = schema, channel
+                records = (m for _, _, m in indexed)
+        lo = -math.inf if start_ns is None else start_ns
+        hi = math.inf if stop_ns is None else stop_ns
+        for r in records if records is not None else self._message_records(schemas, channels):
             self.recovered += 1
             channel = channels.get(r.channel_id)
-            if channel is None or channel.topic not in wanted:
+            if channel is None or channel.topic not in wanted or not lo <= r.log_time < hi:
                 continue
             dec = decoders.get(channel.id)
             if dec is None:
@@ -516,14 +546,14 @@ class Rosbag2BagReader(BagReader):
                                          _qos_yaml(getattr(c.ext, "offered_qos_profiles", None)))
         return out
 
-    def messages(self, topics):
+    def messages(self, topics, start_ns=None, stop_ns=None):
         wanted = set(topics)
         conns = [c for c in self._reader.connections if c.topic in wanted]
         self.damage, self.recovered, self.undecodable = None, 0, 0
         if not conns:
             return
         try:
-            for conn, t_ns, raw in self._reader.messages(connections=conns):
+            for conn, t_ns, raw in self._reader.messages(connections=conns, start=start_ns, stop=stop_ns):
                 self.recovered += 1
                 try:
                     msg = self._store.deserialize_cdr(raw, conn.msgtype)
@@ -566,19 +596,32 @@ def recorded_topics(path) -> dict[str, RecordedTopic]:
 
 def recorded_time_range(path) -> tuple[float, float]:
     """First and last log time (s) of the messages of a recording (file, folder or .db3)."""
+    start, end = recorded_time_range_ns(path)
+    return start * 1e-9, end * 1e-9
+
+
+def recorded_time_range_ns(path) -> tuple[int, int]:
+    """First and last log time (ns) of the messages of a recording: from its index (a bag
+    folder's metadata, an MCAP file's summary statistics) where it has one, else by a scan
+    (a killed writer's MCAP)."""
     reader = open_bag(path)
     if isinstance(reader, Rosbag2BagReader):
-        start, end = reader._reader.start_time, reader._reader.end_time
+        start, end, count = reader._reader.start_time, reader._reader.end_time, reader._reader.message_count
         reader.close()
-        if reader._reader.message_count:
-            return start * 1e-9, end * 1e-9
+        if count:
+            return start, end
         raise BagError(f"{path}: holds no messages")
+    from mcap.reader import make_reader
     from mcap.records import Message
 
+    with contextlib.suppress(Exception), open(path, "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+        if stats.message_count:
+            return stats.message_start_time, stats.message_end_time
     times = [r.log_time for r in reader._records() if isinstance(r, Message)]
     if not times:
         raise BagError(f"{path}: holds no messages")
-    return min(times) * 1e-9, max(times) * 1e-9
+    return min(times), max(times)
 
 
 def _topics(channels: dict, schemas: dict, counts: dict) -> dict[str, RecordedTopic]:
@@ -591,27 +634,30 @@ def _topics(channels: dict, schemas: dict, counts: dict) -> dict[str, RecordedTo
     return out
 
 
-def iter_raw(path, topics):
+def iter_raw(path, topics, start_ns=None, stop_ns=None):
     """(topic, log_time_ns, raw CDR bytes) of ``topics`` in log time order, of any recording
-    :func:`open_bag` reads (a finished MCAP file through its index)."""
+    :func:`open_bag` reads (a finished MCAP file through its index); ``start_ns``, ``stop_ns``:
+    only the log times in [start_ns, stop_ns)."""
     path = Path(path)
     if path.is_file() and path.suffix != ".db3":
         from mcap.reader import make_reader
 
         with open(path, "rb") as f:
-            for _, channel, message in make_reader(f).iter_messages(topics=list(topics)):
+            for _, channel, message in make_reader(f).iter_messages(topics=list(topics), starting_at=start_ns,
+                                                                   ending_before=stop_ns):
                 yield channel.topic, message.log_time, message.data
         return
-    rows = [(t, topic, raw) for topic, t, _, raw in open_bag(path).messages(topics)]
+    rows = [(t, topic, raw) for topic, t, _, raw in open_bag(path).messages(topics, start_ns, stop_ns)]
     for t, topic, raw in sorted(rows, key=lambda r: r[0]):
         yield topic, t, raw
 
 
-def iter_decoded(path, topics):
+def iter_decoded(path, topics, start_ns=None, stop_ns=None):
     """(topic, log_time_ns, decoded message, raw CDR) of ``topics`` in file order, of any
     recording :func:`open_bag` reads; decoded from the recording's own definitions, so any
-    message type works without its package installed."""
-    yield from open_bag(path).messages(topics)
+    message type works without its package installed. ``start_ns``, ``stop_ns``: only the
+    log times in [start_ns, stop_ns) (a finished MCAP file reads only the chunks holding them)."""
+    yield from open_bag(path).messages(topics, start_ns, stop_ns)
 
 
 def recover_mcap(src, dst) -> BagReader:

@@ -3,10 +3,13 @@
 * :func:`replay_many`: one task per recording (files, rosbag2 bag folders, globs), each
   writing its own outputs into one folder, and a table summarising all of them.
 * :func:`replay_segments`: one long recording cut into time segments replayed in parallel.
-  Each segment runs the timeline from the recording's start without the kernel (so its
-  blocks, inputs and mesh phase are those of the serial replay), starts the kernel a warm-up
-  before the segment (:func:`~gear_vibration.ros.replay.default_warmup`, from the damped
-  modes) and writes the segment's blocks only.
+  The client reads the recording and follows its timeline once, without the kernel
+  (:func:`~gear_vibration.ros.replay.plan_segments`: so every segment's blocks, inputs and
+  mesh phase are those of the serial replay), and hands each worker its segment's blocks as
+  soon as the timeline has passed them; the worker starts the kernel a warm-up before the
+  segment (:func:`~gear_vibration.ros.replay.default_warmup`, from the damped modes) and
+  writes the segment's blocks only. No worker reads the recording, so a segment costs its
+  own length, not the recording's.
 
 Tasks run on the cluster of :mod:`gear_vibration.cluster` (local worker processes by default,
 ``--scheduler tcp://`` or ``tls://`` to scale out); each worker needs the package and its
@@ -21,7 +24,7 @@ from pathlib import Path
 import pandas as pd
 
 from ..cluster import ClusterOptions, dask_client
-from ..io.bag import BagError, recorded_time_range
+from ..io.bag import BagError, recorded_time_range, recorded_time_range_ns
 
 
 def expand_inputs(specs) -> list[Path]:
@@ -56,6 +59,20 @@ def _replay_one(path: str, output: str, kwargs: dict) -> dict:
 
     report = replay(path, output, progress=False, **kwargs)
     return {"input": path, **report.as_row()}
+
+
+def _read_range(path: str, start_ns: int, stop_ns: int, kwargs: dict):
+    """One task: the inputs recorded in [start_ns, stop_ns) (runs on a worker)."""
+    from .replay import read_range
+
+    return read_range(path, start_ns, stop_ns, **kwargs)
+
+
+def _replay_planned(segment, output: str) -> dict:
+    """One task: a planned segment replayed into ``output`` (runs on a worker)."""
+    from .replay import replay_segment
+
+    return {"input": segment.source, **replay_segment(segment, output).as_row()}
 
 
 def replay_many(inputs, out_dir, *, cluster: ClusterOptions | None = None, progress: bool = True,
@@ -97,16 +114,27 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
     from dask.distributed import as_completed
     from tqdm import tqdm
 
+    from .replay import plan_segments
+
     path = Path(path)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
+    start_ns, end_ns = recorded_time_range_ns(path)
     with dask_client(cluster) as client:
+        # the inputs, read in as many ranges as there are segments, in parallel; then one
+        # timeline over all of them here, handing each segment out as soon as it is planned
+        edges = [start_ns + (end_ns + 1 - start_ns) * k // segments for k in range(segments + 1)]
+        reads = client.map(_read_range, [str(path)] * segments, edges[:-1], edges[1:], kwargs=replay_kwargs,
+                           pure=False)
+        parts = (read.result() for read in reads)  # in time order, each as it is needed
         futures = {}
-        for k, window in enumerate(segment_windows(path, segments)):
-            kwargs = {**replay_kwargs, "window": window, "warmup": warmup}
-            out = out_dir / f"{path.stem}.seg{k:02d}.mcap"
-            futures[client.submit(_replay_one, str(path), str(out), kwargs, pure=False)] = (k, window)
+        for segment in plan_segments(path, segment_windows(path, segments), warmup=warmup, parts=parts,
+                                     **replay_kwargs):
+            out = out_dir / f"{path.stem}.seg{segment.index:02d}.mcap"
+            # scattered, not inlined in the task: a segment of a long recording is megabytes
+            planned = client.scatter(segment, direct=False)
+            futures[client.submit(_replay_planned, planned, str(out), pure=False)] = (segment.index, segment.window)
         for fut in tqdm(as_completed(futures), total=len(futures), desc="segments", unit="seg", disable=not progress):
             k, (t0, t1) = futures[fut]
             rows.append({"segment": k, "from_s": t0, "to_s": t1, **fut.result()})

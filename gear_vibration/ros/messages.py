@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import array
+
+import numpy as np
 from builtin_interfaces.msg import Time
 
 from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
@@ -15,6 +18,12 @@ def stamp(seconds: float) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
+def _doubles(values) -> array.array:
+    """A float64[] field's value: an array.array, which the message takes as it is (from a
+    list it checks every element in Python, most of a block message's cost)."""
+    return array.array("d", np.ascontiguousarray(values, dtype=np.float64).tobytes())
+
+
 def block_message(block, start: float, frame: str) -> MeshPredictionBlock:
     """A MeshPredictionBlock of a twin Block whose twin started at ``start`` (s, clock time)."""
     msg = MeshPredictionBlock()
@@ -23,17 +32,17 @@ def block_message(block, start: float, frame: str) -> MeshPredictionBlock:
     msg.sample_period = block.sample_period
     msg.input_speed = float(block.speed)
     msg.input_torque = float(block.torque)
-    msg.mesh_force = block.force.tolist()
-    msg.dte = block.dte.tolist()
-    msg.mesh_stiffness = block.stiffness.tolist()
-    msg.contact_state = block.case.tolist()
-    msg.mesh_deflection = block.deflection.tolist()
-    msg.transmission_error = block.ate.tolist()
-    msg.transmission_error_gear2 = (block.ate_angle2 * 1e6).tolist()
-    msg.bearing_force_x1 = block.bearing_x1.tolist()
-    msg.bearing_force_y1 = block.bearing_y1.tolist()
-    msg.bearing_force_x2 = block.bearing_x2.tolist()
-    msg.bearing_force_y2 = block.bearing_y2.tolist()
+    msg.mesh_force = _doubles(block.force)
+    msg.dte = _doubles(block.dte)
+    msg.mesh_stiffness = _doubles(block.stiffness)
+    msg.contact_state = array.array("b", np.ascontiguousarray(block.case, dtype=np.int8).tobytes())
+    msg.mesh_deflection = _doubles(block.deflection)
+    msg.transmission_error = _doubles(block.ate)
+    msg.transmission_error_gear2 = _doubles(block.ate_angle2 * 1e6)
+    msg.bearing_force_x1 = _doubles(block.bearing_x1)
+    msg.bearing_force_y1 = _doubles(block.bearing_y1)
+    msg.bearing_force_x2 = _doubles(block.bearing_x2)
+    msg.bearing_force_y2 = _doubles(block.bearing_y2)
     return msg
 
 

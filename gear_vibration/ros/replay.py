@@ -26,8 +26,12 @@ replay within a second; Ctrl-C finalizes what was written and re-raises Keyboard
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import functools
 import heapq
+import itertools
 import math
+import os
 import queue
 import signal
 import sys
@@ -37,16 +41,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import load_config
+from ..config import DEFAULT_CONFIG, load_config
 from ..errors import OutputError, UserError
 from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, iter_decoded, open_bag
 from ..io.paths import AtomicOutput, PathLock, check_distinct, check_writable, is_regular_target
+from ..core import layout as lay
 from ..model.gear_pair import GearPair
 from ..units import RPM
 from ..twin.residual import build_tracker, si_scale
 from ..twin.settings import TwinSettings, node_parameters
 from ..twin.timeline import MEASURED, SPEED, TORQUE, Timeline
-from ..twin.twin import build_twin
+from ..twin.twin import Coast, build_timeline, build_twin
 from .measured import MeasuredSource
 from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
 
@@ -131,22 +136,25 @@ def _check_sources(path, topics: dict, sources: dict) -> dict:
 
 
 def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_scale: float, report: ReplayReport,
-                reader=None):
+                reader=None, start_ns: int | None = None, stop_ns: int | None = None, keep_raw: bool = True):
     """Time-ordered input samples: arrays of log time (ns), kind (0 speed, 1 torque), value (SI).
 
-    Also the raw messages, to copy the inputs used into the output bag, and each sample's
-    header stamp (s; NaN without one): the node feeds a stamped input with its age.
-    ``reader``: an open :func:`~gear_vibration.io.bag.open_bag` reader of ``path`` (default:
-    opened here).
+    Also the raw messages, to copy the inputs used into the output bag (``keep_raw``), and
+    each sample's header stamp (s; NaN without one): the node feeds a stamped input with its
+    age. ``reader``: an open :func:`~gear_vibration.io.bag.open_bag` reader of ``path``
+    (default: opened here). ``start_ns``, ``stop_ns``: only the log times in [start_ns,
+    stop_ns) (one of several ranges read in parallel; a range may hold no sample).
     """
     reader = reader if reader is not None else open_bag(path)
+    bounded = start_ns is not None or stop_ns is not None
     sources = {"speed": speed, "torque": torque}
     wanted = {speed.topic, torque.topic}
     times, kinds, values, raw, stamps = [], [], [], [], []
     last = {}
     checked = set()
-    for topic, t_ns, msg, data in reader.messages(wanted):
-        raw.append((topic, t_ns, data))
+    for topic, t_ns, msg, data in reader.messages(wanted, start_ns, stop_ns):
+        if keep_raw:
+            raw.append((topic, t_ns, data))
         for kind, (name, src) in enumerate(sources.items()):
             if src.topic != topic:
                 continue
@@ -172,7 +180,7 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
             kinds.append(kind)
             values.append(value * scale if math.isfinite(value) else value)
     report.input_warning = reader.warning()
-    if not times:
+    if not times and not bounded:
         raise BagError(f"{path}: no {speed.topic}:{speed.field} or {torque.topic}:{torque.field} samples "
                        f"({report.missing_field} messages without the field"
                        f"{'; ' + reader.damage if reader.damage else ''})")
@@ -192,12 +200,14 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
     return times[keep], kinds[keep], values[keep], raw, stamps[keep]
 
 
-def load_measured(path, source: Source, reader: MeasuredSource, report: ReplayReport):
+def load_measured(path, source: Source, reader: MeasuredSource, report: ReplayReport,
+                  start_ns: int | None = None, stop_ns: int | None = None, keep_raw: bool = True):
     """The measured signal's blocks as the node fed them: (log time ns, MeasuredBlock) in
-    time order, and the raw messages to copy."""
+    time order, and the raw messages to copy (``keep_raw``); bounds as for :func:`load_inputs`."""
     blocks, raw = [], []
-    for topic, t_ns, msg, data in iter_decoded(path, {source.topic}):
-        raw.append((topic, t_ns, data))
+    for topic, t_ns, msg, data in iter_decoded(path, {source.topic}, start_ns, stop_ns):
+        if keep_raw:
+            raw.append((topic, t_ns, data))
         try:
             blocks.append((t_ns, reader.block(msg, t_ns * 1e-9)))
         except IndexError:
@@ -207,6 +217,136 @@ def load_measured(path, source: Source, reader: MeasuredSource, report: ReplayRe
     blocks.sort(key=lambda b: b[0])
     report.inputs["measured"] = len(blocks)
     return blocks, raw
+
+
+@dataclass
+class Recording:
+    """A recording's inputs, read once: the time-ordered samples the timeline is fed, the
+    measured blocks, and the raw messages of the source topics that the outputs copy."""
+
+    times: np.ndarray      # log time (ns) of each input sample
+    kinds: np.ndarray      # SPEED or TORQUE
+    values: np.ndarray     # SI (rad/s, N m)
+    stamps: np.ndarray     # header stamp (s); NaN without one
+    measured: list         # (log time ns, MeasuredBlock) of the measured signal, in time order
+    raw: list              # (topic, log time ns, CDR bytes) of the source topics, in time order
+    topics: dict           # name -> RecordedTopic of the source topics (the outputs declare them)
+
+
+@dataclass
+class SegmentPlan:
+    """One time segment of a recording, planned by the recording's one timeline: everything a
+    worker needs to replay it on its own (:func:`replay_segment`), without reading the bag.
+
+    ``plans`` are the blocks ending in (t0 - warm-up, t1]; the twin resumes from ``coast``
+    (where the serial replay's timeline stood before them) at static equilibrium; the blocks
+    ending after t0 are written. Counts are the segment's: the input samples recorded in
+    (t0, t1], the rejections, gaps and restarts while its blocks were planned.
+    """
+
+    index: int
+    source: str                   # the recording (an output must not be it)
+    window: tuple[float, float]   # (t0, t1], log time (s)
+    coast: Coast
+    plans: list
+    raw: list                     # source messages after the block before ``plans``, up to their last end
+    topics: dict
+    settings: TwinSettings
+    config_path: str | None
+    measured_period: float | None  # s, the measured signal's sample period (None: no measured topic)
+    inputs: dict = field(default_factory=lambda: {"speed": 0, "torque": 0})  # samples within the segment
+    rejected: dict = field(default_factory=dict)
+    gaps: int = 0
+    restarts: int = 0
+    hold_limits: int = 0
+    reading: dict = field(default_factory=dict)  # the recording's reading counts (ReplayReport fields)
+
+
+def _replay_options(settings: dict, measured: Source | None, measured_period_field, measured_sample_period,
+                    measured_unit, measured_gain) -> tuple[TwinSettings, MeasuredSource | None]:
+    """The twin's settings and the measured signal's reader, defaults from config/node.yaml."""
+    settings = TwinSettings.defaults(**settings)
+    if measured is None:
+        return settings, None
+    params = node_parameters()
+    unit = measured_unit or params["measured_unit"]
+    gain = params["measured_gain"] if measured_gain is None else measured_gain
+    period = params["measured_sample_period"] if measured_sample_period is None else measured_sample_period
+    return settings, MeasuredSource(field=measured.field,
+                                    period_field=params["measured_period_field"] if measured_period_field is None
+                                    else measured_period_field,
+                                    sample_period=period, scale=si_scale(settings.measured_output, unit, gain))
+
+
+def read_recording(input_path, speed: Source, torque: Source, speed_unit: str, torque_unit: str,
+                   measured: Source | None, measured_reader: MeasuredSource | None, report: ReplayReport,
+                   start_ns: int | None = None, stop_ns: int | None = None, keep_raw: bool = True) -> Recording:
+    """The inputs of ``input_path`` (rosbag2 .mcap, bag folder or .db3), read once; the
+    reading's counts (out of order, duplicates, ...) go into ``report``. ``start_ns``,
+    ``stop_ns``, ``keep_raw``: see :func:`load_inputs`."""
+    if speed_unit not in SPEED_UNITS:
+        raise UserError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
+    if torque_unit not in TORQUE_UNITS:
+        raise UserError(f"torque unit {torque_unit!r}: allowed {', '.join(TORQUE_UNITS)}")
+    reader = open_bag(input_path)
+    sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
+    topics = _check_sources(input_path, reader.topics, sources)
+    times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
+                                                    TORQUE_UNITS[torque_unit], report, reader, start_ns, stop_ns,
+                                                    keep_raw)
+    if report.input_warning:
+        print(report.input_warning, file=sys.stderr)
+    measured_blocks = []
+    if measured_reader is not None:
+        measured_blocks, measured_raw = load_measured(input_path, measured, measured_reader, report, start_ns,
+                                                      stop_ns, keep_raw)
+        raw.extend(measured_raw)
+    raw.sort(key=lambda r: r[1])
+    return Recording(times, kinds, values, stamps, measured_blocks, raw,
+                     {s.topic: topics[s.topic] for s in sources.values()})
+
+
+def gear_pair(config_path, relief: str) -> GearPair:
+    """The gear pair of ``config_path`` (None: the shipped configuration) and ``relief``,
+    built once per process and version of the file: a worker that replays many segments or
+    bags computes its stiffness and damping tables once (a tenth of a second each time)."""
+    path = Path(config_path) if config_path is not None else DEFAULT_CONFIG
+    try:
+        st = os.stat(path)
+        version = (st.st_mtime_ns, st.st_size)
+    except OSError:  # load_config says why
+        return GearPair.from_config(load_config(path), relief)
+    return _gear_pair(str(path.resolve()), version, relief)
+
+
+@functools.lru_cache(maxsize=8)
+def _gear_pair(path: str, version: tuple, relief: str) -> GearPair:
+    return GearPair.from_config(load_config(path), relief)
+
+
+def read_range(input_path, start_ns: int, stop_ns: int, *, speed: Source, torque: Source, speed_unit: str = "rpm",
+               torque_unit: str = "N*m", measured: Source | None = None, measured_period_field: str | None = None,
+               measured_sample_period: float | None = None, measured_unit: str | None = None,
+               measured_gain: float | None = None, config_path=None, **settings) -> tuple[Recording, dict]:
+    """The inputs recorded in [start_ns, stop_ns) (log time, ns), for :func:`plan_segments`:
+    ranges of a long recording read in parallel (an MCAP file reads only the chunks holding
+    them). Returns the part and its reading counts (ReplayReport fields;
+    out-of-order stamps are counted within a range). Takes a replay's options whole; the
+    gear pair (``config_path``) does not enter."""
+    _, measured_reader = _replay_options(settings, measured, measured_period_field, measured_sample_period,
+                                         measured_unit, measured_gain)
+    report = ReplayReport()
+    part = read_recording(input_path, speed, torque, speed_unit, torque_unit, measured, measured_reader, report,
+                          start_ns, stop_ns)
+    return part, {name: getattr(report, name) for name in READING_COUNTS}
+
+
+def _check_outputs(input_path, config_path, output_path, rrd_path) -> None:
+    # Outputs never destroy inputs; everything that can be refused is refused before any work.
+    check_distinct({"the input": input_path, "--config": config_path}, {"-o": output_path, "--rrd": rrd_path})
+    check_writable(output_path, "-o", bag=True)
+    if rrd_path:
+        check_writable(rrd_path, "--rrd")
 
 
 def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit: str = "rpm",
@@ -220,10 +360,11 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     the counts.
 
     ``window`` (t0, t1), log times in s: replay only the blocks that end in (t0, t1], a segment
-    of a long recording. The timeline still runs from the recording's start (without the
-    kernel, so the blocks and the mesh phase are the serial replay's); the kernel starts
-    ``warmup`` s before t0 (default :func:`default_warmup`) from static equilibrium, and the
-    blocks of the warm-up are not written.
+    of a long recording (:func:`plan_segments`, :func:`replay_segment`). The timeline still
+    runs from the recording's start (without the kernel, so the blocks and the mesh phase are
+    the serial replay's); the kernel starts ``warmup`` s before t0 (default
+    :func:`default_warmup`) from static equilibrium, and the blocks of the warm-up are not
+    written.
 
     ``measured``: the measured vibration signal's topic and field, compared with the twin as
     the node does (residuals on /gear_vibration/residual); ``measured_*`` default, like the
@@ -235,47 +376,184 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     """
     import time as _time
 
-    from rclpy.serialization import serialize_message
-    from tqdm import tqdm
+    wall0 = _time.perf_counter()
+    reading = dict(speed=speed, torque=torque, speed_unit=speed_unit, torque_unit=torque_unit,
+                   config_path=config_path, measured=measured, measured_period_field=measured_period_field,
+                   measured_sample_period=measured_sample_period, measured_unit=measured_unit,
+                   measured_gain=measured_gain, **settings)
+    if window is not None:
+        _check_outputs(input_path, config_path, output_path, rrd_path)
+        segment = next(plan_segments(input_path, [window], warmup=warmup, **reading))
+        report = replay_segment(segment, output_path, rrd_path=rrd_path, progress=progress)
+        report.wall = _time.perf_counter() - wall0
+        return report
+    settings, measured_reader = _replay_options(settings, measured, measured_period_field, measured_sample_period,
+                                                measured_unit, measured_gain)
+    report = ReplayReport(output=str(output_path))
+    _check_outputs(input_path, config_path, output_path, rrd_path)
+    recording = read_recording(input_path, speed, torque, speed_unit, torque_unit, measured, measured_reader, report)
+    pair = gear_pair(config_path, settings.relief)
+    twin, timeline = build_twin(pair, settings)
+    chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
+    span = float((recording.times[-1] - recording.times[0]) * 1e-9) + twin.block_duration
+    _predict(_planned_in_chunks(timeline, [recording], chunk, report), twin, settings, recording.raw, recording.topics,
+             output_path, rrd_path, report, measured_period=measured_reader.sample_period if measured_reader else None,
+             progress=progress, progress_total=span)
+    report.rejected = dict(timeline.gate.rejected)
+    report.gaps, report.restarts = timeline.counters.gaps, timeline.counters.restarts
+    report.hold_limits = timeline.counters.hold_limits
+    report.wall = _time.perf_counter() - wall0
+    return report
 
-    if speed_unit not in SPEED_UNITS:
-        raise UserError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
-    if torque_unit not in TORQUE_UNITS:
-        raise UserError(f"torque unit {torque_unit!r}: allowed {', '.join(TORQUE_UNITS)}")
-    settings = TwinSettings.defaults(**settings)
-    measured_reader = None
-    if measured is not None:
-        params = node_parameters()
-        unit = measured_unit or params["measured_unit"]
-        gain = params["measured_gain"] if measured_gain is None else measured_gain
-        period = params["measured_sample_period"] if measured_sample_period is None else measured_sample_period
-        measured_reader = MeasuredSource(field=measured.field,
-                                         period_field=params["measured_period_field"] if measured_period_field is None
-                                         else measured_period_field,
-                                         sample_period=period, scale=si_scale(settings.measured_output, unit, gain))
+
+def plan_segments(input_path, windows, *, speed: Source, torque: Source, speed_unit: str = "rpm",
+                  torque_unit: str = "N*m", config_path=None, warmup: float | None = None,
+                  measured: Source | None = None, measured_period_field: str | None = None,
+                  measured_sample_period: float | None = None, measured_unit: str | None = None,
+                  measured_gain: float | None = None, parts=None, **settings):
+    """Plan time segments of one recording: yields a :class:`SegmentPlan` per window (t0, t1]
+    (in time order, not overlapping), each as soon as the timeline has passed it.
+
+    The recording's timeline is followed once, here, without the kernel (a few per cent of a
+    replay's work); a segment's worker then only computes its own blocks and its warm-up,
+    from the plan alone (it does not read the recording), whatever the recording's length.
+    ``parts``: the inputs already read, as (Recording, reading counts) of consecutive time
+    ranges in time order (:func:`read_range`); a lazy iterable is consumed as planning needs
+    it, so the first segments are handed out while later ranges are still being read.
+    Default: the recording read here, whole. Options as for :func:`replay`.
+    """
+    windows = sorted(windows)
+    settings, measured_reader = _replay_options(settings, measured, measured_period_field, measured_sample_period,
+                                                measured_unit, measured_gain)
+    if parts is None:
+        report = ReplayReport()
+        whole = read_recording(input_path, speed, torque, speed_unit, torque_unit, measured, measured_reader, report)
+        parts = [(whole, {name: getattr(report, name) for name in READING_COUNTS})]
+    pair = gear_pair(config_path, settings.relief)
+    timeline = build_timeline(pair, settings)
+    block = timeline.rules.block_duration
+    wrap = float(pair.params[lay.WRAP1])
+    warm = warmup if warmup is not None else default_warmup(pair)
+    read = _ReadSoFar()
+    parts = read.follow(parts)
+    first = next(parts)
+    common = dict(source=str(input_path), topics=first.topics, settings=settings,
+                  config_path=None if config_path is None else str(config_path),
+                  measured_period=measured_reader.sample_period if measured_reader else None)
+    coast = Coast()
+    waiting = list(enumerate(windows))   # not begun: the timeline has not reached their warm-up
+    open_ = []                           # (segment, timeline counters and rejections at its start, raw from (s))
+    last_end = -math.inf                 # end (s) of the last block planned
+
+    def begin(k, window):
+        segment = SegmentPlan(index=k, window=window, coast=dataclasses.replace(coast), plans=[], raw=[], **common)
+        return segment, dataclasses.replace(timeline.counters), dict(timeline.gate.rejected), last_end
+
+    def finish(segment, counters, rejected, raw_from):
+        # every input up to the segment's end has been read: the timeline planned past it
+        if segment.plans:  # compared in s, as the replay compares them with the blocks' ends
+            segment.raw = read.raw_between(raw_from, segment.plans[-1].end)
+        segment.inputs = read.samples_between(*segment.window)
+        segment.reading = dict(read.counts)
+        now = timeline.counters
+        segment.gaps, segment.restarts = now.gaps - counters.gaps, now.restarts - counters.restarts
+        segment.hold_limits = now.hold_limits - counters.hold_limits
+        segment.rejected = {k: v - rejected.get(k, 0) for k, v in timeline.gate.rejected.items()}
+        return segment
+
+    report = ReplayReport()  # the timeline's input counts (unused: each segment counts its own)
+    for plans in _planned_in_chunks(timeline, itertools.chain([first], parts), max(1, int(round(1.0 / block))),
+                                    report):
+        for plan in plans:
+            for entry in [e for e in open_ if plan.end > e[0].window[1]]:
+                open_.remove(entry)
+                yield finish(*entry)
+            while waiting and plan.end > waiting[0][1][0] - warm:
+                open_.append(begin(*waiting.pop(0)))
+            for segment, *_ in open_:
+                segment.plans.append(plan)
+            coast.follow([plan], block, wrap)
+            last_end = plan.end
+    if not len(read.sample_times):
+        raise BagError(f"{input_path}: no {speed.topic}:{speed.field} or {torque.topic}:{torque.field} samples")
+    for entry in open_ + [begin(k, window) for k, window in waiting]:  # the latter: beyond the last block
+        yield finish(*entry)
+
+
+READING_COUNTS = ("out_of_order", "duplicates", "missing_field", "input_warning")
+
+
+class _ReadSoFar:
+    """What the parts of a recording read so far hold: the raw source messages and the input
+    samples' times and kinds (to cut them per segment), and the reading counts summed."""
+
+    def __init__(self):
+        self.raw = []
+        self.raw_times = np.empty(0)                 # s
+        self.sample_times = np.empty(0)              # s
+        self.kinds = np.empty(0, dtype=np.int8)
+        self.counts = {"out_of_order": 0, "duplicates": 0, "missing_field": 0, "input_warning": None}
+
+    def follow(self, parts):
+        """The Recordings of ``parts``, each taken in as it is reached."""
+        for part, counts in parts:
+            self.raw.extend(part.raw)
+            self.raw_times = np.concatenate([self.raw_times, np.array([r[1] for r in part.raw], dtype=np.int64) * 1e-9])
+            self.sample_times = np.concatenate([self.sample_times, part.times * 1e-9])
+            self.kinds = np.concatenate([self.kinds, part.kinds])
+            for name in ("out_of_order", "duplicates", "missing_field"):
+                self.counts[name] += counts[name]
+            self.counts["input_warning"] = self.counts["input_warning"] or counts["input_warning"]
+            yield part
+
+    def raw_between(self, after: float, until: float) -> list:
+        """The raw messages logged in (after, until] (s)."""
+        lo, hi = np.searchsorted(self.raw_times, [after, until], side="right")
+        return self.raw[lo:hi]
+
+    def samples_between(self, after: float, until: float) -> dict:
+        """Speed and torque samples logged in (after, until] (s)."""
+        inside = (self.sample_times > after) & (self.sample_times <= until)
+        return {"speed": int(np.sum(inside & (self.kinds == SPEED))), "torque": int(np.sum(inside & (self.kinds == TORQUE)))}
+
+
+def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress: bool = False) -> ReplayReport:
+    """Replay one planned segment (:func:`plan_segments`) into ``output_path``: resume the twin
+    where the serial timeline stood, compute the warm-up and the segment, write the segment."""
+    import time as _time
 
     wall0 = _time.perf_counter()
     report = ReplayReport(output=str(output_path))
-    # Outputs never destroy inputs; everything that can be refused is refused before any work.
-    check_distinct({"the input": input_path, "--config": config_path}, {"-o": output_path, "--rrd": rrd_path})
-    check_writable(output_path, "-o", bag=True)
-    if rrd_path:
-        check_writable(rrd_path, "--rrd")
-    reader = open_bag(input_path)
-    sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
-    topics = _check_sources(input_path, reader.topics, sources)
-    pair = GearPair.from_config(load_config(config_path), settings.relief)
-    times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
-                                            TORQUE_UNITS[torque_unit], report, reader)
-    if report.input_warning:
-        print(report.input_warning, file=sys.stderr)
-    measured_blocks = []
-    if measured_reader is not None:
-        measured_blocks, measured_raw = load_measured(input_path, measured, measured_reader, report)
-        raw.extend(measured_raw)
+    _check_outputs(segment.source, segment.config_path, output_path, rrd_path)
+    pair = gear_pair(segment.config_path, segment.settings.relief)
+    twin, _ = build_twin(pair, segment.settings)
+    chunk = max(1, int(round(1.0 / twin.block_duration)))
+    chunks = (segment.plans[i:i + chunk] for i in range(0, len(segment.plans), chunk))
+    _predict(chunks, twin, segment.settings, segment.raw, segment.topics, output_path, rrd_path, report,
+             t0=segment.window[0], resume=segment.coast, measured_period=segment.measured_period, progress=progress,
+             progress_total=sum(p.end > segment.window[0] for p in segment.plans) * twin.block_duration)
+    for name, value in segment.reading.items():
+        setattr(report, name, value)
+    report.inputs = dict(segment.inputs)
+    report.rejected = dict(segment.rejected)
+    report.gaps, report.restarts, report.hold_limits = segment.gaps, segment.restarts, segment.hold_limits
+    report.wall = _time.perf_counter() - wall0
+    return report
+
+
+def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, output_path, rrd_path,
+             report: ReplayReport, *, t0: float = -math.inf, resume: Coast | None = None,
+             measured_period: float | None = None, progress: bool = True, progress_total: float = 0.0) -> None:
+    """Compute the planned ``chunks`` (lists of BlockPlan) and write the blocks that end after
+    ``t0`` (s), with the ``raw`` source messages recorded up to each, into ``output_path`` (and
+    a Rerun recording). ``resume``: start the twin there before the first block (a segment).
+    Counts go into ``report``."""
+    from rclpy.serialization import serialize_message
+    from tqdm import tqdm
+
+    pair = twin.pair
     frame = f"{pair.geometry.z1}x{pair.geometry.z2}/{settings.relief}"
-    twin, timeline = build_twin(pair, settings)
-    tracker = build_tracker(settings, twin, measured_reader.sample_period) if measured_reader is not None else None
+    tracker = build_tracker(settings, twin, measured_period) if measured_period is not None else None
     resid_topic = "/gear_vibration/residual"
 
     # A node recording to the same file holds its lock: refused, not overwritten.
@@ -294,8 +572,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
         bag.add_topic(summ_topic, SUMMARY_TYPE, QOS_RELIABLE)
         if tracker is not None:
             bag.add_topic(resid_topic, RESIDUAL_TYPE, QOS_RELIABLE)
-        for t in {s.topic for s in sources.values()}:
-            rt = topics[t]
+        for t, rt in topics.items():
             bag.add_topic(t, rt.type_name, rt.qos, definition=rt.definition, hash_string=rt.hash_string or "unknown")
         rerun = None
         if rrd_path:
@@ -371,30 +648,15 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     finished = False
     try:
         try:
-            raw.sort(key=lambda r: r[1])
             raw_i = 0
-            bar = tqdm(total=float((times[-1] - times[0]) * 1e-9), unit="s", desc="replay", disable=not progress,
+            bar = tqdm(total=progress_total, unit="s", desc="replay", disable=not progress,
                        bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
-            chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
-            t0, t1 = window if window is not None else (-math.inf, math.inf)
-            warm_from = t0 - (warmup if warmup is not None else default_warmup(pair))
-            computing = window is None
-            for plans in _planned_in_chunks(timeline, times, kinds, values, chunk, report, measured_blocks, stamps):
+            for plans in chunks:
                 if failure:
                     raise failure[0]
-                if plans[0].end > t1:
-                    break
-                plans = [p for p in plans if p.end <= t1]
-                if not computing:
-                    # a segment of a longer recording: follow the timeline without the kernel up
-                    # to the warm-up, then start from static equilibrium at the serial run's phase
-                    coasting = [p for p in plans if p.end <= warm_from]
-                    twin.coast(coasting)
-                    plans = plans[len(coasting):]
-                    if not plans:
-                        continue
-                    twin.resume()
-                    computing = True
+                if resume is not None:
+                    twin.resume(resume)
+                    resume = None
                 results = twin.run(plans)
                 for plan, (block, summary) in zip(plans, results):
                     first = raw_i
@@ -450,14 +712,9 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                 target.discard()
         for lock in locks:
             lock.release()
-    report.rejected = dict(timeline.gate.rejected)
-    report.gaps, report.restarts = timeline.counters.gaps, timeline.counters.restarts
-    report.hold_limits = timeline.counters.hold_limits
     report.blowups = twin.blowups
-    report.wall = _time.perf_counter() - wall0
     if interrupted:
         raise KeyboardInterrupt(f"replay interrupted after {report.blocks} blocks; {output_path} is finalized")
-    return report
 
 
 def default_warmup(pair, tolerance: float = 1e-3) -> float:
@@ -479,36 +736,37 @@ def default_warmup(pair, tolerance: float = 1e-3) -> float:
     return float(math.log(1.0 / tolerance) / sigma.min())
 
 
-def _planned_in_chunks(timeline: Timeline, times, kinds, values, chunk: int, report: ReplayReport,
-                       measured=(), stamps=None):
-    """The timeline driven by the recording: the clock stands at each block's end in turn (a
-    replay is never late), and every input recorded up to that end has been fed. Yields the
-    planned blocks in lists of ``chunk``, up to one block past the last input.
+def _planned_in_chunks(timeline: Timeline, parts, chunk: int, report: ReplayReport):
+    """The timeline driven by the recording (Recordings of consecutive time ranges, in order):
+    the clock stands at each block's end in turn (a replay is never late), and every input
+    recorded up to that end has been fed. Yields the planned blocks in lists of ``chunk``, up
+    to one block past the last input.
 
-    ``measured``: (log time ns, MeasuredBlock) of the measured signal, fed in time order with
-    the inputs (kind MEASURED). ``stamps``: each input's header stamp (s, NaN: none), fed as
-    its age like the node does."""
+    The measured signal's blocks are fed in time order with the inputs (kind MEASURED); each
+    input's header stamp, where it has one, is fed as its age, as the node does."""
     plans = []
     block = timeline.rules.block_duration
-    stamps = stamps.tolist() if stamps is not None else [math.nan] * len(times)
-    events = zip(times.tolist(), kinds.tolist(), values.tolist(), stamps)
-    if measured:
-        events = heapq.merge(events, ((t, MEASURED, b, math.nan) for t, b in measured), key=lambda e: e[0])
-    for t_ns, kind, value, stamp in events:
-        t = t_ns * 1e-9
-        while (end := timeline.next_end()) is not None and end < t:
-            plan = timeline.next_block(end)
-            if plan is None:  # a gap ended the segment: the next inputs start a new one
-                break
-            plans.append(plan)
-            if len(plans) == chunk:
-                yield plans
-                plans = []
-        if kind in (SPEED, TORQUE):
-            report.inputs["speed" if kind == SPEED else "torque"] += 1
-        timeline.feed(kind, t, value, t - stamp if stamp == stamp else None)
-    t_last = times[-1] * 1e-9
-    while (end := timeline.next_end()) is not None and end <= t_last + block:
+    t_last = None  # s, the last input sample's log time
+    for part in parts:
+        events = zip(part.times.tolist(), part.kinds.tolist(), part.values.tolist(), part.stamps.tolist())
+        if part.measured:
+            events = heapq.merge(events, ((t, MEASURED, b, math.nan) for t, b in part.measured), key=lambda e: e[0])
+        for t_ns, kind, value, stamp in events:
+            t = t_ns * 1e-9
+            while (end := timeline.next_end()) is not None and end < t:
+                plan = timeline.next_block(end)
+                if plan is None:  # a gap ended the segment: the next inputs start a new one
+                    break
+                plans.append(plan)
+                if len(plans) == chunk:
+                    yield plans
+                    plans = []
+            if kind in (SPEED, TORQUE):
+                report.inputs["speed" if kind == SPEED else "torque"] += 1
+            timeline.feed(kind, t, value, t - stamp if stamp == stamp else None)
+        if len(part.times):
+            t_last = part.times[-1] * 1e-9
+    while t_last is not None and (end := timeline.next_end()) is not None and end <= t_last + block:
         plan = timeline.next_block(end)
         if plan is None:
             break

@@ -68,8 +68,7 @@ class OnlineTwin:
                  summary_window: float = 0.5, n_orders: int = 5, initial_torque: float = 0.0):
         self.pair = pair
         self.dt = pair.dt
-        self.stride = max(1, int(round(1.0 / (output_rate * self.dt))))
-        self.steps = self.stride * max(1, int(round(block_duration / (self.stride * self.dt))))
+        self.stride, self.steps = block_steps(pair.dt, block_duration, output_rate)
         self.block_duration = self.steps * self.dt
         self.sample_period = self.stride * self.dt
         self.initial_torque = initial_torque
@@ -130,26 +129,21 @@ class OnlineTwin:
             i = j
         return out
 
-    def coast(self, plans: list[BlockPlan]) -> None:
-        """Follow planned blocks without computing them: simulated time and the nominal rotation
-        move on (the angle of a linear speed ramp, exactly), the state is not stepped.
+    def resume(self, coast: "Coast") -> None:
+        """Start where ``coast`` stands (a twin that followed the timeline without computing),
+        from the static equilibrium at its torque and nominal angle.
 
         A segment of a long recording replayed on its own coasts up to its warm-up, then
-        :meth:`resume` s: the mesh and eccentricity phases are then those of the serial replay.
+        resumes: its simulated time and its mesh and eccentricity phases are then those of
+        the serial replay.
         """
-        wrap = self.pair.params[lay.WRAP1]
-        for plan in plans:
-            if plan.join is not None:
-                self.start(*plan.join)
-            self.stepper.angle = float(ramp_angles(self.stepper.angle, [self.speed, plan.speed], self.block_duration, wrap)[0])
-            self.speed, self.torque = plan.speed, plan.torque
-            self.time += self.block_duration
-            self.stepper.time += self.block_duration
+        if self.time > 0.0:
+            self._earlier_blowups += self.stepper.blowups
+            self.stepper = Stepper(self.pair, self.initial_torque)
         self._window.clear()
-
-    def resume(self) -> None:
-        """After :meth:`coast`: the static equilibrium at the current torque and nominal angle."""
-        self.stepper.state = self.pair.static_state(self.torque, self.stepper.angle)
+        self.speed, self.torque, self.time = coast.speed, coast.torque, coast.time
+        self.stepper.angle, self.stepper.time = coast.angle, coast.time
+        self.stepper.state = self.pair.static_state(coast.torque, coast.angle)
 
     def inject_blowup(self) -> None:
         """Fault injection: poison the state before the next block (tests the recovery path)."""
@@ -263,6 +257,40 @@ class OnlineTwin:
         }
 
 
+@dataclass
+class Coast:
+    """Where a twin that follows planned blocks without computing them stands: gear 1's
+    nominal angle (rad, mod the pair's repeat period), speed (rad/s), torque (N m) and the
+    simulated time of the current segment (s), as :meth:`OnlineTwin.run` would leave them.
+
+    Cheap (no kernel, no state), so a long recording's timeline can be followed to any point
+    and a twin resumed there (:meth:`OnlineTwin.resume`).
+    """
+
+    angle: float = 0.0
+    speed: float = 0.0
+    torque: float = 0.0
+    time: float = 0.0
+
+    def follow(self, plans, block_duration: float, wrap: float) -> None:
+        """Move on over ``plans``: a join starts a new segment (angle and time 0, as
+        :meth:`OnlineTwin.start` does); each block ramps the speed linearly, as the kernel."""
+        for plan in plans:
+            if plan.join is not None:
+                self.angle, self.time = 0.0, 0.0
+                self.speed, self.torque = plan.join
+            self.angle = float(ramp_angles(self.angle, [self.speed, plan.speed], block_duration, wrap)[0])
+            self.speed, self.torque = plan.speed, plan.torque
+            self.time += block_duration
+
+
+def block_steps(dt: float, block_duration: float, output_rate: float) -> tuple[int, int]:
+    """(stride, steps): kernel steps of ``dt`` s per output sample (near ``output_rate`` Hz)
+    and per block (a whole number of samples, near ``block_duration`` s)."""
+    stride = max(1, int(round(1.0 / (output_rate * dt))))
+    return stride, stride * max(1, int(round(block_duration / (stride * dt))))
+
+
 def ramp_angles(angle: float, knots, block_duration: float, wrap: float) -> np.ndarray:
     """Gear 1's nominal angle (rad, mod ``wrap``) at each block's end, from ``angle`` at the
     first knot, the speed (rad/s) ramping linearly between ``knots`` over ``block_duration`` s
@@ -275,11 +303,17 @@ def build_twin(pair: GearPair, settings: TwinSettings) -> tuple[OnlineTwin, Time
     """The twin of ``pair`` and its timeline, as ``settings`` (the node's parameters) ask."""
     twin = OnlineTwin(pair, 1.0 / settings.block_rate, settings.output_rate, settings.summary_window,
                       settings.mesh_orders)
+    return twin, build_timeline(pair, settings)
+
+
+def build_timeline(pair: GearPair, settings: TwinSettings) -> Timeline:
+    """The timeline alone (no kernel loaded): what the twin of ``pair`` would follow."""
+    stride, steps = block_steps(pair.dt, 1.0 / settings.block_rate, settings.output_rate)
     rules = TimelineRules(
-        block_duration=twin.block_duration, summary_period=1.0 / settings.summary_rate,
+        block_duration=steps * pair.dt, summary_period=1.0 / settings.summary_rate,
         stale_after=settings.stale_after, max_lag=settings.max_lag, max_gap=settings.max_gap, gap=settings.gap,
         max_hold=settings.max_hold,
         inject_blowup_after=settings.inject_blowup_after,
     )
     gate = InputGate(settings.max_speed, settings.max_torque, stale_after=settings.stale_after)
-    return twin, Timeline(rules, gate)
+    return Timeline(rules, gate)
