@@ -141,3 +141,17 @@ def test_inputs_expand_from_folders_and_globs_and_refuse_clashes(tmp_path):
         expand_inputs([tmp_path / "a", tmp_path / "b"])
     with pytest.raises(ValueError, match="matches no file"):
         expand_inputs([str(tmp_path / "none*.mcap")])
+
+
+def test_a_recording_without_a_source_topic_is_refused_before_any_cluster(tmp_path):
+    """One line from the client, not a worker's traceback: the scheduler named here does not
+    exist, so reaching it first would fail differently."""
+    from gear_vibration.io.bag import BagError
+
+    bag = _runup(tmp_path, duration=0.3)
+    nowhere = ClusterOptions(scheduler="tcp://127.0.0.1:9", timeout=2.0)
+    sources = dict(speed=Source.parse("/rig/nope"), torque=SOURCES["torque"])
+    with pytest.raises(BagError, match="has no topic /rig/nope; it holds: .*/rig/speed"):
+        replay_segments(bag, tmp_path / "segs", 2, cluster=nowhere, progress=False, **sources)
+    with pytest.raises(BagError, match="has no topic /rig/nope"):
+        replay_many([bag], tmp_path / "fleet", cluster=nowhere, progress=False, **sources)

@@ -82,7 +82,11 @@ def replay_many(inputs, out_dir, *, cluster: ClusterOptions | None = None, progr
     from dask.distributed import as_completed
     from tqdm import tqdm
 
+    from .replay import check_recording
+
     paths = expand_inputs(inputs)
+    for p in paths:  # here, in one line, not as a worker's traceback
+        check_recording(p, **replay_kwargs)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -114,9 +118,10 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
     from dask.distributed import as_completed
     from tqdm import tqdm
 
-    from .replay import plan_segments
+    from .replay import check_recording, plan_segments
 
     path = Path(path)
+    check_recording(path, **replay_kwargs)  # here, in one line, not as a worker's traceback
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -126,6 +126,14 @@ class ReplayReport:
                 "both a speed and a torque have been accepted)")
 
 
+def check_recording(path, speed: Source, torque: Source, measured: Source | None = None, **_) -> None:
+    """Refuse, before any work is spread, a recording that cannot be replayed as asked: one
+    :func:`open_bag` refuses, or one without a source topic (BagError, one line). Takes a
+    replay's options whole."""
+    sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
+    _check_sources(path, open_bag(path).topics, sources)
+
+
 def _check_sources(path, topics: dict, sources: dict) -> dict:
     missing = [s.topic for s in sources.values() if s.topic not in topics]
     if missing:
