@@ -155,3 +155,37 @@ def test_a_recording_without_a_source_topic_is_refused_before_any_cluster(tmp_pa
         replay_segments(bag, tmp_path / "segs", 2, cluster=nowhere, progress=False, **sources)
     with pytest.raises(BagError, match="has no topic /rig/nope"):
         replay_many([bag], tmp_path / "fleet", cluster=nowhere, progress=False, **sources)
+
+
+def test_windows_inside_a_block_or_a_gap_write_each_block_and_input_once(tmp_path):
+    """More windows than blocks, and windows inside an hour's silence: every block and every
+    recorded input lands in exactly one segment, as in the serial replay."""
+    first = write_rig_bag(tmp_path / "a.mcap", lambda t: 3000.0, lambda t: 1500.0, 0.3)
+    serial = replay(first, tmp_path / "serial.mcap", progress=False, **SOURCES)
+    windows = segment_windows(first, 40)  # 7.5 ms each: several inside one 25 ms block
+    reports = [replay_segment(seg, tmp_path / f"s{seg.index}.mcap") for seg in plan_segments(first, windows, **SOURCES)]
+    assert sum(r.blocks for r in reports) == serial.blocks
+    copied = sorted(t for r in reports for _, t, _ in iter_raw(r.output, ["/rig/speed"]))
+    assert copied == sorted(t for _, t, _ in iter_raw(serial.output, ["/rig/speed"]))
+    # an hour's gap: windows in the silence hold no block (the timeline restarts after it)
+    from mcap.reader import make_reader
+
+    from gear_vibration.io.bag import QOS_RELIABLE, Rosbag2McapWriter
+
+    gap = Rosbag2McapWriter(tmp_path / "gap.mcap", name="gap.mcap")
+    with open(first, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        for ch in summary.channels.values():
+            gap.add_topic(ch.topic, summary.schemas[ch.schema_id].name, QOS_RELIABLE,
+                          definition=summary.schemas[ch.schema_id].data.decode())
+        messages = [(ch.topic, m.data, m.log_time) for _, ch, m in reader.iter_messages()]
+    for shift in (0, 3600 * 10**9):
+        for topic, data, t in messages:
+            gap.write(topic, data, t + shift)
+    gap.close()
+    serial = replay(tmp_path / "gap.mcap", tmp_path / "gap_serial.mcap", progress=False, **SOURCES)
+    reports = [replay_segment(seg, tmp_path / f"g{seg.index}.mcap")
+               for seg in plan_segments(tmp_path / "gap.mcap", segment_windows(tmp_path / "gap.mcap", 8), **SOURCES)]
+    assert serial.restarts >= 1 and sum(r.blocks for r in reports) == serial.blocks
+    assert sum(r.inputs["speed"] for r in reports) == serial.inputs["speed"]

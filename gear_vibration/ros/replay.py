@@ -477,7 +477,11 @@ def plan_segments(input_path, windows, *, speed: Source, torque: Source, speed_u
                 open_.remove(entry)
                 yield finish(*entry)
             while waiting and plan.end > waiting[0][1][0] - warm:
-                open_.append(begin(*waiting.pop(0)))
+                entry = begin(*waiting.pop(0))
+                if plan.end > entry[0].window[1]:  # a window no block ends in (inside a block or a gap)
+                    yield finish(*entry)
+                else:
+                    open_.append(entry)
             for segment, *_ in open_:
                 segment.plans.append(plan)
             coast.follow([plan], block, wrap)
