@@ -79,7 +79,7 @@ def test_planned_segments_need_no_recording_compute_the_windowed_replay_and_copy
     parts = (read_range(bag, a, b, **SOURCES) for a, b in zip(edges[:-1], edges[1:]))
     planned = list(plan_segments(bag, windows, parts=parts, **SOURCES))
     bag.rename(tmp_path / "elsewhere.mcap")
-    reports = [replay_segment(seg, tmp_path / f"p{seg.index}.mcap") for seg in planned]
+    reports = [replay_segment(seg, tmp_path / f"p{seg.index}.mcap")[0] for seg in planned]
     alone = _blocks(tmp_path / "p1.mcap")
     assert alone.keys() == windowed.keys() and all(np.array_equal(alone[k], windowed[k]) for k in alone)
     assert sum(r.blocks for r in reports) == serial.blocks
@@ -163,7 +163,8 @@ def test_windows_inside_a_block_or_a_gap_write_each_block_and_input_once(tmp_pat
     first = write_rig_bag(tmp_path / "a.mcap", lambda t: 3000.0, lambda t: 1500.0, 0.3)
     serial = replay(first, tmp_path / "serial.mcap", progress=False, **SOURCES)
     windows = segment_windows(first, 40)  # 7.5 ms each: several inside one 25 ms block
-    reports = [replay_segment(seg, tmp_path / f"s{seg.index}.mcap") for seg in plan_segments(first, windows, **SOURCES)]
+    reports = [replay_segment(seg, tmp_path / f"s{seg.index}.mcap")[0]
+               for seg in plan_segments(first, windows, **SOURCES)]
     assert sum(r.blocks for r in reports) == serial.blocks
     copied = sorted(t for r in reports for _, t, _ in iter_raw(r.output, ["/rig/speed"]))
     assert copied == sorted(t for _, t, _ in iter_raw(serial.output, ["/rig/speed"]))
@@ -185,7 +186,33 @@ def test_windows_inside_a_block_or_a_gap_write_each_block_and_input_once(tmp_pat
             gap.write(topic, data, t + shift)
     gap.close()
     serial = replay(tmp_path / "gap.mcap", tmp_path / "gap_serial.mcap", progress=False, **SOURCES)
-    reports = [replay_segment(seg, tmp_path / f"g{seg.index}.mcap")
+    reports = [replay_segment(seg, tmp_path / f"g{seg.index}.mcap")[0]
                for seg in plan_segments(tmp_path / "gap.mcap", segment_windows(tmp_path / "gap.mcap", 8), **SOURCES)]
     assert serial.restarts >= 1 and sum(r.blocks for r in reports) == serial.blocks
     assert sum(r.inputs["speed"] for r in reports) == serial.inputs["speed"]
+
+
+@pytest.mark.slow
+def test_a_segment_settled_on_the_other_of_two_responses_is_replayed_from_its_predecessor(tmp_path):
+    """At 2000 r/min and 2000 N m the pair has two stable responses (one with much more
+    contact loss); a cold start a warm-up before a segment can settle on the other one,
+    20 % off in peak-to-peak force for the whole segment, whatever the warm-up. Each segment
+    is checked against its predecessor's continuation past the boundary and, where it
+    disagrees, replayed from the predecessor's state: then every block matches the serial
+    replay within 0.5 %."""
+    from dask.distributed import LocalCluster
+
+    bag = write_rig_bag(tmp_path / "c2000.mcap", lambda t: 2000.0, lambda t: 2000.0, 8.0)
+    serial = _blocks(replay(bag, tmp_path / "serial.mcap", progress=False, **SOURCES).output)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        table = replay_segments(bag, tmp_path / "segs", 4, cluster=ClusterOptions(scheduler=cluster.scheduler_address),
+                                progress=False, **SOURCES)
+    assert table["repaired"].any(), "no segment settled elsewhere: the case no longer tests the check"
+    assert not table["repaired"].iloc[0]
+    seen = {}
+    for out in table["output"]:
+        seen.update(_blocks(out))
+    assert seen.keys() == serial.keys()
+    worst = max(max(abs(f.mean() / serial[k].mean() - 1), abs(np.ptp(f) / np.ptp(serial[k]) - 1))
+                for k, f in seen.items())
+    assert worst < 0.005, worst

@@ -19,12 +19,17 @@ messages, as for the sweeps.
 from __future__ import annotations
 
 import glob
+import sys
 from pathlib import Path
 
 import pandas as pd
 
 from ..cluster import ClusterOptions, dask_client
 from ..io.bag import BagError, recorded_time_range, recorded_time_range_ns
+
+# Segments must equal the serial replay within this, on every block's mean and peak-to-peak
+# mesh force after the warm-up (issue 14).
+SEGMENT_TOLERANCE = 0.005
 
 
 def expand_inputs(specs) -> list[Path]:
@@ -68,11 +73,25 @@ def _read_range(path: str, start_ns: int, stop_ns: int, kwargs: dict):
     return read_range(path, start_ns, stop_ns, **kwargs)
 
 
-def _replay_planned(segment, output: str) -> dict:
-    """One task: a planned segment replayed into ``output`` (runs on a worker)."""
+def _replay_planned(segment, output: str, start=None):
+    """One task: a planned segment replayed into ``output`` (runs on a worker); its table row,
+    its first blocks' forces and its :class:`~gear_vibration.ros.replay.SegmentEnd`."""
     from .replay import replay_segment
 
-    return {"input": segment.source, **replay_segment(segment, output).as_row()}
+    report, end = replay_segment(segment, output, start=start)
+    return {"input": segment.source, **report.as_row()}, report.first_blocks, end
+
+
+def _disagreement(blocks: dict, reference: dict) -> tuple[float, float | None]:
+    """The largest relative difference of mean or peak-to-peak mesh force over the blocks both
+    hold (block end s -> (mean, p2p) N), and the end of that block (None: none in common)."""
+    worst, at = 0.0, None
+    for end in blocks.keys() & reference.keys():
+        for value, ref in zip(blocks[end], reference[end]):
+            d = abs(value - ref) / max(abs(ref), 1e-9)
+            if d > worst:
+                worst, at = d, end
+    return worst, at
 
 
 def replay_many(inputs, out_dir, *, cluster: ClusterOptions | None = None, progress: bool = True,
@@ -133,16 +152,39 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
         reads = client.map(_read_range, [str(path)] * segments, edges[:-1], edges[1:], kwargs=replay_kwargs,
                            pure=False)
         parts = (read.result() for read in reads)  # in time order, each as it is needed
-        futures = {}
+        futures, planned = {}, {}
+        width = max(2, len(str(segments - 1)))  # names sort in time order
         for segment in plan_segments(path, segment_windows(path, segments), warmup=warmup, parts=parts,
                                      **replay_kwargs):
-            out = out_dir / f"{path.stem}.seg{segment.index:02d}.mcap"
+            out = out_dir / f"{path.stem}.seg{segment.index:0{width}d}.mcap"
             # scattered, not inlined in the task: a segment of a long recording is megabytes
-            planned = client.scatter(segment, direct=False)
-            futures[client.submit(_replay_planned, planned, str(out), pure=False)] = (segment.index, segment.window)
+            planned[segment.index] = (client.scatter(segment, direct=False), str(out), segment.window)
+            futures[client.submit(_replay_planned, planned[segment.index][0], str(out), pure=False)] = segment.index
+        done = {}
         for fut in tqdm(as_completed(futures), total=len(futures), desc="segments", unit="seg", disable=not progress):
-            k, (t0, t1) = futures[fut]
-            rows.append({"segment": k, "from_s": t0, "to_s": t1, **fut.result()})
+            done[futures[fut]] = fut.result()
+        # Each segment started cold; check it against its predecessor's continuation past the
+        # boundary (which started from the recording's start, or was checked itself). A pair
+        # with two stable responses at one speed can settle on the other: then the segment is
+        # replayed again, from its predecessor's state, in turn.
+        previous = None  # SegmentEnd of the last segment with blocks
+        for k in sorted(done):
+            row, first, end = done[k]
+            row["repaired"] = False
+            if previous is not None and first:
+                worst, at = _disagreement(first, previous.check)
+                if worst > SEGMENT_TOLERANCE:
+                    print(f"segment {k}: its cold start settled on another response than the recording's (block "
+                          f"ending at {at:.3f} s: {worst:.1%} off the previous segment's continuation); replaying it "
+                          "from the previous segment's state", file=sys.stderr)
+                    segment, out, _ = planned[k]
+                    row, first, end = client.submit(_replay_planned, segment, out, previous.handover,
+                                                    pure=False).result()
+                    row["repaired"] = True
+            if end.handover is not None:
+                previous = end
+            t0, t1 = planned[k][2]
+            rows.append({"segment": k, "from_s": t0, "to_s": t1, **row})
     table = pd.DataFrame(rows).sort_values("segment").reset_index(drop=True)
     table.to_csv(out_dir / "segments.csv", index=False)
     return table

@@ -51,7 +51,7 @@ from ..units import RPM
 from ..twin.residual import build_tracker, si_scale
 from ..twin.settings import TwinSettings, node_parameters
 from ..twin.timeline import MEASURED, SPEED, TORQUE, Timeline
-from ..twin.twin import Coast, build_timeline, build_twin
+from ..twin.twin import Coast, Handover, build_timeline, build_twin
 from .measured import MeasuredSource
 from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
 
@@ -92,11 +92,16 @@ class ReplayReport:
     output: str = ""
     mean_force: float = 0.0       # N: mean mesh force over all blocks written
     max_p2p_force: float = 0.0    # N: the largest peak-to-peak mesh force of a block
+    # a segment's first blocks written: block end (s) -> (mean, peak-to-peak) mesh force (N)
+    first_blocks: dict = field(default_factory=dict)
 
-    def add_block(self, block) -> None:
+    def add_block(self, block, end: float) -> None:
         n = self.blocks  # this block already counted
-        self.mean_force += (float(block.force.mean()) - self.mean_force) / max(n, 1)
-        self.max_p2p_force = max(self.max_p2p_force, float(np.ptp(block.force)))
+        mean, p2p = float(block.force.mean()), float(np.ptp(block.force))
+        self.mean_force += (mean - self.mean_force) / max(n, 1)
+        self.max_p2p_force = max(self.max_p2p_force, p2p)
+        if len(self.first_blocks) < CHECK_BLOCKS:
+            self.first_blocks[end] = (mean, p2p)
 
     def as_row(self) -> dict:
         """One line of a fleet table: what was replayed, how fast, what it found."""
@@ -259,6 +264,8 @@ class SegmentPlan:
     plans: list
     raw: list                     # source messages after the block before ``plans``, up to their last end
     topics: dict
+    check: list                   # the next CHECK_BLOCKS blocks after t1: computed, not written (see
+                                  # :class:`SegmentEnd`)
     settings: TwinSettings
     config_path: str | None
     measured_period: float | None  # s, the measured signal's sample period (None: no measured topic)
@@ -268,6 +275,22 @@ class SegmentPlan:
     restarts: int = 0
     hold_limits: int = 0
     reading: dict = field(default_factory=dict)  # the recording's reading counts (ReplayReport fields)
+
+
+# Blocks a segment computes past its end, not written, to check the next segment's cold start
+# against (fleet.replay_segments): a nonlinear pair can have two stable responses at one speed
+# (contact loss), and a cold start may settle on the other one, whatever the warm-up.
+CHECK_BLOCKS = 4
+
+
+@dataclass
+class SegmentEnd:
+    """What a segment's replay hands on: the twin's state after its last block (the next
+    segment can continue from it exactly) and its continuation past the end, block end (s)
+    -> (mean, peak-to-peak) mesh force (N), to compare with the next segment's first blocks."""
+
+    handover: Handover | None
+    check: dict
 
 
 def _replay_options(settings: dict, measured: Source | None, measured_period_field, measured_sample_period,
@@ -392,7 +415,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     if window is not None:
         _check_outputs(input_path, config_path, output_path, rrd_path)
         segment = next(plan_segments(input_path, [window], warmup=warmup, **reading))
-        report = replay_segment(segment, output_path, rrd_path=rrd_path, progress=progress)
+        report, _ = replay_segment(segment, output_path, rrd_path=rrd_path, progress=progress)
         report.wall = _time.perf_counter() - wall0
         return report
     settings, measured_reader = _replay_options(settings, measured, measured_period_field, measured_sample_period,
@@ -454,7 +477,8 @@ def plan_segments(input_path, windows, *, speed: Source, torque: Source, speed_u
     last_end = -math.inf                 # end (s) of the last block planned
 
     def begin(k, window):
-        segment = SegmentPlan(index=k, window=window, coast=dataclasses.replace(coast), plans=[], raw=[], **common)
+        segment = SegmentPlan(index=k, window=window, coast=dataclasses.replace(coast), plans=[], raw=[], check=[],
+                              **common)
         return segment, dataclasses.replace(timeline.counters), dict(timeline.gate.rejected), last_end
 
     def finish(segment, counters, rejected, raw_from):
@@ -474,8 +498,10 @@ def plan_segments(input_path, windows, *, speed: Source, torque: Source, speed_u
                                     report):
         for plan in plans:
             for entry in [e for e in open_ if plan.end > e[0].window[1]]:
-                open_.remove(entry)
-                yield finish(*entry)
+                entry[0].check.append(plan)
+                if len(entry[0].check) == CHECK_BLOCKS:
+                    open_.remove(entry)
+                    yield finish(*entry)
             while waiting and plan.end > waiting[0][1][0] - warm:
                 entry = begin(*waiting.pop(0))
                 if plan.end > entry[0].window[1]:  # a window no block ends in (inside a block or a gap)
@@ -483,7 +509,8 @@ def plan_segments(input_path, windows, *, speed: Source, torque: Source, speed_u
                 else:
                     open_.append(entry)
             for segment, *_ in open_:
-                segment.plans.append(plan)
+                if plan.end <= segment.window[1]:
+                    segment.plans.append(plan)
             coast.follow([plan], block, wrap)
             last_end = plan.end
     if not len(read.sample_times):
@@ -529,9 +556,15 @@ class _ReadSoFar:
         return {"speed": int(np.sum(inside & (self.kinds == SPEED))), "torque": int(np.sum(inside & (self.kinds == TORQUE)))}
 
 
-def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress: bool = False) -> ReplayReport:
+def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress: bool = False,
+                   start: Handover | None = None) -> tuple[ReplayReport, SegmentEnd]:
     """Replay one planned segment (:func:`plan_segments`) into ``output_path``: resume the twin
-    where the serial timeline stood, compute the warm-up and the segment, write the segment."""
+    where the serial timeline stood, compute the warm-up and the segment, write the segment;
+    then compute its CHECK_BLOCKS continuation (not written).
+
+    ``start``: the previous segment's hand-over (:class:`SegmentEnd`): continue from its
+    state exactly, without a warm-up (a segment whose cold start settled elsewhere).
+    """
     import time as _time
 
     wall0 = _time.perf_counter()
@@ -539,18 +572,27 @@ def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress
     _check_outputs(segment.source, segment.config_path, output_path, rrd_path)
     pair = gear_pair(segment.config_path, segment.settings.relief)
     twin, _ = build_twin(pair, segment.settings)
+    plans = segment.plans
+    if start is not None:
+        plans = [p for p in plans if p.end > segment.window[0]]
+        twin.take_over(start)
     chunk = max(1, int(round(1.0 / twin.block_duration)))
-    chunks = (segment.plans[i:i + chunk] for i in range(0, len(segment.plans), chunk))
+    chunks = (plans[i:i + chunk] for i in range(0, len(plans), chunk))
     _predict(chunks, twin, segment.settings, segment.raw, segment.topics, output_path, rrd_path, report,
-             t0=segment.window[0], resume=segment.coast, measured_period=segment.measured_period, progress=progress,
-             progress_total=sum(p.end > segment.window[0] for p in segment.plans) * twin.block_duration)
+             t0=segment.window[0], resume=segment.coast if start is None else None,
+             measured_period=segment.measured_period, progress=progress,
+             progress_total=sum(p.end > segment.window[0] for p in plans) * twin.block_duration)
     for name, value in segment.reading.items():
         setattr(report, name, value)
     report.inputs = dict(segment.inputs)
     report.rejected = dict(segment.rejected)
     report.gaps, report.restarts, report.hold_limits = segment.gaps, segment.restarts, segment.hold_limits
+    end = SegmentEnd(handover=twin.hand_over() if plans else start, check={})
+    if segment.check and (plans or start is not None):
+        for plan, (block, _) in zip(segment.check, twin.run(segment.check)):
+            end.check[plan.end] = (float(block.force.mean()), float(np.ptp(block.force)))
     report.wall = _time.perf_counter() - wall0
-    return report
+    return report, end
 
 
 def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, output_path, rrd_path,
@@ -684,7 +726,7 @@ def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outp
                     put(("block", (plan, block, summary, twin.real_time_factor, twin.blowups, residual)))
                     report.blocks += 1
                     report.simulated += twin.block_duration
-                    report.add_block(block)
+                    report.add_block(block, plan.end)
                     bar.update(twin.block_duration)
             bar.close()
         except KeyboardInterrupt:

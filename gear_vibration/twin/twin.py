@@ -145,6 +145,22 @@ class OnlineTwin:
         self.stepper.angle, self.stepper.time = coast.angle, coast.time
         self.stepper.state = self.pair.static_state(coast.torque, coast.angle)
 
+    def hand_over(self) -> "Handover":
+        """The twin's state between two blocks, for another twin to :meth:`take_over`."""
+        st = self.stepper
+        return Handover(st.state.copy(), st.angle, st.time, self.time, self.speed, self.torque)
+
+    def take_over(self, handover: "Handover") -> None:
+        """Continue exactly where the twin that handed ``handover`` over stood (the summary
+        window starts afresh)."""
+        if self.time > 0.0:
+            self._earlier_blowups += self.stepper.blowups
+            self.stepper = Stepper(self.pair, self.initial_torque)
+        self._window.clear()
+        self.stepper.state = handover.state.copy()
+        self.stepper.angle, self.stepper.time = handover.angle, handover.stepper_time
+        self.time, self.speed, self.torque = handover.time, handover.speed, handover.torque
+
     def inject_blowup(self) -> None:
         """Fault injection: poison the state before the next block (tests the recovery path)."""
         self._poison = True
@@ -255,6 +271,20 @@ class OnlineTwin:
             "channel_orders": channel_orders({k: v for k, v in channels.items() if k != "force"},
                                              self.sample_period, f_mesh, self.n_orders),
         }
+
+
+@dataclass
+class Handover:
+    """A twin's state between two blocks (:meth:`OnlineTwin.hand_over`): the kernel state
+    (SI, layout order), gear 1's nominal angle (rad), the stepper's and the segment's
+    simulated time (s), and the speed (rad/s) and torque (N m) the next block ramps from."""
+
+    state: np.ndarray
+    angle: float
+    stepper_time: float
+    time: float
+    speed: float
+    torque: float
 
 
 @dataclass
