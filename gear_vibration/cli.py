@@ -189,6 +189,9 @@ def cmd_report(args) -> int:
 def cmd_replay(args) -> int:
     from .ros.replay import Source, replay
 
+    if args.warmup is not None and not args.segments:
+        raise UserError(f"--warmup {args.warmup:g}: the kernel's start before a time segment; allowed only with "
+                        "--segments (a whole replay starts where the recording starts)")
     kwargs = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque), speed_unit=args.speed_unit,
                   torque_unit=args.torque_unit, config_path=args.config, relief=args.relief,
                   block_rate=args.block_rate, output_rate=args.output_rate, max_gap=args.max_gap,
@@ -219,8 +222,16 @@ def _replay_at_scale(args, kwargs) -> int:
     if args.rrd:
         raise UserError("--rrd: one Rerun recording per replay; allowed only with one input and no --segments")
     if args.segments:
-        if len(args.input) != 1 or _is_collection(args.input[0]):
-            raise UserError(f"--segments {args.segments}: splits one recording; got {len(args.input)} inputs")
+        if len(args.input) != 1:
+            raise UserError(f"--segments {args.segments}: splits one recording; got {len(args.input)} inputs "
+                            f"({', '.join(map(str, args.input[:3]))}{', ...' if len(args.input) > 3 else ''})")
+        if _is_collection(args.input[0]):
+            from .ros.fleet import expand_inputs
+
+            found = expand_inputs(args.input)  # refuses a glob that matches nothing, in its own words
+            raise UserError(f"--segments {args.segments}: splits one recording; {args.input[0]} names "
+                            f"{len(found)} recording{'s' if len(found) != 1 else ''} (a folder or a glob): allowed one .mcap file, bag folder "
+                            "or .db3")
         table = replay_segments(args.input[0], _output_folder(args.output, "-o"), args.segments, warmup=args.warmup,
                                 cluster=cluster_options(args), progress=not args.quiet, **kwargs)
         summary = args.output / "segments.csv"

@@ -83,6 +83,12 @@ BAD = [
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed", "/nope"], ["has no topic /nope", "/rig/speed"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed", "/chatter"], ["'data' is str, not a number"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--config", "{d}/junk.yaml"], ["junk.yaml", "not valid YAML"]),
+    # replay at scale: refused in the client, before any worker
+    (["replay", "{d}/rig*.mcap", "-o", "{t}/segs", "--segments", "2"],
+     ["--segments 2", "splits one recording", "rig*.mcap", "1 recording", "allowed"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--warmup", "0.1"], ["--warmup 0.1", "only with --segments"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/segs", "--segments", "2", "--speed", "/rig/speed:speed"],
+     ["rig.mcap", "--speed /rig/speed:speed", "no field 'speed'", "allowed: data"]),
     # bag recover
     (["bag", "recover", "{d}/rig.mcap", "-o", "{d}/rig.mcap"], ["-o", "same file as IN"]),
     (["bag", "recover", "{d}/text.mcap", "-o", "{t}/r.mcap"], ["text.mcap", "not an MCAP file"]),

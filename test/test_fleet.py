@@ -155,6 +155,17 @@ def test_a_recording_without_a_source_topic_is_refused_before_any_cluster(tmp_pa
         replay_segments(bag, tmp_path / "segs", 2, cluster=nowhere, progress=False, **sources)
     with pytest.raises(BagError, match="has no topic /rig/nope"):
         replay_many([bag], tmp_path / "fleet", cluster=nowhere, progress=False, **sources)
+    # outputs: a folder where a segment's file goes; segments of an earlier run this one would
+    # not replace (a glob over the folder would count them twice)
+    from gear_vibration.errors import UserError
+
+    (tmp_path / "segs" / "runup.seg01.mcap").mkdir(parents=True)
+    with pytest.raises(UserError, match="runup.seg01.mcap' is a folder: allowed an MCAP file path"):
+        replay_segments(bag, tmp_path / "segs", 2, cluster=nowhere, progress=False, **SOURCES)
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "runup.seg02.mcap").write_bytes(b"")
+    with pytest.raises(BagError, match="holds segments of an earlier replay of runup.mcap .*runup.seg02.mcap"):
+        replay_segments(bag, tmp_path / "old", 2, cluster=nowhere, progress=False, **SOURCES)
 
 
 def test_windows_inside_a_block_or_a_gap_write_each_block_and_input_once(tmp_path):

@@ -73,7 +73,7 @@ def test_fixture_bags_are_read_and_refused_with_their_topics(tmp_path):
 
 def test_bag_with_unrelated_topics_field_paths_and_units(tmp_path):
     bag = write_rig_bag(tmp_path / "rig.mcap", lambda t: 300.0, lambda t: 2.0, 2.0)  # rad/s and kN m
-    with pytest.raises(BagError, match="no field 'speed'.*fields there: data"):
+    with pytest.raises(BagError, match="no field 'speed'; allowed: data"):
         replay(bag, tmp_path / "o.mcap", speed=Source.parse("/rig/speed:speed"), torque=Source.parse("/rig/torque"),
                progress=False)
     out = tmp_path / "o.mcap"

@@ -704,7 +704,8 @@ def field_object(msg, path: str):
             raise BagError(f"cannot read field path {path!r}: allowed names and indexes, e.g. data or velocity[0]")
         if not hasattr(value, m.group(1)):
             fields = [k for k in dir(value) if not k.startswith("_") and not callable(getattr(value, k))]
-            raise BagError(f"no field {m.group(1)!r} in {path!r}; fields there: {', '.join(fields)}")
+            where = f" (in {path!r})" if path != m.group(1) else ""
+            raise BagError(f"no field {m.group(1)!r}{where}; allowed: {', '.join(fields)}")
         value = getattr(value, m.group(1))
         for idx in re.findall(r"\[(\d+)\]", m.group(2)):
             if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):

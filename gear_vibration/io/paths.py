@@ -67,6 +67,8 @@ def check_writable(path, what: str, bag: bool = False) -> Path:
     ``bag`` output: a folder that is not empty, see io.bag.bag_layout), a folder that cannot be
     created, or one without write permission. Creates the parent folder."""
     path = Path(path)
+    if bag and path.suffix == ".mcap" and path.is_dir():
+        raise UserError(f"{what} = {str(path)!r} is a folder: allowed an MCAP file path (*.mcap) or a new bag folder")
     if bag:
         from .bag import bag_layout
 

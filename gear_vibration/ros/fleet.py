@@ -101,12 +101,13 @@ def replay_many(inputs, out_dir, *, cluster: ClusterOptions | None = None, progr
     from dask.distributed import as_completed
     from tqdm import tqdm
 
-    from .replay import check_recording
+    from .replay import check_outputs, check_recording
 
     paths = expand_inputs(inputs)
+    out_dir = Path(out_dir)
     for p in paths:  # here, in one line, not as a worker's traceback
         check_recording(p, **replay_kwargs)
-    out_dir = Path(out_dir)
+        check_outputs(p, replay_kwargs.get("config_path"), out_dir / f"{p.stem}.mcap")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     with dask_client(cluster) as client:
@@ -137,11 +138,20 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
     from dask.distributed import as_completed
     from tqdm import tqdm
 
-    from .replay import check_recording, plan_segments
+    from .replay import check_outputs, check_recording, plan_segments
 
     path = Path(path)
-    check_recording(path, **replay_kwargs)  # here, in one line, not as a worker's traceback
     out_dir = Path(out_dir)
+    width = max(2, len(str(segments - 1)))  # names sort in time order
+    outputs = [out_dir / f"{path.stem}.seg{k:0{width}d}.mcap" for k in range(segments)]
+    check_recording(path, **replay_kwargs)  # here, in one line, not as a worker's traceback
+    for out in outputs:
+        check_outputs(path, replay_kwargs.get("config_path"), out)
+    stale = sorted(p.name for p in out_dir.glob(f"{glob.escape(path.stem)}.seg*.mcap") if p not in outputs)
+    if stale:
+        raise BagError(f"-o {out_dir} holds segments of an earlier replay of {path.name} that this one would not "
+                       f"replace ({', '.join(stale[:3])}{', ...' if len(stale) > 3 else ''}): allowed a folder "
+                       "without them (remove them, or choose another folder)")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     start_ns, end_ns = recorded_time_range_ns(path)
@@ -153,10 +163,9 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
                            pure=False)
         parts = (read.result() for read in reads)  # in time order, each as it is needed
         futures, planned = {}, {}
-        width = max(2, len(str(segments - 1)))  # names sort in time order
         for segment in plan_segments(path, segment_windows(path, segments), warmup=warmup, parts=parts,
                                      **replay_kwargs):
-            out = out_dir / f"{path.stem}.seg{segment.index:0{width}d}.mcap"
+            out = outputs[segment.index]
             # scattered, not inlined in the task: a segment of a long recording is megabytes
             planned[segment.index] = (client.scatter(segment, direct=False), str(out), segment.window)
             futures[client.submit(_replay_planned, planned[segment.index][0], str(out), pure=False)] = segment.index

@@ -133,10 +133,21 @@ class ReplayReport:
 
 def check_recording(path, speed: Source, torque: Source, measured: Source | None = None, **_) -> None:
     """Refuse, before any work is spread, a recording that cannot be replayed as asked: one
-    :func:`open_bag` refuses, or one without a source topic (BagError, one line). Takes a
+    :func:`open_bag` refuses, one without a source topic, or whose first speed or torque
+    message has no such numeric field (BagError, one line naming the recording). Takes a
     replay's options whole."""
     sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
-    _check_sources(path, open_bag(path).topics, sources)
+    reader = open_bag(path)
+    _check_sources(path, reader.topics, sources)
+    for name, src in (("--speed", speed), ("--torque", torque)):
+        for _, _, msg, _ in reader.messages({src.topic}):
+            try:
+                field_value(msg, src.field)
+            except IndexError:
+                pass  # a short array in one message: counted when replayed
+            except BagError as exc:
+                raise BagError(f"{path}: {name} {src.topic}:{src.field}: {exc}") from None
+            break
 
 
 def _check_sources(path, topics: dict, sources: dict) -> dict:
@@ -178,7 +189,7 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
                 continue
             except BagError as exc:
                 if (topic, src.field) not in checked:
-                    raise BagError(f"{topic}: {exc}") from None
+                    raise BagError(f"{path}: {topic}:{src.field}: {exc}") from None
                 raise
             checked.add((topic, src.field))
             key = (topic, kind)
@@ -372,7 +383,8 @@ def read_range(input_path, start_ns: int, stop_ns: int, *, speed: Source, torque
     return part, {name: getattr(report, name) for name in READING_COUNTS}
 
 
-def _check_outputs(input_path, config_path, output_path, rrd_path) -> None:
+def check_outputs(input_path, config_path, output_path, rrd_path=None) -> None:
+    """Refuse an output that is an input, or cannot be written (UserError, one line)."""
     # Outputs never destroy inputs; everything that can be refused is refused before any work.
     check_distinct({"the input": input_path, "--config": config_path}, {"-o": output_path, "--rrd": rrd_path})
     check_writable(output_path, "-o", bag=True)
@@ -413,7 +425,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
                    measured_sample_period=measured_sample_period, measured_unit=measured_unit,
                    measured_gain=measured_gain, **settings)
     if window is not None:
-        _check_outputs(input_path, config_path, output_path, rrd_path)
+        check_outputs(input_path, config_path, output_path, rrd_path)
         segment = next(plan_segments(input_path, [window], warmup=warmup, **reading))
         report, _ = replay_segment(segment, output_path, rrd_path=rrd_path, progress=progress)
         report.wall = _time.perf_counter() - wall0
@@ -421,7 +433,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     settings, measured_reader = _replay_options(settings, measured, measured_period_field, measured_sample_period,
                                                 measured_unit, measured_gain)
     report = ReplayReport(output=str(output_path))
-    _check_outputs(input_path, config_path, output_path, rrd_path)
+    check_outputs(input_path, config_path, output_path, rrd_path)
     recording = read_recording(input_path, speed, torque, speed_unit, torque_unit, measured, measured_reader, report)
     pair = gear_pair(config_path, settings.relief)
     twin, timeline = build_twin(pair, settings)
@@ -569,7 +581,7 @@ def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress
 
     wall0 = _time.perf_counter()
     report = ReplayReport(output=str(output_path))
-    _check_outputs(segment.source, segment.config_path, output_path, rrd_path)
+    check_outputs(segment.source, segment.config_path, output_path, rrd_path)
     pair = gear_pair(segment.config_path, segment.settings.relief)
     twin, _ = build_twin(pair, segment.settings)
     plans = segment.plans
