@@ -17,6 +17,8 @@ takes the same options and connects through :func:`dask_client`:
 from __future__ import annotations
 
 import os
+import signal
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,8 +74,17 @@ def dask_client(options: ClusterOptions | None = None):
         except (OSError, TimeoutError) as exc:
             raise ClusterError(f"scheduler {options.scheduler}: cannot connect ({exc})") from None
     else:
-        cluster = LocalCluster(n_workers=options.workers or os.cpu_count() or 1, threads_per_worker=1,
-                               processes=True, dashboard_address=None)
+        # The worker processes start with Ctrl-C ignored (an ignored signal stays ignored in
+        # a child): a terminal's Ctrl-C reaches the whole process group, and each worker would
+        # die printing its own traceback; this process alone takes it and closes the cluster.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            cluster = LocalCluster(n_workers=options.workers or os.cpu_count() or 1, threads_per_worker=1,
+                                   processes=True, dashboard_address=None)
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
         client = Client(cluster)
     try:
         yield client
