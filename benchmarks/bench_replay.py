@@ -1,4 +1,4 @@
-"""Replay throughput: simulated seconds per wall second at 5000 r/min, serial and on Dask.
+"""Replay throughput: simulated seconds per wall second (default 5000 r/min), serial and on Dask.
 
 Run: ``tools/run python benchmarks/bench_replay.py [--seconds 60] [--fleet 10]``. Writes a
 synthetic rig bag (Float64 speed and torque at 200 Hz, plus unrelated topics), replays it with
@@ -26,10 +26,14 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--fleet", type=int, default=10, help="bags in the fleet folder (each --seconds / 5 long)")
     ap.add_argument("--segments", type=int, default=4, help="time segments of the long bag on the Dask workers")
+    ap.add_argument("--rpm", type=float, default=5000.0, help="constant speed of the bags (r/min); the step and the "
+                    "kernel's cost do not depend on it, but whether cold-started segments need replaying again does")
+    ap.add_argument("--torque", type=float, default=2500.0, help="constant input torque of the bags (N m)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_replay_"))
-    bag = write_rig_bag(tmp / "rig.mcap", lambda t: 5000.0, lambda t: 2500.0, args.seconds)
-    short = write_rig_bag(tmp / "short.mcap", lambda t: 5000.0, lambda t: 2500.0, 0.2)
+    rpm, torque = args.rpm, args.torque
+    bag = write_rig_bag(tmp / "rig.mcap", lambda t: rpm, lambda t: torque, args.seconds)
+    short = write_rig_bag(tmp / "short.mcap", lambda t: rpm, lambda t: torque, 0.2)
     src = dict(speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"), progress=False)
     t0 = time.perf_counter()
     replay(short, tmp / "short_out.mcap", **src)  # start-up alone (and numba's cache loaded)
@@ -46,9 +50,10 @@ def main() -> None:
     twin = OnlineTwin(GearPair.from_config(relief="short"), 1 / 40, 10000.0)
     t0 = time.perf_counter()
     for _ in range(report.blocks):
-        twin.advance(5000 * np.pi / 30, 2500.0)
+        twin.advance(rpm * np.pi / 30, torque)
     alone = twin.time / (time.perf_counter() - t0)
-    print(f"replay of {report.simulated:.1f} s at 5000 r/min, 2500 N m (relief short), {report.blocks} blocks -> MCAP")
+    print(f"replay of {report.simulated:.1f} s at {rpm:g} r/min, {torque:g} N m (relief short), {report.blocks} blocks "
+          "-> MCAP")
     print(f"  whole command : {wall:.2f} s wall, {report.simulated / wall:.1f} simulated s per wall s")
     print(f"  stepping loop : {report.simulated / max(wall - startup, 1e-9):.1f} simulated s per wall s "
           f"(start-up {startup:.2f} s)")
@@ -64,7 +69,7 @@ def main() -> None:
     folder = tmp / "fleet"
     folder.mkdir()
     for k in range(args.fleet):
-        write_rig_bag(folder / f"rig{k:02d}.mcap", lambda t: 5000.0, lambda t: 2500.0, args.seconds / 5,
+        write_rig_bag(folder / f"rig{k:02d}.mcap", lambda t: rpm, lambda t: torque, args.seconds / 5,
                       start_ns=(1_700_000_000 + 1000 * k) * 10**9)
     from gear_vibration.ros.replay import default_warmup
 
@@ -98,6 +103,9 @@ def main() -> None:
                                    **src)
             wall_s, cpu_s = time.perf_counter() - t0, cpu_seconds() - cpu0
             rates[workers] = segs["simulated_s"].sum() / wall_s
+            if segs["repaired"].any():
+                print(f"  ({int(segs['repaired'].sum())} of {args.segments} segments settled on another response than "
+                      "the recording's and were replayed again from their predecessor's state, in turn)")
             # cores busy: CPU seconds of all the processes per wall second. One worker's kernel
             # keeps one core busy; its writer thread, the client's reading and planning and the
             # scheduler run on the other core for free, which two workers must share with kernels.
