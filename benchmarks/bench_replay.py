@@ -1,4 +1,4 @@
-"""Replay throughput: simulated seconds per wall second (default 5000 r/min), serial and on Dask.
+"""Replay throughput: simulated seconds per wall second (default 4000 r/min), serial and on Dask.
 
 Run: ``tools/run python benchmarks/bench_replay.py [--seconds 60] [--fleet 10]``. Writes a
 synthetic rig bag (Float64 speed and torque at 200 Hz, plus unrelated topics), replays it with
@@ -26,7 +26,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--fleet", type=int, default=10, help="bags in the fleet folder (each --seconds / 5 long)")
     ap.add_argument("--segments", type=int, default=4, help="time segments of the long bag on the Dask workers")
-    ap.add_argument("--rpm", type=float, default=5000.0, help="constant speed of the bags (r/min); the step and the "
+    ap.add_argument("--rpm", type=float, default=4000.0, help="constant speed of the bags (r/min); the step and the "
                     "kernel's cost do not depend on it, but whether cold-started segments need replaying again does")
     ap.add_argument("--torque", type=float, default=2500.0, help="constant input torque of the bags (N m)")
     args = ap.parse_args()
