@@ -221,6 +221,9 @@ def _replay_at_scale(args, kwargs) -> int:
 
     if args.rrd:
         raise UserError("--rrd: one Rerun recording per replay; allowed only with one input and no --segments")
+    if args.output.suffix == ".mcap":
+        raise UserError(f"-o {args.output}: {'--segments' if args.segments else 'several recordings'} write a folder "
+                        "of MCAP files and a table; allowed a folder path (not ending in .mcap)")
     if args.segments:
         if len(args.input) != 1:
             raise UserError(f"--segments {args.segments}: splits one recording; got {len(args.input)} inputs "
