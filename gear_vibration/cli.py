@@ -216,29 +216,34 @@ def _is_collection(path: Path) -> bool:
     return glob.has_magic(str(path)) or (path.is_dir() and not (path / "metadata.yaml").exists())
 
 
+def _refuse_mcap_output(output: Path, what: str) -> None:
+    if output.suffix == ".mcap":
+        raise UserError(f"-o {output}: {what} write a folder of MCAP files and a table; allowed a folder path "
+                        "(not ending in .mcap)")
+
+
 def _replay_at_scale(args, kwargs) -> int:
-    from .ros.fleet import replay_many, replay_segments
+    from .ros.fleet import expand_inputs, replay_many, replay_segments
 
     if args.rrd:
         raise UserError("--rrd: one Rerun recording per replay; allowed only with one input and no --segments")
-    if args.output.suffix == ".mcap":
-        raise UserError(f"-o {args.output}: {'--segments' if args.segments else 'several recordings'} write a folder "
-                        "of MCAP files and a table; allowed a folder path (not ending in .mcap)")
     if args.segments:
         if len(args.input) != 1:
             raise UserError(f"--segments {args.segments}: splits one recording; got {len(args.input)} inputs "
                             f"({', '.join(map(str, args.input[:3]))}{', ...' if len(args.input) > 3 else ''})")
         if _is_collection(args.input[0]):
-            from .ros.fleet import expand_inputs
-
             found = expand_inputs(args.input)  # refuses a glob that matches nothing, in its own words
+            plural = "s" if len(found) != 1 else ""
             raise UserError(f"--segments {args.segments}: splits one recording; {args.input[0]} names "
-                            f"{len(found)} recording{'s' if len(found) != 1 else ''} (a folder or a glob): allowed one .mcap file, bag folder "
-                            "or .db3")
+                            f"{len(found)} recording{plural} (a folder or a glob): allowed one .mcap file, "
+                            "bag folder or .db3")
+        _refuse_mcap_output(args.output, "--segments")
         table = replay_segments(args.input[0], _output_folder(args.output, "-o"), args.segments, warmup=args.warmup,
                                 cluster=cluster_options(args), progress=not args.quiet, **kwargs)
         summary = args.output / "segments.csv"
     else:
+        expand_inputs(args.input)  # the inputs' faults first
+        _refuse_mcap_output(args.output, "several recordings")
         table = replay_many(args.input, _output_folder(args.output, "-o"), cluster=cluster_options(args),
                             progress=not args.quiet, **kwargs)
         summary = args.output / "fleet.csv"
