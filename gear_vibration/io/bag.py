@@ -634,20 +634,18 @@ def _topics(channels: dict, schemas: dict, counts: dict) -> dict[str, RecordedTo
     return out
 
 
-def iter_raw(path, topics, start_ns=None, stop_ns=None):
+def iter_raw(path, topics):
     """(topic, log_time_ns, raw CDR bytes) of ``topics`` in log time order, of any recording
-    :func:`open_bag` reads (a finished MCAP file through its index); ``start_ns``, ``stop_ns``:
-    only the log times in [start_ns, stop_ns)."""
+    :func:`open_bag` reads (a finished MCAP file through its index)."""
     path = Path(path)
     if path.is_file() and path.suffix != ".db3":
         from mcap.reader import make_reader
 
         with open(path, "rb") as f:
-            for _, channel, message in make_reader(f).iter_messages(topics=list(topics), starting_at=start_ns,
-                                                                   ending_before=stop_ns):
+            for _, channel, message in make_reader(f).iter_messages(topics=list(topics)):
                 yield channel.topic, message.log_time, message.data
         return
-    rows = [(t, topic, raw) for topic, t, _, raw in open_bag(path).messages(topics, start_ns, stop_ns)]
+    rows = [(t, topic, raw) for topic, t, _, raw in open_bag(path).messages(topics)]
     for t, topic, raw in sorted(rows, key=lambda r: r[0]):
         yield topic, t, raw
 

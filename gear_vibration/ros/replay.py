@@ -160,12 +160,11 @@ def _check_sources(path, topics: dict, sources: dict) -> dict:
 
 
 def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_scale: float, report: ReplayReport,
-                reader=None, start_ns: int | None = None, stop_ns: int | None = None, keep_raw: bool = True):
+                reader=None, start_ns: int | None = None, stop_ns: int | None = None):
     """Time-ordered input samples: arrays of log time (ns), kind (0 speed, 1 torque), value (SI).
 
-    Also the raw messages, to copy the inputs used into the output bag (``keep_raw``), and
-    each sample's header stamp (s; NaN without one): the node feeds a stamped input with its
-    age. ``reader``: an open :func:`~gear_vibration.io.bag.open_bag` reader of ``path``
+    Also the raw messages, to copy the inputs used into the output bag, and each sample's
+    header stamp (s; NaN without one): the node feeds a stamped input with its age. ``reader``: an open :func:`~gear_vibration.io.bag.open_bag` reader of ``path``
     (default: opened here). ``start_ns``, ``stop_ns``: only the log times in [start_ns,
     stop_ns) (one of several ranges read in parallel; a range may hold no sample).
     """
@@ -177,8 +176,7 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
     last = {}
     checked = set()
     for topic, t_ns, msg, data in reader.messages(wanted, start_ns, stop_ns):
-        if keep_raw:
-            raw.append((topic, t_ns, data))
+        raw.append((topic, t_ns, data))
         for kind, (name, src) in enumerate(sources.items()):
             if src.topic != topic:
                 continue
@@ -225,13 +223,12 @@ def load_inputs(path, speed: Source, torque: Source, speed_scale: float, torque_
 
 
 def load_measured(path, source: Source, reader: MeasuredSource, report: ReplayReport,
-                  start_ns: int | None = None, stop_ns: int | None = None, keep_raw: bool = True):
+                  start_ns: int | None = None, stop_ns: int | None = None):
     """The measured signal's blocks as the node fed them: (log time ns, MeasuredBlock) in
-    time order, and the raw messages to copy (``keep_raw``); bounds as for :func:`load_inputs`."""
+    time order, and the raw messages to copy; bounds as for :func:`load_inputs`."""
     blocks, raw = [], []
     for topic, t_ns, msg, data in iter_decoded(path, {source.topic}, start_ns, stop_ns):
-        if keep_raw:
-            raw.append((topic, t_ns, data))
+        raw.append((topic, t_ns, data))
         try:
             blocks.append((t_ns, reader.block(msg, t_ns * 1e-9)))
         except IndexError:
@@ -322,10 +319,10 @@ def _replay_options(settings: dict, measured: Source | None, measured_period_fie
 
 def read_recording(input_path, speed: Source, torque: Source, speed_unit: str, torque_unit: str,
                    measured: Source | None, measured_reader: MeasuredSource | None, report: ReplayReport,
-                   start_ns: int | None = None, stop_ns: int | None = None, keep_raw: bool = True) -> Recording:
+                   start_ns: int | None = None, stop_ns: int | None = None) -> Recording:
     """The inputs of ``input_path`` (rosbag2 .mcap, bag folder or .db3), read once; the
     reading's counts (out of order, duplicates, ...) go into ``report``. ``start_ns``,
-    ``stop_ns``, ``keep_raw``: see :func:`load_inputs`."""
+    ``stop_ns``: see :func:`load_inputs`."""
     if speed_unit not in SPEED_UNITS:
         raise UserError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
     if torque_unit not in TORQUE_UNITS:
@@ -334,14 +331,13 @@ def read_recording(input_path, speed: Source, torque: Source, speed_unit: str, t
     sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
     topics = _check_sources(input_path, reader.topics, sources)
     times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
-                                                    TORQUE_UNITS[torque_unit], report, reader, start_ns, stop_ns,
-                                                    keep_raw)
+                                                    TORQUE_UNITS[torque_unit], report, reader, start_ns, stop_ns)
     if report.input_warning:
         print(report.input_warning, file=sys.stderr)
     measured_blocks = []
     if measured_reader is not None:
         measured_blocks, measured_raw = load_measured(input_path, measured, measured_reader, report, start_ns,
-                                                      stop_ns, keep_raw)
+                                                      stop_ns)
         raw.extend(measured_raw)
     raw.sort(key=lambda r: r[1])
     return Recording(times, kinds, values, stamps, measured_blocks, raw,
