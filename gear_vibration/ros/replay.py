@@ -376,7 +376,7 @@ def read_range(input_path, start_ns: int, stop_ns: int, *, speed: Source, torque
     report = ReplayReport()
     part = read_recording(input_path, speed, torque, speed_unit, torque_unit, measured, measured_reader, report,
                           start_ns, stop_ns)
-    return part, {name: getattr(report, name) for name in READING_COUNTS}
+    return part, _reading_counts(report)
 
 
 def check_outputs(input_path, config_path, output_path, rrd_path=None) -> None:
@@ -467,7 +467,7 @@ def plan_segments(input_path, windows, *, speed: Source, torque: Source, speed_u
     if parts is None:
         report = ReplayReport()
         whole = read_recording(input_path, speed, torque, speed_unit, torque_unit, measured, measured_reader, report)
-        parts = [(whole, {name: getattr(report, name) for name in READING_COUNTS})]
+        parts = [(whole, _reading_counts(report))]
     pair = gear_pair(config_path, settings.relief)
     timeline = build_timeline(pair, settings)
     block = timeline.rules.block_duration
@@ -521,7 +521,7 @@ def plan_segments(input_path, windows, *, speed: Source, torque: Source, speed_u
                     segment.plans.append(plan)
             coast.follow([plan], block, wrap)
             last_end = plan.end
-    if not len(read.sample_times):
+    if not read.samples:
         raise BagError(f"{input_path}: no {speed.topic}:{speed.field} or {torque.topic}:{torque.field} samples")
     for entry in open_ + [begin(k, window) for k, window in waiting]:  # the latter: beyond the last block
         yield finish(*entry)
@@ -530,38 +530,50 @@ def plan_segments(input_path, windows, *, speed: Source, torque: Source, speed_u
 READING_COUNTS = ("out_of_order", "duplicates", "missing_field", "input_warning")
 
 
+def _reading_counts(report: ReplayReport) -> dict:
+    """What reading a recording counted (READING_COUNTS), from ``report``."""
+    return {name: getattr(report, name) for name in READING_COUNTS}
+
+
 class _ReadSoFar:
-    """What the parts of a recording read so far hold: the raw source messages and the input
-    samples' times and kinds (to cut them per segment), and the reading counts summed."""
+    """What the parts of a recording read so far hold: per part, its raw source messages and
+    its input samples' times and kinds (to cut them per segment), and the reading counts
+    summed. Parts are kept apart, not joined, so that taking one in costs its own size."""
 
     def __init__(self):
-        self.raw = []
-        self.raw_times = np.empty(0)                 # s
-        self.sample_times = np.empty(0)              # s
-        self.kinds = np.empty(0, dtype=np.int8)
+        self.parts = []  # (raw, raw times s, sample times s, kinds), in time order
         self.counts = {"out_of_order": 0, "duplicates": 0, "missing_field": 0, "input_warning": None}
 
     def follow(self, parts):
         """The Recordings of ``parts``, each taken in as it is reached."""
         for part, counts in parts:
-            self.raw.extend(part.raw)
-            self.raw_times = np.concatenate([self.raw_times, np.array([r[1] for r in part.raw], dtype=np.int64) * 1e-9])
-            self.sample_times = np.concatenate([self.sample_times, part.times * 1e-9])
-            self.kinds = np.concatenate([self.kinds, part.kinds])
+            raw_times = np.array([r[1] for r in part.raw], dtype=np.int64) * 1e-9
+            self.parts.append((part.raw, raw_times, part.times * 1e-9, part.kinds))
             for name in ("out_of_order", "duplicates", "missing_field"):
                 self.counts[name] += counts[name]
             self.counts["input_warning"] = self.counts["input_warning"] or counts["input_warning"]
             yield part
 
+    @property
+    def samples(self) -> int:
+        return sum(len(times) for _, _, times, _ in self.parts)
+
     def raw_between(self, after: float, until: float) -> list:
         """The raw messages logged in (after, until] (s)."""
-        lo, hi = np.searchsorted(self.raw_times, [after, until], side="right")
-        return self.raw[lo:hi]
+        out = []
+        for raw, times, _, _ in self.parts:
+            lo, hi = np.searchsorted(times, [after, until], side="right")
+            out += raw[lo:hi]
+        return out
 
     def samples_between(self, after: float, until: float) -> dict:
         """Speed and torque samples logged in (after, until] (s)."""
-        inside = (self.sample_times > after) & (self.sample_times <= until)
-        return {"speed": int(np.sum(inside & (self.kinds == SPEED))), "torque": int(np.sum(inside & (self.kinds == TORQUE)))}
+        counts = {"speed": 0, "torque": 0}
+        for _, _, times, kinds in self.parts:
+            lo, hi = np.searchsorted(times, [after, until], side="right")
+            counts["speed"] += int(np.sum(kinds[lo:hi] == SPEED))
+            counts["torque"] += int(np.sum(kinds[lo:hi] == TORQUE))
+        return counts
 
 
 def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress: bool = False,
