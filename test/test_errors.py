@@ -88,6 +88,8 @@ BAD = [
      ["--segments 2", "splits one recording", "rig*.mcap", "1 recording", "allowed"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--warmup", "0.1"], ["--warmup 0.1", "only with --segments"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--segments", "2"], ["-o", "o.mcap", "allowed a folder path"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--torque", "/rig/torque:data.x"],
+     ["data.x", "float before 'x' has no fields"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/segs", "--segments", "2", "--speed", "/rig/speed:speed"],
      ["rig.mcap", "--speed /rig/speed:speed", "no field 'speed'", "allowed: data"]),
     # bag recover

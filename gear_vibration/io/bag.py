@@ -700,6 +700,8 @@ def field_object(msg, path: str):
         m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)", part)
         if not m:
             raise BagError(f"cannot read field path {path!r}: allowed names and indexes, e.g. data or velocity[0]")
+        if isinstance(value, (int, float, str, bytes)):  # a number or text: no fields below it
+            raise BagError(f"field path {path!r}: {type(value).__name__} before {m.group(1)!r} has no fields")
         if not hasattr(value, m.group(1)):
             fields = [k for k in dir(value) if not k.startswith("_") and not callable(getattr(value, k))]
             where = f" (in {path!r})" if path != m.group(1) else ""
