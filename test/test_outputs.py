@@ -171,8 +171,15 @@ def test_a_node_whose_disk_fills_keeps_predicting_and_says_so(small_disk, tmp_pa
     assert twin.message == "running", twin  # the twin runs on (its level may be WARN for overruns on a busy machine)
     assert "recording stopped: No space left on device" in log and "Traceback" not in log
     assert code == 0
-    # what was written before the disk filled is still readable, up to the failed chunk
-    assert len(_stream_read(mcap)) > 100
+    # What was written before the disk filled is still readable, up to the failed chunk. The disk
+    # (384 KiB) holds every completed chunk plus the one that failed; that one holds at most one
+    # chunk's worth of messages (its data barely compresses), and the header, schemas and the
+    # chunk's records and one message past the limit take well under 32 KiB. So the completed
+    # chunks hold at least 384 - 256 - 32 = 96 KiB of message data, however the chunks fell.
+    from gear_vibration.io.bag import Rosbag2McapWriter
+
+    readable = sum(len(data) for _, _, data in _stream_read(mcap))
+    assert readable >= 384 * 1024 - Rosbag2McapWriter.chunk_size - 32 * 1024, readable
 
 
 @pytest.mark.slow
