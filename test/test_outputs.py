@@ -225,3 +225,17 @@ def test_a_replay_that_fails_leaves_nothing_under_the_final_name(long_bag, small
     err = capsys.readouterr().err
     assert code == 1 and f"cannot write -o {target}: No space left on device" in err, err
     assert sorted(p.name for p in small_disk.iterdir()) == []
+
+
+def test_a_fleet_replay_whose_disk_fills_says_so_in_one_line(long_bag, small_disk):
+    """On Dask a task writes in its own thread (no writer thread): the full disk still ends
+    the command, with the error once (not a worker's traceback), and nothing left behind."""
+    out = small_disk / "fleet"
+    run = subprocess.run([sys.executable, "-m", "gear_vibration", "replay", str(long_bag.parent / "long*.mcap"), "-o",
+                          str(out), "--workers", "1", "-q"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 1, run.stderr[-3000:]
+    lines = run.stderr.strip().splitlines()
+    assert lines[-1] == (f"gear-vibration replay: error: cannot write -o {out / 'long.mcap'}: No space left on "
+                         "device"), run.stderr[-3000:]
+    assert "Traceback" not in run.stderr and "No space left" not in "".join(lines[:-1]), run.stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == []  # no partial file, no fleet.csv

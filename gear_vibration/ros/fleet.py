@@ -18,13 +18,16 @@ messages, as for the sweeps.
 
 from __future__ import annotations
 
+import functools
 import glob
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
 from ..cluster import ClusterOptions, dask_client
+from ..errors import OutputError, UserError
 from ..io.bag import BagError, recorded_time_range, recorded_time_range_ns
 
 # Segments must equal the serial replay within this, on every block's mean and peak-to-peak
@@ -58,14 +61,51 @@ def expand_inputs(specs) -> list[Path]:
     return unique
 
 
+@dataclass
+class _Refused:
+    """What a task returns for an error of its own (a full disk, an input refused), instead of
+    raising it: a raising task makes its worker log the traceback; this way the client alone
+    reports it, in one line (:func:`_result`)."""
+
+    error: Exception
+
+
+def _reporting(task):
+    """The task, returning :class:`_Refused` for the errors a command reports in one line."""
+
+    @functools.wraps(task)
+    def run(*args, **kwargs):
+        try:
+            return task(*args, **kwargs)
+        except (UserError, OutputError) as exc:
+            return _Refused(exc)
+
+    return run
+
+
+def _result(future):
+    """A task's value; its refusal raised here, in the client."""
+    value = future.result()
+    if isinstance(value, _Refused):
+        raise value.error
+    return value
+
+
+# A task writes in the thread it runs in: a worker runs one task per core (threads_per_worker=1), and
+# a writer thread of its own would take a core from another worker's task. One worker then
+# uses one core, and two workers run twice as much (benchmarks/bench_replay.py).
+
+
+@_reporting
 def _replay_one(path: str, output: str, kwargs: dict) -> dict:
     """One task: a replay into ``output`` (runs on a worker)."""
     from .replay import replay
 
-    report = replay(path, output, progress=False, **kwargs)
+    report = replay(path, output, progress=False, writer_thread=False, **kwargs)
     return {"input": path, **report.as_row()}
 
 
+@_reporting
 def _read_range(path: str, start_ns: int, stop_ns: int, kwargs: dict):
     """One task: the inputs recorded in [start_ns, stop_ns) (runs on a worker)."""
     from .replay import read_range
@@ -73,12 +113,13 @@ def _read_range(path: str, start_ns: int, stop_ns: int, kwargs: dict):
     return read_range(path, start_ns, stop_ns, **kwargs)
 
 
+@_reporting
 def _replay_planned(segment, output: str, start=None):
     """One task: a planned segment replayed into ``output`` (runs on a worker); its table row,
     its first blocks' forces and its :class:`~gear_vibration.ros.replay.SegmentEnd`."""
     from .replay import replay_segment
 
-    report, end = replay_segment(segment, output, start=start)
+    report, end = replay_segment(segment, output, start=start, writer_thread=False)
     return {"input": segment.source, **report.as_row()}, report.first_blocks, end
 
 
@@ -114,7 +155,7 @@ def replay_many(inputs, out_dir, *, cluster: ClusterOptions | None = None, progr
         futures = [client.submit(_replay_one, str(p), str(out_dir / f"{p.stem}.mcap"), replay_kwargs, pure=False)
                    for p in paths]
         for fut in tqdm(as_completed(futures), total=len(futures), desc="replay", unit="bag", disable=not progress):
-            rows.append(fut.result())
+            rows.append(_result(fut))
     table = pd.DataFrame(rows).sort_values("input").reset_index(drop=True)
     table.to_csv(out_dir / "fleet.csv", index=False)
     return table
@@ -161,7 +202,7 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
         edges = [start_ns + (end_ns + 1 - start_ns) * k // segments for k in range(segments + 1)]
         reads = client.map(_read_range, [str(path)] * segments, edges[:-1], edges[1:], kwargs=replay_kwargs,
                            pure=False)
-        parts = (read.result() for read in reads)  # in time order, each as it is needed
+        parts = (_result(read) for read in reads)  # in time order, each as it is needed
         futures, planned = {}, {}
         for segment in plan_segments(path, segment_windows(path, segments), warmup=warmup, parts=parts,
                                      **replay_kwargs):
@@ -171,7 +212,7 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
             futures[client.submit(_replay_planned, planned[segment.index][0], str(out), pure=False)] = segment.index
         done = {}
         for fut in tqdm(as_completed(futures), total=len(futures), desc="segments", unit="seg", disable=not progress):
-            done[futures[fut]] = fut.result()
+            done[futures[fut]] = _result(fut)
         # Each segment started cold; check it against its predecessor's continuation past the
         # boundary (which started from the recording's start, or was checked itself). A pair
         # with two stable responses at one speed can settle on the other: then the segment is
@@ -187,8 +228,8 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
                           f"ending at {at:.3f} s: {worst:.1%} off the previous segment's continuation); replaying it "
                           "from the previous segment's state", file=sys.stderr)
                     segment, out, _ = planned[k]
-                    row, first, end = client.submit(_replay_planned, segment, out, previous.handover,
-                                                    pure=False).result()
+                    row, first, end = _result(client.submit(_replay_planned, segment, out, previous.handover,
+                                                            pure=False))
                     row["repaired"] = True
             if end.handover is not None:
                 previous = end

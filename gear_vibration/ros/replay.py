@@ -393,7 +393,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
            window: tuple[float, float] | None = None, warmup: float | None = None,
            measured: Source | None = None, measured_period_field: str | None = None,
            measured_sample_period: float | None = None, measured_unit: str | None = None,
-           measured_gain: float | None = None, **settings) -> ReplayReport:
+           measured_gain: float | None = None, writer_thread: bool = True, **settings) -> ReplayReport:
     """Replay ``input_path`` (rosbag2 .mcap, bag folder or .db3) into ``output_path``
     (``*.mcap``: one file; any other path: a new bag folder, see io.bag.bag_layout); returns
     the counts.
@@ -409,6 +409,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     the node does (residuals on /gear_vibration/residual); ``measured_*`` default, like the
     settings, from ``config/node.yaml``.
 
+    ``writer_thread``: write on a thread of its own (False in a Dask task: see :func:`_predict`).
+
     ``settings``: any field of :class:`~gear_vibration.twin.settings.TwinSettings` in SI
     (``relief``, ``block_rate``, ``gap``, ``max_gap``, ``max_speed`` in rad/s, ...); the rest
     default from ``config/node.yaml``, as for the node.
@@ -423,7 +425,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     if window is not None:
         check_outputs(input_path, config_path, output_path, rrd_path)
         segment = next(plan_segments(input_path, [window], warmup=warmup, **reading))
-        report, _ = replay_segment(segment, output_path, rrd_path=rrd_path, progress=progress)
+        report, _ = replay_segment(segment, output_path, rrd_path=rrd_path, progress=progress,
+                                   writer_thread=writer_thread)
         report.wall = _time.perf_counter() - wall0
         return report
     settings, measured_reader = _replay_options(settings, measured, measured_period_field, measured_sample_period,
@@ -437,7 +440,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     span = float((recording.times[-1] - recording.times[0]) * 1e-9) + twin.block_duration
     _predict(_planned_in_chunks(timeline, [recording], chunk, report), twin, settings, recording.raw, recording.topics,
              output_path, rrd_path, report, measured_period=measured_reader.sample_period if measured_reader else None,
-             progress=progress, progress_total=span)
+             progress=progress, progress_total=span, writer_thread=writer_thread)
     report.rejected = dict(timeline.gate.rejected)
     report.gaps, report.restarts = timeline.counters.gaps, timeline.counters.restarts
     report.hold_limits = timeline.counters.hold_limits
@@ -577,13 +580,14 @@ class _ReadSoFar:
 
 
 def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress: bool = False,
-                   start: Handover | None = None) -> tuple[ReplayReport, SegmentEnd]:
+                   start: Handover | None = None, writer_thread: bool = True) -> tuple[ReplayReport, SegmentEnd]:
     """Replay one planned segment (:func:`plan_segments`) into ``output_path``: resume the twin
     where the serial timeline stood, compute the warm-up and the segment, write the segment;
     then compute its CHECK_BLOCKS continuation (not written).
 
     ``start``: the previous segment's hand-over (:class:`SegmentEnd`): continue from its
     state exactly, without a warm-up (a segment whose cold start settled elsewhere).
+    ``writer_thread``: see :func:`_predict`.
     """
     import time as _time
 
@@ -601,7 +605,8 @@ def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress
     _predict(chunks, twin, segment.settings, segment.raw, segment.topics, output_path, rrd_path, report,
              t0=segment.window[0], resume=segment.coast if start is None else None,
              measured_period=segment.measured_period, progress=progress,
-             progress_total=sum(p.end > segment.window[0] for p in plans) * twin.block_duration)
+             progress_total=sum(p.end > segment.window[0] for p in plans) * twin.block_duration,
+             writer_thread=writer_thread)
     for name, value in segment.reading.items():
         setattr(report, name, value)
     report.inputs = dict(segment.inputs)
@@ -617,11 +622,18 @@ def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress
 
 def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, output_path, rrd_path,
              report: ReplayReport, *, t0: float = -math.inf, resume: Coast | None = None,
-             measured_period: float | None = None, progress: bool = True, progress_total: float = 0.0) -> None:
+             measured_period: float | None = None, progress: bool = True, progress_total: float = 0.0,
+             writer_thread: bool = True) -> None:
     """Compute the planned ``chunks`` (lists of BlockPlan) and write the blocks that end after
     ``t0`` (s), with the ``raw`` source messages recorded up to each, into ``output_path`` (and
     a Rerun recording). ``resume``: start the twin there before the first block (a segment).
-    Counts go into ``report``."""
+    Counts go into ``report``.
+
+    ``writer_thread``: serialize and write on a thread of its own while the kernel computes the
+    next chunk (a command alone on a machine: the writing costs no wall time where a core is
+    free). False: write in this thread, between chunks (a Dask task, which has one core; a
+    second thread would take it from the other tasks, see :func:`..fleet.replay_segments`).
+    """
     from rclpy.serialization import serialize_message
     from tqdm import tqdm
 
@@ -663,39 +675,36 @@ def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outp
     out: queue.Queue = queue.Queue(maxsize=256)
     failure: list[BaseException] = []  # the writer's exception, if it failed
 
-    def write_items():
-        while True:
-            item = out.get()
-            if item is None:
-                return
-            kind, item = item
-            if kind == "raw":
-                for topic, t_ns, data in item:
-                    bag.write(topic, data, t_ns)
-                continue
-            plan, block, summary, rtf, blowups, residual = item
-            log_ns = int(round(plan.end * 1e9))
-            if residual is not None:
-                bag.write(resid_topic, serialize_message(residual_message(residual, frame)), log_ns)
-                report.residuals += 1
-                if rerun and residual.valid:
-                    rerun.log_residual(int(round(residual.end * 1e9)), residual.orders, residual.measured,
-                                       residual.predicted, residual.residual, residual.unit)
-            msg = block_message(block, plan.origin, frame)
-            bag.write(pred_topic, serialize_message(msg), log_ns)
+    def write_item(item) -> None:
+        kind, item = item
+        if kind == "raw":
+            for topic, t_ns, data in item:
+                bag.write(topic, data, t_ns)
+            return
+        plan, block, summary, rtf, blowups, residual = item
+        log_ns = int(round(plan.end * 1e9))
+        if residual is not None:
+            bag.write(resid_topic, serialize_message(residual_message(residual, frame)), log_ns)
+            report.residuals += 1
+            if rerun and residual.valid:
+                rerun.log_residual(int(round(residual.end * 1e9)), residual.orders, residual.measured,
+                                   residual.predicted, residual.residual, residual.unit)
+        msg = block_message(block, plan.origin, frame)
+        bag.write(pred_topic, serialize_message(msg), log_ns)
+        if rerun:
+            rerun.log_block(block, int(round(plan.origin * 1e9)))
+        if summary:
+            sm = summary_message(summary, plan.origin + block.end_time, frame, real_time_factor=rtf, overruns=0,
+                                 rejected=plan.rejected, blowups=blowups)
+            bag.write(summ_topic, serialize_message(sm), log_ns)
+            report.summaries += 1
             if rerun:
-                rerun.log_block(block, int(round(plan.origin * 1e9)))
-            if summary:
-                sm = summary_message(summary, plan.origin + block.end_time, frame, real_time_factor=rtf, overruns=0,
-                                     rejected=plan.rejected, blowups=blowups)
-                bag.write(summ_topic, serialize_message(sm), log_ns)
-                report.summaries += 1
-                if rerun:
-                    rerun.log_summary(summary, int(round((plan.origin + block.end_time) * 1e9)))
+                rerun.log_summary(summary, int(round((plan.origin + block.end_time) * 1e9)))
 
     def writer():
         try:
-            write_items()
+            while (item := out.get()) is not None:
+                write_item(item)
         except BaseException as exc:  # disk full, I/O error: the main loop stops within a second
             failure.append(exc)
             while out.get() is not None:  # keep the queue moving until the main loop has seen it
@@ -703,6 +712,10 @@ def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outp
 
     def put(item) -> None:
         """Queue an item for the writer; never blocks for good on a writer that has failed."""
+        if not writer_thread:
+            if item is not None:
+                write_item(item)
+            return
         while True:
             if failure:
                 raise failure[0]
@@ -713,11 +726,12 @@ def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outp
                 continue
 
     thread = threading.Thread(target=writer, name="replay_writer", daemon=True)
-    # The kernel releases the GIL; hand it back and forth quickly so that neither thread
-    # waits out the default 5 ms switch interval.
     switch = sys.getswitchinterval()
-    sys.setswitchinterval(1e-4)
-    thread.start()
+    if writer_thread:
+        # The kernel releases the GIL; hand it back and forth quickly so that neither thread
+        # waits out the default 5 ms switch interval.
+        sys.setswitchinterval(1e-4)
+        thread.start()
     interrupted = False
     finished = False
     try:
@@ -758,7 +772,8 @@ def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outp
             previous = None
         try:
             put(None)
-            thread.join()
+            if writer_thread:
+                thread.join()
             if failure:
                 raise failure[0]
             bag.close()
