@@ -7,6 +7,11 @@ this one run: the throughput of the whole command and of its stepping loop alone
 start-up: config, stiffness table, kernel load, reading the inputs); the twin alone; the same
 bag in ``--segments`` time segments on one local Dask worker and on two (their ratio); and a
 folder of ``--fleet`` bags on two local workers.
+
+``--steps-per-mesh-period N`` replays with a copy of config/gear_pair.yaml whose
+``solver.steps_per_mesh_period`` is N (default 64): the step, hence the kernel's cost per
+simulated second, is the mesh period at max_speed over N (README, "Choice of the time step",
+for what a coarser step costs in accuracy).
 """
 
 import argparse
@@ -29,12 +34,25 @@ def main() -> None:
     ap.add_argument("--rpm", type=float, default=4000.0, help="constant speed of the bags (r/min); the step and the "
                     "kernel's cost do not depend on it, but whether cold-started segments need replaying again does")
     ap.add_argument("--torque", type=float, default=2500.0, help="constant input torque of the bags (N m)")
+    ap.add_argument("--steps-per-mesh-period", type=int, default=None,
+                    help="solver.steps_per_mesh_period of the replayed configuration (default: config/gear_pair.yaml's)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_replay_"))
+    config_path = None
+    if args.steps_per_mesh_period is not None:
+        import yaml
+
+        from gear_vibration.config import DEFAULT_CONFIG
+
+        data = yaml.safe_load(DEFAULT_CONFIG.read_text())
+        data["solver"]["steps_per_mesh_period"] = args.steps_per_mesh_period
+        config_path = tmp / "gear_pair.yaml"
+        config_path.write_text(yaml.safe_dump(data))
     rpm, torque = args.rpm, args.torque
     bag = write_rig_bag(tmp / "rig.mcap", lambda t: rpm, lambda t: torque, args.seconds)
     short = write_rig_bag(tmp / "short.mcap", lambda t: rpm, lambda t: torque, 0.2)
-    src = dict(speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"), progress=False)
+    src = dict(speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"), progress=False,
+               config_path=config_path)
     t0 = time.perf_counter()
     replay(short, tmp / "short_out.mcap", **src)  # start-up alone (and numba's cache loaded)
     startup = time.perf_counter() - t0
@@ -44,16 +62,18 @@ def main() -> None:
     # the twin alone (no MCAP, no decoding), the same blocks, in the same run: the ceiling
     import numpy as np
 
+    from gear_vibration.config import load_config
     from gear_vibration.model.gear_pair import GearPair
     from gear_vibration.twin.twin import OnlineTwin
 
-    twin = OnlineTwin(GearPair.from_config(relief="short"), 1 / 40, 10000.0)
+    pair = GearPair.from_config(load_config(config_path), relief="short")
+    twin = OnlineTwin(pair, 1 / 40, 10000.0)
     t0 = time.perf_counter()
     for _ in range(report.blocks):
         twin.advance(rpm * np.pi / 30, torque)
     alone = twin.time / (time.perf_counter() - t0)
     print(f"replay of {report.simulated:.1f} s at {rpm:g} r/min, {torque:g} N m (relief short), {report.blocks} blocks "
-          "-> MCAP")
+          f"-> MCAP; RK4 step {pair.dt * 1e6:.2f} us")
     print(f"  whole command : {wall:.2f} s wall, {report.simulated / wall:.1f} simulated s per wall s")
     print(f"  stepping loop : {report.simulated / max(wall - startup, 1e-9):.1f} simulated s per wall s "
           f"(start-up {startup:.2f} s)")
@@ -73,7 +93,7 @@ def main() -> None:
                       start_ns=(1_700_000_000 + 1000 * k) * 10**9)
     from gear_vibration.ros.replay import default_warmup
 
-    print(f"  segments start {default_warmup(GearPair.from_config(relief='short')):.3f} s early (warm-up from the damped "
+    print(f"  segments start {default_warmup(pair):.3f} s early (warm-up from the damped "
           "modes), so each computes that much more than its share")
     import psutil
 
