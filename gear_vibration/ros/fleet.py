@@ -91,9 +91,9 @@ def _result(future):
     return value
 
 
-# A task writes in the thread it runs in: a worker runs one task per core (threads_per_worker=1), and
-# a writer thread of its own would take a core from another worker's task. One worker then
-# uses one core, and two workers run twice as much (benchmarks/bench_replay.py).
+# A task writes in the thread it runs in: a worker runs one task per core
+# (threads_per_worker=1), and a writer thread of its own would take a core from another
+# worker's task. One worker then keeps one core busy (benchmarks/bench_replay.py).
 
 
 @_reporting
