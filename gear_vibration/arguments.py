@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 
 
@@ -43,6 +44,20 @@ def number(low: float | None = None, high: float | None = None, *, integer: bool
 
     parse.__name__ = "integer" if integer else "number"
     return parse
+
+
+# tcp:// or tls://, a host name, IPv4 or [IPv6] address, and a port: what a Dask scheduler
+# listens on (an address Dask cannot parse would fail later, as its traceback)
+_SCHEDULER = re.compile(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[^\s/:\[\]]+):(\d{1,5})")
+
+
+def scheduler_address(text: str) -> str:
+    """argparse type of ``--scheduler``: tcp://HOST:PORT or tls://HOST:PORT."""
+    match = _SCHEDULER.fullmatch(text)
+    if match is None or not 1 <= int(match.group(3)) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a scheduler address: allowed tcp://HOST:PORT or "
+                                         "tls://HOST:PORT, PORT 1-65535")
+    return text
 
 
 def parameter(name: str, unit: str = ""):

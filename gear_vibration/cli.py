@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-from .arguments import Parser, number, parameter
+from .arguments import Parser, number, parameter, scheduler_address
 from .config import load_config
 from .errors import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_NOTHING, EXIT_OUTPUT, EXIT_USER, NothingProduced,
                      OutputError, UserError)
@@ -31,7 +31,7 @@ def _add_common(p: argparse.ArgumentParser, defaults: dict) -> None:
 
 def add_cluster_options(p: argparse.ArgumentParser) -> None:
     """Where the work runs (gear_vibration.cluster): local cores, or a tcp:// / tls:// scheduler."""
-    p.add_argument("--scheduler", default=None,
+    p.add_argument("--scheduler", type=scheduler_address, default=None,
                    help="Dask scheduler, tcp://host:8786 or tls://host:8786 (default: local worker processes)")
     p.add_argument("--workers", type=number(1, 256, integer=True), default=None,
                    help="local worker processes (default: one per core)")

@@ -92,6 +92,9 @@ BAD = [
      ["data.x", "float before 'x' has no fields"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/segs", "--segments", "2", "--speed", "/rig/speed:speed"],
      ["rig.mcap", "--speed /rig/speed:speed", "no field 'speed'", "allowed: data"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/segs", "--segments", "2", "--scheduler", "tcp://127.0.0.1"],
+     ["--scheduler", "'tcp://127.0.0.1' is not a scheduler address", "tcp://HOST:PORT"]),
+    (["sweep", "speed", "--scheduler", "http://127.0.0.1:8786"], ["'http://127.0.0.1:8786'", "tls://HOST:PORT"]),
     # bag recover
     (["bag", "recover", "{d}/rig.mcap", "-o", "{d}/rig.mcap"], ["-o", "same file as IN"]),
     (["bag", "recover", "{d}/text.mcap", "-o", "{t}/r.mcap"], ["text.mcap", "not an MCAP file"]),
