@@ -137,8 +137,9 @@ def test_inputs_expand_from_folders_and_globs_and_refuse_clashes(tmp_path):
         (tmp_path / name).write_bytes(b"")
     assert [p.name for p in expand_inputs([tmp_path / "a"])] == ["x.mcap", "y.mcap"]
     assert len(expand_inputs([str(tmp_path / "a" / "*.mcap"), tmp_path / "a" / "x.mcap"])) == 2  # each once
-    with pytest.raises(ValueError, match="the same name"):
+    with pytest.raises(ValueError) as clash:
         expand_inputs([tmp_path / "a", tmp_path / "b"])
+    assert f"{tmp_path / 'a' / 'x.mcap'} and {tmp_path / 'b' / 'x.mcap'} would both write x.mcap" in str(clash.value)
     with pytest.raises(ValueError, match="matches no file"):
         expand_inputs([str(tmp_path / "none*.mcap")])
 

@@ -130,6 +130,22 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(mount)], check=False)
 
 
+def test_an_output_on_a_read_only_file_system_is_refused_as_such(long_bag, tmp_path, capsys):
+    mount = tmp_path / "ro"
+    mount.mkdir()
+    run = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k,ro", "tmpfs", str(mount)], capture_output=True,
+                         text=True)
+    if run.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {run.stderr.strip()}")
+    try:
+        # root may write where the mode bits say no, but not on a read-only file system
+        assert main(["replay", str(long_bag), "-o", str(mount / "out.mcap"), "-q"]) == 2
+        err = capsys.readouterr().err
+        assert f"-o = '{mount / 'out.mcap'}': not writable (read-only file system)" in err, err
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
 def _recording_status(diag):
     for status in diag.status:
         if status.name == "gear_vibration: recording":

@@ -55,9 +55,13 @@ def expand_inputs(specs) -> list[Path]:
             else:
                 raise BagError(f"input {m}: no such file or folder")
     unique = list(dict.fromkeys(p.resolve() for p in found))
-    names = [p.stem for p in unique]
-    if len(set(names)) != len(names):
-        raise BagError("inputs: two recordings of the same name would write the same output; rename one")
+    by_name = {}
+    for p in unique:
+        by_name.setdefault(p.stem, []).append(p)
+    for name, same in by_name.items():
+        if len(same) > 1:
+            raise BagError(f"inputs: {same[0]} and {same[1]} would both write {name}.mcap: allowed recordings of "
+                           "different names (rename one, or replay them apart)")
     return unique
 
 
