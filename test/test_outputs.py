@@ -130,6 +130,32 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(mount)], check=False)
 
 
+@pytest.mark.slow
+def test_ctrl_c_during_a_segmented_replay_finalizes_every_segment_file(long_bag, tmp_path):
+    """A terminal's Ctrl-C reaches the whole process group. The workers ignore it; the client
+    tells the running tasks to stop, and each finalizes what it wrote, as a serial replay does:
+    no temporary file or lock is left, every segment file reads whole, nothing but one line."""
+    out = tmp_path / "segments"
+    proc = subprocess.Popen([sys.executable, "-m", "gear_vibration", "replay", str(long_bag), "-o", str(out),
+                             "--segments", "4", "--workers", "2", "-q"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 90
+    partial = []
+    while time.time() < deadline and not partial:  # segments are being written
+        partial = [p for p in out.glob(".*.partial.mcap") if p.stat().st_size > 100_000] if out.exists() else []
+        time.sleep(0.1)
+    assert partial, proc.stderr.read() if proc.poll() is not None else "no segment output after 90 s"
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=90)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["gear-vibration replay: interrupted"], err  # no worker's log or traceback
+    names = sorted(p.name for p in out.iterdir())
+    assert names and all(n.endswith(".mcap") and not n.startswith(".") for n in names), names  # no partial, lock, csv
+    for name in names:
+        whole, scanned = _default_read(out / name), _stream_read(out / name)
+        assert sorted(whole, key=lambda m: (m[1], m[0])) == sorted(scanned, key=lambda m: (m[1], m[0]))  # whole
+
+
 def test_an_output_on_a_read_only_file_system_is_refused_as_such(long_bag, tmp_path, capsys):
     mount = tmp_path / "ro"
     mount.mkdir()
@@ -250,8 +276,6 @@ def test_a_fleet_replay_whose_disk_fills_says_so_in_one_line(long_bag, small_dis
     run = subprocess.run([sys.executable, "-m", "gear_vibration", "replay", str(long_bag.parent / "long*.mcap"), "-o",
                           str(out), "--workers", "1", "-q"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 1, run.stderr[-3000:]
-    lines = run.stderr.strip().splitlines()
-    assert lines[-1] == (f"gear-vibration replay: error: cannot write -o {out / 'long.mcap'}: No space left on "
-                         "device"), run.stderr[-3000:]
-    assert "Traceback" not in run.stderr and "No space left" not in "".join(lines[:-1]), run.stderr[-3000:]
+    assert run.stderr.strip().splitlines() == [
+        f"gear-vibration replay: error: cannot write -o {out / 'long.mcap'}: No space left on device"], run.stderr
     assert sorted(p.name for p in out.iterdir()) == []  # no partial file, no fleet.csv

@@ -155,8 +155,14 @@ class PathLock:
             os.close(fd)
             raise UserError(f"{what} = {str(self.path)!r} is being written by another process (pid {holder}); "
                             "choose another path or stop that process") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError as exc:  # a full disk: the lock file is ours (flock held), remove it
+            self.lock_path.unlink(missing_ok=True)
+            os.close(fd)
+            raise UserError(f"{what} = {str(self.path)!r}: cannot write the lock file {self.lock_path} "
+                            f"({exc.strerror})") from None
         self._fd = fd
 
     def release(self) -> None:

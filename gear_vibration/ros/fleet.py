@@ -20,7 +20,13 @@ from __future__ import annotations
 
 import functools
 import glob
+import math
+import signal
 import sys
+import threading
+import time
+import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +39,12 @@ from ..io.bag import BagError, recorded_time_range, recorded_time_range_ns
 # Segments must equal the serial replay within this, on every block's mean and peak-to-peak
 # mesh force after the warm-up (issue 14).
 SEGMENT_TOLERANCE = 0.005
+
+# A running task looks at the client's stop event at most this often (s; one round trip to the
+# scheduler each), and the client waits this long (s) for its tasks to stop before it closes
+# the cluster anyway.
+STOP_POLL = 0.5
+STOP_WAIT = 60.0
 
 
 def expand_inputs(specs) -> list[Path]:
@@ -75,16 +87,64 @@ class _Refused:
 
 
 def _reporting(task):
-    """The task, returning :class:`_Refused` for the errors a command reports in one line."""
+    """The task, returning :class:`_Refused` for the errors a command reports in one line, and
+    for a stop the client asked for (KeyboardInterrupt, see :func:`_stopping_tasks`)."""
 
     @functools.wraps(task)
     def run(*args, **kwargs):
         try:
             return task(*args, **kwargs)
-        except (UserError, OutputError) as exc:
+        except (UserError, OutputError, KeyboardInterrupt) as exc:
             return _Refused(exc)
 
     return run
+
+
+def _stop_requested(name: str):
+    """In a task: a callable, True once the client has set the stop event ``name``."""
+    from distributed import Event
+
+    event = Event(name)
+    last = -math.inf
+
+    def requested() -> bool:
+        nonlocal last
+        now = time.monotonic()
+        if now - last < STOP_POLL:
+            return False
+        last = now
+        return event.is_set()
+
+    return requested
+
+
+@contextmanager
+def _stopping_tasks(client):
+    """Yields (stop event name, list for the futures submitted). When the block raises (a
+    Ctrl-C, a task's refusal), the event is set and the listed tasks are waited for: a running
+    replay finalizes what it wrote within a chunk (as a serial replay does on Ctrl-C), one not
+    yet started returns at once. So no task is cut off by the cluster's closing, half-written,
+    and no worker logs a cancelled task."""
+    from distributed import Event, wait
+
+    name = f"gear-vibration-stop-{uuid.uuid4().hex}"
+    event = Event(name, client=client)
+    futures = []
+    try:
+        yield name, futures
+    except BaseException:
+        # a second Ctrl-C must not cut the tasks' finalization short (main thread only)
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            event.set()
+            wait(futures, timeout=STOP_WAIT)
+        except Exception:  # noqa: BLE001 - a cluster already failing: close it anyway
+            pass
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
+        raise
 
 
 def _result(future):
@@ -101,11 +161,14 @@ def _result(future):
 
 
 @_reporting
-def _replay_one(path: str, output: str, kwargs: dict) -> dict:
-    """One task: a replay into ``output`` (runs on a worker)."""
+def _replay_one(path: str, output: str, kwargs: dict, stop: str) -> dict:
+    """One task: a replay into ``output`` (runs on a worker) unless the stop event ``stop`` is set."""
     from .replay import replay
 
-    report = replay(path, output, progress=False, writer_thread=False, **kwargs)
+    stop_requested = _stop_requested(stop)
+    if stop_requested():
+        raise KeyboardInterrupt
+    report = replay(path, output, progress=False, writer_thread=False, stop_requested=stop_requested, **kwargs)
     return {"input": path, **report.as_row()}
 
 
@@ -118,12 +181,16 @@ def _read_range(path: str, start_ns: int, stop_ns: int, kwargs: dict):
 
 
 @_reporting
-def _replay_planned(segment, output: str, start=None):
-    """One task: a planned segment replayed into ``output`` (runs on a worker); its table row,
-    its first blocks' forces and its :class:`~gear_vibration.ros.replay.SegmentEnd`."""
+def _replay_planned(segment, output: str, stop: str, start=None):
+    """One task: a planned segment replayed into ``output`` (runs on a worker) unless the stop
+    event ``stop`` is set; its table row, its first blocks' forces and its
+    :class:`~gear_vibration.ros.replay.SegmentEnd`."""
     from .replay import replay_segment
 
-    report, end = replay_segment(segment, output, start=start, writer_thread=False)
+    stop_requested = _stop_requested(stop)
+    if stop_requested():
+        raise KeyboardInterrupt
+    report, end = replay_segment(segment, output, start=start, writer_thread=False, stop_requested=stop_requested)
     return {"input": segment.source, **report.as_row()}, report.first_blocks, end
 
 
@@ -155,9 +222,9 @@ def replay_many(inputs, out_dir, *, cluster: ClusterOptions | None = None, progr
         check_outputs(p, replay_kwargs.get("config_path"), out_dir / f"{p.stem}.mcap")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
-    with dask_client(cluster) as client:
-        futures = [client.submit(_replay_one, str(p), str(out_dir / f"{p.stem}.mcap"), replay_kwargs, pure=False)
-                   for p in paths]
+    with dask_client(cluster) as client, _stopping_tasks(client) as (stop, futures):
+        futures += [client.submit(_replay_one, str(p), str(out_dir / f"{p.stem}.mcap"), replay_kwargs, stop,
+                                  pure=False) for p in paths]
         for fut in tqdm(as_completed(futures), total=len(futures), desc="replay", unit="bag", disable=not progress):
             rows.append(_result(fut))
     table = pd.DataFrame(rows).sort_values("input").reset_index(drop=True)
@@ -200,12 +267,13 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     start_ns, end_ns = recorded_time_range_ns(path)
-    with dask_client(cluster) as client:
+    with dask_client(cluster) as client, _stopping_tasks(client) as (stop, submitted):
         # the inputs, read in as many ranges as there are segments, in parallel; then one
         # timeline over all of them here, handing each segment out as soon as it is planned
         edges = [start_ns + (end_ns + 1 - start_ns) * k // segments for k in range(segments + 1)]
         reads = client.map(_read_range, [str(path)] * segments, edges[:-1], edges[1:], kwargs=replay_kwargs,
                            pure=False)
+        submitted += reads
         parts = (_result(read) for read in reads)  # in time order, each as it is needed
         futures, planned = {}, {}
         for segment in plan_segments(path, segment_windows(path, segments), warmup=warmup, parts=parts,
@@ -213,7 +281,9 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
             out = outputs[segment.index]
             # scattered, not inlined in the task: a segment of a long recording is megabytes
             planned[segment.index] = (client.scatter(segment, direct=False), str(out), segment.window)
-            futures[client.submit(_replay_planned, planned[segment.index][0], str(out), pure=False)] = segment.index
+            task = client.submit(_replay_planned, planned[segment.index][0], str(out), stop, pure=False)
+            submitted.append(task)
+            futures[task] = segment.index
         done = {}
         for fut in tqdm(as_completed(futures), total=len(futures), desc="segments", unit="seg", disable=not progress):
             done[futures[fut]] = _result(fut)
@@ -232,8 +302,9 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
                           f"ending at {at:.3f} s: {worst:.1%} off the previous segment's continuation); replaying it "
                           "from the previous segment's state", file=sys.stderr)
                     segment, out, _ = planned[k]
-                    row, first, end = _result(client.submit(_replay_planned, segment, out, previous.handover,
-                                                            pure=False))
+                    repair = client.submit(_replay_planned, segment, out, stop, previous.handover, pure=False)
+                    submitted.append(repair)
+                    row, first, end = _result(repair)
                     row["repaired"] = True
             if end.handover is not None:
                 previous = end

@@ -393,7 +393,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
            window: tuple[float, float] | None = None, warmup: float | None = None,
            measured: Source | None = None, measured_period_field: str | None = None,
            measured_sample_period: float | None = None, measured_unit: str | None = None,
-           measured_gain: float | None = None, writer_thread: bool = True, **settings) -> ReplayReport:
+           measured_gain: float | None = None, writer_thread: bool = True, stop_requested=None,
+           **settings) -> ReplayReport:
     """Replay ``input_path`` (rosbag2 .mcap, bag folder or .db3) into ``output_path``
     (``*.mcap``: one file; any other path: a new bag folder, see io.bag.bag_layout); returns
     the counts.
@@ -410,6 +411,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     settings, from ``config/node.yaml``.
 
     ``writer_thread``: write on a thread of its own (False in a Dask task: see :func:`_predict`).
+    ``stop_requested``: called between chunks; True stops the replay as a Ctrl-C does (what was
+    written is finalized, then KeyboardInterrupt): how a Dask task hears of the user's Ctrl-C.
 
     ``settings``: any field of :class:`~gear_vibration.twin.settings.TwinSettings` in SI
     (``relief``, ``block_rate``, ``gap``, ``max_gap``, ``max_speed`` in rad/s, ...); the rest
@@ -426,7 +429,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
         check_outputs(input_path, config_path, output_path, rrd_path)
         segment = next(plan_segments(input_path, [window], warmup=warmup, **reading))
         report, _ = replay_segment(segment, output_path, rrd_path=rrd_path, progress=progress,
-                                   writer_thread=writer_thread)
+                                   writer_thread=writer_thread, stop_requested=stop_requested)
         report.wall = _time.perf_counter() - wall0
         return report
     settings, measured_reader = _replay_options(settings, measured, measured_period_field, measured_sample_period,
@@ -440,7 +443,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     span = float((recording.times[-1] - recording.times[0]) * 1e-9) + twin.block_duration
     _predict(_planned_in_chunks(timeline, [recording], chunk, report), twin, settings, recording.raw, recording.topics,
              output_path, rrd_path, report, measured_period=measured_reader.sample_period if measured_reader else None,
-             progress=progress, progress_total=span, writer_thread=writer_thread)
+             progress=progress, progress_total=span, writer_thread=writer_thread, stop_requested=stop_requested)
     report.rejected = dict(timeline.gate.rejected)
     report.gaps, report.restarts = timeline.counters.gaps, timeline.counters.restarts
     report.hold_limits = timeline.counters.hold_limits
@@ -580,14 +583,15 @@ class _ReadSoFar:
 
 
 def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress: bool = False,
-                   start: Handover | None = None, writer_thread: bool = True) -> tuple[ReplayReport, SegmentEnd]:
+                   start: Handover | None = None, writer_thread: bool = True,
+                   stop_requested=None) -> tuple[ReplayReport, SegmentEnd]:
     """Replay one planned segment (:func:`plan_segments`) into ``output_path``: resume the twin
     where the serial timeline stood, compute the warm-up and the segment, write the segment;
     then compute its CHECK_BLOCKS continuation (not written).
 
     ``start``: the previous segment's hand-over (:class:`SegmentEnd`): continue from its
     state exactly, without a warm-up (a segment whose cold start settled elsewhere).
-    ``writer_thread``: see :func:`_predict`.
+    ``writer_thread``, ``stop_requested``: see :func:`replay`.
     """
     import time as _time
 
@@ -606,7 +610,7 @@ def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress
              t0=segment.window[0], resume=segment.coast if start is None else None,
              measured_period=segment.measured_period, progress=progress,
              progress_total=sum(p.end > segment.window[0] for p in plans) * twin.block_duration,
-             writer_thread=writer_thread)
+             writer_thread=writer_thread, stop_requested=stop_requested)
     for name, value in segment.reading.items():
         setattr(report, name, value)
     report.inputs = dict(segment.inputs)
@@ -623,7 +627,7 @@ def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress
 def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, output_path, rrd_path,
              report: ReplayReport, *, t0: float = -math.inf, resume: Coast | None = None,
              measured_period: float | None = None, progress: bool = True, progress_total: float = 0.0,
-             writer_thread: bool = True) -> None:
+             writer_thread: bool = True, stop_requested=None) -> None:
     """Compute the planned ``chunks`` (lists of BlockPlan) and write the blocks that end after
     ``t0`` (s), with the ``raw`` source messages recorded up to each, into ``output_path`` (and
     a Rerun recording). ``resume``: start the twin there before the first block (a segment).
@@ -633,6 +637,7 @@ def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outp
     next chunk (a command alone on a machine: the writing costs no wall time where a core is
     free). False: write in this thread, between chunks (a Dask task, which has one core; a
     second thread would take it from the other tasks, see :func:`..fleet.replay_segments`).
+    ``stop_requested``: see :func:`replay`.
     """
     from rclpy.serialization import serialize_message
     from tqdm import tqdm
@@ -742,6 +747,8 @@ def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outp
             for plans in chunks:
                 if failure:
                     raise failure[0]
+                if stop_requested is not None and stop_requested():
+                    raise KeyboardInterrupt
                 if resume is not None:
                     twin.resume(resume)
                     resume = None
