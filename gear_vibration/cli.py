@@ -253,6 +253,11 @@ def _replay_at_scale(args, kwargs) -> int:
           f"-> {summary}")
     if table["blocks"].sum() == 0:
         raise NothingProduced("no recording gave a prediction block; see " + str(summary))
+    empty = table.loc[table["blocks"] == 0, "input"].tolist() if not args.segments else []
+    if empty:  # a fleet with recordings that gave nothing: the others are written, but it did not all work
+        names = ", ".join(Path(p).name for p in empty[:5]) + (", ..." if len(empty) > 5 else "")
+        raise NothingProduced(f"{len(empty)} of {len(table)} recordings gave no prediction block ({names}): their "
+                              f"inputs were all rejected or missing; see the rejected counts in {summary}")
     return 0
 
 

@@ -228,3 +228,19 @@ def test_a_segment_settled_on_the_other_of_two_responses_is_replayed_from_its_pr
     worst = max(max(abs(f.mean() / serial[k].mean() - 1), abs(np.ptp(f) / np.ptp(serial[k]) - 1))
                 for k, f in seen.items())
     assert worst < 0.005, worst
+
+
+def test_a_fleet_with_a_recording_that_gave_nothing_says_which_and_exits_3(tmp_path, capsys):
+    from gear_vibration.cli import main
+
+    folder = tmp_path / "fleet"
+    folder.mkdir()
+    write_rig_bag(folder / "good.mcap", lambda t: 2000.0, lambda t: 1500.0, 0.5)
+    write_rig_bag(folder / "dead.mcap", lambda t: float("nan"), lambda t: 1500.0, 0.5)  # every speed rejected
+    code = main(["replay", str(folder), "-o", str(tmp_path / "out"), "--workers", "1", "-q"])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert "1 of 2 recordings gave no prediction block (dead.mcap)" in err and "fleet.csv" in err, err
+    table = pd.read_csv(tmp_path / "out" / "fleet.csv").set_index("input")
+    assert table.loc[str((folder / "good.mcap").resolve()), "blocks"] == 20  # the good one is written whole: 0.5 s at 40/s
+    assert table.loc[str((folder / "dead.mcap").resolve()), "blocks"] == 0
