@@ -3,8 +3,9 @@
 Run: ``tools/run python benchmarks/bench_replay.py [--seconds 60] [--fleet 10]``. Writes a
 synthetic rig bag (Float64 speed and torque at 200 Hz, plus unrelated topics), replays it with
 the node's settings (40 blocks/s, 10 kHz output, relief short) into MCAP, and prints, from
-this one run: the throughput of the whole command and of its stepping loop alone (without
-start-up: config, stiffness table, kernel load, reading the inputs); the twin alone; the same
+this one run: the throughput of the replay (kernel and stiffness tables already loaded, as in
+a worker that has replayed before) and of it less a replay's fixed start-up (config, twin,
+opening the files: a 0.2 s replay's wall time); the twin alone; the same
 bag in ``--segments`` time segments on one local Dask worker and on two (their ratio); and a
 folder of ``--fleet`` bags on two local workers.
 
@@ -14,7 +15,7 @@ simulated second, is the mesh period at max_speed over N (README, "Choice of the
 for what a coarser step costs in accuracy).
 """
 
-import argparse
+import shutil
 import sys
 import tempfile
 import time
@@ -22,22 +23,35 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # the test-only bag writer
 
+from gear_vibration.arguments import Parser, number  # noqa: E402
 from gear_vibration.ros.replay import Source, replay  # noqa: E402
 from support.telemetry import write_rig_bag  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--fleet", type=int, default=10, help="bags in the fleet folder (each --seconds / 5 long)")
-    ap.add_argument("--segments", type=int, default=4, help="time segments of the long bag on the Dask workers")
-    ap.add_argument("--rpm", type=float, default=4000.0, help="constant speed of the bags (r/min); the step and the "
-                    "kernel's cost do not depend on it, but whether cold-started segments need replaying again does")
-    ap.add_argument("--torque", type=float, default=2500.0, help="constant input torque of the bags (N m)")
-    ap.add_argument("--steps-per-mesh-period", type=int, default=None,
+    ap = Parser(prog="bench_replay.py")
+    # at least 10 s: the figures are rates after a start-up of about a second
+    ap.add_argument("--seconds", type=number(10, 86400, unit="s"), default=60.0, help="length of the long bag (s)")
+    ap.add_argument("--fleet", type=number(1, 1000, integer=True), default=10,
+                    help="bags in the fleet folder (each --seconds / 5 long)")
+    ap.add_argument("--segments", type=number(1, 1024, integer=True), default=4,
+                    help="time segments of the long bag on the Dask workers")
+    ap.add_argument("--rpm", type=number(100, 10000, unit="r/min"), default=4000.0,
+                    help="constant speed of the bags (r/min); the step and the kernel's cost do not depend on it, but "
+                    "whether cold-started segments need replaying again does")
+    ap.add_argument("--torque", type=number(0, 20000, unit="N m", low_open=True), default=2500.0,
+                    help="constant input torque of the bags (N m)")
+    ap.add_argument("--steps-per-mesh-period", type=number(16, 10000, integer=True), default=None,
                     help="solver.steps_per_mesh_period of the replayed configuration (default: config/gear_pair.yaml's)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_replay_"))
+    try:
+        run(args, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def run(args, tmp: Path) -> None:
     config_path = None
     if args.steps_per_mesh_period is not None:
         import yaml
@@ -53,8 +67,9 @@ def main() -> None:
     short = write_rig_bag(tmp / "short.mcap", lambda t: rpm, lambda t: torque, 0.2)
     src = dict(speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"), progress=False,
                config_path=config_path)
+    replay(short, tmp / "short_cold.mcap", **src)  # numba's cache and the pair's tables loaded, once
     t0 = time.perf_counter()
-    replay(short, tmp / "short_out.mcap", **src)  # start-up alone (and numba's cache loaded)
+    replay(short, tmp / "short_out.mcap", **src)  # a replay's own start-up (config, reading, twin) and 0.2 s
     startup = time.perf_counter() - t0
     t0 = time.perf_counter()
     report = replay(bag, tmp / "out.mcap", **src)
@@ -72,10 +87,12 @@ def main() -> None:
     for _ in range(report.blocks):
         twin.advance(rpm * np.pi / 30, torque)
     alone = twin.time / (time.perf_counter() - t0)
+    mesh_step = 2.0 * np.pi / (pair.config.solver.max_speed * pair.geometry.z1) / pair.config.solver.steps_per_mesh_period
+    limit = " (the modal limit: finer than the mesh period's share)" if pair.dt < 0.999 * mesh_step else ""
     print(f"replay of {report.simulated:.1f} s at {rpm:g} r/min, {torque:g} N m (relief short), {report.blocks} blocks "
-          f"-> MCAP; RK4 step {pair.dt * 1e6:.2f} us")
-    print(f"  whole command : {wall:.2f} s wall, {report.simulated / wall:.1f} simulated s per wall s")
-    print(f"  stepping loop : {report.simulated / max(wall - startup, 1e-9):.1f} simulated s per wall s "
+          f"-> MCAP; RK4 step {pair.dt * 1e6:.2f} us{limit}")
+    print(f"  replay        : {wall:.2f} s wall, {report.simulated / wall:.1f} simulated s per wall s")
+    print(f"  less start-up : {report.simulated / max(wall - startup, 1e-9):.1f} simulated s per wall s "
           f"(start-up {startup:.2f} s)")
     print(f"  twin alone    : {alone:.1f} simulated s per wall s (same blocks, no files): the loop runs at "
           f"{report.simulated / max(wall - startup, 1e-9) / alone:.2f} of it")

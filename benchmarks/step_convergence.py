@@ -7,9 +7,9 @@ max_speed) against 256 steps: the change of the peak-to-peak mesh force and of t
 in per cent, and the largest change per step over all points. Takes a few minutes a design.
 """
 
-import argparse
 import math
 
+from gear_vibration.arguments import Parser, number
 from gear_vibration.model.gear_pair import GearPair
 from gear_vibration.simulation.steady_state import simulate
 
@@ -18,12 +18,16 @@ REFERENCE = 256
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--relief", nargs="+", default=["none", "short", "long"])
-    ap.add_argument("--speeds", type=float, nargs="+", default=[1000.0, 2000.0, 2500.0, 3000.0, 4000.0, 5000.0],
-                    help="r/min")
-    ap.add_argument("--torques", type=float, nargs="+", default=[1000.0, 2500.0], help="N m")
-    ap.add_argument("--steps", type=int, nargs="+", default=[32, 48, 64], help="steps per mesh period to compare")
+    ap = Parser(prog="step_convergence.py")
+    ap.add_argument("--relief", nargs="+", default=["none", "short", "long"], choices=["none", "short", "long"])
+    ap.add_argument("--speeds", type=number(100, 10000, unit="r/min"), nargs="+",
+                    default=[1000.0, 2000.0, 2500.0, 3000.0, 4000.0, 5000.0], help="r/min")
+    ap.add_argument("--torques", type=number(0, 20000, unit="N m", low_open=True), nargs="+", default=[1000.0, 2500.0],
+                    help="N m")
+    # run at exactly mesh period / N, even where solver.time_step: auto would not go so coarse
+    # (its modal limit, 7.6 us, is about 45 steps): the trend, not a configuration
+    ap.add_argument("--steps", type=number(8, REFERENCE // 2, integer=True), nargs="+", default=[32, 48, 64],
+                    help="steps per mesh period (at max_speed) to compare")
     args = ap.parse_args()
     worst = {n: (0.0, 0.0, "") for n in args.steps}
     print(f"change against {REFERENCE} steps per mesh period, %: peak-to-peak force / DTE rms")
