@@ -62,9 +62,13 @@ def _output(path: Path, what: str, args=None) -> Path:
     return check_writable(path, what)
 
 
-def _output_folder(path: Path, what: str) -> Path:
+def _output_folder(path: Path, what: str, create: bool = True) -> Path:
+    """``path`` as an output folder: refused if it is a file; created unless ``create`` is
+    False (a fleet replay creates it, and removes it again if it fails before writing)."""
     if path.exists() and not path.is_dir():
         raise UserError(f"{what} {path} is a file: allowed a folder")
+    if not create:
+        return path
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -238,14 +242,15 @@ def _replay_at_scale(args, kwargs) -> int:
                             f"{len(found)} recording{plural} (a folder or a glob): allowed one .mcap file, "
                             "bag folder or .db3")
         _refuse_mcap_output(args.output, "--segments")
-        table = replay_segments(args.input[0], _output_folder(args.output, "-o"), args.segments, warmup=args.warmup,
-                                cluster=cluster_options(args), progress=not args.quiet, **kwargs)
+        out = _output_folder(args.output, "-o", create=False)
+        table = replay_segments(args.input[0], out, args.segments, warmup=args.warmup, cluster=cluster_options(args),
+                                progress=not args.quiet, **kwargs)
         summary = args.output / "segments.csv"
     else:
         expand_inputs(args.input)  # the inputs' faults first
         _refuse_mcap_output(args.output, "several recordings")
-        table = replay_many(args.input, _output_folder(args.output, "-o"), cluster=cluster_options(args),
-                            progress=not args.quiet, **kwargs)
+        out = _output_folder(args.output, "-o", create=False)
+        table = replay_many(args.input, out, cluster=cluster_options(args), progress=not args.quiet, **kwargs)
         summary = args.output / "fleet.csv"
     rate = table["simulated_s"].sum() / max(table["wall_s"].max(), 1e-9)
     print(f"replayed {len(table)} {'segments' if args.segments else 'recordings'}: {table['simulated_s'].sum():.1f} s "

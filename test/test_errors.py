@@ -95,6 +95,8 @@ BAD = [
     (["replay", "{d}/rig.mcap", "-o", "{t}/segs", "--segments", "2", "--scheduler", "tcp://127.0.0.1"],
      ["--scheduler", "'tcp://127.0.0.1' is not a scheduler address", "tcp://HOST:PORT"]),
     (["sweep", "speed", "--scheduler", "http://127.0.0.1:8786"], ["'http://127.0.0.1:8786'", "tls://HOST:PORT"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/segs", "--segments", "100"],  # 1 s: 39 blocks of 25 ms
+     ["--segments 100", "rig.mcap", "blocks of 25.0 ms", "allowed at most 39 segments"]),
     # bag recover
     (["bag", "recover", "{d}/rig.mcap", "-o", "{d}/rig.mcap"], ["-o", "same file as IN"]),
     (["bag", "recover", "{d}/text.mcap", "-o", "{t}/r.mcap"], ["text.mcap", "not an MCAP file"]),

@@ -167,6 +167,17 @@ def test_a_recording_without_a_source_topic_is_refused_before_any_cluster(tmp_pa
     (tmp_path / "old" / "runup.seg02.mcap").write_bytes(b"")
     with pytest.raises(BagError, match="holds segments of an earlier replay of runup.mcap .*runup.seg02.mcap"):
         replay_segments(bag, tmp_path / "old", 2, cluster=nowhere, progress=False, **SOURCES)
+    # a refusal leaves no output folder behind, here the scheduler's: refused after the checks
+    # made the folder (a folder that was there before stays)
+    from gear_vibration.cluster import ClusterError
+
+    with pytest.raises(ClusterError, match="cannot connect"):
+        replay_segments(bag, tmp_path / "new", 2, cluster=nowhere, progress=False, **SOURCES)
+    assert not (tmp_path / "new").exists()
+    with pytest.raises(ClusterError, match="cannot connect"):
+        replay_many([bag], tmp_path / "new", cluster=nowhere, progress=False, **SOURCES)
+    assert not (tmp_path / "new").exists()
+    assert (tmp_path / "old").is_dir()
 
 
 def test_windows_inside_a_block_or_a_gap_write_each_block_and_input_once(tmp_path):

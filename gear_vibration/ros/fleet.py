@@ -35,6 +35,7 @@ import pandas as pd
 from ..cluster import ClusterOptions, dask_client
 from ..errors import OutputError, UserError
 from ..io.bag import BagError, recorded_time_range, recorded_time_range_ns
+from ..twin.settings import TwinSettings
 
 # Segments must equal the serial replay within this, on every block's mean and peak-to-peak
 # mesh force after the warm-up (issue 14).
@@ -116,6 +117,19 @@ def _stop_requested(name: str):
         return event.is_set()
 
     return requested
+
+
+@contextmanager
+def _output_folder(out_dir: Path):
+    """The block's output folder: created by it if need be, and removed again if the block
+    fails and leaves it empty (a refused replay leaves nothing behind)."""
+    existed = out_dir.exists()
+    try:
+        yield out_dir
+    except BaseException:
+        if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
 
 
 @contextmanager
@@ -210,13 +224,17 @@ def replay_many(inputs, out_dir, *, cluster: ClusterOptions | None = None, progr
                 **replay_kwargs) -> pd.DataFrame:
     """Replay every recording of ``inputs`` into ``out_dir/<name>.mcap``, one Dask task each;
     returns (and writes as ``out_dir/fleet.csv``) one row per recording."""
+    paths = expand_inputs(inputs)
+    with _output_folder(Path(out_dir)) as out_dir:
+        return _replay_many(paths, out_dir, cluster, progress, replay_kwargs)
+
+
+def _replay_many(paths, out_dir: Path, cluster, progress: bool, replay_kwargs: dict) -> pd.DataFrame:
     from dask.distributed import as_completed
     from tqdm import tqdm
 
     from .replay import check_outputs, check_recording
 
-    paths = expand_inputs(inputs)
-    out_dir = Path(out_dir)
     for p in paths:  # here, in one line, not as a worker's traceback
         check_recording(p, **replay_kwargs)
         check_outputs(p, replay_kwargs.get("config_path"), out_dir / f"{p.stem}.mcap")
@@ -247,13 +265,17 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
                     cluster: ClusterOptions | None = None, progress: bool = True, **replay_kwargs) -> pd.DataFrame:
     """Replay one recording in ``segments`` time segments in parallel, into
     ``out_dir/<name>.segNN.mcap``; returns (and writes as ``out_dir/segments.csv``) a row each."""
+    with _output_folder(Path(out_dir)) as out_dir:
+        return _replay_segments(Path(path), out_dir, segments, warmup, cluster, progress, replay_kwargs)
+
+
+def _replay_segments(path: Path, out_dir: Path, segments: int, warmup: float | None, cluster, progress: bool,
+                     replay_kwargs: dict) -> pd.DataFrame:
     from dask.distributed import as_completed
     from tqdm import tqdm
 
     from .replay import check_outputs, check_recording, plan_segments
 
-    path = Path(path)
-    out_dir = Path(out_dir)
     width = max(2, len(str(segments - 1)))  # names sort in time order
     outputs = [out_dir / f"{path.stem}.seg{k:0{width}d}.mcap" for k in range(segments)]
     check_recording(path, **replay_kwargs)  # here, in one line, not as a worker's traceback
@@ -264,9 +286,15 @@ def replay_segments(path, out_dir, segments: int, *, warmup: float | None = None
         raise BagError(f"-o {out_dir} holds segments of an earlier replay of {path.name} that this one would not "
                        f"replace ({', '.join(stale[:3])}{', ...' if len(stale) > 3 else ''}): allowed a folder "
                        "without them (remove them, or choose another folder)")
+    start_ns, end_ns = recorded_time_range_ns(path)
+    rate = replay_kwargs.get("block_rate") or TwinSettings.defaults().block_rate  # blocks per s
+    most = max(1, int((end_ns - start_ns) * 1e-9 * rate))  # segments that each end a block
+    if segments > most:
+        raise BagError(f"--segments {segments}: {path.name} spans {(end_ns - start_ns) * 1e-9:.3f} s, {most} blocks of "
+                       f"{1e3 / rate:.1f} ms; allowed at most {most} segments (a segment without a block writes "
+                       "nothing and still costs a task)")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
-    start_ns, end_ns = recorded_time_range_ns(path)
     with dask_client(cluster) as client, _stopping_tasks(client) as (stop, submitted):
         # the inputs, read in as many ranges as there are segments, in parallel; then one
         # timeline over all of them here, handing each segment out as soon as it is planned
