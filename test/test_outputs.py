@@ -278,4 +278,4 @@ def test_a_fleet_replay_whose_disk_fills_says_so_in_one_line(long_bag, small_dis
     assert run.returncode == 1, run.stderr[-3000:]
     assert run.stderr.strip().splitlines() == [
         f"gear-vibration replay: error: cannot write -o {out / 'long.mcap'}: No space left on device"], run.stderr
-    assert sorted(p.name for p in out.iterdir()) == []  # no partial file, no fleet.csv
+    assert not out.exists()  # no partial file, no fleet.csv: the folder it made is gone again
