@@ -3,6 +3,7 @@ readable files. Real processes, real DDS, real files read back by ``mcap``'s def
 (``make_reader(f).iter_messages()``, log time order) and by ``rosbags``.
 """
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -115,19 +116,25 @@ def test_a_second_node_on_the_same_mcap_path_refuses_and_the_first_reads_back_wh
     assert not (tmp_path / "twin.mcap.lock").exists()
 
 
-@pytest.fixture
-def small_disk(tmp_path):
-    """A 384 KiB tmpfs: a recording fills it within seconds."""
-    mount = tmp_path / "small"
+@contextlib.contextmanager
+def _tmpfs(mount, options: str):
+    """A real tmpfs mounted at ``mount`` with ``options`` (mount -o) for the block; the test
+    is skipped where mounting needs a root this process does not have."""
     mount.mkdir()
-    run = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=384k", "tmpfs", str(mount)], capture_output=True,
-                         text=True)
+    run = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(mount)], capture_output=True, text=True)
     if run.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here (needs root): {run.stderr.strip()}")
     try:
         yield mount
     finally:
         subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 384 KiB tmpfs: a recording fills it within seconds."""
+    with _tmpfs(tmp_path / "small", "size=384k") as mount:
+        yield mount
 
 
 @pytest.mark.slow
@@ -157,19 +164,11 @@ def test_ctrl_c_during_a_segmented_replay_finalizes_every_segment_file(long_bag,
 
 
 def test_an_output_on_a_read_only_file_system_is_refused_as_such(long_bag, tmp_path, capsys):
-    mount = tmp_path / "ro"
-    mount.mkdir()
-    run = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k,ro", "tmpfs", str(mount)], capture_output=True,
-                         text=True)
-    if run.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root): {run.stderr.strip()}")
-    try:
+    with _tmpfs(tmp_path / "ro", "size=64k,ro") as mount:
         # root may write where the mode bits say no, but not on a read-only file system
         assert main(["replay", str(long_bag), "-o", str(mount / "out.mcap"), "-q"]) == 2
         err = capsys.readouterr().err
         assert f"-o = '{mount / 'out.mcap'}': not writable (read-only file system)" in err, err
-    finally:
-        subprocess.run(["umount", "-l", str(mount)], check=False)
 
 
 def _recording_status(diag):
