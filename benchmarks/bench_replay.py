@@ -24,7 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # the test-only bag writer
 
 from gear_vibration.arguments import Parser, number  # noqa: E402
-from gear_vibration.ros.replay import Source, replay  # noqa: E402
+from gear_vibration.replay.recording import Source  # noqa: E402
+from gear_vibration.replay.replay import replay  # noqa: E402
 from support.telemetry import write_rig_bag  # noqa: E402
 
 
@@ -100,7 +101,7 @@ def run(args, tmp: Path) -> None:
     from dask.distributed import LocalCluster
 
     from gear_vibration.cluster import ClusterOptions
-    from gear_vibration.ros.fleet import replay_many, replay_segments
+    from gear_vibration.replay.fleet import replay_many, replay_segments
 
     del src["progress"]
     folder = tmp / "fleet"
@@ -108,7 +109,7 @@ def run(args, tmp: Path) -> None:
     for k in range(args.fleet):
         write_rig_bag(folder / f"rig{k:02d}.mcap", lambda t: rpm, lambda t: torque, args.seconds / 5,
                       start_ns=(1_700_000_000 + 1000 * k) * 10**9)
-    from gear_vibration.ros.replay import default_warmup
+    from gear_vibration.replay.segments import default_warmup
 
     print(f"  segments start {default_warmup(pair):.3f} s early (warm-up from the damped "
           "modes), so each computes that much more than its share")

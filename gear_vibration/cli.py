@@ -191,7 +191,8 @@ def cmd_report(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from .ros.replay import Source, replay
+    from .replay.recording import Source
+    from .replay.replay import replay
 
     if args.warmup is not None and not args.segments:
         raise UserError(f"--warmup {args.warmup:g}: the kernel's start before a time segment; allowed only with "
@@ -227,7 +228,7 @@ def _refuse_mcap_output(output: Path, what: str) -> None:
 
 
 def _replay_at_scale(args, kwargs) -> int:
-    from .ros.fleet import expand_inputs, replay_many, replay_segments
+    from .replay.fleet import expand_inputs, replay_many, replay_segments
 
     if args.rrd:
         raise UserError("--rrd: one Rerun recording per replay; allowed only with one input and no --segments")
@@ -427,7 +428,7 @@ def _dispatch(argv: list[str]) -> int:
 
         return rig_main(argv[1:])
     if argv and argv[0] == "demo":
-        from .ros.demo import main as demo_main
+        from .demo import main as demo_main
 
         return demo_main(argv[1:])
     args = build_parser().parse_args(argv)

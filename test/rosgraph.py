@@ -18,7 +18,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from gear_vibration.ros.demo import wait_for_log  # noqa: F401 (re-exported for the tests)
+from gear_vibration.demo import wait_for_log  # noqa: F401 (re-exported for the tests)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

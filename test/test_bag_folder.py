@@ -12,7 +12,8 @@ import yaml
 
 from conftest import ROOT, SHARED
 from gear_vibration.model.gear_pair import GearPair
-from gear_vibration.ros.replay import Source, replay
+from gear_vibration.replay.recording import Source
+from gear_vibration.replay.replay import replay
 from rosgraph import new_domain, new_domains, start, stop, wait_for_log
 from support.telemetry import write_rig_bag
 

@@ -18,7 +18,8 @@ from rclpy.serialization import deserialize_message
 
 from gear_vibration.cli import main
 from gear_vibration.io.bag import open_bag
-from gear_vibration.ros.replay import Source, replay
+from gear_vibration.replay.recording import Source
+from gear_vibration.replay.replay import replay
 from support.telemetry import write_rig_bag
 
 INPUTS = ["/rig/speed", "/rig/torque"]

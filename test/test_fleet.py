@@ -8,8 +8,10 @@ from rclpy.serialization import deserialize_message
 from gear_vibration.cluster import ClusterOptions
 from gear_vibration.io.bag import iter_raw, recorded_time_range_ns
 from gear_vibration.model.gear_pair import GearPair
-from gear_vibration.ros.fleet import expand_inputs, replay_many, replay_segments, segment_windows
-from gear_vibration.ros.replay import Source, default_warmup, plan_segments, read_range, replay, replay_segment
+from gear_vibration.replay.fleet import expand_inputs, replay_many, replay_segments, segment_windows
+from gear_vibration.replay.recording import Source, read_range
+from gear_vibration.replay.replay import replay
+from gear_vibration.replay.segments import default_warmup, plan_segments, replay_segment
 from support.telemetry import write_rig_bag
 
 SOURCES = dict(speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"))

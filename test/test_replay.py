@@ -10,7 +10,8 @@ from std_msgs.msg import Float64
 from conftest import SHARED
 from gear_vibration.io.bag import QOS_BEST_EFFORT, BagError, Rosbag2McapWriter
 from support.rerun_read import read_series
-from gear_vibration.ros.replay import Source, replay
+from gear_vibration.replay.recording import Source
+from gear_vibration.replay.replay import replay
 from support.telemetry import write_rig_bag
 from rosgraph import new_domain, start, stop, wait_for_log
 

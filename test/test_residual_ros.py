@@ -181,7 +181,8 @@ def test_bad_measured_parameters_refuse_to_start_with_one_line(tmp_path, args, w
 
 def test_measured_samples_from_any_message_type_by_name_and_field_path():
     from gear_vibration.io.bag import BagError
-    from gear_vibration.ros.measured import MeasuredSource, message_type
+    from gear_vibration.io.measured import MeasuredSource
+    from gear_vibration.ros.measured import message_type
 
     signal_type = message_type("gear_vibration_msgs/msg/SampledSignal")
     msg = signal_type(sample_period=1e-3, data=[1.0, 2.0, 3.0])

@@ -1,4 +1,6 @@
-"""The twin's ROS messages from its blocks and summaries (shared by the node and the replay)."""
+"""The twin's ROS messages from its blocks, summaries and residuals, and their serializer:
+:func:`twin_messages` hands them to the recorder (gear_vibration.io.recorder), which the node
+and the replay share."""
 
 from __future__ import annotations
 
@@ -6,8 +8,11 @@ import array
 
 import numpy as np
 from builtin_interfaces.msg import Time
+from rclpy.serialization import serialize_message
 
-from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationSummary
+from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationResidual, VibrationSummary
+
+from ..io.recorder import MessageKit
 
 PREDICTION_TYPE = "gear_vibration_msgs/msg/MeshPredictionBlock"
 SUMMARY_TYPE = "gear_vibration_msgs/msg/VibrationSummary"
@@ -84,8 +89,6 @@ RESIDUAL_TYPE = "gear_vibration_msgs/msg/VibrationResidual"
 
 def residual_message(r, frame: str):
     """A VibrationResidual of a twin.residual.Residual (SI; stamped at the window's end)."""
-    from gear_vibration_msgs.msg import VibrationResidual
-
     msg = VibrationResidual()
     msg.header.stamp = stamp(r.end)
     msg.header.frame_id = frame
@@ -103,3 +106,11 @@ def residual_message(r, frame: str):
     msg.sideband_residual, msg.coherence_mean = float(r.sideband_residual), float(r.coherence_mean)
     msg.level = int(r.level)
     return msg
+
+
+def twin_messages() -> MessageKit:
+    """The builders of the twin's three messages, their types and rclpy's CDR serializer, for
+    the recorder (which imports no ROS)."""
+    return MessageKit(prediction=block_message, summary=summary_message, residual=residual_message,
+                      serialize=serialize_message,
+                      types={"prediction": PREDICTION_TYPE, "summary": SUMMARY_TYPE, "residual": RESIDUAL_TYPE})

@@ -36,15 +36,17 @@ from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationResidual, Vibr
 from ..config import DEFAULT_CONFIG, DEFAULT_NODE_PARAMS, load_config
 from ..errors import UserError
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
+from ..io.measured import MeasuredSource
 from ..io.paths import PathLock, check_distinct, check_writable
+from ..io.recorder import Recorder
 from ..model.gear_pair import GearPair
 from ..twin.residual import build_tracker, si_scale
 from ..twin.settings import NODE_NAME, PARAMETERS, Parameter, TwinSettings, check_parameter, node_parameters
 from ..twin.timeline import MEASURED, SPEED, TORQUE, TimelineState
 from ..twin.twin import build_twin
 from ..units import RPM
-from .measured import MeasuredSource, message_type
-from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
+from .measured import message_type
+from .messages import twin_messages
 
 DEFAULT_PARAMS = DEFAULT_NODE_PARAMS
 
@@ -91,14 +93,12 @@ class TwinNode(Node):
         # One lock around reading the clock and feeding the timeline, and around asking it:
         # a block then gets exactly the inputs received up to its end, as the replay sees them.
         self.lock = threading.Lock()
-        self.published = {"prediction": 0, "summary": 0}
 
         # Recording paths: checked and locked before anything is truncated.
         check_distinct({"config_file": self.p["config_file"] or DEFAULT_CONFIG},
                        {"mcap_path": self.p["mcap_path"] or None, "rrd_path": self.p["rrd_path"] or None})
         self.locks = []
-        self.recording_error = None  # why the MCAP recording stopped, if it failed
-        self._recording_lock = threading.Lock()
+        self.closing_error = None  # why the MCAP recording could not be finalized, if it failed
         try:
             for name in ("mcap_path", "rrd_path"):
                 if self.p[name]:
@@ -107,26 +107,19 @@ class TwinNode(Node):
         except UserError:
             self._release_locks()
             raise
-        self.bag = Rosbag2McapWriter(Path(self.p["mcap_path"])) if self.p["mcap_path"] else None
-        self.rerun = None
+        bag = Rosbag2McapWriter(Path(self.p["mcap_path"])) if self.p["mcap_path"] else None
+        rerun = None
         if self.p["rrd_path"] or self.p["rerun_connect"]:
             from ..io.rerun_log import RerunLog
 
-            self.rerun = RerunLog("gear_vibration", self.p["rrd_path"] or None, self.p["rerun_connect"] or None,
+            rerun = RerunLog("gear_vibration", self.p["rrd_path"] or None, self.p["rerun_connect"] or None,
                                   pair=self.pair, n_orders=self.p["mesh_orders"])
 
         reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_block = self.create_publisher(MeshPredictionBlock, "~/prediction", reliable)
         self.pub_summary = self.create_publisher(VibrationSummary, "~/summary", reliable)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.topics = {
-            "prediction": self.pub_block.topic_name,
-            "summary": self.pub_summary.topic_name,
-        }
-        if self.bag:
-            self.bag.add_topic(self.topics["prediction"], PREDICTION_TYPE, QOS_RELIABLE)
-            self.bag.add_topic(self.topics["summary"], SUMMARY_TYPE, QOS_RELIABLE)
-            self.bag.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", QOS_RELIABLE)
+        self.outputs = {"prediction": self.pub_block, "summary": self.pub_summary}
 
         if self.p["input_type"] == "float64":
             self.create_subscription(Float64, self.p["speed_topic"], self._on_speed, qos_profile_sensor_data)
@@ -139,9 +132,19 @@ class TwinNode(Node):
         self.residual = None
         if self.p["measured_topic"]:
             self._setup_measured(settings, inputs)
-        if self.bag:
+        # every block, summary and residual goes out through one recorder, the replay's too
+        self.recorder = Recorder(twin_messages(), self.frame, bag=bag, rerun=rerun,
+                                 topics={name: pub.topic_name for name, pub in self.outputs.items()},
+                                 residuals=self.residual is not None,
+                                 publish=lambda name, msg: self.outputs[name].publish(msg),
+                                 clock_ns=lambda: self.get_clock().now().nanoseconds,
+                                 on_stopped=self._recording_stopped)
+        if bag:
+            bag.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", QOS_RELIABLE)
+            if self.residual is not None:
+                bag.add_topic(self.p["measured_topic"], self.p["measured_type"], QOS_RELIABLE)
             for topic, type_name in inputs:
-                self.bag.add_topic(topic, type_name, QOS_BEST_EFFORT)
+                bag.add_topic(topic, type_name, QOS_BEST_EFFORT)
 
         self.create_timer(1.0, self._publish_diagnostics)
         self.running = True
@@ -179,13 +182,8 @@ class TwinNode(Node):
         self.residual = build_tracker(settings, self.twin, self.p["measured_sample_period"])
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.create_subscription(msg_type, self.p["measured_topic"], self._on_measured, reliable)
-        self.pub_residual = self.create_publisher(VibrationResidual,
-                                                  "~/residual", QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-        self.topics["residual"] = self.pub_residual.topic_name
-        self.published["residual"] = 0
-        if self.bag:
-            self.bag.add_topic(self.topics["residual"], RESIDUAL_TYPE, QOS_RELIABLE)
-            self.bag.add_topic(self.p["measured_topic"], self.p["measured_type"], QOS_RELIABLE)
+        self.outputs["residual"] = self.create_publisher(
+            VibrationResidual, "~/residual", QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
 
     def _on_measured(self, msg) -> None:
         with self.lock:
@@ -196,8 +194,8 @@ class TwinNode(Node):
                 self.get_logger().warn(f"measured signal on {self.p['measured_topic']}: {exc}", throttle_duration_sec=5.0)
                 return
             self.timeline.feed(MEASURED, ns * 1e-9, block)
-        if self.bag:
-            self.bag.write(self.p["measured_topic"], serialize_message(msg), ns)
+        if self.recorder.recording:
+            self.recorder.write(self.p["measured_topic"], serialize_message(msg), ns)
 
     def _receive(self, topic: str, msg, samples, stamp) -> None:
         """Feed a message's speed and torque samples to the timeline at their receive time; the
@@ -208,32 +206,13 @@ class TwinNode(Node):
             age = t - stamp if stamp is not None else None
             for kind, value in samples:
                 self.timeline.feed(kind, t, value, age)
-        if self.bag:
-            self._record(topic, serialize_message(msg), ns)
+        if self.recorder.recording:
+            self.recorder.write(topic, serialize_message(msg), ns)
 
     # -- the recording ----------------------------------------------------------------------
-    def _record(self, topic: str, data: bytes, ns: int) -> None:
-        """Write one message to the MCAP; a failing write (disk full, I/O error) stops the
-        recording, never the twin or the callbacks."""
-        bag = self.bag
-        if bag is None:
-            return
-        try:
-            bag.write(topic, data, ns)
-        except OSError as exc:
-            self._recording_failed(bag, exc)
-
-    def _recording_failed(self, bag, exc: OSError) -> None:
-        with self._recording_lock:
-            if self.bag is not bag:
-                return  # the other thread saw it first
-            self.bag = None
-            self.recording_error = f"{exc.strerror or exc} (errno {exc.errno}) writing {self.p['mcap_path']}"
-        self.get_logger().error(f"recording stopped: {self.recording_error}; the twin goes on predicting")
-        try:
-            bag.close()
-        except Exception:  # the footer fails on the same full disk; the chunks written stay readable
-            pass
+    def _recording_stopped(self, error: str) -> None:
+        """A failing write (disk full, I/O error) stops the recording, never the twin or the callbacks."""
+        self.get_logger().error(f"recording stopped: {error}; the twin goes on predicting")
 
     def _release_locks(self) -> None:
         for lock in self.locks:
@@ -258,34 +237,14 @@ class TwinNode(Node):
             [(block, summary)] = self.twin.run([plan])
             if block.blown_up:
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
-            self._publish(self.pub_block, self.topics["prediction"], block_message(block, plan.origin, self.frame))
-            self.published["prediction"] += 1
-            if self.rerun:
-                self.rerun.log_block(block, int(round(plan.origin * 1e9)))
-            if summary:
-                stamp = plan.origin + block.end_time
-                msg = summary_message(summary, stamp, self.frame, real_time_factor=self.twin.real_time_factor,
-                                      overruns=self.timeline.counters.overruns, rejected=plan.rejected,
-                                      blowups=self.twin.blowups)
-                self._publish(self.pub_summary, self.topics["summary"], msg)
-                self.published["summary"] += 1
-                if self.rerun:
-                    self.rerun.log_summary(summary, int(round(stamp * 1e9)))
-            if self.residual is not None:
-                self._publish_residual(self.residual.add(plan, block, summary))
-
-    def _publish_residual(self, r) -> None:
-        if r is None:
-            return
-        self._publish(self.pub_residual, self.topics["residual"], residual_message(r, self.frame))
-        self.published["residual"] += 1
-        if self.rerun and r.valid:
-            self.rerun.log_residual(int(round(r.end * 1e9)), r.orders, r.measured, r.predicted, r.residual, r.unit)
+            residual = self.residual.add(plan, block, summary) if self.residual is not None else None
+            self.recorder.record(plan, block, summary, residual, real_time_factor=self.twin.real_time_factor,
+                                 overruns=self.timeline.counters.overruns, blowups=self.twin.blowups)
 
     def _publish(self, publisher, topic: str, msg) -> None:
         publisher.publish(msg)
-        if self.bag:
-            self._record(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
+        if self.recorder.recording:
+            self.recorder.write(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
 
     def _publish_diagnostics(self) -> None:
         timeline, gate, counters = self.timeline, self.timeline.gate, self.timeline.counters
@@ -307,7 +266,7 @@ class TwinNode(Node):
             "rejected_inputs": str(gate.total_rejected),
             "stale_periods": str(counters.stale_periods),
             **{f"rejected_{k}": str(v) for k, v in gate.rejected.items()},
-            "published_predictions": str(self.published["prediction"]),
+            "published_predictions": str(self.recorder.counts["prediction"]),
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         statuses = [status, self._recording_status()]
@@ -337,14 +296,15 @@ class TwinNode(Node):
         """The MCAP recording's own status: OK while it records, ERROR with the reason once it failed."""
         status = DiagnosticStatus(name="gear_vibration: recording", hardware_id=self.frame)
         path = self.p["mcap_path"]
-        bag = self.bag
-        if self.recording_error:
-            status.level, status.message = DiagnosticStatus.ERROR, f"recording stopped: {self.recording_error}"
+        bag = self.recorder.bag
+        error = self.recorder.error or self.closing_error
+        if error:
+            status.level, status.message = DiagnosticStatus.ERROR, f"recording stopped: {error}"
         elif path:
             status.level, status.message = DiagnosticStatus.OK, "recording"
         else:
             status.level, status.message = DiagnosticStatus.OK, "not recording (mcap_path empty)"
-        values = {"mcap_path": path, "recording": str(bag is not None).lower(), "error": self.recording_error or ""}
+        values = {"mcap_path": path, "recording": str(bag is not None).lower(), "error": error or ""}
         if bag is not None:
             values["messages"] = str(sum(bag.counts.values()))
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
@@ -355,18 +315,15 @@ class TwinNode(Node):
         self.running = False
         if self.thread.is_alive():
             self.thread.join(timeout=5.0)
-        bag, self.bag = self.bag, None
-        if bag:
-            try:
-                bag.close()
-            except OSError as exc:
-                self.recording_error = f"{exc.strerror or exc} closing {self.p['mcap_path']}"
-                self.get_logger().error(f"recording not finalized: {self.recording_error}")
-        if self.rerun:
-            self.rerun.close()
+        try:
+            self.recorder.close()
+        except OSError as exc:
+            self.closing_error = f"{exc.strerror or exc} closing {self.p['mcap_path']}"
+            self.get_logger().error(f"recording not finalized: {self.closing_error}")
         self._release_locks()
+        published = self.recorder.counts
         self.get_logger().info(
-            f"closed: published prediction={self.published['prediction']} summary={self.published['summary']}; "
+            f"closed: published prediction={published['prediction']} summary={published['summary']}; "
             f"{self.timeline.gate.total_rejected} inputs rejected, {self.timeline.counters.overruns} overruns, "
             f"{self.twin.blowups} blow-ups")
 

@@ -4,10 +4,10 @@
   writing its own outputs into one folder, and a table summarising all of them.
 * :func:`replay_segments`: one long recording cut into time segments replayed in parallel.
   The client reads the recording and follows its timeline once, without the kernel
-  (:func:`~gear_vibration.ros.replay.plan_segments`: so every segment's blocks, inputs and
+  (:func:`~gear_vibration.replay.segments.plan_segments`: so every segment's blocks, inputs and
   mesh phase are those of the serial replay), and hands each worker its segment's blocks as
   soon as the timeline has passed them; the worker starts the kernel a warm-up before the
-  segment (:func:`~gear_vibration.ros.replay.default_warmup`, from the damped modes) and
+  segment (:func:`~gear_vibration.replay.segments.default_warmup`, from the damped modes) and
   writes the segment's blocks only. No worker reads the recording, so a segment costs its
   own length, not the recording's.
 
@@ -189,7 +189,7 @@ def _replay_one(path: str, output: str, kwargs: dict, stop: str) -> dict:
 @_reporting
 def _read_range(path: str, start_ns: int, stop_ns: int, kwargs: dict):
     """One task: the inputs recorded in [start_ns, stop_ns) (runs on a worker)."""
-    from .replay import read_range
+    from .recording import read_range
 
     return read_range(path, start_ns, stop_ns, **kwargs)
 
@@ -198,8 +198,8 @@ def _read_range(path: str, start_ns: int, stop_ns: int, kwargs: dict):
 def _replay_planned(segment, output: str, stop: str, start=None):
     """One task: a planned segment replayed into ``output`` (runs on a worker) unless the stop
     event ``stop`` is set; its table row, its first blocks' forces and its
-    :class:`~gear_vibration.ros.replay.SegmentEnd`."""
-    from .replay import replay_segment
+    :class:`~gear_vibration.replay.segments.SegmentEnd`."""
+    from .segments import replay_segment
 
     stop_requested = _stop_requested(stop)
     if stop_requested():
@@ -233,7 +233,7 @@ def _replay_many(paths, out_dir: Path, cluster, progress: bool, replay_kwargs: d
     from dask.distributed import as_completed
     from tqdm import tqdm
 
-    from .replay import check_outputs, check_recording
+    from .recording import check_outputs, check_recording
 
     for p in paths:  # here, in one line, not as a worker's traceback
         check_recording(p, **replay_kwargs)
@@ -274,7 +274,8 @@ def _replay_segments(path: Path, out_dir: Path, segments: int, warmup: float | N
     from dask.distributed import as_completed
     from tqdm import tqdm
 
-    from .replay import check_outputs, check_recording, plan_segments
+    from .recording import check_outputs, check_recording
+    from .segments import plan_segments
 
     width = max(2, len(str(segments - 1)))  # names sort in time order
     outputs = [out_dir / f"{path.stem}.seg{k:0{width}d}.mcap" for k in range(segments)]

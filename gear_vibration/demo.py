@@ -1,8 +1,9 @@
 """The main job: the twin node against a simulated rig run-up, writing MCAP and Rerun files.
 
-Starts ``gear-vibration node`` and ``gear-vibration rig`` as separate processes on a private
-DDS domain (loopback only), lets the rig ramp from 0 to 5000 r/min at 2500 N m, stops the
-node with SIGINT so it closes its files, then reads the MCAP back and prints a summary.
+A launcher that talks no ROS itself: starts ``gear-vibration node`` and ``gear-vibration rig``
+as separate processes on a private DDS domain (loopback only), lets the rig ramp from 0 to
+5000 r/min at 2500 N m, stops the node with SIGINT so it closes its files, then reads the MCAP
+back (decoded from its own schemas) and prints a summary.
 
 With ``--measured`` the rig also publishes a truth sensor (its DTE, 2 % noise by default),
 optionally with a seeded soft tooth (``--fault-tooth 0:0.6 --fault-from 4 --fault-until 8``),
@@ -24,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..arguments import Parser, number
-from ..config import load_config
-from ..twin.settings import node_parameters
-from ..units import RPM
+from .arguments import Parser, number
+from .config import load_config
+from .twin.settings import node_parameters
+from .units import RPM
 
 # s the node may lag with --measured (two real-time kernels on one host) before it skips ahead;
 # the demo waits as long after the rig stops
@@ -54,16 +55,11 @@ def wait_for_log(path: Path, text: str, timeout: float, process=None) -> bool:
 
 def summarize_mcap(path: Path, bins_rpm: float = 500.0) -> str:
     """Peak-to-peak mesh force per speed band, read back from the twin's MCAP."""
-    from rclpy.serialization import deserialize_message
-
-    from gear_vibration_msgs.msg import MeshPredictionBlock
-
-    from ..io.bag import iter_raw, recorded_topics
+    from .io.bag import iter_decoded, recorded_topics
 
     counts = {t.name: t.count for t in recorded_topics(path).values()}
     speed, p2p, mean = [], [], []
-    for _, _, data in iter_raw(path, ["/gear_vibration/prediction"]):
-        msg = deserialize_message(data, MeshPredictionBlock)
+    for _, _, msg, _ in iter_decoded(path, ["/gear_vibration/prediction"]):
         speed.append(msg.input_speed / RPM)
         p2p.append(np.ptp(msg.mesh_force))
         mean.append(np.mean(msg.mesh_force))
@@ -166,7 +162,7 @@ def main(argv=None) -> int:
         windows = read_residuals(mcap, t0)
         print(format_residuals(windows))
         if args.figure and windows:
-            from ..study.plots import plot_residual_orders
+            from .study.plots import plot_residual_orders
 
             params = node_parameters()
             valid = [i for i, w in enumerate(windows) if w["valid"]]
@@ -182,22 +178,17 @@ def main(argv=None) -> int:
 
 
 def read_residuals(mcap: Path, t0: float = 0.0) -> list[dict]:
-    """The node's residual windows from its MCAP (time from ``t0`` s, epoch)."""
-    from rclpy.serialization import deserialize_message
-
-    from gear_vibration_msgs.msg import VibrationResidual
-
-    from ..io.bag import iter_raw
+    """The node's residual windows from its MCAP (time from ``t0`` s, epoch), in time order."""
+    from .io.bag import iter_decoded
 
     out = []
-    for _, _, data in iter_raw(mcap, ["/gear_vibration/residual"]):
-        m = deserialize_message(data, VibrationResidual)
+    for _, _, m, _ in iter_decoded(mcap, ["/gear_vibration/residual"]):
         out.append({"time": m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 - t0, "valid": m.valid,
                     "speed": m.speed, "orders": list(m.orders), "measured": list(m.measured_amplitude),
                     "predicted": list(m.predicted_amplitude), "residual": m.residual,
                     "mesh_residual": m.mesh_residual, "sideband_residual": m.sideband_residual,
                     "coherence": m.coherence_mean, "level": int(m.level), "unit": m.unit})
-    return out
+    return sorted(out, key=lambda w: w["time"])
 
 
 def format_residuals(windows: list[dict]) -> str:
