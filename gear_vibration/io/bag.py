@@ -9,18 +9,25 @@ format of Jazzy's rosbag2 (version 8), so a killed writer leaves the .mcap but n
 metadata.yaml (``ros2 bag reindex`` rebuilds it).
 
 Header profile ``ros2``; one schema per type, named ``pkg/msg/Type``, encoding ``ros2msg``
-(the .msg text followed by its dependencies, separated as rosbag2 does); message encoding
+(the definition followed by its dependencies, separated as rosbag2 does); message encoding
 ``cdr``; channel metadata ``offered_qos_profiles`` and ``topic_type_hash``; a metadata record
 ``rosbag2`` whose ``serialized_metadata`` is the bag's metadata.yaml. The writer flushes each
 chunk to disk as it completes and at least every ``flush_interval`` seconds, so a killed
 process leaves every completed chunk readable.
+
+What ``rosbags`` provides is taken from it: the message definitions and RIHS01 hashes (its
+typesys: ROS 2 Jazzy's types, others from their .msg files) and the QoS YAML. The MCAP writer
+and its flush policy, and metadata.yaml, stay ours: rosbags' Writer makes the folder itself
+(refusing an existing empty one), names its file NAME.mcap where ``ros2 bag record`` writes
+NAME_0.mcap, writes ``ros_distro: rosbags``, has no single-file form, and its own MCAP storage
+neither flushes chunks on a timer nor takes another writer.
 """
 
 from __future__ import annotations
 
 import abc
 import contextlib
-import json
+import functools
 import math
 import os
 import re
@@ -34,30 +41,20 @@ from mcap.writer import CompressionType, Writer
 
 from ..errors import UserError
 
-SEPARATOR = "=" * 80
-PRIMITIVES = {
-    "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32",
-    "uint32", "int64", "uint64", "string", "wstring", "time", "duration",
-}
 
-# rosbag2's YAML for a reliable, volatile, keep-last publisher and for best-effort sensor data.
-_QOS = """- history: 3
-  depth: 0
-  reliability: {reliability}
-  durability: {durability}
-  deadline:
-    sec: 9223372036
-    nsec: 854775807
-  lifespan:
-    sec: 9223372036
-    nsec: 854775807
-  liveliness: 1
-  liveliness_lease_duration:
-    sec: 9223372036
-    nsec: 854775807
-  avoid_ros_namespace_conventions: false"""
-QOS_RELIABLE = _QOS.format(reliability=1, durability=2)
-QOS_BEST_EFFORT = _QOS.format(reliability=2, durability=2)
+def _qos(reliability: str) -> str:
+    """rosbag2's offered-QoS YAML (metadata version 8) of a volatile publisher of unknown
+    history and infinite deadline, lifespan and lease, as ``ros2 bag record`` stores it."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+    from rosbags.rosbag2.metadata import dump_qos_v8
+
+    infinite = QosTime(sec=9223372036, nsec=854775807)
+    return dump_qos_v8([Qos(QosHistory.UNKNOWN, 0, QosReliability[reliability], QosDurability.VOLATILE, infinite,
+                            infinite, QosLiveliness.AUTOMATIC, infinite, False)])
+
+
+QOS_RELIABLE = _qos("RELIABLE")
+QOS_BEST_EFFORT = _qos("BEST_EFFORT")
 
 
 def _share_dirs():
@@ -82,51 +79,56 @@ def _find(pkg: str, name: str, suffix: str) -> Path:
     raise FileNotFoundError(f"no definition {pkg}/msg/{name}{suffix} under AMENT_PREFIX_PATH or {_share_dirs()[-2]}")
 
 
-def message_definition(type_name: str) -> str:
-    """The ros2msg schema text of ``pkg/msg/Type``: its .msg then every dependency once."""
-    pkg, _, name = type_name.split("/")
-    text = _find(pkg, name, ".msg").read_text()
-    seen, order, todo = {f"{pkg}/{name}"}, [], [(pkg, text)]
+_TYPES_LOCK = threading.Lock()
+
+
+@functools.lru_cache(maxsize=1)
+def _typestore():
+    """rosbags' store of the ROS 2 Jazzy message types; other types (this project's
+    gear_vibration_msgs, a measured signal's) are added from their installed .msg files."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _register(store, type_name: str) -> None:
+    """Add ``pkg/msg/Type`` and the types its fields name to ``store``, each from its .msg
+    file (parsed by rosbags), unless the store knows it."""
+    from rosbags.interfaces import Nodetype
+    from rosbags.typesys import get_types_from_msg
+
+    todo = [type_name]
     while todo:
-        owner, body = todo.pop(0)
-        for dep in _dependencies(owner, body):
-            if dep not in seen:
-                seen.add(dep)
-                dpkg, dname = dep.split("/")
-                dtext = _find(dpkg, dname, ".msg").read_text()
-                order.append((dep, dtext))
-                todo.append((dpkg, dtext))
-    parts = [text.rstrip("\n") + "\n"]
-    for dep, dtext in order:
-        parts.append(f"{SEPARATOR}\nMSG: {dep}\n{dtext.rstrip(chr(10))}\n")
-    return "".join(parts)
+        name = todo.pop()
+        if name in store.fielddefs:
+            continue
+        pkg, _, msg = name.split("/")
+        types = get_types_from_msg(_find(pkg, msg, ".msg").read_text(), name)
+        store.register(types)
+        for _, fields in types.values():
+            for _, (kind, detail) in fields:
+                while kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):  # the element type
+                    (kind, detail), _ = detail
+                if kind == Nodetype.NAME:
+                    todo.append(detail)
 
 
-def _dependencies(owner_pkg: str, body: str):
-    """Complex field types of a .msg body, as ``pkg/Type``."""
-    for line in body.splitlines():
-        tokens = line.split("#", 1)[0].split()
-        if len(tokens) < 2:
-            continue
-        field_type = re.sub(r"(<=\d+)?(\[.*\])?$", "", tokens[0])
-        if field_type in PRIMITIVES:
-            continue
-        if field_type == "Header":
-            yield "std_msgs/Header"
-        elif "/" in field_type:
-            yield field_type.replace("/msg/", "/")
-        else:
-            yield f"{owner_pkg}/{field_type}"
+def _known(type_name: str):
+    store = _typestore()
+    with _TYPES_LOCK:
+        _register(store, type_name)
+    return store
+
+
+def message_definition(type_name: str) -> str:
+    """The ros2msg schema text of ``pkg/msg/Type``: its definition, then every dependency
+    once (rosbag2's layout), as rosbags generates it."""
+    return _known(type_name).generate_msgdef(type_name, ros_version=2)[0]
 
 
 def type_hash(type_name: str) -> str:
-    """RIHS01 type hash of ``pkg/msg/Type`` from its generated type description (.json)."""
-    pkg, _, name = type_name.split("/")
-    data = json.loads(_find(pkg, name, ".json").read_text())
-    for entry in data["type_hashes"]:
-        if entry["type_name"] == type_name:
-            return entry["hash_string"]
-    raise KeyError(f"no type hash for {type_name}")
+    """RIHS01 type hash of ``pkg/msg/Type`` (what rosidl generates; rosbags computes it)."""
+    return _known(type_name).hash_rihs01(type_name)
 
 
 METADATA_VERSION = 8  # rosbag2_storage::BagMetadata::version in Jazzy (0.26)
@@ -524,7 +526,7 @@ class Rosbag2BagReader(BagReader):
                     types.update(get_types_from_msg(c.msgdef.data, c.msgtype))
                 except Exception:  # a definition rosbags cannot parse: the shipped one below
                     pass
-        fallback = get_typestore(Stores.ROS2_JAZZY)
+        fallback = _typestore()
         store = get_typestore(Stores.EMPTY)
         store.register({**{k: v for k, v in fallback.fielddefs.items()}, **types})
         return store
