@@ -18,6 +18,7 @@ import numpy as np
 from ..core import layout as lay
 from ..io.bag import BagError
 from ..twin.settings import TwinSettings
+from ..twin.timeline import SPEED, TORQUE
 from ..twin.twin import Coast, Handover, build_timeline, build_twin
 from .predict import predict
 from .recording import Source, check_outputs, gear_pair, planned_in_chunks, read_recording, replay_options
