@@ -73,7 +73,7 @@ def summarize_mcap(path: Path, bins_rpm: float = 500.0) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def build_parser() -> Parser:
     params = node_parameters()
     p = Parser(prog="gear-vibration demo", description=__doc__.splitlines()[0])
     p.add_argument("--speed", type=number(0.0, params["max_speed"], low_open=True, unit="r/min"), default=5000.0,
@@ -93,6 +93,11 @@ def main(argv=None) -> int:
     m.add_argument("--fault-until", type=float, default=float("inf"), help="s")
     m.add_argument("--measured-noise", type=float, default=0.02, help="relative sensor noise")
     m.add_argument("--figure", type=Path, default=None, help="PNG of measured vs predicted order amplitudes")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     # Everything the node would refuse is refused here, before two processes are started.
     load_config().relief(args.relief)
@@ -162,19 +167,25 @@ def main(argv=None) -> int:
         windows = read_residuals(mcap, t0)
         print(format_residuals(windows))
         if args.figure and windows:
-            from .study.plots import plot_residual_orders
-
-            params = node_parameters()
-            valid = [i for i, w in enumerate(windows) if w["valid"]]
-            healthy = [i for i in valid if windows[i]["time"] < args.fault_from] or valid[:1]
-            faulty = [i for i in valid if args.fault_from + 1.0 < windows[i]["time"] < args.fault_until]
-            marks = [healthy[-1]] + ([faulty[len(faulty) // 2]] if faulty and args.fault_tooth else [])
-            shown = [windows[i] for i in valid]
-            index = {i: k for k, i in enumerate(valid)}
-            plot_residual_orders(shown, args.figure, params["residual_warn"], params["residual_error"],
-                                 marks=[index[i] for i in marks])
-            print(f"figure: {args.figure}")
+            _plot_residuals(windows, args)
     return 0 if rc == 0 else 1
+
+
+def _plot_residuals(windows: list[dict], args) -> None:
+    """Measured vs predicted order amplitudes of the valid windows, the last healthy one and
+    (with a seeded fault) one in the middle of the fault marked."""
+    from .study.plots import plot_residual_orders
+
+    params = node_parameters()
+    valid = [i for i, w in enumerate(windows) if w["valid"]]
+    healthy = [i for i in valid if windows[i]["time"] < args.fault_from] or valid[:1]
+    faulty = [i for i in valid if args.fault_from + 1.0 < windows[i]["time"] < args.fault_until]
+    marks = [healthy[-1]] + ([faulty[len(faulty) // 2]] if faulty and args.fault_tooth else [])
+    shown = [windows[i] for i in valid]
+    index = {i: k for k, i in enumerate(valid)}
+    plot_residual_orders(shown, args.figure, params["residual_warn"], params["residual_error"],
+                         marks=[index[i] for i in marks])
+    print(f"figure: {args.figure}")
 
 
 def read_residuals(mcap: Path, t0: float = 0.0) -> list[dict]:
