@@ -1,5 +1,8 @@
-"""Shared fixtures: the study's gear pair and variants of it."""
+"""Shared fixtures: the study's gear pair and variants of it; the fast tier's guard."""
 
+import multiprocessing.process
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -29,3 +32,28 @@ def linear_config(config):
         "mesh.damping_ratio": 0.0,
         "supports.damping_ratio": 0.0,
     })
+
+
+class StartsSomething(RuntimeError):
+    """A test outside the slow tier started a process, a DDS graph or a cluster."""
+
+
+@pytest.fixture(autouse=True)
+def _fast_tier_starts_nothing(request, monkeypatch):
+    """The fast tier (``-m "not slow"``) starts no process, DDS graph or Dask cluster: such a
+    test is marked ``slow``, so the working loop stays short and a loaded machine cannot turn
+    a start-up race into a failure there. A test that does so unmarked fails at once."""
+    if request.node.get_closest_marker("slow"):
+        yield
+        return
+
+    def refuse(what):
+        def refused(*args, **kwargs):
+            raise StartsSomething(f"{request.node.nodeid} starts {what}: mark it @pytest.mark.slow")
+        return refused
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", refuse("a process"))
+    monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", refuse("a process"))
+    if "rclpy" in sys.modules:
+        monkeypatch.setattr(sys.modules["rclpy"], "init", refuse("a DDS graph"))
+    yield

@@ -25,8 +25,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def graph_env(domain: int) -> dict:
     env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_LOCALHOST_ONLY="1",
-               PYTHONUNBUFFERED="1")
+    env.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy (rcl warns): the range says it
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
     return env
 
 
@@ -39,9 +39,11 @@ def new_domains(count: int) -> list[int]:
     return random.sample(range(1, 201), count)
 
 
-def start(args: list[str], domain: int, log_path) -> subprocess.Popen:
+def start(args: list[str], domain: int, log_path, env: dict | None = None) -> subprocess.Popen:
+    """``gear-vibration ARGS`` in DDS domain ``domain`` (``env``: extra variables), output to ``log_path``."""
     log = open(log_path, "w")
-    return subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], cwd=ROOT, env=graph_env(domain),
+    return subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], cwd=ROOT,
+                            env={**graph_env(domain), **(env or {})},
                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 

@@ -45,6 +45,7 @@ def test_kernel_imports_nothing_but_numba_and_math():
         assert _imports(f) <= {"numba", "math"}, (f.name, _imports(f))
 
 
+@pytest.mark.slow
 def test_twin_imports_without_ros_mcap_or_rerun():
     code = ("import gear_vibration.twin.timeline, gear_vibration.twin.twin, gear_vibration.twin.settings, sys; "
             "loaded = {m.split('.')[0] for m in sys.modules}; "

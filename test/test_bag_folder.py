@@ -99,6 +99,7 @@ def test_replay_reads_a_bag_folder_as_it_reads_the_file(tmp_path):
         assert ta == tb and list(ma.mesh_force) == list(mb.mesh_force)
 
 
+@pytest.mark.slow
 def test_an_existing_bag_folder_is_refused_in_one_line(tmp_path):
     taken = tmp_path / "taken"
     taken.mkdir()

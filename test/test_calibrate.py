@@ -127,6 +127,7 @@ def _cli(args, capsys):
     return code, err
 
 
+@pytest.mark.slow
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     good = tmp_path / "m.csv"
     pd.DataFrame({"speed_rpm": [1000.0, 2000.0], "torque_nm": [2500.0] * 2, "p2p_force_n": [3e4, 4e4]}).to_csv(good, index=False)

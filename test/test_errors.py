@@ -224,6 +224,7 @@ def _cli_all(commands, timeout=120, **kw):
                 proc.communicate()
 
 
+@pytest.mark.slow
 def test_as_processes_bad_input_exits_2_without_traceback(files, tmp_path):
     cases = [
         (["replay", str(files / "cut.mcap"), "-o", str(files / "cut.mcap")], "same file as the input"),
@@ -237,6 +238,7 @@ def test_as_processes_bad_input_exits_2_without_traceback(files, tmp_path):
         assert len(run.stderr.strip().splitlines()) == 1, run.stderr
 
 
+@pytest.mark.slow
 def test_demo_with_an_unknown_relief_fails_fast(tmp_path):
     t0 = time.monotonic()
     run = _cli(["demo", "--relief", "medium", "--out", str(tmp_path / "demo")])
@@ -278,6 +280,7 @@ def test_node_refuses_bad_parameters_in_one_line(tmp_path):
         assert len(refusal) == 1 and words in refusal[0], (arg, run.stderr[-2000:])
 
 
+@pytest.mark.slow
 def test_output_cut_off_by_head_is_no_traceback():
     """``gear-vibration modes | head -1``: the reader goes away; no BrokenPipe traceback."""
     cmd = f"{sys.executable} -m gear_vibration modes | head -c 10"

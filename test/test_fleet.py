@@ -241,6 +241,7 @@ def test_a_segment_settled_on_the_other_of_two_responses_is_replayed_from_its_pr
     assert worst < 0.005, worst
 
 
+@pytest.mark.slow
 def test_a_fleet_with_a_recording_that_gave_nothing_says_which_and_exits_3(tmp_path, capsys):
     from gear_vibration.cli import main
 

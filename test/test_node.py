@@ -15,6 +15,8 @@ from support.rerun_read import read_series
 from gear_vibration.model.gear_pair import GearPair
 from rosgraph import listener, new_domain, start, stop, wait_for_log
 
+pytestmark = pytest.mark.slow  # every test here starts a node, a rig or a listener on DDS
+
 TORQUE = 2500.0
 SPEED = 2500.0
 

@@ -47,6 +47,7 @@ def long_bag(tmp_path_factory):
                          lambda t: 1500.0, 120.0)
 
 
+@pytest.mark.slow
 def test_replay_to_a_full_disk_stops_within_5_s(long_bag, tmp_path, capsys):
     warm = write_rig_bag(tmp_path / "short.mcap", lambda t: 2000.0, lambda t: 1500.0, 0.5)
     assert main(["replay", str(warm), "-o", str(tmp_path / "warm.mcap"), "-q"]) == 0  # imports, kernel, pair
@@ -64,6 +65,7 @@ def test_replay_to_a_full_disk_stops_within_5_s(long_bag, tmp_path, capsys):
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_a_replay_leaves_a_file_the_default_reader_reads_whole(long_bag, tmp_path):
     out = tmp_path / "interrupted.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "gear_vibration", "replay", str(long_bag), "-o", str(out), "-q"],
@@ -88,6 +90,7 @@ def _node(domain, path, log, *extra):
     return start(["node", "--ros-args", "-p", f"mcap_path:={path}", *extra], domain, log)
 
 
+@pytest.mark.slow
 def test_a_second_node_on_the_same_mcap_path_refuses_and_the_first_reads_back_whole(tmp_path):
     domain = new_domain()
     mcap = tmp_path / "twin.mcap"
@@ -163,6 +166,7 @@ def test_ctrl_c_during_a_segmented_replay_finalizes_every_segment_file(long_bag,
         assert sorted(whole, key=lambda m: (m[1], m[0])) == sorted(scanned, key=lambda m: (m[1], m[0]))  # whole
 
 
+@pytest.mark.slow
 def test_an_output_on_a_read_only_file_system_is_refused_as_such(long_bag, tmp_path, capsys):
     with _tmpfs(tmp_path / "ro", "size=64k,ro") as mount:
         # root may write where the mode bits say no, but not on a read-only file system
@@ -258,6 +262,7 @@ def test_bag_recover_makes_a_killed_nodes_recording_read_whole(tmp_path):
     PathLock(mcap, "mcap_path").release()
 
 
+@pytest.mark.slow
 def test_a_replay_that_fails_leaves_nothing_under_the_final_name(long_bag, small_disk, capsys):
     """Disk full on a real file system (a 384 KiB tmpfs): exit 1, and neither the target nor
     the temporary file beside it is left behind."""
@@ -268,6 +273,7 @@ def test_a_replay_that_fails_leaves_nothing_under_the_final_name(long_bag, small
     assert sorted(p.name for p in small_disk.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_fleet_replay_whose_disk_fills_says_so_in_one_line(long_bag, small_disk):
     """On Dask a task writes in its own thread (no writer thread): the full disk still ends
     the command, with the error once (not a worker's traceback), and nothing left behind."""

@@ -23,6 +23,7 @@ def _blocks(path, topic="/gear_vibration/prediction"):
                 for _, _, m in make_reader(f).iter_messages(topics=[topic])]
 
 
+@pytest.mark.slow
 def test_replay_of_live_telemetry_equals_what_the_node_published(tmp_path):
     """The node records its inputs as it received them; replaying them gives its predictions.
 
@@ -126,6 +127,7 @@ def test_recording_defects_are_handled_and_counted(tmp_path):
     assert restarted.blocks < held.blocks - 60  # the gap is not simulated
 
 
+@pytest.mark.slow
 def test_cli_refusal_lists_topics(tmp_path):
     import subprocess
     import sys

@@ -45,6 +45,7 @@ def _runup(pair, seconds: float, log: RerunLog):
     return twin, blocks, summaries
 
 
+@pytest.mark.slow
 def test_recording_verifies_reads_back_exactly_in_about_one_chunk_per_series_per_second(tmp_path, short_pair):
     path = tmp_path / "runup.rrd"
     twin, blocks, summaries = _runup(short_pair, 8.0, RerunLog("test", path, pair=short_pair))
@@ -87,6 +88,7 @@ def test_recording_verifies_reads_back_exactly_in_about_one_chunk_per_series_per
     assert policy == [[rr.components.AggregationPolicy.MinMax.value]]
 
 
+@pytest.mark.slow
 def test_memory_stays_flat_on_a_long_recording(tmp_path):
     """Six minutes at 10 kHz (about 150 MB of samples) after a warm-up: the process grows by
     far less than the data, because nothing is kept once a second's chunks are sent."""

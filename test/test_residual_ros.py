@@ -169,6 +169,7 @@ def test_replay_refuses_a_bag_without_the_measured_topic_with_its_listing(tmp_pa
      ["measured unit 'um' is not a unit of mesh_force: allowed N, kN"]),
     (["-p", "residual_warn:=0.5", "-p", "residual_error:=0.2"], ["warn 0.5, error 0.2: allowed 0 < warn < error"]),
 ])
+@pytest.mark.slow
 def test_bad_measured_parameters_refuse_to_start_with_one_line(tmp_path, args, words):
     node = start(["node", "--ros-args", "-p", "measured_topic:=/rig/measured", *args], new_domain(),
                  tmp_path / "node.log")

@@ -12,6 +12,7 @@ from gear_vibration.model.gear_pair import GearPair, with_changes
 from gear_vibration.study.sweep import Point, run_sweep, speed_points
 
 
+@pytest.mark.slow
 def test_sweep_on_a_dask_scheduler_equals_the_local_run(config, tmp_path):
     from dask.distributed import LocalCluster
 
@@ -24,6 +25,7 @@ def test_sweep_on_a_dask_scheduler_equals_the_local_run(config, tmp_path):
     assert np.all(np.abs(local["mean_force_n"] / (2500 / GearPair.from_config(config).geometry.rb1) - 1) < 0.01)
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_from_the_cache(config, tmp_path):
     points = [Point("short", 1500.0, 2500.0), Point("short", 1600.0, 2500.0)]
     first = run_sweep(config, points, cache_dir=tmp_path, workers=1, progress=False)
@@ -42,6 +44,7 @@ def test_interrupted_sweep_resumes_from_the_cache(config, tmp_path):
     assert recomputed["p2p_force_n"] == original["p2p_force_n"]
 
 
+@pytest.mark.slow
 def test_speed_sweep_peaks_where_mesh_harmonics_meet_natural_frequencies(config):
     """Peaks of peak-to-peak force sit at k z1 n / 60 = f_i of the linearized system.
 
@@ -78,6 +81,7 @@ def test_speed_sweep_peaks_where_mesh_harmonics_meet_natural_frequencies(config)
         assert window["p2p_force_n"].max() > 1.3 * edges.max(), name
 
 
+@pytest.mark.slow
 def test_report_writes_every_figure_and_table(config, tmp_path):
     from gear_vibration.study.report import run_report
 

@@ -26,10 +26,10 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, String
 
 from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationResidual, VibrationSummary
 
@@ -147,9 +147,20 @@ class TwinNode(Node):
         self.running = True
         self.thread = threading.Thread(target=self._run, name="gear_vibration_twin", daemon=True)
         self.thread.start()
-        self.get_logger().info(
-            f"twin of {self.frame}: dt {self.pair.dt * 1e6:.3f} us, blocks of {self.twin.block_duration * 1e3:.2f} ms, "
-            f"{1 / self.twin.sample_period:.0f} samples/s; inputs {[t for t, _ in inputs]}")
+        description = (f"twin of {self.frame}: dt {self.pair.dt * 1e6:.3f} us, blocks of "
+                       f"{self.twin.block_duration * 1e3:.2f} ms, {1 / self.twin.sample_period:.0f} samples/s; "
+                       f"inputs {[t for t, _ in inputs]}")
+        self._announce_ready(description)
+        self.get_logger().info(description)
+
+    def _announce_ready(self, description: str) -> None:
+        """Latch ``~/ready`` once the twin takes inputs: its kernel is compiled (or loaded from
+        the cache) and every subscription exists. A rig (``rig --wait-for-twin``) or a launch
+        file waits for this message, not for a subscriber, so a first start loses nothing."""
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.pub_ready = self.create_publisher(String, "~/ready", latched)
+        self.pub_ready.publish(String(data=description))
 
     # -- inputs -----------------------------------------------------------------------------
     def _on_speed(self, msg: Float64) -> None:
@@ -295,7 +306,6 @@ class TwinNode(Node):
         status.message = timeline.state.value
         values = {
             "state": timeline.state.value,
-            "real_time_factor": f"{min(self.twin.real_time_factor, 1e9):.2f}",
             "simulated_time_s": f"{self.twin.simulated:.3f}",
             "overruns": str(counters.overruns),
             "skipped_s": f"{counters.skipped:.3f}",
@@ -309,6 +319,8 @@ class TwinNode(Node):
             **{f"rejected_{k}": str(v) for k, v in gate.rejected.items()},
             "published_predictions": str(self.published["prediction"]),
         }
+        if self.twin.compute_time > 0:  # no figure before the first block was computed
+            values["real_time_factor"] = f"{self.twin.real_time_factor:.2f}"
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         statuses = [status, self._recording_status()]
         if self.residual is not None:

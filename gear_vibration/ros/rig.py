@@ -27,6 +27,8 @@ import numpy as np
 from ..arguments import Parser, number
 from ..errors import UserError
 
+READY_TOPIC = "/gear_vibration/ready"  # the twin node's latched readiness announcement
+
 
 def profile_value(profile: str, t: float, start: float, speed: float, ramp: float) -> float:
     """Speed (r/min) at time t (s) of the profile."""
@@ -49,9 +51,11 @@ def build_parser() -> Parser:
                    help="messages per second per topic, Hz")
     p.add_argument("--noise", type=number(0.0, 1.0), default=0.0, help="relative Gaussian noise on both signals")
     p.add_argument("--joint-state", action="store_true", help="publish sensor_msgs/JointState on /joint_states")
-    p.add_argument("--wait-for-twin", type=number(0.0, 600.0, unit="s"), default=10.0,
-                   help="s to wait for a subscriber (the twin) before the profile starts: a run-up is not "
-                        "lost to DDS discovery (0: start at once)")
+    p.add_argument("--wait-for-twin", type=number(0.0, 3600.0, unit="s"), default=300.0,
+                   help="s to wait for the twin to announce on READY_TOPIC that it takes inputs, and to "
+                        "subscribe, before the profile starts: no sample is lost to a first start's "
+                        "compilation or to DDS discovery (0: start at once)")
+    p.add_argument("--ready-topic", default=READY_TOPIC, help="the twin's latched readiness topic")
     p.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=None,
                    help="noise seed (default 1; for the truth sensor, default: the truth file's)")
     m = p.add_argument_group("measured signal (a truth pair and a sensor)")
@@ -115,11 +119,15 @@ def main(argv=None) -> int:
         pub_torque = node.create_publisher(Float64, "/rig/torque", qos_profile_sensor_data)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    # A test rig starts its run-up once the twin listens, so that discovery costs no samples.
     listened = pub if args.joint_state else pub_speed
-    deadline = time.monotonic() + args.wait_for_twin
-    while listened.get_subscription_count() == 0 and time.monotonic() < deadline and not stop:
-        time.sleep(0.01)
+    if args.wait_for_twin > 0 and not _wait_for_twin(node, listened, args, stop):
+        node.destroy_node()
+        rclpy.try_shutdown()
+        if stop:
+            return 0
+        print(f"gear-vibration rig: no twin announced on {args.ready_topic} and subscribed within "
+              f"{args.wait_for_twin:g} s (--wait-for-twin); nothing published", file=sys.stderr)
+        return 1
     sensor = _SensorThread(node, truth, args) if truth else None
     t0 = time.monotonic()
     if sensor:
@@ -164,6 +172,29 @@ def main(argv=None) -> int:
           flush=True)
     return 0
 
+
+
+def _wait_for_twin(node, listened, args, stop) -> bool:
+    """Wait until the twin has announced that it takes inputs (its latched READY_TOPIC, sent
+    once its kernel is compiled or loaded) and until it subscribes to this rig's publisher.
+
+    A test rig starts its run-up only then: a first start's compilation (minutes on a busy
+    machine) and DDS discovery cost no samples. True when both happened before the deadline."""
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    announced = []
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    node.create_subscription(String, args.ready_topic, announced.append, latched)
+    deadline = time.monotonic() + args.wait_for_twin
+    while not stop and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        if announced and listened.get_subscription_count() > 0:
+            print(f"rig: twin ready ({announced[-1].data})", flush=True)
+            return True
+    return False
 
 
 class _SensorThread:
