@@ -8,7 +8,7 @@ from gear_vibration.config import load_config
 from gear_vibration.model.gear_pair import GearPair, with_changes
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED = ROOT.parent / "shared"
+ROSBAG2_FIXTURES = ROOT / "test" / "fixtures" / "rosbag2"  # recordings rosbag2 itself made
 
 
 @pytest.fixture(scope="session")

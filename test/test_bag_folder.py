@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import ROOT, SHARED
+from conftest import ROOT, ROSBAG2_FIXTURES
 from gear_vibration.model.gear_pair import GearPair
 from gear_vibration.ros.replay import Source, replay
 from rosgraph import new_domain, new_domains, start, stop, wait_for_log
@@ -44,7 +44,7 @@ def _check_folder(folder, messages):
     """The layout and metadata.yaml of ``ros2 bag record -s mcap -o folder`` (Jazzy)."""
     assert sorted(p.name for p in folder.iterdir()) == ["metadata.yaml", f"{folder.name}_0.mcap"]
     info = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    fixture = yaml.safe_load((SHARED / "fixtures" / "rosbag2" / "talker.metadata.yaml").read_text())
+    fixture = yaml.safe_load((ROSBAG2_FIXTURES / "talker.metadata.yaml").read_text())
     fixture = fixture["rosbag2_bagfile_information"]
     # rosbag2's keys (the fixture is version 4) plus those versions 5-8 added
     assert set(info) == set(fixture) | {"files", "custom_data", "ros_distro"}

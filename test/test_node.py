@@ -131,10 +131,10 @@ def test_mcap_has_rosbag2_structure_and_what_was_published(steady_run):
 
 
 def steady_run_fixture_structure():
-    """What rosbag2 itself writes (../shared/fixtures/rosbag2/only_topics.mcap)."""
-    from conftest import SHARED
+    """What rosbag2 itself writes (test/fixtures/rosbag2/only_topics.mcap)."""
+    from conftest import ROSBAG2_FIXTURES
 
-    with open(SHARED / "fixtures" / "rosbag2" / "only_topics.mcap", "rb") as f:
+    with open(ROSBAG2_FIXTURES / "only_topics.mcap", "rb") as f:
         reader = make_reader(f)
         keys = {frozenset(ch.metadata) for ch in reader.get_summary().channels.values()}
         assert {m.name for m in reader.iter_metadata()} == {"rosbag2"}

@@ -7,7 +7,7 @@ from mcap.reader import make_reader
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64
 
-from conftest import SHARED
+from conftest import ROSBAG2_FIXTURES
 from gear_vibration.io.bag import QOS_BEST_EFFORT, BagError, Rosbag2McapWriter
 from support.rerun_read import read_series
 from gear_vibration.ros.replay import Source, replay
@@ -61,13 +61,13 @@ def test_fixture_bags_are_read_and_refused_with_their_topics(tmp_path):
     for name, topic in (("talker.mcap", "/topic  [std_msgs/msg/String]  10 messages"),
                         ("only_topics.mcap", "/events/write_split  [rosbag2_interfaces/msg/WriteSplitEvent]")):
         with pytest.raises(BagError) as err:
-            replay(SHARED / "fixtures" / "rosbag2" / name, tmp_path / "o.mcap", speed=Source.parse("/rig/speed"),
+            replay(ROSBAG2_FIXTURES / name, tmp_path / "o.mcap", speed=Source.parse("/rig/speed"),
                    torque=Source.parse("/rig/torque"), progress=False)
         msg = str(err.value)
         assert "has no topic /rig/speed, /rig/torque" in msg and topic in msg, msg
     # a topic that is there, but whose field is not a number
     with pytest.raises(BagError, match="'data' is str, not a number"):
-        replay(SHARED / "fixtures" / "rosbag2" / "talker.mcap", tmp_path / "o.mcap", speed=Source.parse("/topic"),
+        replay(ROSBAG2_FIXTURES / "talker.mcap", tmp_path / "o.mcap", speed=Source.parse("/topic"),
                torque=Source.parse("/topic"), progress=False)
 
 
@@ -132,7 +132,7 @@ def test_cli_refusal_lists_topics(tmp_path):
 
     from rosgraph import ROOT
 
-    run = subprocess.run([sys.executable, "-m", "gear_vibration", "replay", str(SHARED / "fixtures" / "rosbag2" / "talker.mcap"),
+    run = subprocess.run([sys.executable, "-m", "gear_vibration", "replay", str(ROSBAG2_FIXTURES / "talker.mcap"),
                           "-o", str(tmp_path / "o.mcap"), "-q"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 2
     assert "/rosout  [rcl_interfaces/msg/Log]" in run.stderr
