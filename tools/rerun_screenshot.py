@@ -6,7 +6,7 @@ Without REC.rrd it first records a run-up of the study pair (1000 -> 4500 r/min 
 over 10 s, the twin offline, as the replay would) into a temporary .rrd. Then it serves the
 recording over HTTP to the web viewer that ``rerun --serve-web`` hosts, opens it in Debian's chromium (SwiftShader) via
 puppeteer-core (npm, installed into a scratch folder on first use; it downloads no browser),
-waits for the data to stream in and saves the PNG (../shared/ROS_ENV.md has the recipe).
+waits for the data to stream in and saves the PNG (docs/rerun.md has the recipe).
 Needs: ``apt-get install chromium``, node and npm.
 """
 

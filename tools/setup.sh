@@ -14,7 +14,7 @@ fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
 echo "environment ready: $ROOT/.venv"
 
-# ROS 2 messages (msg/, package gear_vibration_msgs), built by colcon (../shared/ROS_ENV.md).
+# ROS 2 messages (msg/, package gear_vibration_msgs), built by colcon (docs/install.md).
 # Everything stays inside this checkout: the PyPI wheels' CMake exports name their build
 # image's interpreter (/opt/python/cp311-cp311/...), and msg/CMakeLists.txt points those
 # paths at the interpreter given here, so no machine-wide link is made or read.
@@ -31,3 +31,7 @@ if [ ! -f "$stamp" ] || [ -n "$(find msg -newer "$stamp" 2>/dev/null)" ]; then
   touch "$stamp"
 fi
 echo "messages built: $ROOT/install"
+
+# The compiled kernel, into numba's cache beside the sources: a first start of the node then
+# loads it instead of compiling it (the node waits for it either way before it takes inputs).
+tools/run python -m gear_vibration.twin.precompile
