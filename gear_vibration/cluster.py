@@ -16,6 +16,7 @@ takes the same options and connects through :func:`dask_client`:
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import threading
@@ -60,10 +61,22 @@ class ClusterOptions:
         return security
 
 
+def _quiet_dask() -> None:
+    """Keep Dask's own log lines off the user's terminal; the command reports what matters.
+
+    A worker slow to stop on a busy machine ("Worker process still alive after 4.0 seconds,
+    killing"), a task's "Compute Failed" with its traceback (the client raises the task's own
+    refusal in one line), a closing nanny: all are expected events. Errors still show. Worker
+    processes read the level from the environment when they import distributed."""
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+
+
 @contextmanager
 def dask_client(options: ClusterOptions | None = None):
     """A connected ``distributed.Client`` for the duration of the block; a local cluster is
     started and stopped with it."""
+    _quiet_dask()
     from distributed import Client, LocalCluster
 
     options = options or ClusterOptions()

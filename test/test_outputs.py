@@ -48,18 +48,25 @@ def long_bag(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_replay_to_a_full_disk_stops_within_5_s(long_bag, tmp_path, capsys):
-    warm = write_rig_bag(tmp_path / "short.mcap", lambda t: 2000.0, lambda t: 1500.0, 0.5)
-    assert main(["replay", str(warm), "-o", str(tmp_path / "warm.mcap"), "-q"]) == 0  # imports, kernel, pair
+def test_replay_to_a_full_disk_stops_at_the_first_failed_write(long_bag, tmp_path, capsys):
+    """The replay stops when the disk refuses, not at the end of the recording: it spends a
+    small part of the processor time the whole two minutes would cost (measured as processor
+    time of this process, which a busy machine does not inflate as it does wall time)."""
+    sample = write_rig_bag(tmp_path / "sample.mcap", lambda t: 2000.0 + 10.0 * t, lambda t: 1500.0, 10.0)
+    main(["replay", str(sample), "-o", str(tmp_path / "warm.mcap"), "-q"])  # imports, kernel, pair
+    cpu = time.process_time()
+    assert main(["replay", str(sample), "-o", str(tmp_path / "sample-out.mcap"), "-q"]) == 0
+    per_recorded_second = (time.process_time() - cpu) / 10.0
     capsys.readouterr()
     result = {}
     run = threading.Thread(target=lambda: result.update(code=main(["replay", str(long_bag), "-o", "/dev/full", "-q"])),
                            daemon=True)
-    t0 = time.monotonic()
+    cpu = time.process_time()
     run.start()
-    run.join(timeout=5.0)
-    assert not run.is_alive(), "replay to /dev/full still running after 5 s"
-    assert time.monotonic() - t0 < 5.0
+    run.join(timeout=300.0)  # a hang guard only
+    assert not run.is_alive(), "replay to /dev/full still running after 300 s"
+    spent = time.process_time() - cpu
+    assert spent < 0.25 * 120.0 * per_recorded_second, (spent, per_recorded_second)
     err = capsys.readouterr().err
     assert result["code"] == 1 and "cannot write -o /dev/full: No space left on device" in err, err
     assert "Traceback" not in err

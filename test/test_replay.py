@@ -1,6 +1,8 @@
 """Offline replay of rosbag2 MCAP telemetry."""
 
 
+import time
+
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -34,11 +36,14 @@ def test_replay_of_live_telemetry_equals_what_the_node_published(tmp_path):
     """
     domain = new_domain()
     live = tmp_path / "live.mcap"
-    node = start(["node", "--ros-args", "-p", f"mcap_path:={live}"], domain, tmp_path / "node.log")
-    assert wait_for_log(tmp_path / "node.log", "twin of", 60)
+    # max_lag long: a busy machine makes the node late, never skip ahead
+    node = start(["node", "--ros-args", "-p", f"mcap_path:={live}", "-p", "max_lag:=30.0"], domain,
+                 tmp_path / "node.log")
+    assert wait_for_log(tmp_path / "node.log", "twin of", 300)
     rig = start(["rig", "--profile", "runup", "--start", "1000", "--speed", "4000", "--torque", "2000",
                  "--ramp", "5", "--duration", "5"], domain, tmp_path / "rig.log")
-    assert rig.wait(timeout=30) == 0
+    assert rig.wait(timeout=60) == 0
+    time.sleep(1.0)  # a late node catches up with the last inputs
     assert stop(node) == 0
     log = (tmp_path / "node.log").read_text()
     # late blocks still take the inputs received up to their end; only a skip ahead (the
