@@ -28,7 +28,7 @@ TARGET_S = 600.0
 POINTS = [(s, 2500.0) for s in (800.0, 1300.0, 1800.0, 2300.0, 2800.0, 3300.0, 3800.0, 4500.0)] + \
          [(2500.0, t) for t in (500.0, 1200.0, 3500.0, 5000.0)]
 COLUMNS = ["p2p_force_n", "dte_rms_m", "order1_n", "order2_n", "order3_n"]
-FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "mesh.damping_ratio=0.02:0.15"]
+FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "mesh.zeta_m=0.02:0.15"]
 
 
 def main() -> None:
@@ -39,7 +39,7 @@ def main() -> None:
     raw = yaml.safe_load(DEFAULT_CONFIG.read_text())
     truth = with_changes(cfg, {"gear_pair.face_width": cfg.gear_pair.face_width * 1.4,
                                "supports.bearing_stiffness": tuple(3 * k for k in cfg.supports.bearing_stiffness),
-                               "mesh.damping_ratio": cfg.mesh.damping_ratio * 0.6})
+                               "mesh.zeta_m": cfg.mesh.zeta_m * 0.6})
     cache = Path(tempfile.mkdtemp(prefix="bench_calibrate_"))
     with PointRunner(workers=args.workers) as runner:  # the rig: no cache, not timed
         rows = pd.DataFrame(runner.run([(config_json(truth), Point("none", s, t)) for s, t in POINTS]))
@@ -62,7 +62,7 @@ def main() -> None:
           f"{it['njev']} Jacobian evaluations; {e['computed'] / elapsed:.2f} points/s")
     print(f"target under {TARGET_S:.0f} s: {'met' if elapsed < TARGET_S else 'NOT met'} "
           f"({elapsed / TARGET_S:.2f} of the budget)")
-    truths = [cfg.gear_pair.face_width * 1.4, cfg.supports.bearing_stiffness[0] * 3, cfg.mesh.damping_ratio * 0.6]
+    truths = [cfg.gear_pair.face_width * 1.4, cfg.supports.bearing_stiffness[0] * 3, cfg.mesh.zeta_m * 0.6]
     for row, true in zip(result.parameter_table(), truths):
         p = next(p for p in params if p.name == row["parameter"])
         print(f"  {row['parameter']}: {row['estimate']:.5g} {row['unit']} (true {p.display(true):.5g}), "

@@ -32,15 +32,15 @@ supports:
   damping_ratio: 0.02                                # zeta on each support mode
 
 mesh:
-  # Mesh damping (MODEL.md §7.2, README "Mesh damping"), two forms:
-  #   constant: c_m = 2 zeta_m sqrt(kbar m_e), m_e = 1/(rb1^2/Iz1 + rb2^2/Iz2) (2.68 kg here),
-  #             kbar the mean mesh stiffness at the operating load (the input torque),
-  #             constant over the mesh cycle: the torsional mesh mode gets the ratio zeta_m.
-  #   study:    c = xi sqrt(k~ m1 m2 / (m1 + m2)) with the instantaneous k~, as the study
-  #             prints it (no factor 2, lateral masses: the torsional mesh mode gets ~0.6 xi,
-  #             and c jumps at every tooth engagement). Select it to reproduce the study.
-  damping_ratio: 0.07        # zeta_m (constant form) or xi (study form), typical 0.03-0.1
-  damping_form: constant     # constant | study
+  # Mesh damping (MODEL.md §7.2, README "Mesh damping"): give one of the two keys, which
+  # selects its form.
+  #   zeta_m: constant form, c_m = 2 zeta_m sqrt(kbar m_e), m_e = 1/(rb1^2/Iz1 + rb2^2/Iz2)
+  #           (2.68 kg here), kbar the mean mesh stiffness at the operating load (the input
+  #           torque), constant over the mesh cycle: the torsional mesh mode gets the ratio zeta_m.
+  #   xi:     the study's form, c = xi sqrt(k~ m1 m2 / (m1 + m2)) with the instantaneous k~, as
+  #           the study prints it (no factor 2, lateral masses: the torsional mesh mode gets
+  #           ~0.6 xi, and c jumps at every tooth engagement). Give it to reproduce the study.
+  zeta_m: 0.07               # damping ratio of the torsional mesh mode, typical 0.03-0.1
   gyroscopic: standard       # standard | study | none (see README, model section)
 
 # Linear tip relief, the same on both gears: length along the line of action from each

@@ -53,6 +53,14 @@ def _pair(args):
     return GearPair.from_config(load_config(args.config), args.relief)
 
 
+def _checked_config(path):
+    """The configuration at ``path`` with its design rules checked (model.design), so that a
+    sweep refuses an impossible pair here, not in its first worker."""
+    from .model.design import check_design
+
+    return check_design(load_config(path))
+
+
 def _output(path: Path, what: str, args=None) -> Path:
     """An output path that can be written and is not the config file (UserError otherwise)."""
     from .io.paths import check_distinct, check_writable
@@ -127,7 +135,7 @@ def cmd_stiffness(args) -> int:
 def cmd_sweep(args) -> int:
     from .study.sweep import run_sweep, speed_points, torque_points
 
-    cfg = load_config(args.config)
+    cfg = _checked_config(args.config)
     reliefs = args.reliefs or list(cfg.reliefs)
     for r in reliefs:
         cfg.relief(r)  # a clear error for an unknown design
@@ -172,7 +180,7 @@ def cmd_sweep(args) -> int:
 def cmd_report(args) -> int:
     from .study.report import run_report
 
-    cfg = load_config(args.config)
+    cfg = _checked_config(args.config)
     _output_folder(args.output, "-o")
     findings = run_report(cfg, args.output, speed_step=args.speed_step, torque_step=args.torque_step,
                           cluster=cluster_options(args))

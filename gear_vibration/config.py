@@ -38,6 +38,9 @@ class ConfigError(UserError):
     """A configuration that cannot be used; the message names every bad field."""
 
 
+INVALID = "invalid gear pair configuration: "  # how every ConfigError about a field begins
+
+
 class YamlLoader(yaml.SafeLoader):
     """PyYAML's safe loader, made stricter and less surprising for hand-written files.
 
@@ -153,7 +156,12 @@ class _Strict(BaseModel):
 
 
 class GearPairConfig(_Strict):
-    """Geometry, material and inertia of the pair; SI units throughout (see the YAML)."""
+    """Geometry, material and inertia of the pair; SI units throughout (see the YAML).
+
+    Each field is checked on its own here; whether the teeth mesh as the model assumes
+    (contact ratio, undercut, interference, reliefs on the path of contact) is checked by
+    ``model.design`` when a gear pair is built from the configuration.
+    """
 
     teeth: tuple[Annotated[int, Field(ge=12, le=400)], Annotated[int, Field(ge=12, le=400)]]
     module: Annotated[Length, Field(gt=0.0, le=0.1)]
@@ -174,35 +182,6 @@ class GearPairConfig(_Strict):
     eccentricity_phase: _pair(Angle, ge=-2 * math.pi, le=2 * math.pi)
     load_lever: Annotated[Length, Field(ge=-0.5, le=0.5)]
 
-    @model_validator(mode="after")
-    def _contact_ratio(self):
-        # Imported here: geometry depends on this module's types only through plain floats.
-        from .model.geometry import GearGeometry
-
-        geo = GearGeometry.from_config(self)
-        if not 1.0 < geo.contact_ratio < 2.0:
-            raise ValueError(
-                f"transverse contact ratio {geo.contact_ratio:.3f} is outside (1, 2): the mesh "
-                "model handles one or two tooth pairs in contact"
-            )
-        # Undercut: a rack-generated standard gear with fewer than 2 h_a / sin^2(alpha) teeth
-        # has its root cut away below the base circle.
-        z_min = 2.0 * self.addendum_coefficient / math.sin(self.pressure_angle) ** 2
-        for i, z in enumerate(self.teeth):
-            if z < z_min:
-                raise ValueError(
-                    f"gear {i + 1} with {z} teeth is undercut: a standard gear with addendum coefficient "
-                    f"{self.addendum_coefficient:g} at {math.degrees(self.pressure_angle):.1f} deg needs at "
-                    f"least {math.ceil(z_min)} teeth")
-        # Interference: contact must lie between the tangency points T1 and T2 of the line of
-        # action, i.e. on the involutes, not inside a base circle.
-        if geo.start_of_action <= 0.0 or geo.end_of_action >= geo.line_of_action:
-            raise ValueError(
-                f"the teeth interfere: the path of contact ({geo.start_of_action * 1e3:.2f} .. "
-                f"{geo.end_of_action * 1e3:.2f} mm from T1) leaves the line of action between the base "
-                f"circles (0 .. {geo.line_of_action * 1e3:.2f} mm)")
-        return self
-
 
 class SupportConfig(_Strict):
     bearing_stiffness: _pair(LinearStiffness, gt=0.0, le=1e12)
@@ -210,10 +189,43 @@ class SupportConfig(_Strict):
     damping_ratio: Annotated[float, Field(ge=0.0, le=0.5)]
 
 
+DampingRatio = Annotated[float, Field(ge=0.0, le=0.5)]
+
+
 class MeshConfig(_Strict):
-    damping_ratio: Annotated[float, Field(ge=0.0, le=0.5)]
-    damping_form: Literal["constant", "study"] = "constant"
+    """Mesh damping in one of two forms, chosen by the key given (MODEL.md §7.2):
+
+    * ``zeta_m``: constant form, c_m = 2 zeta_m sqrt(kbar m_e); the torsional mesh mode's
+      damping ratio is zeta_m;
+    * ``xi``: the study's form, c = xi sqrt(k~ m1 m2 / (m1 + m2)) with the instantaneous k~.
+    """
+
+    zeta_m: DampingRatio | None = None
+    xi: DampingRatio | None = None
     gyroscopic: Literal["standard", "study", "none"] = "standard"
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_old_damping_keys(cls, data):
+        old = [key for key in ("damping_ratio", "damping_form") if isinstance(data, dict) and key in data]
+        if old:
+            raise ValueError(
+                f"{' and '.join('mesh.' + key for key in old)} no longer exist: give mesh.zeta_m (constant form, "
+                "c_m = 2 zeta_m sqrt(kbar m_e)) or mesh.xi (the study's form, c = xi sqrt(k~ m1 m2/(m1+m2)))")
+        return data
+
+    @model_validator(mode="after")
+    def _one_damping_form(self):
+        if (self.zeta_m is None) == (self.xi is None):
+            given = "both" if self.zeta_m is not None else "neither"
+            raise ValueError(f"{given} of mesh.zeta_m (constant damping form) and mesh.xi (the study's form) "
+                             "given: give exactly one")
+        return self
+
+    @property
+    def damping_form(self) -> str:
+        """The form selected: "constant" (zeta_m given) or "study" (xi given)."""
+        return "constant" if self.zeta_m is not None else "study"
 
 
 class ReliefConfig(_Strict):
@@ -251,18 +263,6 @@ class StudyConfig(_Strict):
             raise ValueError("at least one relief design is required")
         return value
 
-    @model_validator(mode="after")
-    def _reliefs_fit_the_path_of_contact(self):
-        from .model.geometry import GearGeometry
-
-        contact = GearGeometry.from_config(self.gear_pair).contact_length
-        for name, r in self.reliefs.items():
-            if r.length >= contact:
-                raise ValueError(
-                    f"reliefs.{name}.length = {r.length * 1e3:g} mm is not shorter than the path of contact "
-                    f"({contact * 1e3:.3f} mm): the relief would take the whole flank out of contact")
-        return self
-
     def relief(self, name: str) -> ReliefConfig:
         try:
             return self.reliefs[name]
@@ -286,7 +286,7 @@ def _describe(error: ValidationError) -> str:
         else:
             part = f"{field} = {value!r}: {msg}"
         parts.append(part + (f" (allowed: {allowed}, SI units)" if allowed else ""))
-    return "invalid gear pair configuration: " + "; ".join(parts)
+    return INVALID + "; ".join(parts)
 
 
 def parse_config(data: dict) -> StudyConfig:

@@ -26,6 +26,6 @@ def linear_config(config):
     """The study pair without eccentricity or damping: a conservative system."""
     return with_changes(config, {
         "gear_pair.eccentricity": (0.0, 0.0),
-        "mesh.damping_ratio": 0.0,
+        "mesh.zeta_m": 0.0,
         "supports.damping_ratio": 0.0,
     })

@@ -28,8 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 RAW = yaml.safe_load(DEFAULT_CONFIG.read_text())
 
 # The rig: the default pair with a wider face, stiffer bearings and less mesh damping.
-TRUTH = {"gear_pair.face_width": 1.4, "supports.bearing_stiffness": 3.0, "mesh.damping_ratio": 0.6}
-FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "mesh.damping_ratio=0.02:0.15",
+TRUTH = {"gear_pair.face_width": 1.4, "supports.bearing_stiffness": 3.0, "mesh.zeta_m": 0.6}
+FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "mesh.zeta_m=0.02:0.15",
         "gear_pair.backlash=0.1:0.4"]
 # A speed line through the resonances at 2500 N m and a torque line at 2500 r/min.
 OPERATING_POINTS = [(s, 2500.0) for s in (800.0, 1300.0, 1800.0, 2300.0, 2800.0, 3300.0, 3800.0, 4500.0)] + \
@@ -96,7 +96,7 @@ def test_fit_paths_take_bounds_in_the_config_files_units(config):
     assert both == (2e9, 2e9) and second == (1e9, 2e9)
     mass = cal.parse_fit("gear_pair.mass=5:15", config, RAW)  # unequal pair: gear 2 keeps its ratio
     assert cal.apply_values(config, [mass], [13.0]).gear_pair.mass == pytest.approx((13.0, 13.0 * 10.2 / 6.5))
-    xi = cal.parse_fit("mesh.damping_ratio=0.02:0.2", config, RAW)  # bare number in the file: SI
+    xi = cal.parse_fit("mesh.zeta_m=0.02:0.2", config, RAW)  # bare number in the file: SI
     assert (xi.unit, xi.log, xi.scaled(0.07)) == ("", True, pytest.approx(math.log(0.07)))
     ecc = cal.parse_fit("gear_pair.center_distance_deviation=-0.05:0.05", config, RAW)  # crosses 0: linear
     assert not ecc.log and ecc.unscaled(ecc.scaled(1e-5)) == pytest.approx(1e-5)
@@ -135,7 +135,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         "gear_pair.face_widht": [good, "--fit", "gear_pair.face_widht=20:40"],
         "LO < HI": [good, "--fit", "gear_pair.face_width=40:20"],
         "is int": [good, "--fit", "gear_pair.teeth=30:40"],
-        "not a valid configuration": [good, "--fit", "mesh.damping_ratio=0.1:0.9"],
+        "not a valid configuration": [good, "--fit", "mesh.zeta_m=0.1:0.9"],
         "cannot be read": [tmp_path / "bad.parquet", "--fit", fit],
         "no such file": [tmp_path / "nothing.csv", "--fit", fit],
         "missing column torque_nm": [tmp_path / "short.csv", "--fit", fit],
@@ -365,7 +365,7 @@ def test_recovery_from_a_recording(config, synthetic, runner, tmp_path, capsys):
 
 
 # -- Dask and the cache -------------------------------------------------------------------
-SMALL_FITS = ["gear_pair.face_width=18:40", "mesh.damping_ratio=0.02:0.15"]
+SMALL_FITS = ["gear_pair.face_width=18:40", "mesh.zeta_m=0.02:0.15"]
 SMALL_POINTS = [(1800.0, 2500.0), (2800.0, 2500.0), (2500.0, 1200.0), (2500.0, 5000.0)]
 
 

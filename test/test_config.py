@@ -1,4 +1,5 @@
-"""Configuration: the study's defaults load, bad values are refused by name."""
+"""Configuration: the study's defaults load, bad values are refused by name; a pair that
+cannot mesh is refused, by its design rules, when a gear pair is built from it."""
 
 import math
 
@@ -6,7 +7,7 @@ import pytest
 import yaml
 
 from gear_vibration.config import DEFAULT_CONFIG, ConfigError, load_config, parse_config
-from gear_vibration.model.gear_pair import GearPair
+from gear_vibration.model.gear_pair import GearPair, with_changes
 
 
 def _raw():
@@ -60,8 +61,8 @@ def test_contact_ratio_outside_one_to_two_is_refused():
     raw = _raw()
     raw["gear_pair"]["addendum_coefficient"] = 0.6
     raw["gear_pair"]["teeth"] = [12, 13]
-    with pytest.raises(ConfigError, match="contact ratio"):
-        parse_config(raw)
+    with pytest.raises(ConfigError, match="gear_pair: transverse contact ratio .* is outside"):
+        GearPair.from_config(parse_config(raw))
 
 
 def test_relief_needs_length_and_amount_together():
@@ -120,9 +121,9 @@ def test_a_relief_longer_than_the_path_of_contact_is_refused(config):
     contact = GearGeometry.from_config(config.gear_pair).contact_length  # about 29 mm
     raw["reliefs"]["deep"] = {"length": f"{contact * 1e3 + 0.5} mm", "amount": "0.02 mm"}
     with pytest.raises(ConfigError, match=r"reliefs.deep.length = .* not shorter than the path of contact"):
-        parse_config(raw)
+        GearPair.from_config(parse_config(raw), "deep")
     raw["reliefs"]["deep"]["length"] = f"{contact * 1e3 - 0.5} mm"  # just inside: accepted
-    parse_config(raw)
+    GearPair.from_config(parse_config(raw), "deep")
 
 
 def test_undercut_teeth_are_refused_with_the_minimum():
@@ -130,6 +131,51 @@ def test_undercut_teeth_are_refused_with_the_minimum():
     raw = _raw()
     raw["gear_pair"]["teeth"] = [17, 45]
     with pytest.raises(ConfigError, match="gear 1 with 17 teeth is undercut.*at least 18 teeth"):
-        parse_config(raw)
+        GearPair.from_config(parse_config(raw))
     raw["gear_pair"]["teeth"] = [18, 45]
-    parse_config(raw)
+    GearPair.from_config(parse_config(raw))
+
+
+def test_design_rules_hold_for_every_changed_copy(config):
+    """with_changes re-checks the design rules, not only the fields: a relief made longer
+    than the path of contact is refused there, not later in a worker."""
+    with pytest.raises(ConfigError, match=r"reliefs.long.length = 40 mm is not shorter than the path of contact"):
+        with_changes(config, {"reliefs.long.length": 0.040})
+
+
+# -- mesh damping: one key per form ------------------------------------------------------------
+def test_each_damping_key_selects_its_form(config):
+    assert config.mesh.zeta_m == 0.07 and config.mesh.xi is None and config.mesh.damping_form == "constant"
+    study = with_changes(config, {"mesh.zeta_m": None, "mesh.xi": 0.05})
+    assert study.mesh.damping_form == "study" and study.mesh.xi == 0.05
+
+
+@pytest.mark.parametrize("old", [{"damping_ratio": 0.07}, {"damping_form": "study"},
+                                 {"damping_ratio": 0.07, "damping_form": "constant"}])
+def test_the_former_damping_keys_are_refused_with_the_new_ones_named(old):
+    raw = _raw()
+    raw["mesh"].update(old)
+    with pytest.raises(ConfigError) as err:
+        parse_config(raw)
+    msg = str(err.value)
+    assert "\n" not in msg and "no longer exist" in msg, msg
+    assert all(f"mesh.{key}" in msg for key in old), msg
+    assert "mesh.zeta_m (constant form" in msg and "mesh.xi (the study's form" in msg, msg
+
+
+@pytest.mark.parametrize("zeta_m, xi, words", [(0.07, 0.07, "both of"), (None, None, "neither of")])
+def test_exactly_one_damping_form_is_given(zeta_m, xi, words):
+    raw = _raw()
+    raw["mesh"].pop("zeta_m")
+    raw["mesh"].update({key: v for key, v in (("zeta_m", zeta_m), ("xi", xi)) if v is not None})
+    with pytest.raises(ConfigError, match=f"{words} mesh.zeta_m .* and mesh.xi .* given: give exactly one"):
+        parse_config(raw)
+
+
+def test_damping_ratio_range_is_checked_for_either_key():
+    for key in ("zeta_m", "xi"):
+        raw = _raw()
+        raw["mesh"].pop("zeta_m")
+        raw["mesh"][key] = 0.8
+        with pytest.raises(ConfigError, match=f"mesh.{key} = 0.8: .*less than or equal to 0.5"):
+            parse_config(raw)

@@ -57,7 +57,7 @@ def test_flanks_only_push(config, relief):
 def test_constant_mesh_damping_gives_the_torsional_mesh_mode_its_ratio(rigid_config):
     """Rigid bearings, tau = 0: the mesh mode is the pure torsional one, sqrt(kbar/m_e)/2pi,
     and its damping ratio from the damped eigenvalues is zeta_m (within 2 %)."""
-    zeta_m = rigid_config.mesh.damping_ratio
+    zeta_m = rigid_config.mesh.zeta_m
     for relief in ("none", "long"):
         pair = GearPair.from_config(rigid_config, relief)
         modes = modal_analysis(pair, torque=TORQUE)
@@ -68,7 +68,7 @@ def test_constant_mesh_damping_gives_the_torsional_mesh_mode_its_ratio(rigid_con
                                                      rel=0.01)
         assert modes.damping_ratios[i] == pytest.approx(zeta_m, rel=0.02)
     # the study's form gives that mode only ~0.6 xi (MODEL.md §7.2): no factor 2, lateral masses
-    study = GearPair.from_config(with_changes(rigid_config, {"mesh.damping_form": "study"}), "none")
+    study = GearPair.from_config(with_changes(rigid_config, {"mesh.zeta_m": None, "mesh.xi": zeta_m}), "none")
     modes = modal_analysis(study, torque=TORQUE)
     m1, m2 = rigid_config.gear_pair.mass
     expected = 0.5 * math.sqrt(m1 * m2 / (m1 + m2) / study.mesh_equivalent_mass)
@@ -108,7 +108,7 @@ def test_study_damping_form_reproduces_the_first_implementations_figures(config)
     """With the study's damping and the first implementation's cantilever (no root segment),
     the figures of before the corrections come back: at this point no flank pulls and no
     back flank touches, and the theta_y term's move into b~ is the same on the drive flank."""
-    cfg = with_changes(config, {"mesh.damping_form": "study", "gear_pair.eccentricity": (0.0, 0.0)})
+    cfg = with_changes(config, {"mesh.zeta_m": None, "mesh.xi": 0.07, "gear_pair.eccentricity": (0.0, 0.0)})
     pair = GearPair.from_config(cfg, "long")
     old_table = tabulate_pair_stiffness(pair.geometry, cfg.gear_pair, cfg.solver.stiffness_table_points,
                                         root_segment=False)
@@ -119,7 +119,7 @@ def test_study_damping_form_reproduces_the_first_implementations_figures(config)
     assert r.summary["p2p_force"] == pytest.approx(BEFORE_NO_ECC["p2p_force"], rel=2e-3)
     assert r.summary["dte_rms"] == pytest.approx(BEFORE_NO_ECC["dte_rms"], rel=2e-3)
     # and the default (constant) form does change them: it is not the same model
-    new = simulate(GearPair.from_config(with_changes(cfg, {"mesh.damping_form": "constant"}), "long"),
+    new = simulate(GearPair.from_config(with_changes(cfg, {"mesh.xi": None, "mesh.zeta_m": 0.07}), "long"),
                    2500 * RPM, TORQUE)
     assert abs(new.summary["p2p_force"] / BEFORE_NO_ECC["p2p_force"] - 1) > 0.02
 

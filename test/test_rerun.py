@@ -11,7 +11,7 @@ import pytest
 import rerun as rr
 
 from gear_vibration.core import layout as lay
-from gear_vibration.io.rerun_log import RerunLog, contact_pairs, tooth_outline
+from gear_vibration.io.rerun_log import RerunLog
 from gear_vibration.model.gear_pair import GearPair
 from gear_vibration.twin.twin import Block, OnlineTwin
 from rosgraph import new_domain, start, stop, wait_for_log
@@ -111,73 +111,6 @@ def test_memory_stays_flat_on_a_long_recording(tmp_path):
     data = 360.0 * 1e4 * 4 * 16  # samples x (value + stamp) bytes, four 10 kHz series
     assert grown < 0.15 * data, f"grew {grown / 1e6:.0f} MB while logging {data / 1e6:.0f} MB"
     assert verify(tmp_path / "long.rrd").returncode == 0
-
-
-def test_contact_pairs_lie_on_both_gears_flanks_and_match_the_contact_ratio(short_pair):
-    """The drawn pairs are where the drawn teeth touch, and two pairs are in contact for the
-    fraction epsilon - 1 of each mesh period (the path of contact over the base pitch)."""
-    g = short_pair.geometry
-    a = g.pressure_angle
-    u = np.array([math.sin(a), math.cos(a)])
-    t1 = g.rb1 * np.array([math.cos(a), -math.sin(a)])
-    o2 = np.array([g.nominal_center_distance, 0.0])
-    pinion = tooth_outline(g.z1, g.rb1, g.ra1, g.rf1, a, -a + g.roll_start, samples=600)
-    wheel = tooth_outline(g.z2, g.rb2, g.ra2, g.rf2, a, math.pi - a + g.roll2_from_roll1(g.roll_start), samples=600)
-
-    def rotate(xy, angle):
-        c, s = math.cos(angle), math.sin(angle)
-        return xy @ np.array([[c, s], [-s, c]])
-
-    def distance(points, curve):
-        """Distance of each point from the polyline ``curve`` (its segments, not its vertices)."""
-        a, b = curve[:-1][None], curve[1:][None]
-        p = points[:, None, :]
-        ab = b - a
-        w = np.clip(np.sum((p - a) * ab, axis=2) / np.maximum(np.sum(ab * ab, axis=2), 1e-30), 0.0, 1.0)
-        return np.min(np.linalg.norm(p - (a + w[..., None] * ab), axis=2), axis=1)
-
-    pitch = short_pair.params[lay.PITCH1]
-    angles = np.linspace(0.0, 3 * pitch, 90, endpoint=False) + 0.1234
-    pairs = []
-    for angle in angles:
-        positions, shares = contact_pairs(short_pair, angle, 31e3)
-        pairs.append(len(positions))
-        assert g.start_of_action - 1e-12 <= positions.min() and positions.max() <= g.end_of_action + 1e-12
-        points = t1 + positions[:, None] * u
-        # on gear 1's turned flanks and on gear 2's, turned the other way by the ratio
-        # (tolerance: chords of about 60 um on flanks of some 30 mm curvature radius sag < 0.01 um)
-        assert distance(points, rotate(pinion, angle)).max() < 2e-7
-        assert distance(points, o2 + rotate(wheel, -angle * g.z1 / g.z2)).max() < 2e-7
-        # and not if gear 2 lagged a quarter of a pitch (the test can fail)
-        assert distance(points, o2 + rotate(wheel, -(angle - pitch / 4) * g.z1 / g.z2)).max() > 1e-3
-        assert shares.sum() == pytest.approx(1.0)
-    two = np.mean(np.array(pairs) == 2)
-    assert set(pairs) <= {1, 2}
-    assert two == pytest.approx(g.contact_ratio - 1, abs=1.5 / 30)  # 30 angles per mesh period
-
-
-def test_load_shares_are_the_kernels_at_static_equilibrium(short_pair):
-    """The kernel's static equilibrium (solved on the whole model) puts the mesh at some
-    deflection; the pair loads it implies are the shares the drawing labels."""
-    from gear_vibration.core.mesh import MAX_PAIRS, pairs_in_contact
-
-    P = short_pair.params
-    torque = 2500.0
-    force = torque / short_pair.geometry.rb1
-    for angle in np.linspace(0.0, P[lay.PITCH1], 13, endpoint=False) + 0.01:
-        state = short_pair.static_state(torque, angle)
-        mesh = short_pair.mesh_outputs(state, angle)
-        f = mesh[lay.OUT_DEFLECTION]
-        k, relief, zone = np.empty(MAX_PAIRS), np.empty(MAX_PAIRS), np.empty(MAX_PAIRS)
-        n = pairs_in_contact(P[lay.ROLL_REF] + angle % P[lay.PITCH1], P[lay.ROLL_REF], P, short_pair.table.values,
-                             k, relief, zone)
-        loads = k[:n] * np.maximum(0.0, f - relief[:n])
-        # (the kernel's pairs sit a few microradians further along: the supports' deflection
-        # turns the line of action; the drawing leaves that out: loads move < 1 %, shares < 0.1 %)
-        assert loads.sum() == pytest.approx(mesh[lay.OUT_FORCE], rel=0.01)
-        _, shares = contact_pairs(short_pair, angle, mesh[lay.OUT_FORCE])
-        np.testing.assert_allclose(shares, loads / loads.sum(), atol=2e-3)
-        assert mesh[lay.OUT_FORCE] == pytest.approx(force, rel=1e-3)
 
 
 def test_block_carries_the_steppers_nominal_angle(short_pair):

@@ -54,7 +54,7 @@ def test_speed_sweep_peaks_where_mesh_harmonics_meet_natural_frequencies(config)
     keeps the peaks sharp. With the default constant form (zeta 0.077 on the mesh mode) the
     2nd-order mesh-mode peak stands only about 1.2 times above its window's edges.
     """
-    config = with_changes(config, {"mesh.damping_form": "study"})
+    config = with_changes(config, {"mesh.zeta_m": None, "mesh.xi": 0.07})
     pair = GearPair.from_config(config, "long")
     modes = modal_analysis(pair, mesh_stiffness=pair.mean_loaded_stiffness(2500.0))
     f_torsion = modes.lowest_torsional()

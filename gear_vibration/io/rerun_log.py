@@ -34,8 +34,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from ..core import layout as lay
-from ..core.mesh import MAX_PAIRS, pairs_in_contact
+from ..model.contact import contact_pairs, gear_outlines, line_of_action
 from ..units import RPM
 
 TIMELINE = "time"  # the node's clock, as a timestamp (ns since the epoch)
@@ -113,64 +112,6 @@ def blueprint(pair=None) -> rrb.Blueprint:
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed", timeline=TIMELINE, play_state="following"),
     )
-
-
-def contact_pairs(pair, angle: float, force: float):
-    """The tooth pairs in contact at gear 1 nominal angle ``angle`` (rad) under mesh force
-    ``force`` (N), in the reference geometry.
-
-    Returns (positions along the line of action from T1 (m), share of the force of each).
-    The pairs are the kernel's own (core.mesh.pairs_in_contact: stiffness and tip relief of
-    each); the force is split by the kernel's load-sharing law, pair i carrying
-    k_i max(0, d - relief_i) at the mesh deflection d that makes them sum to ``force``.
-    The dynamic shift of the line of action (microradians) is left out of the drawing.
-    """
-    P = pair.params
-    k, relief, zone = np.empty(MAX_PAIRS), np.empty(MAX_PAIRS), np.empty(MAX_PAIRS)
-    roll_newest = P[lay.ROLL_REF] + (angle % P[lay.PITCH1])
-    n = pairs_in_contact(roll_newest, P[lay.ROLL_REF], P, pair.table.values, k, relief, zone)
-    rolls = [roll_newest + j * P[lay.PITCH1] for j in range(-1, 3)]
-    rolls = [r for r in rolls if P[lay.ROLL_REF] <= r <= P[lay.ROLL_END]] if P[lay.K_CONST] <= 0 else [roll_newest]
-    k, relief = k[:n], relief[:n]
-    positions = np.array(rolls[:n]) * P[lay.RB1]
-    if force <= 0.0 or n == 0:
-        return positions, np.zeros(n)
-    # deflection d: sum k_i max(0, d - r_i) = force is piecewise linear in d; walk up the reliefs
-    order = np.argsort(relief)
-    d = math.inf
-    for m in range(1, n + 1):
-        active = order[:m]
-        d_m = (force + float(np.sum(k[active] * relief[active]))) / float(np.sum(k[active]))
-        if m == n or d_m <= relief[order[m]]:
-            d = d_m
-            break
-    loads = k * np.maximum(0.0, d - relief)
-    return positions, loads / loads.sum()
-
-
-def tooth_outline(z: int, rb: float, ra: float, rf: float, pressure_angle: float, loaded_flank_base: float,
-                  samples: int = 10) -> np.ndarray:
-    """Closed outline (x, y in m, gear frame) of a standard involute spur gear of ``z`` teeth.
-
-    ``loaded_flank_base``: polar angle (rad) at which tooth 0's loaded flank leaves the base
-    circle; that involute winds clockwise as it goes out (the contact point runs out along
-    the line of action), the tooth's other flank mirrors it a base thickness
-    pi/z + 2 inv(alpha) clockwise (half the pitch at the pitch circle: a standard gear).
-    Below the base circle the flanks run radially to the root circle.
-    """
-    t = np.linspace(0.0, math.sqrt(max((ra / rb) ** 2 - 1.0, 0.0)), samples)  # roll along a flank
-    polar = t - np.arctan(t)                                                    # inv(alpha_r)
-    radius = rb * np.sqrt(1.0 + t * t)
-    base_thickness = math.pi / z + 2.0 * (math.tan(pressure_angle) - pressure_angle)
-    root = min(rf, rb)
-    r, a = [], []
-    for j in range(z):
-        loaded = loaded_flank_base + j * 2.0 * math.pi / z
-        other = loaded - base_thickness
-        r += [root, *radius, *radius[::-1], root]
-        a += [other, *(other + polar), *(loaded - polar[::-1]), loaded]
-    r, a = np.array(r + r[:1]), np.array(a + a[:1])
-    return np.column_stack([r * np.cos(a), r * np.sin(a)])
 
 
 def _mm(xy) -> np.ndarray:
@@ -407,11 +348,9 @@ class RerunLog:
     def _log_gear_pair(self) -> None:
         """The static drawing: circles, line of action, active path and zones, tooth outlines."""
         g = self.pair.geometry
-        a = g.pressure_angle
         o1, o2 = np.array([0.0, 0.0]), np.array([g.nominal_center_distance, 0.0])
-        self._u = np.array([math.sin(a), math.cos(a)])  # along the line of action, T1 -> T2
-        self._t1 = g.rb1 * np.array([math.cos(a), -math.sin(a)])
-        t2 = o2 + g.rb2 * np.array([-math.cos(a), math.sin(a)])
+        self._t1, self._u = line_of_action(g)  # T1 and the direction T1 -> T2
+        t2 = self._t1 + g.line_of_action * self._u
         grey, light = [150, 150, 150], [200, 200, 200]
         circles = [(o1, g.rb1, grey), (o1, g.r1, light), (o1, g.ra1, light), (o2, g.rb2, grey), (o2, g.r2, light),
                    (o2, g.ra2, light)]
@@ -426,15 +365,11 @@ class RerunLog:
         self.rec.log("gear/centres", rr.Points2D(_mm(np.array([o1, o2, self._t1, t2])), radii=0.6,
                                                  labels=["O1", "O2", "T1", "T2"], colors=grey), static=True)
         # tooth outlines in each gear's frame; each frame turns with the nominal angle
-        self._loaded1 = -a + g.roll_start        # gear 1's loaded flank at angle 0 leaves its base circle here
-        roll2 = g.roll2_from_roll1(g.roll_start)
-        self._loaded2 = math.pi - a + roll2      # and gear 2's, about O2
         self.rec.log("gear/pinion", rr.Transform3D(translation=[0.0, 0.0, 0.0]), static=True)
         self.rec.log("gear/wheel", rr.Transform3D(translation=[*_mm(o2), 0.0]), static=True)
-        for name, z, rb, ra, rf, base, col in (
-                ("pinion", g.z1, g.rb1, g.ra1, g.rf1, self._loaded1, [31, 119, 180]),
-                ("wheel", g.z2, g.rb2, g.ra2, g.rf2, self._loaded2, [255, 127, 14])):
-            outline = tooth_outline(z, rb, ra, rf, a, base)
+        pinion, wheel = gear_outlines(g)
+        for name, outline, rf, col in (("pinion", pinion, g.rf1, [31, 119, 180]),
+                                       ("wheel", wheel, g.rf2, [255, 127, 14])):
             # gear/<name> places the gear (static), gear/<name>/turn turns it (per block)
             self.rec.log(f"gear/{name}/turn/teeth", rr.LineStrips2D([_mm(outline)], colors=[col], radii=0.12),
                          static=True)
@@ -447,7 +382,8 @@ class RerunLog:
         # the view's y points down, so a counter-clockwise model rotation is negative there
         self._add("gear/pinion/turn", stamp_ns, rotation=-angle)
         self._add("gear/wheel/turn", stamp_ns, rotation=angle * g.z1 / g.z2)
-        positions, shares = contact_pairs(self.pair, angle, force)
+        contact = contact_pairs(self.pair, angle, force)
+        positions, shares = contact.positions, contact.shares
         points = _mm(np.array([self._t1 + s * self._u for s in positions]).reshape(-1, 2))
         if force > 0:
             labels = [f"{100 * sh:.0f} % of {force / 1e3:.1f} kN" for sh in shares]

@@ -20,9 +20,11 @@ from ..config import StudyConfig, load_config, parse_config
 from ..core import layout as lay
 from ..errors import UserError
 from ..core.kernel import derivatives, nominal_rotation
-from ..core.mesh import MAX_PAIRS, pairs_in_contact, wrap_positive
+from ..core.mesh import MAX_PAIRS
+from .contact import mean_loaded_stiffness
+from .design import check_design
 from .geometry import GearGeometry, involute
-from .stiffness import StiffnessTable, tabulate_pair_stiffness
+from .stiffness import StiffnessTable, read_only, tabulate_pair_stiffness
 
 GYRO_CODES = {"none": lay.GYRO_NONE, "standard": lay.GYRO_STANDARD, "study": lay.GYRO_STUDY}
 DAMPING_CODES = {"constant": lay.DAMPING_CONSTANT, "study": lay.DAMPING_STUDY}
@@ -31,7 +33,9 @@ BLOWUP_LIMIT = 0.01  # m: a DTE or bearing displacement of 10 mm is no longer a 
 
 
 def with_changes(cfg: StudyConfig, changes: dict) -> StudyConfig:
-    """A re-validated copy of ``cfg`` with dotted-path changes, e.g. ``{"mesh.damping_ratio": 0}``."""
+    """A re-validated copy of ``cfg`` (its fields and the design rules, ``design``) with
+    dotted-path changes, e.g. ``{"mesh.zeta_m": 0}``; ``None`` removes an optional field
+    (``{"mesh.zeta_m": None, "mesh.xi": 0.07}`` selects the study's damping form)."""
     data = copy.deepcopy(cfg.model_dump())
     for path, value in changes.items():
         node = data
@@ -41,7 +45,7 @@ def with_changes(cfg: StudyConfig, changes: dict) -> StudyConfig:
         if leaf not in node:
             raise KeyError(f"no configuration field {path!r}")
         node[leaf] = value
-    return parse_config(data)
+    return check_design(parse_config(data))
 
 
 @lru_cache(maxsize=16)
@@ -59,7 +63,9 @@ class GearPair:
     """A configured gear pair with one relief design, ready for the kernel.
 
     ``params`` (layout.P*) and ``table`` (N/m over gear 1 roll) are what the kernel reads;
-    ``dt`` (s) is the default RK4 step.
+    ``dt`` (s) is the default RK4 step. Built complete by :meth:`from_config` and never
+    changed: its arrays are read-only (a copy is taken of a writeable one passed in), so a
+    pair shared by threads, caches and tasks stays the pair it was built as.
     """
 
     config: StudyConfig
@@ -68,6 +74,9 @@ class GearPair:
     table: StiffnessTable
     params: np.ndarray
     dt: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "params", read_only(self.params))  # frozen: the one place a field is set
 
     @classmethod
     def from_config(
@@ -82,18 +91,18 @@ class GearPair:
         ``constant_stiffness`` (N/m) replaces the time-varying mesh stiffness by a constant
         one (one pair, no relief): the linear system of the modal analysis.
         """
-        cfg = cfg or load_config()
+        cfg = check_design(cfg or load_config())
         gp = cfg.gear_pair
         geo = _cached_geometry(gp)  # one geometry per gear pair, shared with its stiffness table
         table = _cached_table(gp, cfg.solver.stiffness_table_points)
         rel = cfg.relief(relief)
         params = _pack(cfg, geo, table, rel, constant_stiffness)
-        # The pair before its time step: its modes and loaded stiffness choose the step and
-        # the damping table (which fills its params), then the finished pair is a copy.
-        mesh_model = cls(cfg, relief, geo, table, params, dt=math.nan)
-        _pack_damping_table(mesh_model)
-        dt = cfg.solver.time_step if cfg.solver.time_step != "auto" else auto_time_step(mesh_model)
-        return dataclasses.replace(mesh_model, dt=float(dt))
+        if cfg.solver.time_step != "auto":
+            return cls(cfg, relief, geo, table, params, dt=float(cfg.solver.time_step))
+        # The step follows from the pair's highest linearized mode: the modal analysis reads
+        # the finished pair's matrices (not its step), and the timed pair is a copy of it.
+        untimed = cls(cfg, relief, geo, table, params, dt=math.nan)
+        return dataclasses.replace(untimed, dt=auto_time_step(untimed))
 
     def with_tooth_stiffness(self, factors: dict[int, float]) -> "GearPair":
         """This pair with seeded tooth faults: ``{tooth of gear 1: stiffness factor}``.
@@ -111,6 +120,7 @@ class GearPair:
                 raise UserError(f"tooth {tooth} stiffness factor {factor}: allowed 0 < factor <= 10")
             teeth[int(tooth)] = float(factor)
         params = np.concatenate([self.params[:lay.TOOTH_FACTORS], teeth])
+        params.flags.writeable = False
         return dataclasses.replace(self, params=params)
 
     @property
@@ -142,34 +152,19 @@ class GearPair:
     def mean_loaded_stiffness(self, torque: float, samples: int = 240) -> float:
         """Mean effective mesh stiffness kbar (N/m) over a mesh period under input torque
         ``torque`` (N m): the secant stiffness F/delta of the load sharing at F = |T1|/rb1,
-        at the nominal geometry (MODEL.md §7.2's "mean mesh stiffness at the operating load").
+        at the nominal geometry (MODEL.md §7.2's "mean mesh stiffness at the operating load";
+        :func:`.contact.mean_loaded_stiffness`).
 
         At zero torque, the limit of vanishing load: the pairs with no relief in play.
         (The bearings' static deflection moves the mesh position by under 0.1 % of a pitch,
         which is left out; :meth:`mesh_stiffness_curve` with ``load`` includes it.)
         """
-        if self.params[lay.K_CONST] > 0.0:
-            return float(self.params[lay.K_CONST])
-        force = abs(torque) / self.geometry.rb1
-        p, values = self.params, self.table.values
-        k, relief, zone = np.empty(MAX_PAIRS), np.empty(MAX_PAIRS), np.empty(MAX_PAIRS)
-        total = 0.0
-        for a in np.linspace(0.0, self.geometry.angular_pitch1, samples, endpoint=False):
-            roll = p[lay.ROLL_REF] + wrap_positive(a, p[lay.PITCH1], p[lay.INV_PITCH1])
-            n = pairs_in_contact(roll, p[lay.ROLL_REF], p, values, k, relief, zone)
-            total += _shared_stiffness(k[:n], relief[:n], force)
-        return total / samples
-
-    def mesh_damping_coefficient(self, mean_stiffness: float) -> float:
-        """Constant-form mesh damping c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at mean mesh
-        stiffness ``mean_stiffness`` (N/m); m_e = 1/(rb1^2/Iz1 + rb2^2/Iz2) (MODEL.md §7.2)."""
-        return 2.0 * self.config.mesh.damping_ratio * math.sqrt(mean_stiffness * self.mesh_equivalent_mass)
+        return mean_loaded_stiffness(self.params, self.table.values, torque, samples)
 
     @property
     def mesh_equivalent_mass(self) -> float:
         """m_e = 1/(rb1^2/Iz1 + rb2^2/Iz2) (kg): the torsional mass along the line of action."""
-        p = self.params
-        return 1.0 / (p[lay.RB1] ** 2 / p[lay.IZ1] + p[lay.RB2] ** 2 / p[lay.IZ2])
+        return _equivalent_mass(self.params)
 
     def mesh_stiffness_curve(self, samples: int = 2000, periods: float = 2.0, load: float | None = None):
         """Mesh stiffness over ``periods`` mesh periods of gear 1 rotation, static.
@@ -190,6 +185,7 @@ class GearPair:
         if load is None:
             p = self.params.copy()
             p[lay.RELIEF_LEN] = 0.0
+            p.flags.writeable = False  # the kernel compiled for the pair's read-only arrays
             mesh = _evaluate(y, angle1, 0.0, p, self.table.values)
             return mesh[lay.OUT_STIFFNESS]
         y = self.static_state(load * self.geometry.rb1, angle1)
@@ -273,7 +269,7 @@ class GearPair:
         if p[lay.DAMPING_FORM] == lay.DAMPING_STUDY:
             c_m = p[lay.MESH_XI] * math.sqrt(k_m * p[lay.MESH_MASS])
         else:
-            c_m = self.mesh_damping_coefficient(k_m)
+            c_m = _constant_form_damping(self.config.mesh.zeta_m, k_m, p)
         C = np.diag([p[lay.CB1], p[lay.CB1], p[lay.CR1], p[lay.CR1], 0.0,
                      p[lay.CB2], p[lay.CB2], p[lay.CR2], p[lay.CR2], 0.0]) + c_m * np.outer(g, g)
         G = np.zeros((lay.NQ, lay.NQ))
@@ -289,35 +285,35 @@ class GearPair:
         return M, C, G, K
 
 
-def _shared_stiffness(k: np.ndarray, relief: np.ndarray, force: float) -> float:
-    """Secant stiffness F/delta (N/m) of pairs (stiffness k_i, relief P_i) sharing force F (N):
-    sum k_i max(0, delta - P_i) = F, solved exactly (piecewise linear in delta); F -> 0: the
-    pairs with no relief."""
-    order = np.argsort(relief)
-    k, relief = k[order], relief[order]
-    if force <= 0.0:
-        return float(k[relief <= 0.0].sum())
-    k_sum, kp_sum = 0.0, 0.0
-    for i in range(len(k)):
-        k_sum += k[i]
-        kp_sum += k[i] * relief[i]
-        delta = (force + kp_sum) / k_sum  # pairs 0..i carry load
-        if i == len(k) - 1 or delta <= relief[i + 1]:
-            return force / delta
-    return 0.0
+def _equivalent_mass(p: np.ndarray) -> float:
+    """m_e = 1/(rb1^2/Iz1 + rb2^2/Iz2) (kg) of packed parameters ``p``."""
+    return 1.0 / (p[lay.RB1] ** 2 / p[lay.IZ1] + p[lay.RB2] ** 2 / p[lay.IZ2])
 
 
-def _pack_damping_table(pair: GearPair) -> None:
-    """The constant-form mesh damping c_m(|T1|) (N s/m) at N_DAMPING torques 0..DAMPING_TABLE_MAX_TORQUE.
+def _constant_form_damping(zeta_m: float, mean_stiffness: float, p: np.ndarray) -> float:
+    """Constant-form mesh damping c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at mean mesh
+    stiffness ``mean_stiffness`` (N/m) (MODEL.md §7.2)."""
+    return 2.0 * zeta_m * math.sqrt(mean_stiffness * _equivalent_mass(p))
+
+
+def _pack_damping(p: np.ndarray, mesh, table: np.ndarray) -> None:
+    """The mesh damping of ``mesh`` (MeshConfig) into ``p``: the study form's xi, or the
+    constant form's c_m(|T1|) (N s/m) at N_DAMPING torques 0..DAMPING_TABLE_MAX_TORQUE.
 
     kbar depends on the operating load, and the twin sees the torque change online, so the
-    kernel interpolates this table at the input torque of each evaluation (README, "Mesh damping").
+    kernel interpolates this table at the input torque of each evaluation (README, "Mesh
+    damping"). kbar reads the rest of ``p``, packed before. The form not selected is left 0.
     """
-    p = pair.params
     step = DAMPING_TABLE_MAX_TORQUE / (lay.N_DAMPING - 1)
+    packed = p.view()
+    packed.flags.writeable = False  # read as every pair's params are: one compiled variant of the kernel
     p[lay.INV_DAMPING_TORQUE_STEP] = 1.0 / step
+    p[lay.DAMPING_FORM] = DAMPING_CODES[mesh.damping_form]
+    if mesh.damping_form == "study":
+        p[lay.MESH_XI] = mesh.xi
+        return
     for i in range(lay.N_DAMPING):
-        p[lay.DAMPING_TABLE + i] = pair.mesh_damping_coefficient(pair.mean_loaded_stiffness(i * step))
+        p[lay.DAMPING_TABLE + i] = _constant_form_damping(mesh.zeta_m, mean_loaded_stiffness(packed, table, i * step), p)
 
 
 def auto_time_step(pair: GearPair) -> float:
@@ -371,9 +367,7 @@ def _pack(cfg: StudyConfig, geo: GearGeometry, table: StiffnessTable, relief, k_
     # Support damping: zeta on each support mode, c = 2 zeta sqrt(k m).
     p[lay.CB1], p[lay.CB2] = 2 * zeta * math.sqrt(kb1 * m1), 2 * zeta * math.sqrt(kb2 * m2)
     p[lay.CR1], p[lay.CR2] = 2 * zeta * math.sqrt(kr1 * ir1), 2 * zeta * math.sqrt(kr2 * ir2)
-    p[lay.MESH_XI] = mesh.damping_ratio
     p[lay.MESH_MASS] = m1 * m2 / (m1 + m2)
-    p[lay.DAMPING_FORM] = DAMPING_CODES[mesh.damping_form]
     # Back flanks: roll = 2 (alpha_2 + alpha) - (drive roll) mod p (README, "Back flanks"),
     # alpha_2 = pi/(2 z1) + inv(alpha_t) the half tooth angle at gear 1's base circle.
     alpha2 = math.pi / (2 * geo.z1) + involute(gp.pressure_angle)
@@ -406,4 +400,6 @@ def _pack(cfg: StudyConfig, geo: GearGeometry, table: StiffnessTable, relief, k_
     p[lay.RIGID_W1], p[lay.RIGID_W2] = iz1 / geo.rb1, iz2 / geo.rb2
     p[lay.RIGID_INV_MASS] = 1.0 / (iz1 / geo.rb1**2 + iz2 / geo.rb2**2)
     p[lay.INV_RB1], p[lay.INV_RB2] = 1.0 / geo.rb1, 1.0 / geo.rb2
+    _pack_damping(p, mesh, table.values)
+    p.flags.writeable = False
     return p

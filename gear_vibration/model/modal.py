@@ -8,6 +8,7 @@ rocking supports, and kinetic energy in the torsion.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,3 +124,18 @@ def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None
         speed=speed,
         torque=torque,
     )
+
+
+def decay_time(pair, tolerance: float = 1e-3) -> float:
+    """Time (s) for every linearized mode of ``pair`` to decay to ``tolerance`` of its start:
+    ln(1/tolerance)/sigma_min, sigma = -Re(lambda) of each damped eigenvalue (at rest, the
+    unloaded mean mesh stiffness), the torsional rigid-body pair left out.
+
+    A replay segment starts from static equilibrium instead of the serial run's state; the
+    difference is a free vibration that decays as exp(-sigma t) in each mode, so this is
+    its warm-up. For the study pair the slowest mode decays at sigma = 127 /s: 54 ms at
+    1e-3 (6.9 time constants).
+    """
+    sigma = -modal_analysis(pair).eigenvalues.real
+    sigma = sigma[sigma > 1e-6 * sigma.max()]  # without the torsional rigid-body pair
+    return float(math.log(1.0 / tolerance) / sigma.min())

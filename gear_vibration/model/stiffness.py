@@ -138,13 +138,26 @@ def hertz_stiffness(face_width: float, youngs_modulus: float, poisson_ratio: flo
     return math.pi * youngs_modulus * face_width / (4.0 * (1.0 - poisson_ratio**2))
 
 
+def read_only(values: np.ndarray) -> np.ndarray:
+    """``values`` if already read-only, else a read-only float64 copy (the caller's array stays
+    its own): what a frozen model object holds."""
+    if values.flags.writeable or values.dtype != np.float64:
+        values = np.array(values, dtype=np.float64)
+        values.flags.writeable = False
+    return values
+
+
 @dataclass(frozen=True)
 class StiffnessTable:
-    """Single tooth pair stiffness k_s (N/m) on a uniform grid of gear 1's roll angle (rad)."""
+    """Single tooth pair stiffness k_s (N/m) on a uniform grid of gear 1's roll angle (rad);
+    read-only (one table is shared by every pair of the same gears)."""
 
     roll_start: float
     roll_step: float
     values: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "values", read_only(self.values))  # frozen: the one place a field is set
 
     @property
     def rolls(self) -> np.ndarray:

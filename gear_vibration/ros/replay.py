@@ -815,21 +815,15 @@ def _predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outp
 
 def default_warmup(pair, tolerance: float = 1e-3) -> float:
     """Warm-up (s) before a segment of a recording replayed on its own: the time for every
-    linearized mode to decay to ``tolerance`` of its start.
+    linearized mode to decay to ``tolerance`` of its start (:func:`..model.modal.decay_time`).
 
-    A segment starts from static equilibrium instead of the serial run's state; the
-    difference is a free vibration of the linearized system, which decays as exp(-sigma t)
-    in each mode, sigma = -Re(lambda) of its damped eigenvalue. The slowest non-rigid mode
-    sets the warm-up: ln(1/tolerance)/sigma_min. The starting difference is at most of the
-    order of the vibration itself (the peak-to-peak force), so 1e-3 (6.9 time constants)
-    leaves a residue well under the 0.5 % to which segments must match the serial replay.
-    For the study pair the slowest mode decays at sigma = 127 /s: 54 ms, about two blocks.
+    The starting difference is at most of the order of the vibration itself (the
+    peak-to-peak force), so 1e-3 leaves a residue well under the 0.5 % to which segments
+    must match the serial replay; for the study pair 54 ms, about two blocks.
     """
-    from ..model.modal import modal_analysis
+    from ..model.modal import decay_time
 
-    sigma = -modal_analysis(pair).eigenvalues.real
-    sigma = sigma[sigma > 1e-6 * sigma.max()]  # without the torsional rigid-body pair
-    return float(math.log(1.0 / tolerance) / sigma.min())
+    return decay_time(pair, tolerance)
 
 
 def _planned_in_chunks(timeline: Timeline, parts, chunk: int, report: ReplayReport):

@@ -3,7 +3,7 @@
 ``gear-vibration calibrate MEASUREMENTS --fit PATH=LO:HI [--fit ...] -o calibrated.yaml``
 
 * **Parameters** are numeric fields of the configuration by dotted path
-  (``gear_pair.face_width``, ``supports.bearing_stiffness``, ``mesh.damping_ratio``,
+  (``gear_pair.face_width``, ``supports.bearing_stiffness``, ``mesh.zeta_m``,
   ``reliefs.long.amount``, ...), bounded by ``LO:HI`` in the unit the config file writes
   the field in (``gear_pair.face_width=20:40`` is 20..40 mm when the file says ``24 mm``),
   or as quantities (``20mm:40mm``). A pair ``[gear 1, gear 2]`` is fitted as one parameter
@@ -54,6 +54,7 @@ import numpy as np
 # Only light imports here: the CLI builds this module's parser on every start.
 from ..errors import UserError
 from ..config import DEFAULT_CONFIG, ConfigError, StudyConfig, load_config, parse_config
+from ..model.design import check_design
 
 FAILED_RESIDUAL = 100.0   # residual of a point whose simulation failed (sigma units)
 FLAT = 1e-3               # singular value ratio below which a direction of the fit counts as flat
@@ -231,7 +232,7 @@ def parse_fits(specs: list[str], cfg: StudyConfig, raw: dict) -> list[Parameter]
 
 
 def apply_values(cfg: StudyConfig, params: list[Parameter], values) -> StudyConfig:
-    """A re-validated copy of ``cfg`` with the parameters set to ``values`` (SI)."""
+    """A re-validated copy of ``cfg`` (fields and design rules) with the parameters set to ``values`` (SI)."""
     data = copy.deepcopy(cfg.model_dump())
     for p, v in zip(params, values):
         node = data
@@ -247,7 +248,7 @@ def apply_values(cfg: StudyConfig, params: list[Parameter], values) -> StudyConf
             node[leaf] = tuple(pair)
         else:
             node[leaf] = float(v)
-    return parse_config(data)
+    return check_design(parse_config(data))
 
 
 # -- the fit ------------------------------------------------------------------------------

@@ -41,7 +41,8 @@ def unknowns(cfg, design: str) -> list[Unknown]:
     return [
         Unknown("face width", ("gear_pair.face_width",), (0.018, 0.024, 0.030, 0.036), "mm", 1e3),
         Unknown("bearing stiffness", ("supports.bearing_stiffness",), (5e8, 1e9, 3e9, 1e10), "GN/m", 1e-9, pair=True),
-        Unknown("mesh damping ratio", ("mesh.damping_ratio",), (0.03, 0.05, 0.07, 0.10), "", 1.0),
+        Unknown("mesh damping ratio", ("mesh.zeta_m" if cfg.mesh.damping_form == "constant" else "mesh.xi",),
+                (0.03, 0.05, 0.07, 0.10), "", 1.0),
         Unknown("relief amount", (f"reliefs.{design}.amount",), (10e-6, 20e-6, 40e-6, 80e-6), "um", 1e6),
         Unknown("rocking stiffness", ("supports.rocking_stiffness",), (3e6, 1e7, 3e7, 1e8), "MN m/rad", 1e-6,
                 pair=True),

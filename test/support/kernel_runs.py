@@ -33,7 +33,7 @@ def _pairs():
     from gear_vibration.model.gear_pair import GearPair, with_changes
 
     long_relief = GearPair.from_config(relief="long")
-    study = with_changes(load_config(), {"mesh.damping_form": "study", "mesh.gyroscopic": "study"})
+    study = with_changes(load_config(), {"mesh.zeta_m": None, "mesh.xi": 0.07, "mesh.gyroscopic": "study"})
     return {
         "long": long_relief,  # the default pair: eccentric, constant mesh damping, standard gyroscopic form
         "short": GearPair.from_config(relief="short"),
