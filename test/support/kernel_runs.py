@@ -33,7 +33,14 @@ def _pairs():
     from gear_vibration.model.gear_pair import GearPair, with_changes
 
     long_relief = GearPair.from_config(relief="long")
-    study = with_changes(load_config(), {"mesh.zeta_m": None, "mesh.xi": 0.07, "mesh.gyroscopic": "study"})
+    base = load_config()
+    # the study's damping form at xi = 0.07, in the keys of the tree this script runs against
+    # (the baseline revision still spells it mesh.damping_form: study with mesh.damping_ratio)
+    if hasattr(base.mesh, "xi"):
+        study_damping = {"mesh.zeta_m": None, "mesh.xi": 0.07}
+    else:
+        study_damping = {"mesh.damping_form": "study", "mesh.damping_ratio": 0.07}
+    study = with_changes(base, {**study_damping, "mesh.gyroscopic": "study"})
     return {
         "long": long_relief,  # the default pair: eccentric, constant mesh damping, standard gyroscopic form
         "short": GearPair.from_config(relief="short"),
