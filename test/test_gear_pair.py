@@ -26,6 +26,17 @@ def test_the_kernels_arrays_cannot_be_written(long_pair):
         long_pair.dt = 1e-6
 
 
+def test_a_pair_sent_to_another_process_stays_read_only(long_pair):
+    """Dask pickles what it sends; numpy does not keep the read-only flag through pickle."""
+    import pickle
+
+    arrived = pickle.loads(pickle.dumps(long_pair))
+    np.testing.assert_array_equal(arrived.params, long_pair.params)
+    for array in (arrived.params, arrived.table.values):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = 1.0
+
+
 def test_a_changed_copy_takes_its_own_read_only_arrays(long_pair):
     """A pair made from another with a writeable array (a test's unstable variant) holds a
     read-only copy: writing the caller's array afterwards changes neither pair."""

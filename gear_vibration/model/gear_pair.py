@@ -78,6 +78,10 @@ class GearPair:
     def __post_init__(self):
         object.__setattr__(self, "params", read_only(self.params))  # frozen: the one place a field is set
 
+    def __setstate__(self, state):
+        # numpy does not pickle the flag: a pair sent to a worker arrives read-only too
+        self.__dict__.update(state, params=read_only(state["params"]))
+
     @classmethod
     def from_config(
         cls,
@@ -313,7 +317,8 @@ def _pack_damping(p: np.ndarray, mesh, table: np.ndarray) -> None:
         p[lay.MESH_XI] = mesh.xi
         return
     for i in range(lay.N_DAMPING):
-        p[lay.DAMPING_TABLE + i] = _constant_form_damping(mesh.zeta_m, mean_loaded_stiffness(packed, table, i * step), p)
+        k_bar = mean_loaded_stiffness(packed, table, i * step)
+        p[lay.DAMPING_TABLE + i] = _constant_form_damping(mesh.zeta_m, k_bar, p)
 
 
 def auto_time_step(pair: GearPair) -> float:

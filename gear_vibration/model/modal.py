@@ -133,8 +133,8 @@ def decay_time(pair, tolerance: float = 1e-3) -> float:
 
     A replay segment starts from static equilibrium instead of the serial run's state; the
     difference is a free vibration that decays as exp(-sigma t) in each mode, so this is
-    its warm-up. For the study pair the slowest mode decays at sigma = 127 /s: 54 ms at
-    1e-3 (6.9 time constants).
+    its warm-up. For the study pair with the short relief the slowest mode decays at
+    sigma = 156 /s: 44 ms at 1e-3 (6.9 time constants).
     """
     sigma = -modal_analysis(pair).eigenvalues.real
     sigma = sigma[sigma > 1e-6 * sigma.max()]  # without the torsional rigid-body pair

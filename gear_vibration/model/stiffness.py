@@ -159,6 +159,10 @@ class StiffnessTable:
     def __post_init__(self):
         object.__setattr__(self, "values", read_only(self.values))  # frozen: the one place a field is set
 
+    def __setstate__(self, state):
+        # numpy does not pickle the flag: a table sent to a worker arrives read-only too
+        self.__dict__.update(state, values=read_only(state["values"]))
+
     @property
     def rolls(self) -> np.ndarray:
         return self.roll_start + self.roll_step * np.arange(self.values.size)

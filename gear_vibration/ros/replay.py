@@ -819,7 +819,7 @@ def default_warmup(pair, tolerance: float = 1e-3) -> float:
 
     The starting difference is at most of the order of the vibration itself (the
     peak-to-peak force), so 1e-3 leaves a residue well under the 0.5 % to which segments
-    must match the serial replay; for the study pair 54 ms, about two blocks.
+    must match the serial replay; for the study pair 44 ms, about two blocks.
     """
     from ..model.modal import decay_time
 
