@@ -210,8 +210,9 @@ class MeshConfig(_Strict):
         old = [key for key in ("damping_ratio", "damping_form") if isinstance(data, dict) and key in data]
         if old:
             raise ValueError(
-                f"{' and '.join('mesh.' + key for key in old)} no longer exist: give mesh.zeta_m (constant form, "
-                "c_m = 2 zeta_m sqrt(kbar m_e)) or mesh.xi (the study's form, c = xi sqrt(k~ m1 m2/(m1+m2)))")
+                f"{' and '.join('mesh.' + key for key in old)} {'is' if len(old) == 1 else 'are'} no longer read: "
+                "give mesh.zeta_m (constant form, c_m = 2 zeta_m sqrt(kbar m_e)) or mesh.xi (the study's form, "
+                "c = xi sqrt(k~ m1 m2/(m1+m2)))")
         return data
 
     @model_validator(mode="after")

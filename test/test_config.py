@@ -158,9 +158,20 @@ def test_the_former_damping_keys_are_refused_with_the_new_ones_named(old):
     with pytest.raises(ConfigError) as err:
         parse_config(raw)
     msg = str(err.value)
-    assert "\n" not in msg and "no longer exist" in msg, msg
+    assert "\n" not in msg and "no longer read" in msg, msg
     assert all(f"mesh.{key}" in msg for key in old), msg
     assert "mesh.zeta_m (constant form" in msg and "mesh.xi (the study's form" in msg, msg
+
+
+def test_a_changed_copy_refuses_the_former_damping_key_too(config):
+    """The rig's truth and the studies change configurations by dotted path: the former key
+    is refused there with the same hint, an unknown one by name, a missing section as such."""
+    with pytest.raises(ConfigError, match=r"mesh.damping_ratio is no longer read: give mesh.zeta_m"):
+        with_changes(config, {"mesh.damping_ratio": 0.05})
+    with pytest.raises(ConfigError, match=r"mesh.colour = 'blue': Extra inputs are not permitted"):
+        with_changes(config, {"mesh.colour": "blue"})
+    with pytest.raises(KeyError, match="no configuration section 'meshes'"):
+        with_changes(config, {"meshes.zeta_m": 0.05})
 
 
 @pytest.mark.parametrize("zeta_m, xi, words", [(0.07, 0.07, "both of"), (None, None, "neither of")])

@@ -35,15 +35,18 @@ BLOWUP_LIMIT = 0.01  # m: a DTE or bearing displacement of 10 mm is no longer a 
 def with_changes(cfg: StudyConfig, changes: dict) -> StudyConfig:
     """A re-validated copy of ``cfg`` (its fields and the design rules, ``design``) with
     dotted-path changes, e.g. ``{"mesh.zeta_m": 0}``; ``None`` removes an optional field
-    (``{"mesh.zeta_m": None, "mesh.xi": 0.07}`` selects the study's damping form)."""
+    (``{"mesh.zeta_m": None, "mesh.xi": 0.07}`` selects the study's damping form).
+
+    A field the schema does not know is refused by it (ConfigError naming the field, with a
+    hint for a former one); a section that does not exist is a KeyError."""
     data = copy.deepcopy(cfg.model_dump())
     for path, value in changes.items():
         node = data
         *parents, leaf = path.split(".")
         for p in parents:
+            if not isinstance(node.get(p), dict):
+                raise KeyError(f"no configuration section {'.'.join(parents)!r}")
             node = node[p]
-        if leaf not in node:
-            raise KeyError(f"no configuration field {path!r}")
         node[leaf] = value
     return check_design(parse_config(data))
 
