@@ -1,5 +1,7 @@
-# Parameters of the gear_vibration node (ros__parameters layout). Units in the comments;
-# every parameter is declared with its description and range (ros2 param describe).
+# Parameters of the gear_vibration node (ros__parameters layout): the defaults of the twin's
+# settings. Each setting's type, unit, range and description are defined once, in
+# gear_vibration/twin/settings.py (SETTINGS); docs/parameters.md is their table, and
+# `ros2 param describe` shows them. Units in the comments; a name not listed here is refused.
 /gear_vibration:
   ros__parameters:
     config_file: ""            # gear pair YAML; empty: the package's config/gear_pair.yaml
@@ -9,7 +11,7 @@
     torque_topic: "/rig/torque"
     joint_topic: "/joint_states"
     joint_index: 0
-    speed_unit: "rpm"          # rpm | rad/s
+    speed_unit: "rpm"          # rpm | r/min | rad/s
     max_speed: 6000.0          # r/min; above: rejected
     max_torque: 10000.0        # N m; above: rejected (negative torque is rejected too)
     stale_after: 0.5           # s
@@ -33,7 +35,7 @@
     measured_period_field: "sample_period"  # field of the sample period, s; empty: measured_sample_period
     measured_sample_period: 0.0  # s, for arrays without a period field
     measured_output: "dte"     # mesh_force | dte | mesh_stiffness | transmission_error | bearing_force_x1 ... (twin/residual.py)
-    measured_unit: "m"         # unit after the gain: N, kN (force); m, mm, um (DTE); N/m
+    measured_unit: "m"         # unit after the gain, any of the output's: N, kN (force); m, mm, um (DTE); N/m
     measured_gain: 1.0         # raw value * gain = value in measured_unit
     residual_sidebands: 4      # gear 1 shaft-order sidebands on each side of each mesh order
     residual_warn: 0.045       # relative residual: WARN above (same pair: < 0.036, README)

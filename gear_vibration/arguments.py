@@ -2,7 +2,8 @@
 
 :class:`Parser` reports a bad argument in one line (no usage block) and exits 2;
 :func:`number` makes argparse types that refuse NaN, infinities and values outside a range,
-naming the value and the range.
+naming the value and the range; :func:`unit_of` reads a unit string; :func:`setting_option`
+makes a twin setting an option, from its one definition.
 """
 
 from __future__ import annotations
@@ -22,13 +23,14 @@ class Parser(argparse.ArgumentParser):
 
 
 def number(low: float | None = None, high: float | None = None, *, integer: bool = False, unit: str = "",
-           low_open: bool = False):
-    """An argparse ``type``: a finite number in [low, high] (``low_open``: (low, high]), an
-    integer if ``integer``; the error names the value and the range with its unit."""
+           low_open: bool = False, high_open: bool = False):
+    """An argparse ``type``: a finite number in [low, high] (``low_open``: excluding low,
+    ``high_open``: excluding high), an integer if ``integer``; the error names the value and
+    the range with its unit."""
     unit_text = f" {unit}" if unit else ""
     kind = "an integer" if integer else "a number"
     lo_text = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
-    hi_text = "" if high is None else f"<= {high:g}"
+    hi_text = "" if high is None else f"{'<' if high_open else '<='} {high:g}"
     allowed = " and ".join(t for t in (lo_text, hi_text) if t)
 
     def parse(text: str):
@@ -38,7 +40,8 @@ def number(low: float | None = None, high: float | None = None, *, integer: bool
             raise argparse.ArgumentTypeError(f"{text!r} is not {kind}: allowed {kind} {allowed}{unit_text}") from None
         if not math.isfinite(value):
             raise argparse.ArgumentTypeError(f"{text!r} is not finite: allowed {kind} {allowed}{unit_text}")
-        if (low is not None and (value <= low if low_open else value < low)) or (high is not None and value > high):
+        if ((low is not None and (value <= low if low_open else value < low))
+                or (high is not None and (value >= high if high_open else value > high))):
             raise argparse.ArgumentTypeError(f"{text} is out of range: allowed {allowed}{unit_text}")
         return value
 
@@ -60,10 +63,32 @@ def scheduler_address(text: str) -> str:
     return text
 
 
-def parameter(name: str, unit: str = ""):
-    """An argparse ``type`` for an option that sets the node parameter ``name``: the range of
-    :data:`~gear_vibration.twin.settings.PARAMETERS` (one source of limits for node and CLI)."""
-    from .twin.settings import PARAMETERS
+def unit_of(to: str, of: str):
+    """An argparse ``type``: a unit string convertible to ``to`` (``of``: the quantity's name
+    in the error), read by the package's one unit parser (:func:`~gear_vibration.units.unit_factor`)."""
+    def parse(text: str) -> str:
+        from .units import UnitError, unit_factor  # pint: only when a unit is given
 
-    low, high = PARAMETERS[name].limits
-    return number(low, high, integer=isinstance(low, int), unit=unit)
+        try:
+            unit_factor(text, to, "", of)
+        except UnitError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return text
+
+    parse.__name__ = f"{of} unit"
+    return parse
+
+
+def setting_option(parser: argparse.ArgumentParser, name: str, default) -> None:
+    """``--name-with-dashes``: the twin setting ``name`` as an option, with the type, range,
+    choices, unit and description of :data:`~gear_vibration.twin.settings.SETTINGS` (the
+    node's parameter of the same name checks the same range)."""
+    from .twin.settings import SETTINGS
+
+    setting = SETTINGS[name]
+    kwargs = {"choices": setting.choices} if setting.choices else {}
+    if setting.kind is not str:
+        kwargs["type"] = number(setting.low, setting.high, integer=setting.kind is int, unit=setting.unit)
+    unit = f", {setting.unit}" if setting.unit else ""
+    parser.add_argument("--" + name.replace("_", "-"), default=default, **kwargs,
+                        help=f"{setting.description}{unit} (default, from config/node.yaml: {default!r})")

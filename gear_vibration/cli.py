@@ -1,4 +1,5 @@
-"""Command line: ``gear-vibration node | rig | demo | replay | bag | simulate | sweep | report | modes | stiffness``.
+"""Command line: ``gear-vibration COMMAND``: node, rig, demo, replay, bag, simulate, sweep, report, modes,
+stiffness, calibrate (one small function builds each command's parser).
 
 Every command keeps the error contract (README: errors and exit codes): a user error is one
 line and exit 2; an interrupted run exits 130 after finalizing its files; a run that produced
@@ -13,38 +14,25 @@ import os
 import sys
 from pathlib import Path
 
-from .arguments import Parser, number, parameter, scheduler_address
+from .arguments import Parser, number, setting_option, unit_of
+from .cluster import add_cluster_options, cluster_options
 from .config import load_config
 from .errors import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_NOTHING, EXIT_OUTPUT, EXIT_USER, NothingProduced,
                      OutputError, UserError)
-from .units import RPM
+from .twin.settings import SETTINGS
+from .units import RPM, SPEED_UNITS
 
-MAX_SPEED_RPM = 30000.0  # the node's max_speed limit: no option asks for a faster pinion
-MAX_TORQUE_NM = 1.0e6
+# the node's max_speed and max_torque limits: no option asks for a faster pinion or a larger torque
+MAX_SPEED_RPM = SETTINGS["max_speed"].high
+MAX_TORQUE_NM = SETTINGS["max_torque"].high
+# the node's settings the replay takes as options of the same names (block_rate: --block-rate)
+REPLAY_SETTINGS = [name for name, setting in SETTINGS.items() if setting.replay_option]
 
 
 def _add_common(p: argparse.ArgumentParser, defaults: dict) -> None:
     p.add_argument("--config", type=Path, default=None, help="gear pair YAML (default: config/gear_pair.yaml)")
     p.add_argument("--relief", default=defaults["relief"],
                    help=f"relief design defined in the config (default, from config/node.yaml: {defaults['relief']})")
-
-
-def add_cluster_options(p: argparse.ArgumentParser) -> None:
-    """Where the work runs (gear_vibration.cluster): local cores, or a tcp:// / tls:// scheduler."""
-    p.add_argument("--scheduler", type=scheduler_address, default=None,
-                   help="Dask scheduler, tcp://host:8786 or tls://host:8786 (default: local worker processes)")
-    p.add_argument("--workers", type=number(1, 256, integer=True), default=None,
-                   help="local worker processes (default: one per core)")
-    p.add_argument("--tls-ca-file", type=Path, default=None, help="tls://: the CA that signed the scheduler's certificate")
-    p.add_argument("--tls-cert", type=Path, default=None, help="tls://: this client's certificate (PEM)")
-    p.add_argument("--tls-key", type=Path, default=None, help="tls://: this client's private key (PEM)")
-
-
-def cluster_options(args):
-    from .cluster import ClusterOptions
-
-    return ClusterOptions(scheduler=args.scheduler, workers=args.workers, tls_ca_file=args.tls_ca_file,
-                          tls_cert=args.tls_cert, tls_key=args.tls_key)
 
 
 def _pair(args):
@@ -198,12 +186,10 @@ def cmd_replay(args) -> int:
                         "--segments (a whole replay starts where the recording starts)")
     kwargs = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque), speed_unit=args.speed_unit,
                   torque_unit=args.torque_unit, config_path=args.config, relief=args.relief,
-                  block_rate=args.block_rate, output_rate=args.output_rate, max_gap=args.max_gap,
-                  max_hold=args.max_hold, gap=args.gap, max_speed=args.max_speed * RPM, max_torque=args.max_torque,
-                  measured=Source.parse(args.measured) if args.measured else None,
-                  measured_period_field=args.measured_period_field, measured_sample_period=args.measured_sample_period,
-                  measured_unit=args.measured_unit, measured_gain=args.measured_gain,
-                  measured_output=args.measured_output)
+                  measured=Source.parse(args.measured) if args.measured else None)
+    for name in REPLAY_SETTINGS:  # in SI (max_speed: rad/s)
+        value = getattr(args, name)
+        kwargs[name] = value * SETTINGS[name].si if SETTINGS[name].unit else value
     if args.segments or len(args.input) > 1 or any(_is_collection(p) for p in args.input):
         return _replay_at_scale(args, kwargs)
     report = replay(args.input[0], args.output, rrd_path=args.rrd, progress=not args.quiet, **kwargs)
@@ -295,29 +281,44 @@ warning), a rosbag2 bag folder (MCAP or sqlite3 storage) or a .db3 file. Exit co
 (the output is finalized)."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .twin.settings import node_parameters
+CALIBRATE_HELP = """Fit configuration parameters to rig measurements (bounded least squares on Dask).
 
-    defaults = node_parameters()
-    parser = Parser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
-    speed = number(0.0, MAX_SPEED_RPM, unit="r/min")
-    torque = number(-MAX_TORQUE_NM, MAX_TORQUE_NM, unit="N m")
-    positive_torque = number(0.0, MAX_TORQUE_NM, unit="N m")
+MEASUREMENTS is a CSV or Parquet table, one row per steady operating point: speed_rpm,
+torque_nm, optionally relief, and measured columns named as the sweep table's (e.g.
+p2p_force_n, dte_rms_m, order1_n), each with an optional <column>_sigma. With --bag, the
+table is first extracted from a recording's steady windows and written to MEASUREMENTS.
 
-    sub.add_parser("node", help="the ROS 2 digital twin node (takes --ros-args)", add_help=False)
-    sub.add_parser("rig", help="a simulated test rig publishing speed and torque", add_help=False)
-    sub.add_parser("demo", help="the main job: node against the simulated rig, MCAP and Rerun files", add_help=False)
+--fit PATH=LO:HI: a numeric config field by dotted path, bounds in the unit the config file
+writes it in (or quantities, 20mm:40mm). A pair is fitted as one (PATH) or per gear
+(PATH[0], PATH[1])."""
 
+SPEED = number(0.0, MAX_SPEED_RPM, unit="r/min")
+TORQUE = number(-MAX_TORQUE_NM, MAX_TORQUE_NM, unit="N m")
+POSITIVE_TORQUE = number(0.0, MAX_TORQUE_NM, unit="N m")
+TORQUE_UNIT = unit_of("N*m", "torque")
+
+
+def _add_recorded_inputs(p) -> None:
+    """Where a recording holds gear 1's speed and the input torque, and in which units."""
+    p.add_argument("--speed", default="/rig/speed",
+                   help="TOPIC[:FIELD] of gear 1 speed, e.g. /rig/speed (field data) or /joint_states:velocity[0]")
+    p.add_argument("--torque", default="/rig/torque", help="TOPIC[:FIELD] of input torque, e.g. /joint_states:effort[0]")
+    p.add_argument("--speed-unit", default="rpm", choices=SPEED_UNITS)
+    p.add_argument("--torque-unit", default="N*m", type=TORQUE_UNIT, help="e.g. N*m, kN*m, N m (default N*m)")
+
+
+def _add_simulate(sub, defaults: dict) -> None:
     p = sub.add_parser("simulate", help="one operating point to steady state; prints the summary")
     _add_common(p, defaults)
-    p.add_argument("--speed", type=speed, required=True, help="gear 1 (input) speed, r/min")
-    p.add_argument("--torque", type=torque, required=True, help="input torque T1, N m")
+    p.add_argument("--speed", type=SPEED, required=True, help="gear 1 (input) speed, r/min")
+    p.add_argument("--torque", type=TORQUE, required=True, help="input torque T1, N m")
     p.add_argument("--dt", type=number(0.01, 100.0, unit="us"), default=None,
                    help="RK4 step in microseconds (default: from the config)")
     p.add_argument("-o", "--output", type=Path, default=None, help="CSV file for the time histories")
     p.set_defaults(func=cmd_simulate)
 
+
+def _add_sweep(sub) -> None:
     p = sub.add_parser("sweep", help="speed or torque sweep over relief designs (Dask; cached)")
     p.add_argument("kind", choices=["speed", "torque"])
     p.add_argument("--config", type=Path, default=None)
@@ -327,14 +328,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="last speed (default 5000 r/min) or torque (5000 N m)")
     p.add_argument("--step", type=number(0.0, MAX_TORQUE_NM, low_open=True), default=None,
                    help="step (default 50 r/min or 100 N m)")
-    p.add_argument("--torque", type=positive_torque, default=None, help="torque of a speed sweep, N m (default 2500)")
-    p.add_argument("--speed", type=speed, default=None, help="speed of a torque sweep, r/min (default 2500)")
+    p.add_argument("--torque", type=POSITIVE_TORQUE, default=None, help="torque of a speed sweep, N m (default 2500)")
+    p.add_argument("--speed", type=SPEED, default=None, help="speed of a torque sweep, r/min (default 2500)")
     add_cluster_options(p)
     p.add_argument("--cache", type=Path, default=Path("results/cache"), help="per-point cache folder (resume)")
     p.add_argument("-o", "--output", type=Path, default=None, help="table, .csv or .parquet")
     p.add_argument("--plot", type=Path, default=None, help="PNG of peak-to-peak force")
     p.set_defaults(func=cmd_sweep)
 
+
+def _add_report(sub) -> None:
     p = sub.add_parser("report", help="the whole study of MODEL.md §6 into a folder with an index page")
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("-o", "--output", type=Path, default=Path("results/report"))
@@ -343,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_cluster_options(p)
     p.set_defaults(func=cmd_report)
 
+
+def _add_replay(sub, defaults: dict) -> None:
     p = sub.add_parser("replay", help="the node's predictions from a recorded rosbag2 bag, offline",
                        description=REPLAY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, nargs="+",
@@ -358,39 +363,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="s of simulation before each segment (default: from the damped modes, see README)")
     add_cluster_options(p)
     p.add_argument("--rrd", type=Path, default=None, help="also a Rerun recording")
-    p.add_argument("--speed", default="/rig/speed",
-                   help="TOPIC[:FIELD] of gear 1 speed, e.g. /rig/speed (field data) or /joint_states:velocity[0]")
-    p.add_argument("--torque", default="/rig/torque", help="TOPIC[:FIELD] of input torque, e.g. /joint_states:effort[0]")
-    p.add_argument("--speed-unit", default="rpm", choices=["rpm", "rad/s"])
-    p.add_argument("--torque-unit", default="N*m", choices=["N*m", "kN*m"])
+    _add_recorded_inputs(p)
     _add_common(p, defaults)
-    # the node's settings, with the node's defaults (config/node.yaml)
-    p.add_argument("--block-rate", type=parameter("block_rate", "Hz"), default=defaults["block_rate"],
-                   help="blocks per second, Hz")
-    p.add_argument("--output-rate", type=parameter("output_rate", "Hz"), default=defaults["output_rate"],
-                   help="samples per second, Hz")
-    p.add_argument("--max-speed", type=parameter("max_speed", "r/min"), default=defaults["max_speed"],
-                   help="r/min; above: rejected")
-    p.add_argument("--max-torque", type=parameter("max_torque", "N m"), default=defaults["max_torque"],
-                   help="N m; above: rejected")
-    p.add_argument("--max-gap", type=parameter("max_gap", "s"), default=defaults["max_gap"],
-                   help="s without input that counts as a gap")
-    p.add_argument("--max-hold", type=parameter("max_hold", "s"), default=defaults["max_hold"],
-                   help="s a hold lasts at most; longer silence restarts the twin at the next input")
-    p.add_argument("--gap", choices=["hold", "restart"], default=defaults["gap"])
     p.add_argument("--measured", default=None, metavar="TOPIC[:FIELD]",
                    help="measured vibration signal to compare with the twin, e.g. /rig/measured (field data: "
                         "a number or an array); residuals go to /gear_vibration/residual")
-    p.add_argument("--measured-period-field", default=None,
-                   help=f"field of the sample period, s (default {defaults['measured_period_field']!r}; '' for none)")
-    p.add_argument("--measured-sample-period", type=float, default=None, help="s, arrays without a period field")
-    p.add_argument("--measured-output", default=defaults["measured_output"],
-                   help="twin output measured (default from config/node.yaml): mesh_force, dte, mesh_stiffness, transmission_error, transmission_error_angle2, mesh_deflection, bearing_force_x1/y1/x2/y2")
-    p.add_argument("--measured-unit", default=None, help=f"unit after the gain (default {defaults['measured_unit']})")
-    p.add_argument("--measured-gain", type=float, default=None, help="raw value * gain = value in the unit")
+    for name in REPLAY_SETTINGS:  # the node's settings, with the node's ranges and defaults
+        setting_option(p, name, defaults[name])
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_replay)
 
+
+def _add_bag(sub) -> None:
     p = sub.add_parser("bag", help="recordings: bag recover IN -o OUT rewrites a killed or damaged MCAP whole")
     bag = p.add_subparsers(dest="bag_command", required=True, parser_class=Parser)
     p = bag.add_parser("recover", help="rewrite a killed node's (or a damaged) MCAP with its summary and index, "
@@ -399,9 +383,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", type=Path, required=True, help="the recovered MCAP")
     p.set_defaults(func=cmd_bag_recover)
 
+
+def _add_modes_and_stiffness(sub, defaults: dict) -> None:
     p = sub.add_parser("modes", help="natural frequencies of the linearized system")
     _add_common(p, defaults)
-    p.add_argument("--speed", type=speed, default=0.0, help="gear 1 speed for the gyroscopic terms, r/min")
+    p.add_argument("--speed", type=SPEED, default=0.0, help="gear 1 speed for the gyroscopic terms, r/min")
     p.set_defaults(func=cmd_modes)
 
     p = sub.add_parser("stiffness", help="single pair and mesh stiffness; optional figure")
@@ -411,8 +397,63 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=number(16, 1_000_000, integer=True), default=2000)
     p.add_argument("--plot", type=Path, default=None, help="PNG file")
     p.set_defaults(func=cmd_stiffness)
-    from .study.calibrate import add_parser as add_calibrate
-    add_calibrate(sub)
+
+
+def _add_calibrate(sub) -> None:
+    p = sub.add_parser("calibrate", help="fit config parameters to rig measurements; calibrated YAML and report",
+                       description=CALIBRATE_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("measurements", type=Path, help="table (.csv or .parquet); with --bag: the table written")
+    p.add_argument("--fit", action="append", default=[], metavar="PATH=LO:HI", help="a parameter and its bounds")
+    p.add_argument("--config", type=Path, default=None, help="gear pair YAML to start from (default: config/gear_pair.yaml)")
+    p.add_argument("--relief", default="none", help="relief design of rows without a relief column (default: none)")
+    p.add_argument("-o", "--output", type=Path, default=Path("results/calibrated.yaml"), help="calibrated config YAML")
+    p.add_argument("--report", type=Path, default=None, help="report folder (default: <output>_report)")
+    add_cluster_options(p)
+    p.add_argument("--cache", type=Path, default=Path("results/cache"), help="per-point cache folder (resume)")
+    p.add_argument("--max-iterations", type=number(1, None, integer=True), default=40,
+                   help="residual evaluations of least_squares (max_nfev)")
+    p.add_argument("--diff-step", type=number(0.0, 1.0, low_open=True, high_open=True), default=0.01,
+                   help="finite-difference step in scaled coordinates")
+    p.add_argument("--starts", type=number(0, None, integer=True), default=32,
+                   help="Sobol points of the bounds screened for the start (0: none)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group("from a recording (rosbag2 MCAP)")
+    g.add_argument("--bag", type=Path, default=None, help="recording to extract the steady windows from")
+    _add_recorded_inputs(g)
+    g.add_argument("--measure", action="append", default=[], metavar="COLUMN=TOPIC[:FIELD][@STAT]",
+                   help="measured signal -> sweep column; STAT mean|p2p|rms|order<k> (default from the column name "
+                        "for arrays, mean for numbers)")
+    g.add_argument("--sample-period", default=None, help="of array signals: seconds, or the message field holding it")
+    g.add_argument("--steady-tolerance", type=number(0.0), default=0.01, help="relative speed/torque band of a window")
+    g.add_argument("--settle", type=number(0.0, unit="s"), default=0.5, help="s dropped at the start of each window")
+    g.add_argument("--min-window", type=number(0.0, unit="s"), default=0.5, help="s of window left after --settle")
+    g.add_argument("--extract-only", action="store_true", help="write the table from --bag and stop")
+    p.set_defaults(func=cmd_calibrate)
+
+
+def cmd_calibrate(args) -> int:
+    from .study.calibrate import cmd_calibrate as calibrate
+
+    return calibrate(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .twin.settings import node_parameters
+
+    defaults = node_parameters()
+    parser = Parser(prog="gear-vibration", description="Spur gear pair vibration: model, studies, online twin.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    # the ROS programs parse their own arguments (_dispatch)
+    sub.add_parser("node", help="the ROS 2 digital twin node (takes --ros-args)", add_help=False)
+    sub.add_parser("rig", help="a simulated test rig publishing speed and torque", add_help=False)
+    sub.add_parser("demo", help="the main job: node against the simulated rig, MCAP and Rerun files", add_help=False)
+    _add_simulate(sub, defaults)
+    _add_sweep(sub)
+    _add_report(sub)
+    _add_replay(sub, defaults)
+    _add_bag(sub)
+    _add_modes_and_stiffness(sub, defaults)
+    _add_calibrate(sub)
     return parser
 
 

@@ -1,7 +1,7 @@
 """Dask clusters for the studies, calibration and fleet replay: local by default, remote on request.
 
 Every command that spreads work (``sweep``, ``report``, ``calibrate``, ``replay`` of many bags)
-takes the same options and connects through :func:`dask_client`:
+takes the same options (:func:`add_cluster_options`) and connects through :func:`dask_client`:
 
 * no scheduler: a local cluster of single-threaded worker processes, one per core (the
   kernel is serial, so a process per core is what scales);
@@ -23,6 +23,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from .arguments import number, scheduler_address
 from .errors import UserError
 
 
@@ -58,6 +59,24 @@ class ClusterOptions:
             raise ClusterError(f"scheduler {self.scheduler}: tls:// needs certificates: --tls-ca-file, --tls-cert and "
                                "--tls-key, or distributed.comm.tls.* in Dask's configuration")
         return security
+
+
+def add_cluster_options(parser) -> None:
+    """Where the work runs, as options of a command: local cores, or a tcp:// / tls:// scheduler."""
+    parser.add_argument("--scheduler", type=scheduler_address, default=None,
+                        help="Dask scheduler, tcp://host:8786 or tls://host:8786 (default: local worker processes)")
+    parser.add_argument("--workers", type=number(1, 256, integer=True), default=None,
+                        help="local worker processes (default: one per core)")
+    parser.add_argument("--tls-ca-file", type=Path, default=None,
+                        help="tls://: the CA that signed the scheduler's certificate")
+    parser.add_argument("--tls-cert", type=Path, default=None, help="tls://: this client's certificate (PEM)")
+    parser.add_argument("--tls-key", type=Path, default=None, help="tls://: this client's private key (PEM)")
+
+
+def cluster_options(args) -> ClusterOptions:
+    """The :class:`ClusterOptions` of parsed :func:`add_cluster_options`."""
+    return ClusterOptions(scheduler=args.scheduler, workers=args.workers, tls_ca_file=args.tls_ca_file,
+                          tls_cert=args.tls_cert, tls_key=args.tls_key)
 
 
 @contextmanager

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import re
-from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -28,6 +27,7 @@ from pydantic import (
 
 from .errors import UserError
 from .resources import share_file
+from .units import registry
 
 DEFAULT_CONFIG = share_file("config/gear_pair.yaml")
 # The node's parameters, the one place the twin's defaults live (twin/settings.py).
@@ -98,12 +98,6 @@ def load_yaml(path: Path, what: str):
         raise ConfigError(f"{path} is not valid YAML: {' '.join(str(exc).split())}") from None
 
 
-@lru_cache(maxsize=1)
-def _units() -> pint.UnitRegistry:
-    # cache_folder: pint parses its definitions once per machine, not on every start (0.6 s)
-    return pint.UnitRegistry(cache_folder=":auto:")
-
-
 def _quantity(si_unit: str):
     """A validator turning ``"6 mm"`` (or a bare SI number) into a float in ``si_unit``."""
 
@@ -118,7 +112,7 @@ def _quantity(si_unit: str):
             return float(value)  # a bare number in any spelling ("6e-3"): SI
         except ValueError:
             pass
-        ureg = _units()
+        ureg = registry()
         try:
             q = ureg.Quantity(value)
         except Exception as exc:  # pint raises several unrelated types

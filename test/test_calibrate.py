@@ -143,13 +143,20 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         "at least one --fit": [good],
         "relief design 'medium'": [good, "--fit", fit, "--relief", "medium"],
         "recording": [good, "--fit", fit, "--bag", tmp_path / "none.mcap", "--measure", "p2p_force_n=/rig/f"],
+        # ranges: checked by the parser, as every command's options
+        "--max-iterations: 0 is out of range: allowed >= 1": [good, "--fit", fit, "--max-iterations", "0"],
+        "--diff-step: 1 is out of range: allowed > 0 and < 1": [good, "--fit", fit, "--diff-step", "1"],
+        "--starts: -1 is out of range: allowed >= 0": [good, "--fit", fit, "--starts", "-1"],
+        "--settle: 'nan' is not finite": [good, "--fit", fit, "--settle", "nan"],
+        "--torque-unit: 'kg' is not a unit of torque": [good, "--fit", fit, "--torque-unit", "kg"],
     }
     (tmp_path / "bad.parquet").write_bytes(b"PAR1 this is not parquet")
     pd.DataFrame({"speed_rpm": [1.0], "p2p_force_n": [1.0]}).to_csv(tmp_path / "short.csv", index=False)
     for expected, args in cases.items():
         code, err = _cli(args + ["-o", tmp_path / "c.yaml", "-q"], capsys)
         assert code == 2, (expected, err)
-        assert len(err.splitlines()) == 1 and err.startswith("error:") and expected in err, (expected, err)
+        assert len(err.splitlines()) == 1 and err.startswith("gear-vibration calibrate: error:"), (expected, err)
+        assert expected in err, (expected, err)
     # the same through a real process: no traceback
     p = subprocess.run([sys.executable, "-m", "gear_vibration", "calibrate", str(good), "--fit", "gear_pair.nothing=1:2"],
                        capture_output=True, text=True, cwd=ROOT)

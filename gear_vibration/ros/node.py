@@ -6,14 +6,15 @@ on its own thread against the node's clock (ROS time: /clock with use_sim_time).
 
 Run: ``gear-vibration node [--ros-args -p name:=value ...]``; parameters default from
 ``config/node.yaml``. Every parameter is checked at start-up against its range in
-:data:`~gear_vibration.twin.settings.PARAMETERS` (an integer is fine for a real number:
-``block_rate:=100``); a bad one, an unwritable recording path, or one that another process is
+:data:`~gear_vibration.twin.settings.SETTINGS` (an integer is fine for a real number:
+``block_rate:=100``); a bad one, one that is not a setting (``blok_rate:=10``), an unwritable recording path, or one that another process is
 recording to (an exclusive lock), refuses the start in one line, exit 2. A recording that
 fails later (disk full) stops the recording, not the twin: /diagnostics reports it as ERROR.
 """
 
 from __future__ import annotations
 
+import difflib
 import signal
 import sys
 import threading
@@ -39,30 +40,51 @@ from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
 from ..io.paths import PathLock, check_distinct, check_writable
 from ..model.gear_pair import GearPair
 from ..twin.residual import build_tracker, si_scale
-from ..twin.settings import NODE_NAME, PARAMETERS, Parameter, TwinSettings, check_parameter, node_parameters
+from ..twin.settings import NODE_NAME, SETTINGS, Setting, TwinSettings, check_parameter, node_parameters
 from ..twin.timeline import MEASURED, SPEED, TORQUE, TimelineState
 from ..twin.twin import build_twin
-from ..units import RPM
+from ..units import unit_factor
 from .measured import MeasuredSource, message_type
 from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
 
 DEFAULT_PARAMS = DEFAULT_NODE_PARAMS
 
 
-def _descriptor(name: str, param: Parameter) -> ParameterDescriptor:
-    """What ``ros2 param describe`` shows: description, range, read-only (the twin reads its
-    parameters once, at start-up). Dynamically typed, so that ``block_rate:=100`` (an
-    integer for a real number) is not refused by rclpy: it is applied after our own check
+# Parameters every rclpy node declares itself: not the twin's, but not unknown either.
+ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def parameter_descriptor(setting: Setting) -> ParameterDescriptor:
+    """What ``ros2 param describe`` shows, from the setting's one definition: description
+    and unit, range or choices, read-only (the twin reads its parameters once, at start-up).
+    Dynamically typed, so that ``block_rate:=100`` (an integer for a real number) is not
+    refused by rclpy: it is applied after our own check
     (:func:`~gear_vibration.twin.settings.check_parameter`), which takes it as 100.0 and
     refuses a bad value in one line."""
-    d = ParameterDescriptor(name=name, description=param.description, dynamic_typing=True, read_only=True)
-    if param.limits is not None:
-        lo, hi = param.limits
-        if isinstance(lo, int) and isinstance(hi, int):
-            d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
-        else:
-            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    unit = f", {setting.unit}" if setting.unit else ""
+    d = ParameterDescriptor(name=setting.name, description=setting.description + unit, dynamic_typing=True,
+                            read_only=True)
+    if setting.choices:
+        d.additional_constraints = "one of " + ", ".join(setting.choices)
+    if setting.low is None:
+        pass
+    elif setting.kind is int:
+        d.integer_range = [IntegerRange(from_value=setting.low, to_value=setting.high, step=1)]
+    elif setting.kind is float:
+        d.floating_point_range = [FloatingPointRange(from_value=float(setting.low), to_value=float(setting.high),
+                                                     step=0.0)]
     return d
+
+
+def refuse_unknown_parameters(names) -> None:
+    """A parameter given to the node that is not one of its settings is a typing error
+    (``blok_rate:=10``): refused by name, with the setting it was probably meant to be."""
+    unknown = sorted(set(names) - set(SETTINGS) - set(ROS_PARAMETERS))
+    if unknown:
+        guess = difflib.get_close_matches(unknown[0], SETTINGS, n=1)
+        hint = f" (did you mean {guess[0]}?)" if guess else ""
+        raise UserError(f"parameter {unknown[0]} is not a parameter of the node{hint}: allowed the parameters "
+                        "of config/node.yaml (docs/parameters.md)")
 
 
 class TwinNode(Node):
@@ -74,19 +96,23 @@ class TwinNode(Node):
     """
 
     def __init__(self):
-        super().__init__(NODE_NAME)
+        # every parameter given (the params file, -p name:=value) is declared, so that one
+        # that is not a setting can be refused by name
+        super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True)
+        refuse_unknown_parameters(self.get_parameters_by_prefix(""))
         defaults = node_parameters()
         self.p = {}
-        for name, param in PARAMETERS.items():
-            # declared untyped and unranged, checked by us, then described in full
-            self.declare_parameter(name, defaults[name], ParameterDescriptor(name=name, dynamic_typing=True))
+        for name, setting in SETTINGS.items():
+            # declared untyped and unranged (unless given), checked by us, then described in full
+            if not self.has_parameter(name):
+                self.declare_parameter(name, defaults[name], ParameterDescriptor(name=name, dynamic_typing=True))
             self.p[name] = check_parameter(name, self.get_parameter(name).value)
-            self.set_descriptor(name, _descriptor(name, param))
+            self.set_descriptor(name, parameter_descriptor(setting))
         settings = TwinSettings.from_parameters(self.p)
         cfg = load_config(self.p["config_file"] or None)
         self.pair = GearPair.from_config(cfg, settings.relief)
         self.twin, self.timeline = build_twin(self.pair, settings)
-        self.speed_scale = RPM if self.p["speed_unit"] == "rpm" else 1.0
+        self.speed_scale = unit_factor(self.p["speed_unit"], "rad/s", "parameter speed_unit")
         self.frame = f"{self.pair.geometry.z1}x{self.pair.geometry.z2}/{self.pair.relief_name}"
         # One lock around reading the clock and feeding the timeline, and around asking it:
         # a block then gets exactly the inputs received up to its end, as the replay sees them.

@@ -47,7 +47,7 @@ from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, ite
 from ..io.paths import AtomicOutput, PathLock, check_distinct, check_writable, is_regular_target
 from ..core import layout as lay
 from ..model.gear_pair import GearPair
-from ..units import RPM
+from ..units import unit_factor
 from ..twin.residual import build_tracker, si_scale
 from ..twin.settings import TwinSettings, node_parameters
 from ..twin.timeline import MEASURED, SPEED, TORQUE, Timeline
@@ -55,8 +55,6 @@ from ..twin.twin import Coast, Handover, build_timeline, build_twin
 from .measured import MeasuredSource
 from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
 
-SPEED_UNITS = {"rpm": RPM, "rad/s": 1.0}
-TORQUE_UNITS = {"N*m": 1.0, "kN*m": 1000.0}
 
 
 @dataclass(frozen=True)
@@ -323,15 +321,13 @@ def read_recording(input_path, speed: Source, torque: Source, speed_unit: str, t
     """The inputs of ``input_path`` (rosbag2 .mcap, bag folder or .db3), read once; the
     reading's counts (out of order, duplicates, ...) go into ``report``. ``start_ns``,
     ``stop_ns``: see :func:`load_inputs`."""
-    if speed_unit not in SPEED_UNITS:
-        raise UserError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
-    if torque_unit not in TORQUE_UNITS:
-        raise UserError(f"torque unit {torque_unit!r}: allowed {', '.join(TORQUE_UNITS)}")
+    speed_scale = unit_factor(speed_unit, "rad/s", "speed unit")
+    torque_scale = unit_factor(torque_unit, "N*m", "torque unit", "torque")
     reader = open_bag(input_path)
     sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
     topics = _check_sources(input_path, reader.topics, sources)
-    times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
-                                                    TORQUE_UNITS[torque_unit], report, reader, start_ns, stop_ns)
+    times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, speed_scale, torque_scale,
+                                                    report, reader, start_ns, stop_ns)
     if report.input_warning:
         print(report.input_warning, file=sys.stderr)
     measured_blocks = []

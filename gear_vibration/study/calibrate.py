@@ -51,9 +51,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-# Only light imports here: the CLI builds this module's parser on every start.
 from ..errors import UserError
 from ..config import DEFAULT_CONFIG, ConfigError, StudyConfig, load_config, parse_config
+from ..units import quantity, si_factor
 
 FAILED_RESIDUAL = 100.0   # residual of a point whose simulation failed (sigma units)
 FLAT = 1e-3               # singular value ratio below which a direction of the fit counts as flat
@@ -123,31 +123,26 @@ def _raw_value(raw: dict, path: str):
 
 def _unit_of(raw_value, si_value: float) -> tuple[str, float]:
     """(unit text, SI per unit) of a value as the config file writes it."""
-    from ..config import _units
-
     if isinstance(raw_value, str):
         m = re.fullmatch(r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(.*?)\s*", raw_value)
         if m and m.group(2):
             magnitude, unit = float(m.group(1)), m.group(2)
             if magnitude != 0.0 and si_value != 0.0:
                 return unit, si_value / magnitude
-            return unit, float(_units().Quantity(1.0, unit).to_base_units().magnitude)
+            return unit, si_factor(unit)
     return "", 1.0
 
 
 def _bound(text: str, spec: str, unit: str, factor: float) -> float:
-    from ..config import _units
-
     text = text.strip()
     try:
         return float(text) * factor
     except ValueError:
         pass
-    ureg = _units()
     try:
-        q = ureg.Quantity(text)
+        q = quantity(text)
         return float(q.to(unit).magnitude) * factor if unit else float(q.to_base_units().magnitude)
-    except Exception:
+    except Exception:  # not a quantity, or not one of the field's unit
         raise CalibrationError(f"--fit {spec}: bound {text!r} is not a number or a quantity"
                                + (f" in {unit}" if unit else "")) from None
 
@@ -669,68 +664,9 @@ def write_report(result: CalibrationResult, folder: Path, config_path: Path) -> 
     return folder / "index.html"
 
 
-# -- command line -------------------------------------------------------------------------
-HELP = """Fit configuration parameters to rig measurements (bounded least squares on Dask).
-
-MEASUREMENTS is a CSV or Parquet table, one row per steady operating point: speed_rpm,
-torque_nm, optionally relief, and measured columns named as the sweep table's (e.g.
-p2p_force_n, dte_rms_m, order1_n), each with an optional <column>_sigma. With --bag, the
-table is first extracted from a recording's steady windows and written to MEASUREMENTS.
-
---fit PATH=LO:HI: a numeric config field by dotted path, bounds in the unit the config file
-writes it in (or quantities, 20mm:40mm). A pair is fitted as one (PATH) or per gear
-(PATH[0], PATH[1])."""
-
-
-def add_parser(sub) -> None:
-    """Register ``calibrate`` on the CLI's subparsers."""
-    import argparse
-
-    p = sub.add_parser("calibrate", help="fit config parameters to rig measurements; calibrated YAML and report",
-                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("measurements", type=Path, help="table (.csv or .parquet); with --bag: the table written")
-    p.add_argument("--fit", action="append", default=[], metavar="PATH=LO:HI", help="a parameter and its bounds")
-    p.add_argument("--config", type=Path, default=None, help="gear pair YAML to start from (default: config/gear_pair.yaml)")
-    p.add_argument("--relief", default="none", help="relief design of rows without a relief column (default: none)")
-    p.add_argument("-o", "--output", type=Path, default=Path("results/calibrated.yaml"), help="calibrated config YAML")
-    p.add_argument("--report", type=Path, default=None, help="report folder (default: <output>_report)")
-    from ..cli import add_cluster_options
-
-    add_cluster_options(p)
-    p.add_argument("--cache", type=Path, default=Path("results/cache"), help="per-point cache folder (resume)")
-    p.add_argument("--max-iterations", type=int, default=40, help="residual evaluations of least_squares (max_nfev)")
-    p.add_argument("--diff-step", type=float, default=0.01, help="finite-difference step in scaled coordinates")
-    p.add_argument("--starts", type=int, default=32, help="Sobol points of the bounds screened for the start (0: none)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    g = p.add_argument_group("from a recording (rosbag2 MCAP)")
-    g.add_argument("--bag", type=Path, default=None, help="recording to extract the steady windows from")
-    g.add_argument("--speed", default="/rig/speed", help="TOPIC[:FIELD] of gear 1 speed")
-    g.add_argument("--torque", default="/rig/torque", help="TOPIC[:FIELD] of input torque")
-    g.add_argument("--speed-unit", default="rpm", choices=["rpm", "rad/s"])
-    g.add_argument("--torque-unit", default="N*m", choices=["N*m", "kN*m"])
-    g.add_argument("--measure", action="append", default=[], metavar="COLUMN=TOPIC[:FIELD][@STAT]",
-                   help="measured signal -> sweep column; STAT mean|p2p|rms|order<k> (default from the column name "
-                        "for arrays, mean for numbers)")
-    g.add_argument("--sample-period", default=None, help="of array signals: seconds, or the message field holding it")
-    g.add_argument("--steady-tolerance", type=float, default=0.01, help="relative speed/torque band of a window")
-    g.add_argument("--settle", type=float, default=0.5, help="s dropped at the start of each window")
-    g.add_argument("--min-window", type=float, default=0.5, help="s of window left after --settle")
-    g.add_argument("--extract-only", action="store_true", help="write the table from --bag and stop")
-    p.set_defaults(func=cmd_calibrate)
-
-
+# -- command line (the parser: cli.py) ---------------------------------------------------
 def cmd_calibrate(args) -> int:
-    from ..io.bag import BagError
-    from .measurements import MeasurementError
-
-    try:
-        return _run(args)
-    except (CalibrationError, MeasurementError, ConfigError, BagError) as exc:
-        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-
-
-def _run(args) -> int:
+    """``gear-vibration calibrate``: the arguments checked by the parser (cli.py); the rest here."""
     import yaml
 
     from .measurements import Measure, extract_steady_windows, read_measurements
@@ -741,18 +677,9 @@ def _run(args) -> int:
     if not args.fit and not args.extract_only:
         raise CalibrationError("calibrate: give at least one --fit PATH=LO:HI")
     params = parse_fits(args.fit, cfg, raw) if args.fit else []
-    for name, v, ok, allowed in (("--max-iterations", args.max_iterations, args.max_iterations >= 1, "an integer >= 1"),
-                                 ("--diff-step", args.diff_step, 0 < args.diff_step < 1, "0 < step < 1"),
-                                 ("--starts", args.starts, args.starts >= 0, "an integer >= 0")):
-        if not ok:
-            raise CalibrationError(f"{name} {v}: allowed {allowed}")
     if args.bag is not None:
         if not args.measure:
             raise CalibrationError("--bag: give at least one --measure COLUMN=TOPIC[:FIELD]")
-        for name, v in (("--steady-tolerance", args.steady_tolerance), ("--settle", args.settle),
-                        ("--min-window", args.min_window)):
-            if not (math.isfinite(v) and v >= 0):
-                raise CalibrationError(f"{name} {v}: allowed a value >= 0")
         cfg.relief(args.relief)
         table = extract_steady_windows(
             args.bag, speed=args.speed, torque=args.torque, measures=[Measure.parse(s) for s in args.measure],
@@ -771,7 +698,7 @@ def _run(args) -> int:
     for p in params:
         print(f"fit {p.name} in [{p.display(p.lower):g}, {p.display(p.upper):g}] {p.unit or '(SI)'} "
               f"from {p.display(p.initial):g} ({'log' if p.log else 'linear'} scale)")
-    from ..cli import cluster_options
+    from ..cluster import cluster_options
 
     result = calibrate(cfg, params, meas, cluster=cluster_options(args), cache_dir=args.cache,
                        diff_step=args.diff_step, max_iterations=args.max_iterations, starts=args.starts,

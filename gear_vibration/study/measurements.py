@@ -231,7 +231,7 @@ def extract_steady_windows(bag, *, speed: str, torque: str, measures: list[Measu
     """Steady windows of a recording as a measurement table (one row per window).
 
     ``speed``/``torque``: ``/TOPIC[:FIELD]`` (default field ``data``), in ``speed_unit``
-    (rpm or rad/s) and ``torque_unit`` (N*m or kN*m). A window holds while every speed and
+    (rpm, r/min or rad/s) and ``torque_unit`` (N*m, kN*m, N m, ...). A window holds while every speed and
     torque sample stays within ``tolerance`` (relative; at least 1 r/min and 1 N m) of the
     window's first one; its first ``settle`` seconds are dropped and what remains must last
     ``min_duration`` seconds. The operating point is the median speed and torque over it. ``sample_period``: of the array signals, seconds or the name
@@ -240,12 +240,11 @@ def extract_steady_windows(bag, *, speed: str, torque: str, measures: list[Measu
     belongs to the window its log time falls in.
     """
     from ..io.bag import BagError, field_array, field_value, iter_decoded, recorded_topics
-    from ..units import RPM
+    from ..units import unit_factor
 
-    speed_scale = {"rpm": 1.0, "rad/s": 1.0 / RPM}.get(speed_unit)
-    torque_scale = {"N*m": 1.0, "kN*m": 1000.0}.get(torque_unit)
-    if speed_scale is None or torque_scale is None:
-        raise MeasurementError(f"units {speed_unit!r}, {torque_unit!r}: allowed rpm, rad/s and N*m, kN*m")
+    # the table's units: r/min and N m
+    speed_scale = unit_factor(speed_unit, "r/min", "--speed-unit")
+    torque_scale = unit_factor(torque_unit, "N*m", "--torque-unit", "torque")
     period_value = None
     if sample_period is not None:
         try:

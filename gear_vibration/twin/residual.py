@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import UserError
+from ..units import unit_factor
 
 # Twin outputs a measured signal can stand for: name -> (Block attribute, SI unit). A new twin
 # output (angular transmission error, bearing forces) is one line here.
@@ -71,14 +72,6 @@ OUTPUTS = {
     "bearing_force_y2": ("bearing_y2", "N"),
 }
 
-# Units a measured signal may come in: name -> (SI unit, factor to SI).
-UNITS = {
-    "N": ("N", 1.0), "kN": ("N", 1e3),
-    "m": ("m", 1.0), "mm": ("m", 1e-3), "um": ("m", 1e-6),
-    "rad": ("rad", 1.0), "mrad": ("rad", 1e-3), "urad": ("rad", 1e-6),
-    "N/m": ("N/m", 1.0), "N/um": ("N/m", 1e6),
-}
-
 MIN_REVOLUTIONS = 2      # coherence needs at least two one-revolution segments
 NYQUIST_MARGIN = 0.4     # orders above this fraction of a sample rate are left out
 MIN_COVERAGE = 0.98      # measured samples must cover this share of the analysed span
@@ -86,15 +79,11 @@ OK, WARN, ERROR = 0, 1, 2  # diagnostic levels (diagnostic_msgs/DiagnosticStatus
 
 
 def si_scale(output: str, unit: str, gain: float = 1.0) -> float:
-    """Factor from a sensor's raw values (``unit`` after ``gain``) to the SI unit of ``output``."""
+    """Factor from a sensor's raw values (``unit`` after ``gain``: any unit of the output's
+    quantity, read by :func:`~gear_vibration.units.unit_factor`) to the SI unit of ``output``."""
     if output not in OUTPUTS:
         raise UserError(f"measured output {output!r}: allowed {', '.join(OUTPUTS)}")
-    if unit not in UNITS:
-        raise UserError(f"measured unit {unit!r}: allowed {', '.join(UNITS)}")
-    si, factor = UNITS[unit]
-    if si != OUTPUTS[output][1]:
-        allowed = [u for u, (s, _) in UNITS.items() if s == OUTPUTS[output][1]]
-        raise UserError(f"measured unit {unit!r} is not a unit of {output}: allowed {', '.join(allowed)}")
+    factor = unit_factor(unit, OUTPUTS[output][1], "measured unit", output)
     if not math.isfinite(gain) or gain == 0.0:
         raise UserError(f"measured gain {gain!r}: allowed a finite, non-zero number")
     return gain * factor
