@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import DEFAULT_CONFIG, load_config
-from ..errors import OutputError, UserError
+from ..errors import OutputError
 from ..io.bag import QOS_RELIABLE, BagError, Rosbag2McapWriter, field_value, iter_decoded, open_bag
 from ..io.paths import AtomicOutput, PathLock, check_distinct, check_writable, is_regular_target
 from ..core import layout as lay
