@@ -187,9 +187,7 @@ def cmd_replay(args) -> int:
     kwargs = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque), speed_unit=args.speed_unit,
                   torque_unit=args.torque_unit, config_path=args.config, relief=args.relief,
                   measured=Source.parse(args.measured) if args.measured else None)
-    for name in REPLAY_SETTINGS:  # in SI (max_speed: rad/s)
-        value = getattr(args, name)
-        kwargs[name] = value * SETTINGS[name].si if SETTINGS[name].unit else value
+    kwargs.update({name: SETTINGS[name].to_si(getattr(args, name)) for name in REPLAY_SETTINGS})  # max_speed: rad/s
     if args.segments or len(args.input) > 1 or any(_is_collection(p) for p in args.input):
         return _replay_at_scale(args, kwargs)
     report = replay(args.input[0], args.output, rrd_path=args.rrd, progress=not args.quiet, **kwargs)

@@ -87,6 +87,7 @@ def unit_factor(text: str, to: str, what: str = "unit", of: str | None = None) -
     return float(one.to(to).magnitude)
 
 
+@lru_cache(maxsize=64)
 def si_factor(unit: str) -> float:
     """The SI value of one ``unit`` (1 for an SI unit, pi/30 for r/min; 1 for ``""``)."""
     return float(registry().Quantity(1.0, unit).to_base_units().magnitude) if unit else 1.0

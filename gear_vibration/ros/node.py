@@ -7,8 +7,9 @@ on its own thread against the node's clock (ROS time: /clock with use_sim_time).
 Run: ``gear-vibration node [--ros-args -p name:=value ...]``; parameters default from
 ``config/node.yaml``. Every parameter is checked at start-up against its range in
 :data:`~gear_vibration.twin.settings.SETTINGS` (an integer is fine for a real number:
-``block_rate:=100``); a bad one, one that is not a setting (``blok_rate:=10``), an unwritable recording path, or one that another process is
-recording to (an exclusive lock), refuses the start in one line, exit 2. A recording that
+``block_rate:=100``); a bad one, a name that is not a setting (``blok_rate:=10``), an
+unwritable recording path, or one that another process is recording to (an exclusive lock),
+refuses the start in one line, exit 2. A recording that
 fails later (disk full) stops the recording, not the twin: /diagnostics reports it as ERROR.
 """
 
@@ -66,11 +67,9 @@ def parameter_descriptor(setting: Setting) -> ParameterDescriptor:
                             read_only=True)
     if setting.choices:
         d.additional_constraints = "one of " + ", ".join(setting.choices)
-    if setting.low is None:
-        pass
-    elif setting.kind is int:
+    if setting.low is not None and setting.kind is int:
         d.integer_range = [IntegerRange(from_value=setting.low, to_value=setting.high, step=1)]
-    elif setting.kind is float:
+    elif setting.low is not None:
         d.floating_point_range = [FloatingPointRange(from_value=float(setting.low), to_value=float(setting.high),
                                                      step=0.0)]
     return d
@@ -103,7 +102,7 @@ class TwinNode(Node):
         defaults = node_parameters()
         self.p = {}
         for name, setting in SETTINGS.items():
-            # declared untyped and unranged (unless given), checked by us, then described in full
+            # one not given is declared untyped and unranged; each is checked by us, then described in full
             if not self.has_parameter(name):
                 self.declare_parameter(name, defaults[name], ParameterDescriptor(name=name, dynamic_typing=True))
             self.p[name] = check_parameter(name, self.get_parameter(name).value)

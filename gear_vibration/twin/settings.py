@@ -49,13 +49,18 @@ class Setting:
         if self.low is not None:
             return f"{self.low} .. {self.high}"
         if self.choices:
-            return " or ".join([", ".join(self.choices[:-1]), self.choices[-1]] if len(self.choices) > 1 else self.choices)
+            *first, last = self.choices
+            return f"{', '.join(first)} or {last}" if first else last
         return {str: "a string", float: "a number", int: "a whole number"}[self.kind]
 
     @property
     def si(self) -> float:
         """SI value of one :attr:`unit` (pi/30 for r/min, 1 for an SI unit or none)."""
         return si_factor(self.unit)
+
+    def to_si(self, value):
+        """A value in :attr:`unit` in SI (r/min: rad/s); one without a unit as it is."""
+        return value * self.si if self.unit else value
 
 
 def _table(*settings: Setting) -> dict[str, Setting]:
@@ -201,10 +206,7 @@ class TwinSettings:
     def from_parameters(cls, params: dict, **overrides) -> "TwinSettings":
         """From node parameters (in their units: r/min for max_speed), with ``overrides``
         already in SI; both checked against the settings' ranges."""
-        values = {}
-        for name in cls.__dataclass_fields__:
-            value = check_parameter(name, params[name])
-            values[name] = value * SETTINGS[name].si if SETTINGS[name].unit else value
+        values = {name: SETTINGS[name].to_si(check_parameter(name, params[name])) for name in cls.__dataclass_fields__}
         for name, value in overrides.items():
             if value is None:
                 continue
