@@ -13,6 +13,8 @@ import math
 import re
 import sys
 
+from .units import UnitError, unit_factor
+
 
 class Parser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line: ``prog: error: argument --x: ...``, exit 2."""
@@ -67,8 +69,6 @@ def unit_of(to: str, of: str):
     """An argparse ``type``: a unit string convertible to ``to`` (``of``: the quantity's name
     in the error), read by the package's one unit parser (:func:`~gear_vibration.units.unit_factor`)."""
     def parse(text: str) -> str:
-        from .units import UnitError, unit_factor  # pint: only when a unit is given
-
         try:
             unit_factor(text, to, "", of)
         except UnitError as exc:

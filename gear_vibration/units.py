@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-
-import pint
+from typing import TYPE_CHECKING
 
 from .errors import UserError
+
+if TYPE_CHECKING:
+    import pint
 
 RPM = math.pi / 30.0  # rad/s per r/min
 
@@ -44,6 +46,8 @@ class UnitError(UserError):
 @lru_cache(maxsize=1)
 def registry() -> pint.UnitRegistry:
     """The one pint registry: r/min (``r`` a revolution, as the SI brochure writes it) included."""
+    import pint  # here: RPM alone (the kernel's drivers, the ROS programs) needs no pint
+
     # cache_folder: pint parses its definitions once per machine, not on every start (0.6 s)
     ureg = pint.UnitRegistry(cache_folder=":auto:")
     ureg.define("r = revolution")
