@@ -149,6 +149,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         "--starts: -1 is out of range: allowed >= 0": [good, "--fit", fit, "--starts", "-1"],
         "--settle: 'nan' is not finite": [good, "--fit", fit, "--settle", "nan"],
         "--torque-unit: 'kg' is not a unit of torque": [good, "--fit", fit, "--torque-unit", "kg"],
+        "--sample-period '-1': allowed a period > 0 (s) or a field name":
+            [good, "--fit", fit, "--bag", tmp_path / "none.mcap", "--measure", "p2p_force_n=/rig/f", "--sample-period", "-1"],
     }
     (tmp_path / "bad.parquet").write_bytes(b"PAR1 this is not parquet")
     pd.DataFrame({"speed_rpm": [1.0], "p2p_force_n": [1.0]}).to_csv(tmp_path / "short.csv", index=False)

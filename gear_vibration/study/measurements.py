@@ -224,6 +224,17 @@ class _Series:
     periods: list  # sample period of each array message (s)
 
 
+def _period_value(sample_period: str | None) -> float | None:
+    """``--sample-period`` as seconds, or None when it names a field (or is not given)."""
+    try:
+        value = float(sample_period) if sample_period is not None else None
+    except ValueError:
+        return None
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise MeasurementError(f"--sample-period {sample_period!r}: allowed a period > 0 (s) or a field name")
+    return value
+
+
 def extract_steady_windows(bag, *, speed: str, torque: str, measures: list[Measure], z1: int,
                            speed_unit: str = "rpm", torque_unit: str = "N*m", sample_period: str | None = None,
                            tolerance: float = 0.01, settle: float = 0.5, min_duration: float = 0.5,
@@ -231,11 +242,12 @@ def extract_steady_windows(bag, *, speed: str, torque: str, measures: list[Measu
     """Steady windows of a recording as a measurement table (one row per window).
 
     ``speed``/``torque``: ``/TOPIC[:FIELD]`` (default field ``data``), in ``speed_unit``
-    (rpm, r/min or rad/s) and ``torque_unit`` (N*m, kN*m, N m, ...). A window holds while every speed and
-    torque sample stays within ``tolerance`` (relative; at least 1 r/min and 1 N m) of the
-    window's first one; its first ``settle`` seconds are dropped and what remains must last
-    ``min_duration`` seconds. The operating point is the median speed and torque over it. ``sample_period``: of the array signals, seconds or the name
-    of a numeric field of the same message (e.g. ``sample_period``). ``z1``: pinion teeth,
+    (rpm, r/min or rad/s) and ``torque_unit`` (N*m, kN*m, N m, ...). A window holds while
+    every speed and torque sample stays within ``tolerance`` (relative; at least 1 r/min and
+    1 N m) of the window's first one; its first ``settle`` seconds are dropped and what
+    remains must last ``min_duration`` seconds. The operating point is the median speed and
+    torque over it. ``sample_period``: of the array signals, seconds or the name of a numeric
+    field of the same message (e.g. ``sample_period``). ``z1``: pinion teeth,
     for the mesh orders (f_mesh = z1 n / 60). Times are log (receive) times; an array message
     belongs to the window its log time falls in.
     """
@@ -245,14 +257,7 @@ def extract_steady_windows(bag, *, speed: str, torque: str, measures: list[Measu
     # the table's units: r/min and N m
     speed_scale = unit_factor(speed_unit, "r/min", "--speed-unit")
     torque_scale = unit_factor(torque_unit, "N*m", "--torque-unit", "torque")
-    period_value = None
-    if sample_period is not None:
-        try:
-            period_value = float(sample_period)
-        except ValueError:
-            pass
-        if period_value is not None and not (math.isfinite(period_value) and period_value > 0):
-            raise MeasurementError(f"--sample-period {sample_period!r}: allowed a period > 0 (s) or a field name")
+    period_value = _period_value(sample_period)
     sources = {"speed": _source(speed), "torque": _source(torque)}
     try:
         topics = recorded_topics(bag)
