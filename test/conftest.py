@@ -1,5 +1,8 @@
-"""Shared fixtures: the study's gear pair and variants of it."""
+"""Shared fixtures: the study's gear pair and variants of it; the fast tier's guard."""
 
+import multiprocessing.process
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -8,7 +11,7 @@ from gear_vibration.config import load_config
 from gear_vibration.model.gear_pair import GearPair, with_changes
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED = ROOT.parent / "shared"
+ROSBAG2_FIXTURES = ROOT / "test" / "fixtures" / "rosbag2"  # recordings rosbag2 itself made
 
 
 @pytest.fixture(scope="session")
@@ -26,6 +29,38 @@ def linear_config(config):
     """The study pair without eccentricity or damping: a conservative system."""
     return with_changes(config, {
         "gear_pair.eccentricity": (0.0, 0.0),
-        "mesh.damping_ratio": 0.0,
+        "mesh.zeta_m": 0.0,
         "supports.damping_ratio": 0.0,
     })
+
+
+class StartsSomething(RuntimeError):
+    """A test outside the slow tier started a process, a DDS graph or a cluster."""
+
+
+@pytest.fixture(autouse=True)
+def _fast_tier_starts_nothing(request, monkeypatch):
+    """The fast tier (``-m "not slow"``) starts no process, DDS graph or Dask cluster: such a
+    test is marked ``slow``, so the working loop stays short and a loaded machine cannot turn
+    a start-up race into a failure there. A test that does so unmarked fails at once."""
+    if request.node.get_closest_marker("slow"):
+        yield
+        return
+
+    def refuse(what):
+        def refused(*args, **kwargs):
+            raise StartsSomething(f"{request.node.nodeid} starts {what}: mark it @pytest.mark.slow")
+        return refused
+
+    popen = subprocess.Popen.__init__
+
+    def popen_git_only(self, args, *rest, **kwargs):
+        if isinstance(args, (list, tuple)) and args and args[0] == "git":
+            return popen(self, args, *rest, **kwargs)  # a listing of the tree: quick, starts nothing
+        refuse("a process")()
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", popen_git_only)
+    monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", refuse("a process"))
+    if "rclpy" in sys.modules:
+        monkeypatch.setattr(sys.modules["rclpy"], "init", refuse("a DDS graph"))
+    yield

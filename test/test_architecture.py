@@ -38,13 +38,6 @@ ROS_MODULES = {"rclpy", "std_msgs", "sensor_msgs", "diagnostic_msgs", "rosgraph_
 ROOMS = ["gear_vibration", "errors", "units", "resources", "core", "config", "model", "analysis", "simulation", "twin", "arguments",
          "cluster", "io", "study", "ros", "replay", "demo", "cli", "__main__"]
 
-# Imports that other items of issue 20 remove; the strict xfails below flip when they merge.
-CONFIG_VALIDATORS = "issue 20 item 5: config.py's geometric validators move into model/ (another branch)"
-CALIBRATE_PARSER = "issue 20 item 5: study/calibrate.py's parser moves into cli.py (another branch)"
-PENDING = {("gear_vibration.config", "gear_vibration.model.geometry"): CONFIG_VALIDATORS,
-           ("gear_vibration.study.calibrate", "gear_vibration.cli"): CALIBRATE_PARSER}
-
-
 def _imports(path: Path) -> set[str]:
     """Top-level names of every module a file imports (absolute imports; relative ones are ours)."""
     names = set()
@@ -126,38 +119,18 @@ def _cycles(graph) -> list[list[str]]:
     return found
 
 
-def _without_pending(graph) -> dict[str, set[str]]:
-    return {m: {t for t in targets if (m, t) not in PENDING} for m, targets in graph.items()}
-
-
 def test_every_module_belongs_to_a_room():
     assert {_room(m) for m in _import_graph()} <= set(ROOMS)
 
 
 def test_no_module_imports_a_room_above_it():
-    """Apart from the PENDING imports, which the xfails below hold until they are gone."""
-    assert not _upward_imports(_without_pending(_import_graph()))
+    upward = _upward_imports(_import_graph())
+    assert not upward, upward
 
 
 def test_no_import_cycle():
-    """Apart from the PENDING imports (calibrate -> cli -> calibrate is one circle)."""
-    assert not _cycles(_without_pending(_import_graph()))
-
-
-@pytest.mark.xfail(strict=True, reason=CONFIG_VALIDATORS)
-def test_config_imports_nothing_of_model():
-    assert not [t for t in _import_graph()["gear_vibration.config"] if _room(t) == "model"]
-
-
-@pytest.mark.xfail(strict=True, reason=CALIBRATE_PARSER)
-def test_study_imports_no_command_line():
-    assert not [(m, t) for m, targets in _import_graph().items() for t in targets
-                if _room(m) == "study" and _room(t) == "cli"]
-
-
-@pytest.mark.xfail(strict=True, reason=CALIBRATE_PARSER)
-def test_no_import_cycle_at_all():
-    assert not _cycles(_import_graph())
+    cycles = _cycles(_import_graph())
+    assert not cycles, cycles
 
 
 def test_every_module_in_ros_talks_ros():
@@ -179,6 +152,7 @@ def test_kernel_imports_nothing_but_numba_and_math():
         assert _imports(f) <= {"numba", "math"}, (f.name, _imports(f))
 
 
+@pytest.mark.slow
 def test_twin_imports_without_ros_mcap_or_rerun():
     code = ("import gear_vibration.twin.timeline, gear_vibration.twin.twin, gear_vibration.twin.settings, sys; "
             "loaded = {m.split('.')[0] for m in sys.modules}; "

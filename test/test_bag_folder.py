@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import ROOT, SHARED
+from conftest import ROOT, ROSBAG2_FIXTURES
 from gear_vibration.model.gear_pair import GearPair
 from gear_vibration.replay.recording import Source
 from gear_vibration.replay.replay import replay
@@ -45,7 +45,7 @@ def _check_folder(folder, messages):
     """The layout and metadata.yaml of ``ros2 bag record -s mcap -o folder`` (Jazzy)."""
     assert sorted(p.name for p in folder.iterdir()) == ["metadata.yaml", f"{folder.name}_0.mcap"]
     info = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    fixture = yaml.safe_load((SHARED / "fixtures" / "rosbag2" / "talker.metadata.yaml").read_text())
+    fixture = yaml.safe_load((ROSBAG2_FIXTURES / "talker.metadata.yaml").read_text())
     fixture = fixture["rosbag2_bagfile_information"]
     # rosbag2's keys (the fixture is version 4) plus those versions 5-8 added
     assert set(info) == set(fixture) | {"files", "custom_data", "ros_distro"}
@@ -100,6 +100,7 @@ def test_replay_reads_a_bag_folder_as_it_reads_the_file(tmp_path):
         assert ta == tb and list(ma.mesh_force) == list(mb.mesh_force)
 
 
+@pytest.mark.slow
 def test_an_existing_bag_folder_is_refused_in_one_line(tmp_path):
     taken = tmp_path / "taken"
     taken.mkdir()

@@ -28,8 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 RAW = yaml.safe_load(DEFAULT_CONFIG.read_text())
 
 # The rig: the default pair with a wider face, stiffer bearings and less mesh damping.
-TRUTH = {"gear_pair.face_width": 1.4, "supports.bearing_stiffness": 3.0, "mesh.damping_ratio": 0.6}
-FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "mesh.damping_ratio=0.02:0.15",
+TRUTH = {"gear_pair.face_width": 1.4, "supports.bearing_stiffness": 3.0, "mesh.zeta_m": 0.6}
+FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "mesh.zeta_m=0.02:0.15",
         "gear_pair.backlash=0.1:0.4"]
 # A speed line through the resonances at 2500 N m and a torque line at 2500 r/min.
 OPERATING_POINTS = [(s, 2500.0) for s in (800.0, 1300.0, 1800.0, 2300.0, 2800.0, 3300.0, 3800.0, 4500.0)] + \
@@ -96,7 +96,7 @@ def test_fit_paths_take_bounds_in_the_config_files_units(config):
     assert both == (2e9, 2e9) and second == (1e9, 2e9)
     mass = cal.parse_fit("gear_pair.mass=5:15", config, RAW)  # unequal pair: gear 2 keeps its ratio
     assert cal.apply_values(config, [mass], [13.0]).gear_pair.mass == pytest.approx((13.0, 13.0 * 10.2 / 6.5))
-    xi = cal.parse_fit("mesh.damping_ratio=0.02:0.2", config, RAW)  # bare number in the file: SI
+    xi = cal.parse_fit("mesh.zeta_m=0.02:0.2", config, RAW)  # bare number in the file: SI
     assert (xi.unit, xi.log, xi.scaled(0.07)) == ("", True, pytest.approx(math.log(0.07)))
     ecc = cal.parse_fit("gear_pair.center_distance_deviation=-0.05:0.05", config, RAW)  # crosses 0: linear
     assert not ecc.log and ecc.unscaled(ecc.scaled(1e-5)) == pytest.approx(1e-5)
@@ -127,6 +127,7 @@ def _cli(args, capsys):
     return code, err
 
 
+@pytest.mark.slow
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     good = tmp_path / "m.csv"
     pd.DataFrame({"speed_rpm": [1000.0, 2000.0], "torque_nm": [2500.0] * 2, "p2p_force_n": [3e4, 4e4]}).to_csv(good, index=False)
@@ -135,20 +136,29 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         "gear_pair.face_widht": [good, "--fit", "gear_pair.face_widht=20:40"],
         "LO < HI": [good, "--fit", "gear_pair.face_width=40:20"],
         "is int": [good, "--fit", "gear_pair.teeth=30:40"],
-        "not a valid configuration": [good, "--fit", "mesh.damping_ratio=0.1:0.9"],
+        "not a valid configuration": [good, "--fit", "mesh.zeta_m=0.1:0.9"],
         "cannot be read": [tmp_path / "bad.parquet", "--fit", fit],
         "no such file": [tmp_path / "nothing.csv", "--fit", fit],
         "missing column torque_nm": [tmp_path / "short.csv", "--fit", fit],
         "at least one --fit": [good],
         "relief design 'medium'": [good, "--fit", fit, "--relief", "medium"],
         "recording": [good, "--fit", fit, "--bag", tmp_path / "none.mcap", "--measure", "p2p_force_n=/rig/f"],
+        # ranges: checked by the parser, as every command's options
+        "--max-iterations: 0 is out of range: allowed >= 1": [good, "--fit", fit, "--max-iterations", "0"],
+        "--diff-step: 1 is out of range: allowed > 0 and < 1": [good, "--fit", fit, "--diff-step", "1"],
+        "--starts: -1 is out of range: allowed >= 0": [good, "--fit", fit, "--starts", "-1"],
+        "--settle: 'nan' is not finite": [good, "--fit", fit, "--settle", "nan"],
+        "--torque-unit: 'kg' is not a unit of torque": [good, "--fit", fit, "--torque-unit", "kg"],
+        "--sample-period '-1': allowed a period > 0 (s) or a field name":
+            [good, "--fit", fit, "--bag", tmp_path / "none.mcap", "--measure", "p2p_force_n=/rig/f", "--sample-period", "-1"],
     }
     (tmp_path / "bad.parquet").write_bytes(b"PAR1 this is not parquet")
     pd.DataFrame({"speed_rpm": [1.0], "p2p_force_n": [1.0]}).to_csv(tmp_path / "short.csv", index=False)
     for expected, args in cases.items():
         code, err = _cli(args + ["-o", tmp_path / "c.yaml", "-q"], capsys)
         assert code == 2, (expected, err)
-        assert len(err.splitlines()) == 1 and err.startswith("error:") and expected in err, (expected, err)
+        assert len(err.splitlines()) == 1 and err.startswith("gear-vibration calibrate: error:"), (expected, err)
+        assert expected in err, (expected, err)
     # the same through a real process: no traceback
     p = subprocess.run([sys.executable, "-m", "gear_vibration", "calibrate", str(good), "--fit", "gear_pair.nothing=1:2"],
                        capture_output=True, text=True, cwd=ROOT)
@@ -365,7 +375,7 @@ def test_recovery_from_a_recording(config, synthetic, runner, tmp_path, capsys):
 
 
 # -- Dask and the cache -------------------------------------------------------------------
-SMALL_FITS = ["gear_pair.face_width=18:40", "mesh.damping_ratio=0.02:0.15"]
+SMALL_FITS = ["gear_pair.face_width=18:40", "mesh.zeta_m=0.02:0.15"]
 SMALL_POINTS = [(1800.0, 2500.0), (2800.0, 2500.0), (2500.0, 1200.0), (2500.0, 5000.0)]
 
 

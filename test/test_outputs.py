@@ -47,23 +47,32 @@ def long_bag(tmp_path_factory):
                          lambda t: 1500.0, 120.0)
 
 
-def test_replay_to_a_full_disk_stops_within_5_s(long_bag, tmp_path, capsys):
-    warm = write_rig_bag(tmp_path / "short.mcap", lambda t: 2000.0, lambda t: 1500.0, 0.5)
-    assert main(["replay", str(warm), "-o", str(tmp_path / "warm.mcap"), "-q"]) == 0  # imports, kernel, pair
+@pytest.mark.slow
+def test_replay_to_a_full_disk_stops_at_the_first_failed_write(long_bag, tmp_path, capsys):
+    """The replay stops when the disk refuses, not at the end of the recording: it spends a
+    small part of the processor time the whole two minutes would cost (measured as processor
+    time of this process, which a busy machine does not inflate as it does wall time)."""
+    sample = write_rig_bag(tmp_path / "sample.mcap", lambda t: 2000.0 + 10.0 * t, lambda t: 1500.0, 10.0)
+    main(["replay", str(sample), "-o", str(tmp_path / "warm.mcap"), "-q"])  # imports, kernel, pair
+    cpu = time.process_time()
+    assert main(["replay", str(sample), "-o", str(tmp_path / "sample-out.mcap"), "-q"]) == 0
+    per_recorded_second = (time.process_time() - cpu) / 10.0
     capsys.readouterr()
     result = {}
     run = threading.Thread(target=lambda: result.update(code=main(["replay", str(long_bag), "-o", "/dev/full", "-q"])),
                            daemon=True)
-    t0 = time.monotonic()
+    cpu = time.process_time()
     run.start()
-    run.join(timeout=5.0)
-    assert not run.is_alive(), "replay to /dev/full still running after 5 s"
-    assert time.monotonic() - t0 < 5.0
+    run.join(timeout=300.0)  # a hang guard only
+    assert not run.is_alive(), "replay to /dev/full still running after 300 s"
+    spent = time.process_time() - cpu
+    assert spent < 0.25 * 120.0 * per_recorded_second, (spent, per_recorded_second)
     err = capsys.readouterr().err
     assert result["code"] == 1 and "cannot write -o /dev/full: No space left on device" in err, err
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_a_replay_leaves_a_file_the_default_reader_reads_whole(long_bag, tmp_path):
     out = tmp_path / "interrupted.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "gear_vibration", "replay", str(long_bag), "-o", str(out), "-q"],
@@ -88,6 +97,7 @@ def _node(domain, path, log, *extra):
     return start(["node", "--ros-args", "-p", f"mcap_path:={path}", *extra], domain, log)
 
 
+@pytest.mark.slow
 def test_a_second_node_on_the_same_mcap_path_refuses_and_the_first_reads_back_whole(tmp_path):
     domain = new_domain()
     mcap = tmp_path / "twin.mcap"
@@ -163,6 +173,7 @@ def test_ctrl_c_during_a_segmented_replay_finalizes_every_segment_file(long_bag,
         assert sorted(whole, key=lambda m: (m[1], m[0])) == sorted(scanned, key=lambda m: (m[1], m[0]))  # whole
 
 
+@pytest.mark.slow
 def test_an_output_on_a_read_only_file_system_is_refused_as_such(long_bag, tmp_path, capsys):
     with _tmpfs(tmp_path / "ro", "size=64k,ro") as mount:
         # root may write where the mode bits say no, but not on a read-only file system
@@ -258,6 +269,7 @@ def test_bag_recover_makes_a_killed_nodes_recording_read_whole(tmp_path):
     PathLock(mcap, "mcap_path").release()
 
 
+@pytest.mark.slow
 def test_a_replay_that_fails_leaves_nothing_under_the_final_name(long_bag, small_disk, capsys):
     """Disk full on a real file system (a 384 KiB tmpfs): exit 1, and neither the target nor
     the temporary file beside it is left behind."""
@@ -268,6 +280,7 @@ def test_a_replay_that_fails_leaves_nothing_under_the_final_name(long_bag, small
     assert sorted(p.name for p in small_disk.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_fleet_replay_whose_disk_fills_says_so_in_one_line(long_bag, small_disk):
     """On Dask a task writes in its own thread (no writer thread): the full disk still ends
     the command, with the error once (not a worker's traceback), and nothing left behind."""

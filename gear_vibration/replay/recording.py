@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from ..config import DEFAULT_CONFIG, load_config
-from ..errors import UserError
 from ..io.bag import BagError, field_value, iter_decoded, open_bag
 from ..io.measured import MeasuredSource
 from ..io.paths import check_distinct, check_writable
@@ -28,12 +27,8 @@ from ..model.gear_pair import GearPair
 from ..twin.residual import si_scale
 from ..twin.settings import TwinSettings, node_parameters
 from ..twin.timeline import MEASURED, SPEED, TORQUE, Timeline
-from ..units import RPM
+from ..units import unit_factor
 from .report import ReplayReport, reading_counts
-
-SPEED_UNITS = {"rpm": RPM, "rad/s": 1.0}
-TORQUE_UNITS = {"N*m": 1.0, "kN*m": 1000.0}
-
 
 @dataclass(frozen=True)
 class Source:
@@ -193,15 +188,13 @@ def read_recording(input_path, speed: Source, torque: Source, speed_unit: str, t
     """The inputs of ``input_path`` (rosbag2 .mcap, bag folder or .db3), read once; the
     reading's counts (out of order, duplicates, ...) go into ``report``. ``start_ns``,
     ``stop_ns``: see :func:`load_inputs`."""
-    if speed_unit not in SPEED_UNITS:
-        raise UserError(f"speed unit {speed_unit!r}: allowed {', '.join(SPEED_UNITS)}")
-    if torque_unit not in TORQUE_UNITS:
-        raise UserError(f"torque unit {torque_unit!r}: allowed {', '.join(TORQUE_UNITS)}")
+    speed_scale = unit_factor(speed_unit, "rad/s", "speed unit")
+    torque_scale = unit_factor(torque_unit, "N*m", "torque unit", "torque")
     reader = open_bag(input_path)
     sources = {"speed": speed, "torque": torque, **({"measured": measured} if measured is not None else {})}
     topics = _check_sources(input_path, reader.topics, sources)
-    times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, SPEED_UNITS[speed_unit],
-                                                    TORQUE_UNITS[torque_unit], report, reader, start_ns, stop_ns)
+    times, kinds, values, raw, stamps = load_inputs(input_path, speed, torque, speed_scale, torque_scale,
+                                                    report, reader, start_ns, stop_ns)
     if report.input_warning:
         print(report.input_warning, file=sys.stderr)
     measured_blocks = []
