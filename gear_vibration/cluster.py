@@ -113,7 +113,10 @@ def dask_client(options: ClusterOptions | None = None):
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
         try:
             cluster = LocalCluster(n_workers=options.workers or os.cpu_count() or 1, threads_per_worker=1,
-                                   processes=True, dashboard_address=None)
+                                   processes=True, dashboard_address=None,
+                                   # no dashboard; the scheduler's health/metrics server on a free
+                                   # loopback port (default :8787 warns when another cluster has it)
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         finally:
             if main:
                 signal.signal(signal.SIGINT, previous)
