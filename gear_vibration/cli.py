@@ -94,8 +94,8 @@ def cmd_modes(args) -> int:
     from .model.modal import modal_analysis
 
     pair = _pair(args)
-    modes = modal_analysis(pair, args.speed * RPM)
-    print(f"linearized at mean mesh stiffness {modes.mesh_stiffness:.4g} N/m, {args.speed:.0f} r/min")
+    modes = modal_analysis(pair, args.speed * RPM, torque=args.torque)
+    print(modes.header())
     print(modes.table())
     print(f"lowest torsional mode: {modes.lowest_torsional():.1f} Hz")
     print(f"default time step: {pair.dt * 1e6:.3f} us")
@@ -402,6 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("modes", help="natural frequencies of the linearized system")
     _add_common(p, defaults)
     p.add_argument("--speed", type=speed, default=0.0, help="gear 1 speed for the gyroscopic terms, r/min")
+    p.add_argument("--torque", type=torque, default=0.0,
+                   help="input torque T1 of the static equilibrium linearised at (its mean loaded mesh stiffness), "
+                        "N m (default: 0, the unloaded mesh)")
     p.set_defaults(func=cmd_modes)
 
     p = sub.add_parser("stiffness", help="single pair and mesh stiffness; optional figure")

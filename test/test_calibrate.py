@@ -142,9 +142,14 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         "at least one --fit": [good],
         "relief design 'medium'": [good, "--fit", fit, "--relief", "medium"],
         "recording": [good, "--fit", fit, "--bag", tmp_path / "none.mcap", "--measure", "p2p_force_n=/rig/f"],
+        "--validate 1: allowed 0 (none) or an integer >= 2": [good, "--fit", fit, "--validate", 1],
+        "fold 1 leaves 1 measured values for 1 parameters": [good, "--fit", fit, "--validate", 2],
+        "the log residual needs measured values > 0": [tmp_path / "zero.csv", "--fit", fit],
     }
     (tmp_path / "bad.parquet").write_bytes(b"PAR1 this is not parquet")
     pd.DataFrame({"speed_rpm": [1.0], "p2p_force_n": [1.0]}).to_csv(tmp_path / "short.csv", index=False)
+    pd.DataFrame({"speed_rpm": [1e3, 2e3], "torque_nm": [2500.0] * 2, "p2p_force_n": [0.0, 4e4],
+                  "p2p_force_n_sigma": [10.0, 10.0]}).to_csv(tmp_path / "zero.csv", index=False)
     for expected, args in cases.items():
         code, err = _cli(args + ["-o", tmp_path / "c.yaml", "-q"], capsys)
         assert code == 2, (expected, err)
@@ -168,6 +173,127 @@ def test_signal_statistics_match_closed_forms():
     assert Measure.parse("order2_n=/rig/m:mesh_force").statistic(True) == "order2"
     assert Measure.parse("dte_rms_m=/rig/m:dte").statistic(True) == "rms"
     assert Measure.parse("p2p_force_n=/rig/summary:mesh_force_peak_to_peak").statistic(False) == "mean"
+
+
+# -- residuals, intervals, the calibrated YAML: fast ---------------------------------------
+def _table(values, sigma=None):
+    t = pd.DataFrame({"speed_rpm": [1000.0, 2000.0, 3000.0], "torque_nm": [2500.0] * 3, "p2p_force_n": values})
+    if sigma is not None:
+        t["p2p_force_n_sigma"] = sigma
+    return measurements_from_table(t, "t")
+
+
+def test_log_residual_weighs_over_and_under_prediction_alike():
+    meas = _table([1e4, 2e4, 4e4])
+    measured = meas.values
+    twice, half = 2 * measured, measured / 2
+    log = cal.residual_scales(meas, "log")
+    up, down = (cal.cell_residuals(p, measured, log, "log") for p in (twice, half))
+    assert np.allclose(up, math.log(2)) and np.allclose(down, -math.log(2))  # a factor 2 either way: same weight
+    rel = cal.residual_scales(meas, "relative")
+    assert np.allclose(cal.cell_residuals(twice, measured, rel, "relative"), 1.0)
+    assert np.allclose(cal.cell_residuals(half, measured, rel, "relative"), -0.5)  # bounded below by -1
+    # absolute: one scale per column, so the largest value dominates the cost
+    ab = cal.cell_residuals(twice, measured, cal.residual_scales(meas, "absolute"), "absolute")
+    assert ab[2, 0] == pytest.approx(4 * ab[0, 0])
+    # a sigma (the column's unit) of 1 % of the value is a log sigma of 0.01
+    sig = _table([1e4, 2e4, 4e4], sigma=[100.0, 200.0, 400.0])
+    assert np.allclose(cal.cell_residuals(twice, measured, cal.residual_scales(sig, "log"), "log"), math.log(2) / 0.01)
+    # a prediction of zero (or a failed one) for a positive quantity scores the failure residual
+    failed = cal.cell_residuals(np.array([[0.0], [np.nan], [4e4]]), measured, log, "log")
+    assert list(failed[:, 0]) == [cal.FAILED_RESIDUAL, cal.FAILED_RESIDUAL, 0.0]
+    with pytest.raises(cal.CalibrationError, match=r"p2p_force_n = -1.0 in row 2; the log residual needs measured values > 0"):
+        cal.residual_scales(_table([1e4, -1.0, 4e4], sigma=[1.0, 1.0, 1.0]), "log")
+
+
+def _two_parameters(config):
+    return cal.parse_fits(["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10"], config, RAW)
+
+
+def test_intervals_stay_in_the_bounds_and_name_the_determined_product(config):
+    params = _two_parameters(config)
+    rng = np.random.default_rng(5)
+    a, b = np.linalg.qr(rng.standard_normal((20, 2)))[0].T * 10.0
+    r = 0.02 * rng.standard_normal(20)
+    u = np.array([p.scaled(v) for p, v in zip(params, (0.03, 2e9))])
+    # Only the product face width x bearing stiffness moves the residuals: the direction (1, -1) is flat.
+    unc = cal.linearised_uncertainty(params, u, np.column_stack([a, a + 1e-6 * b]), r)
+    assert not any(unc.identifiable)
+    for p, (lo, hi), open_ in zip(params, unc.interval, unc.unbounded):
+        assert (lo, hi) == (pytest.approx(p.lower), pytest.approx(p.upper)) and open_ == (True, True)
+    assert unc.combinations == ["gear_pair.face_width^0.71 x supports.bearing_stiffness^0.71 is determined; "
+                                "gear_pair.face_width^0.71 x supports.bearing_stiffness^-0.71 is not"]
+    row = {"ci95_low": 18.0, "ci95_high": 40.0, "ci95_low_unbounded": True, "ci95_high_unbounded": True}
+    assert cal.interval_text(row) == "[unbounded below, unbounded above]"
+    # A weakly determined face width near its upper bound: the linearised interval would pass
+    # 40 mm; it ends there, "unbounded above", and the lower end is the data's.
+    span = params[0].scaled(params[0].upper) - params[0].scaled(params[0].lower)
+    near = u.copy()
+    near[0] = params[0].scaled(params[0].upper) - 0.1 * span
+    weak = cal.linearised_uncertainty(params, near, np.column_stack([0.02 * a, b]), r)
+    (lo, hi), open_ = weak.interval[0], weak.unbounded[0]
+    assert open_ == (False, True) and hi == pytest.approx(0.040) and 0.018 < lo < params[0].unscaled(near[0])
+    assert weak.identifiable[0] and "unbounded above" in weak.reasons[0] and not weak.at_bound[0]
+    assert weak.combinations == []  # the two parameters are separately determined
+    # within 2 % of the span of a bound: at it, with a warning; at 96 %: not yet
+    for where, expected in ((0.99, "upper"), (0.96, ""), (0.01, "lower")):
+        near[0] = params[0].scaled(params[0].lower) + where * span
+        unc = cal.linearised_uncertainty(params, near, np.column_stack([a, b]), r)
+        assert unc.at_bound[0] == expected and unc.position[0] == pytest.approx(where)
+        warned = any("within 2 % of its" in w for w in cal.uncertainty_warnings(params, unc))
+        assert warned == bool(expected)
+
+
+def _changed_lines(before: str, after: str):
+    import difflib
+
+    diff = list(difflib.ndiff(before.splitlines(), after.splitlines()))
+    return [d[2:] for d in diff if d.startswith("- ")], [d[2:] for d in diff if d.startswith("+ ")]
+
+
+def test_calibrated_yaml_is_the_input_with_only_the_fitted_values_changed(config, tmp_path):
+    text = DEFAULT_CONFIG.read_text()
+    params = cal.parse_fits(["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10",
+                             "mesh.damping_ratio=0.02:0.15", "gear_pair.mass[1]=5:15", "reliefs.long.amount=0.01:0.05"],
+                            config, RAW)
+    values = [0.0336123456, 2.987654321e9, 0.0421234567, 11.23456789, 3.3e-5]
+    header = ["# Calibrated by a test", "# second line"]
+    out = cal.calibrated_yaml(text, params, values, header)
+    removed, added = _changed_lines(text, out)
+    fitted = ("  face_width:", "  mass:", "  bearing_stiffness:", "  damping_ratio: 0.07", "  long:")
+    assert len(removed) == len(fitted) and all(any(line.startswith(f) for f in fitted) for line in removed)
+    assert added[:2] == header and len(added) == len(removed) + len(header)
+    new = {f: next(a for a in added if a.startswith(f)) for f in ("  face_width:", "  mass:", "  bearing_stiffness:",
+                                                                   "  long:")}
+    assert any(a.startswith("  damping_ratio: 0.0421234567 # zeta_m (constant form)") for a in added)
+    # the same unit and notation as the input, comments kept at their column where there is room
+    assert new["  face_width:"] == "  face_width: 33.6123456 mm           # a solid steel disc of the given masses is 23-24 mm wide"
+    assert new["  mass:"] == "  mass: [6.5 kg, 11.2345679 kg]"
+    assert new["  bearing_stiffness:"].startswith("  bearing_stiffness: [2.98765432e9 N/m, 2.98765432e9 N/m] # kx = ky")
+    assert new["  long:"] == "  long:  {length: 6 mm, amount: 0.033 mm}"
+    (tmp_path / "c.yaml").write_text(out)
+    back = load_config(tmp_path / "c.yaml")
+    assert back.gear_pair.face_width == pytest.approx(values[0], rel=1e-8)
+    assert back.supports.bearing_stiffness == pytest.approx((values[1], values[1]), rel=1e-8)
+    assert back.mesh.damping_ratio == pytest.approx(values[2], rel=1e-9)
+    assert back.gear_pair.mass == pytest.approx((6.5, values[3]), rel=1e-8)
+    assert back.reliefs["long"].amount == pytest.approx(values[4], rel=1e-8)
+    # a value written over two lines is not rewritten in place: the round-trip dump keeps the comments
+    folded = text.replace("  backlash: 0.2 mm ", "  backlash: 0.2\n    mm ")
+    backlash = cal.parse_fits(["gear_pair.backlash=0.1:0.4"], config, RAW)
+    out = cal.calibrated_yaml(folded, backlash, [0.00025], ["# h"])
+    (tmp_path / "f.yaml").write_text(out)
+    assert load_config(tmp_path / "f.yaml").gear_pair.backlash == pytest.approx(0.00025)
+    assert "# a solid steel disc of the given masses" in out and "[6.5 kg, 10.2 kg]" in out
+
+
+def test_folds_leave_every_fit_more_values_than_parameters():
+    meas = _table([1e4, 2e4, 4e4])
+    assert list(cal.fold_of_points(3, 10, meas, 1)) == [0, 1, 2]  # K >= points: leave-one-out
+    with pytest.raises(cal.CalibrationError, match="fold 1 leaves 2 measured values for 2 parameters"):
+        cal.fold_of_points(3, 3, meas, 2)
+    with pytest.raises(cal.CalibrationError, match="allowed an integer >= 2"):
+        cal.fold_of_points(3, 1, meas, 1)
 
 
 # -- recordings ---------------------------------------------------------------------------

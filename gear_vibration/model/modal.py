@@ -14,6 +14,7 @@ import numpy as np
 import scipy.linalg
 
 from ..core import layout as lay
+from ..units import RPM
 
 DOF_NAMES = ("x1", "y1", "thx1", "thy1", "thz1", "x2", "y2", "thx2", "thy2", "thz2")
 _TORSION = (lay.TZ1, lay.TZ2)
@@ -48,6 +49,15 @@ class ModalResult:
     mesh_stiffness: float
     speed: float
     torque: float = 0.0
+    stiffness_given: bool = False  # mesh_stiffness passed in, not the loaded mean at ``torque``
+
+    def header(self) -> str:
+        """One line naming the state linearised at: the load, its mesh stiffness and the speed."""
+        rpm = self.speed / RPM
+        if self.stiffness_given:
+            return f"linearized at a given mesh stiffness {self.mesh_stiffness:.4g} N/m, {rpm:.0f} r/min"
+        return (f"linearized at the static equilibrium under input torque {self.torque:g} N m "
+                f"(mean loaded mesh stiffness {self.mesh_stiffness:.4g} N/m), {rpm:.0f} r/min")
 
     def lowest_torsional(self, threshold: float = 0.5) -> float:
         """Lowest frequency (Hz) of a mode whose kinetic energy is mostly torsional."""
@@ -122,4 +132,5 @@ def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None
         mesh_stiffness=k_m,
         speed=speed,
         torque=torque,
+        stiffness_given=mesh_stiffness is not None,
     )

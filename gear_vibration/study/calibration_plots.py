@@ -1,10 +1,15 @@
-"""Figures of a calibration (matplotlib, Agg): measured vs predicted, residuals, correlation."""
+"""Figures of a calibration (matplotlib, Agg): measured vs predicted, residuals, correlation,
+held-out predictions of a cross-validation."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from .plots import _save, plt
+
+RESIDUAL_LABELS = {"log": "residual log(predicted / measured) [/ sigma_log]",
+                   "relative": "residual (predicted - measured) / |measured| [or / sigma]",
+                   "absolute": "residual (predicted - measured) / sigma [or column rms]"}
 
 
 def plot_fit(result, j: int, path):
@@ -45,7 +50,7 @@ def plot_residuals(result, path):
     ax.axhline(0, color="k", lw=0.8)
     ax.set_xticks(np.arange(n))
     ax.set_xticklabels(labels, fontsize=7)
-    ax.set_ylabel("residual (predicted - measured) / sigma")
+    ax.set_ylabel(RESIDUAL_LABELS[result.residual])
     lim = np.nanmax(np.abs(result.residuals_after)) if np.isfinite(result.residuals_after).any() else 1.0
     ax.set_ylim(-3 * lim - 1e-12, 3 * lim + 1e-12)
     ax.legend(fontsize=7, ncol=2)
@@ -67,4 +72,26 @@ def plot_correlation(result, path):
     ax.set_yticklabels(names, fontsize=8)
     fig.colorbar(im, ax=ax, shrink=0.8)
     ax.set_title("Parameter correlation (scaled coordinates)")
+    return _save(fig, path)
+
+
+def plot_validation(result, path):
+    """Held-out prediction against measured value, every column (ratio to measured, log
+    axis): the fit's own prediction and that of the fold's fit that did not see the point."""
+    m, v = result.measurements, result.validation
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    n = len(m)
+    for j, c in enumerate(m.columns):
+        ok = np.isfinite(m.values[:, j])
+        x = np.arange(n)[ok] + (j - (len(m.columns) - 1) / 2) * 0.8 / max(len(m.columns), 1)
+        ax.plot(x, v.predicted[ok, j] / m.values[ok, j], "o", ms=6, label=f"{c}, held out")
+        ax.plot(x, result.predicted_after[ok, j] / m.values[ok, j], "+", color="k", ms=6)
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(n))
+    ax.set_xticklabels([f"{r.speed_rpm:.0f} r/min\n{r.torque_nm:.0f} N m\nfold {f + 1}"
+                        for r, f in zip(m.points.itertuples(), v.fold)], fontsize=7)
+    ax.set_ylabel("predicted / measured")
+    ax.legend(fontsize=7, ncol=2, title="+: the full fit", title_fontsize=7)
+    ax.set_title("Cross-validation: each point predicted by a fit that did not use it")
     return _save(fig, path)
