@@ -4,8 +4,10 @@ Run: ``tools/run python benchmarks/bench_calibrate.py [--workers N]`` — measur
 default pair with face width x 1.4, bearing stiffness x 3 and mesh damping ratio x 0.6 at
 twelve operating points (a speed line at 2500 N m, a torque line at 2500 r/min; p2p force,
 DTE rms and mesh orders 1-3; 2 % noise, seeded), calibrated from the defaults with the
-CLI's defaults (32 screening points, then least squares), one Dask worker process per core.
-Prints the wall time, the model evaluations (steady-state points) and the estimates.
+CLI's defaults (32 screening points, then least squares, log-ratio residuals), one Dask
+worker process per core. Prints the wall time, the model evaluations (steady-state points),
+the estimates with their intervals and warnings; with ``--validate K`` also the K-fold
+cross-validated error per column (its points and time are included in the wall time).
 """
 
 import argparse
@@ -34,6 +36,8 @@ FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "me
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--workers", type=int, default=os.cpu_count())
+    ap.add_argument("--validate", type=int, default=0, metavar="K", help="K-fold cross-validation (0: none)")
+    ap.add_argument("--residual", choices=cal.RESIDUALS, default="log")
     args = ap.parse_args()
     cfg = load_config()
     raw = yaml.safe_load(DEFAULT_CONFIG.read_text())
@@ -51,10 +55,12 @@ def main() -> None:
     params = cal.parse_fits(FITS, cfg, raw)
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
-    result = cal.calibrate(cfg, params, meas, workers=args.workers, cache_dir=cache, progress=False)
+    result = cal.calibrate(cfg, params, meas, workers=args.workers, cache_dir=cache, progress=False,
+                           residual=args.residual, validate=args.validate)
     elapsed = time.perf_counter() - t0
     e, it = result.evaluations, result.iterations
-    print(f"calibration of {len(params)} parameters on {len(POINTS)} points x {len(COLUMNS)} columns, "
+    print(f"calibration ({args.residual} residual) of {len(params)} parameters on {len(POINTS)} points x "
+          f"{len(COLUMNS)} columns, "
           f"{args.workers} workers on {os.cpu_count()} cores: {elapsed:.1f} s "
           f"(load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end)")
     print(f"model evaluations (steady-state points): {e['computed']} simulated ({e['cache_hits']} cached); "
@@ -66,7 +72,12 @@ def main() -> None:
     for row, true in zip(result.parameter_table(), truths):
         p = next(p for p in params if p.name == row["parameter"])
         print(f"  {row['parameter']}: {row['estimate']:.5g} {row['unit']} (true {p.display(true):.5g}), "
-              f"95 % [{row['ci95_low']:.4g}, {row['ci95_high']:.4g}]")
+              f"95 % {cal.interval_text(row)}")
+    print(f"cost {result.cost_before:.4g} -> {result.cost_after:.4g}")
+    for w in result.warnings:
+        print(f"warning: {w}")
+    for line in cal.validation_lines(result):
+        print(line)
 
 
 if __name__ == "__main__":

@@ -202,7 +202,8 @@ def test_log_residual_weighs_over_and_under_prediction_alike():
     # a prediction of zero (or a failed one) for a positive quantity scores the failure residual
     failed = cal.cell_residuals(np.array([[0.0], [np.nan], [4e4]]), measured, log, "log")
     assert list(failed[:, 0]) == [cal.FAILED_RESIDUAL, cal.FAILED_RESIDUAL, 0.0]
-    with pytest.raises(cal.CalibrationError, match=r"p2p_force_n = -1.0 in row 2; the log residual needs measured values > 0"):
+    with pytest.raises(cal.CalibrationError, match=r"p2p_force_n = -1.0 in row 2; the log residual needs measured "
+                                                   r"values > 0"):
         cal.residual_scales(_table([1e4, -1.0, 4e4], sigma=[1.0, 1.0, 1.0]), "log")
 
 
@@ -267,7 +268,8 @@ def test_calibrated_yaml_is_the_input_with_only_the_fitted_values_changed(config
                                                                    "  long:")}
     assert any(a.startswith("  damping_ratio: 0.0421234567 # zeta_m (constant form)") for a in added)
     # the same unit and notation as the input, comments kept at their column where there is room
-    assert new["  face_width:"] == "  face_width: 33.6123456 mm           # a solid steel disc of the given masses is 23-24 mm wide"
+    assert new["  face_width:"] == ("  face_width: 33.6123456 mm           # a solid steel disc of the given masses "
+                                    "is 23-24 mm wide")
     assert new["  mass:"] == "  mass: [6.5 kg, 11.2345679 kg]"
     assert new["  bearing_stiffness:"].startswith("  bearing_stiffness: [2.98765432e9 N/m, 2.98765432e9 N/m] # kx = ky")
     assert new["  long:"] == "  long:  {length: 6 mm, amount: 0.033 mm}"
@@ -429,7 +431,7 @@ def test_synthetic_recovery_with_intervals_and_an_unidentifiable_parameter(confi
 
 @pytest.mark.slow
 def test_calibrated_config_and_report(config, synthetic, tmp_path):
-    out = cal.write_config(synthetic, RAW, tmp_path / "calibrated.yaml", "measurements.csv")
+    out = cal.write_config(synthetic, DEFAULT_CONFIG.read_text(), tmp_path / "calibrated.yaml", "measurements.csv")
     back = load_config(out)  # what the node, replay and sweeps load
     for p, v in zip(synthetic.params, synthetic.estimate):
         got = cal._dump_value(back.model_dump(), p.field)
@@ -437,6 +439,14 @@ def test_calibrated_config_and_report(config, synthetic, tmp_path):
     assert back.supports.bearing_stiffness[0] == back.supports.bearing_stiffness[1]
     text = out.read_text()
     assert "face_width: " in text and " mm" in text.split("face_width: ")[1].splitlines()[0]
+    removed, added = _changed_lines(DEFAULT_CONFIG.read_text(), text)  # only the fitted lines, and the header
+    keys = {line.split(":")[0].strip() for line in removed}  # the backlash's line only if its value moved
+    assert {"face_width", "bearing_stiffness", "damping_ratio"} <= keys <= {"face_width", "bearing_stiffness",
+                                                                           "damping_ratio", "backlash"}
+    assert any(line.startswith("  damping_ratio: 0.07 ") for line in removed)  # the mesh's, not the supports'
+    assert len(removed) == len(keys)
+    assert all(a.startswith("#") for a in added[:len(added) - len(removed)])
+    assert "cost " in added[0] and "measurements.csv" in added[0] and "log residual" in added[0]
     assert back.gear_pair.mass == config.gear_pair.mass and back.reliefs == config.reliefs
     GearPair.from_config(back, "long")  # a usable pair
     index = cal.write_report(synthetic, tmp_path / "report", out)
@@ -548,3 +558,59 @@ def test_interrupted_calibration_resumes_from_the_cache(config, small_table, sma
     assert resumed.evaluations["cache_hits"] == done
     assert resumed.evaluations["computed"] == total - done
     assert resumed.estimate == small_local.estimate
+
+
+# -- cross-validation: slow ---------------------------------------------------------------
+CV_POINTS = [(1300.0, 2500.0), (1800.0, 2500.0), (2300.0, 2500.0), (2800.0, 2500.0), (2500.0, 1200.0),
+             (2500.0, 5000.0)]
+CV_COLUMNS = ["p2p_force_n", "dte_rms_m", "order1_n"]
+
+
+@pytest.fixture(scope="module")
+def validated(config, runner):
+    """Two parameters on six points of the rig, three columns with 2 % noise, 3-fold."""
+    truth = config_json(truth_config(config))
+    rows = pd.DataFrame(runner.run([(truth, Point("none", s, t)) for s, t in CV_POINTS]))
+    table = rows[["speed_rpm", "torque_nm"] + CV_COLUMNS].copy()
+    rng = np.random.default_rng(24)
+    for c in CV_COLUMNS:
+        table[c] *= np.exp(NOISE * rng.standard_normal(len(table)))
+    meas = measurements_from_table(table, "cv table")
+    params = cal.parse_fits(SMALL_FITS, config, RAW)
+    return cal.calibrate(config, params, meas, runner=runner, progress=False, starts=4, validate=3)
+
+
+@pytest.mark.slow
+def test_cross_validated_error_is_of_the_order_of_the_noise(config, validated, runner, tmp_path):
+    v = validated.validation
+    assert v.folds == 3 and list(v.fold) == [0, 1, 2, 0, 1, 2]
+    # The model is the rig's (only the two fitted values differ) and the noise is 2 % in
+    # log: a held-out prediction errs by the noise plus the fold fit's own error, so the rms
+    # over a column's 6 held-out values is sigma sqrt(1 + ~p/n) times a chi(6)/sqrt(6) draw
+    # (99 % of draws in 0.34-1.76); over all 18 values chi(18)/sqrt(18), 0.59-1.44. Bounds:
+    # 0.25-2.2 sigma per column, 0.5-1.7 sigma in all.
+    logs = []
+    for j, c in enumerate(CV_COLUMNS):
+        e = v.columns[c]
+        assert 0.25 * NOISE < e["cv_rms_log"] < 2.2 * NOISE, (c, e)
+        assert e["cv_rms_relative_percent"] == pytest.approx(100 * e["cv_rms_log"], rel=0.1)
+        logs.append(np.log(v.predicted[:, j] / validated.measurements.values[:, j]))
+    assert 0.5 * NOISE < np.sqrt(np.mean(np.square(logs))) < 1.7 * NOISE
+    # each held-out point is the prediction of its fold's fit, which did not see it
+    for f, estimate in enumerate(v.estimates):
+        assert estimate != validated.estimate  # refitted on the other points
+        held = [i for i in range(len(CV_POINTS)) if v.fold[i] == f]
+        cfg = config_json(cal.apply_values(config, validated.params, estimate))
+        rows = runner.run([(cfg, Point("none", *CV_POINTS[i])) for i in held])
+        assert np.array_equal(np.array([[r[c] for c in CV_COLUMNS] for r in rows]), v.predicted[held])
+    # in the JSON and the report
+    index = cal.write_report(validated, tmp_path / "report", tmp_path / "c.yaml")
+    report = json.loads((tmp_path / "report" / "calibration.json").read_text())
+    cv = report["validation"]
+    assert cv["scheme"] == "3-fold" and len(cv["points"]) == 6 and len(cv["fold_estimates"]) == 3
+    assert cv["columns"]["order1_n"]["cv_rms_log"] == pytest.approx(v.columns["order1_n"]["cv_rms_log"])
+    assert cv["points"][0]["p2p_force_n"]["predicted"] == v.predicted[0, 0]
+    html = index.read_text()
+    assert "Cross-validation" in html and "cross_validation.png" in html
+    points = pd.read_csv(tmp_path / "report" / "points.csv")
+    assert list(points["fold"]) == [1, 2, 3, 1, 2, 3] and "order1_n_cv" in points

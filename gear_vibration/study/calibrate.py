@@ -286,21 +286,19 @@ class Objective:
     batch of steady-state points on the runner. Predictions are remembered by their exact
     scaled coordinates, so least_squares' repeated requests cost nothing.
 
-    ``residual``: one of :data:`RESIDUALS` (see the module docstring). ``use``: the points
-    (a boolean per row) whose cells count in the residuals; every point is still predicted,
-    so that a fit on some points predicts the others at its estimate.
+    ``residual``: one of :data:`RESIDUALS` (see the module docstring). :meth:`on` counts
+    only some points in the residuals while still predicting all of them, so that a fit on
+    some points predicts the others at its estimate.
     """
 
     def __init__(self, cfg: StudyConfig, params: list[Parameter], meas: Measurements, runner, *,
-                 diff_step: float = 0.01, bar=None, residual: str = "log", use: np.ndarray | None = None):
+                 diff_step: float = 0.01, bar=None, residual: str = "log"):
         from .sweep import Point
 
         self.cfg, self.params, self.meas, self.runner, self.bar = cfg, params, meas, runner, bar
         self.diff_step, self.residual = diff_step, residual
         self.points = [Point(str(r.relief), float(r.speed_rpm), float(r.torque_nm)) for r in meas.points.itertuples()]
         self.mask = np.isfinite(meas.values)
-        if use is not None:
-            self.mask &= np.asarray(use, dtype=bool)[:, None]
         self.scale = residual_scales(meas, residual)
         self.lower = np.array([p.scaled(p.lower) for p in params])
         self.upper = np.array([p.scaled(p.upper) for p in params])
@@ -374,8 +372,8 @@ def residual_scales(meas: Measurements, residual: str) -> np.ndarray:
         bad = np.argwhere(np.isfinite(values) & ~(values > 0))
         if bad.size:
             i, j = bad[0]
-            raise CalibrationError(f"measurements {meas.source}: {meas.columns[j]} = {float(values[i, j])!r} in row {i + 1}; "
-                                   "the log residual needs measured values > 0 (use --residual relative or absolute)")
+            raise CalibrationError(f"measurements {meas.source}: {meas.columns[j]} = {float(values[i, j])!r} "
+                                   f"in row {i + 1}; the log residual needs measured values > 0 (use --residual relative or absolute)")
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(given, sigma / np.abs(values), 1.0)
     if residual == "relative":
@@ -457,7 +455,8 @@ def linearised_uncertainty(params: list[Parameter], u: np.ndarray, J: np.ndarray
         interval.append((p.unscaled(max(lo_u, lower[j])), p.unscaled(min(hi_u, upper[j]))))
         where = float((u[j] - lower[j]) / span[j])
         position.append(where)
-        bound = "lower" if active[j] < 0 or where < NEAR_BOUND else "upper" if active[j] > 0 or where > 1 - NEAR_BOUND else ""
+        bound = ("lower" if active[j] < 0 or where < NEAR_BOUND else
+                 "upper" if active[j] > 0 or where > 1 - NEAR_BOUND else "")
         at_bound.append(bound)
         on_flat = bool(np.any(flat & (vt[:, j] ** 2 > 0.5)))
         wide = not (2 * half < span[j])
@@ -599,7 +598,8 @@ def fold_of_points(n_points: int, folds: int, meas: Measurements, n_params: int)
     return fold
 
 
-def cross_validate(obj: Objective, u: np.ndarray, fold: np.ndarray, fitted: np.ndarray, fit_options: dict) -> Validation:
+def cross_validate(obj: Objective, u: np.ndarray, fold: np.ndarray, fitted: np.ndarray,
+                   fit_options: dict) -> Validation:
     """Per fold, the fit on the other points from the full fit's estimate ``u`` (so its first
     residual and Jacobian are the full fit's, shared through ``obj``), and its predictions
     of the held-out points; ``fitted``: the full fit's predictions, for the columns' figures."""
@@ -641,23 +641,14 @@ def validation_lines(result: CalibrationResult) -> list[str]:
 
 
 @dataclass
-class CalibrationResult:
+class CalibrationResult(Uncertainty):
+    """A fit: the estimate's :class:`Uncertainty` fields, and what was fitted, how and to what."""
+
     params: list[Parameter]
     measurements: Measurements
     config: StudyConfig
     initial: list[float]
     estimate: list[float]
-    sd_scaled: np.ndarray
-    interval: list[tuple[float, float]]
-    unbounded: list[tuple[bool, bool]]
-    correlation: np.ndarray
-    singular_values: np.ndarray
-    directions: np.ndarray           # rows: right singular vectors (scaled coordinates)
-    at_bound: list[str]              # '' / 'lower' / 'upper'
-    position: list[float]
-    identifiable: list[bool]
-    reasons: list[str]
-    combinations: list[str]
     residual: str
     predicted_before: np.ndarray
     predicted_after: np.ndarray
@@ -665,8 +656,6 @@ class CalibrationResult:
     residuals_after: np.ndarray
     cost_before: float
     cost_after: float
-    dof: int
-    residual_variance: float
     status: str
     screening: dict
     iterations: dict
@@ -920,18 +909,15 @@ def _fitted_scalars(doc, p: Parameter, v: float):
 
 
 def _written_like(old, si: float, p: Parameter) -> str:
-    """YAML text of ``si`` in the notation of ``old`` (a quantity string in the file's unit,
-    exponent notation where the file uses it) or, bare, a float in SI."""
-    x = si / p.factor if p.unit else si
-    m = re.match(r"\s*[-+]?[\d.]+([eE])", old) if isinstance(old, str) else None
-    if m or (not isinstance(old, str) and old is not None and "e" in repr(old).lower()):
-        mantissa, exponent = f"{x:.8e}".split("e")
-        mantissa = mantissa.rstrip("0")
-        number = f"{mantissa}{'0' if mantissa.endswith('.') else ''}e{int(exponent)}"
-    else:
-        number = f"{x:.9g}"
-        number += ".0" if re.fullmatch(r"[-+]?\d+", number) else ""
-    return f"{number} {p.unit}" if p.unit else number
+    """YAML text of ``si`` in the notation of ``old``: in the file's unit (a bare number: SI),
+    in exponent notation where the file writes it so (``1.0e9 N/m`` -> ``2.99876543e9 N/m``)."""
+    if not (isinstance(old, str) and re.match(r"\s*[-+]?[\d.]+[eE]", old)):
+        q = p.quantity(si)
+        return q if isinstance(q, str) else repr(q)
+    mantissa, exponent = f"{si / p.factor:.8e}".split("e")
+    mantissa = mantissa.rstrip("0")
+    mantissa += "0" if mantissa.endswith(".") else ""
+    return f"{mantissa}e{int(exponent)}" + (f" {p.unit}" if p.unit else "")
 
 
 def _position(parent, key) -> tuple[int, int] | None:
