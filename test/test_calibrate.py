@@ -577,7 +577,9 @@ def validated(config, runner):
         table[c] *= np.exp(NOISE * rng.standard_normal(len(table)))
     meas = measurements_from_table(table, "cv table")
     params = cal.parse_fits(SMALL_FITS, config, RAW)
-    return cal.calibrate(config, params, meas, runner=runner, progress=False, starts=4, validate=3)
+    # the CLI's 32 screening starts: with 4, this table's fit ended in a wrong resonance's basin
+    # (rms log misfit 0.41 in p2p force), which is no test of the cross-validation
+    return cal.calibrate(config, params, meas, runner=runner, progress=False, starts=32, validate=3)
 
 
 @pytest.mark.slow
