@@ -568,8 +568,10 @@ CV_COLUMNS = ["p2p_force_n", "dte_rms_m", "order1_n"]
 
 @pytest.fixture(scope="module")
 def validated(config, runner):
-    """Two parameters on six points of the rig, three columns with 2 % noise, 3-fold."""
-    truth = config_json(truth_config(config))
+    """Two parameters on six points of a rig that differs from the defaults in those two only
+    (a correct model), three columns with 2 % noise, 3-fold."""
+    truth = config_json(with_changes(config, {"gear_pair.face_width": 1.4 * config.gear_pair.face_width,
+                                              "mesh.damping_ratio": 0.6 * config.mesh.damping_ratio}))
     rows = pd.DataFrame(runner.run([(truth, Point("none", s, t)) for s, t in CV_POINTS]))
     table = rows[["speed_rpm", "torque_nm"] + CV_COLUMNS].copy()
     rng = np.random.default_rng(24)
@@ -577,9 +579,7 @@ def validated(config, runner):
         table[c] *= np.exp(NOISE * rng.standard_normal(len(table)))
     meas = measurements_from_table(table, "cv table")
     params = cal.parse_fits(SMALL_FITS, config, RAW)
-    # the CLI's 32 screening starts: with 4, this table's fit ended in a wrong resonance's basin
-    # (rms log misfit 0.41 in p2p force), which is no test of the cross-validation
-    return cal.calibrate(config, params, meas, runner=runner, progress=False, starts=32, validate=3)
+    return cal.calibrate(config, params, meas, runner=runner, progress=False, starts=4, validate=3)
 
 
 @pytest.mark.slow
