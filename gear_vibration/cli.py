@@ -90,8 +90,8 @@ def cmd_modes(args) -> int:
     from .model.modal import modal_analysis
 
     pair = _pair(args)
-    modes = modal_analysis(pair, args.speed * RPM)
-    print(f"linearized at mean mesh stiffness {modes.mesh_stiffness:.4g} N/m, {args.speed:.0f} r/min")
+    modes = modal_analysis(pair, args.speed * RPM, torque=args.torque)
+    print(modes.header())
     print(modes.table())
     print(f"lowest torsional mode: {modes.lowest_torsional():.1f} Hz")
     print(f"default time step: {pair.dt * 1e6:.3f} us")
@@ -395,6 +395,9 @@ def _add_modes_and_stiffness(sub, defaults: dict) -> None:
     p = sub.add_parser("modes", help="natural frequencies of the linearized system")
     _add_common(p, defaults)
     p.add_argument("--speed", type=SPEED, default=0.0, help="gear 1 speed for the gyroscopic terms, r/min")
+    p.add_argument("--torque", type=TORQUE, default=0.0,
+                   help="input torque T1 of the static equilibrium linearised at (its mean loaded mesh stiffness), "
+                        "N m (default: 0, the unloaded mesh)")
     p.set_defaults(func=cmd_modes)
 
     p = sub.add_parser("stiffness", help="single pair and mesh stiffness; optional figure")
@@ -404,6 +407,14 @@ def _add_modes_and_stiffness(sub, defaults: dict) -> None:
     p.add_argument("--samples", type=number(16, 1_000_000, integer=True), default=2000)
     p.add_argument("--plot", type=Path, default=None, help="PNG file")
     p.set_defaults(func=cmd_stiffness)
+
+
+def _folds(text: str) -> int:
+    """argparse type of ``--validate``: 0 (no cross-validation) or a number of folds >= 2."""
+    folds = number(0, None, integer=True)(text)
+    if folds == 1:
+        raise argparse.ArgumentTypeError("1 is out of range: allowed 0 (none) or an integer >= 2 (folds)")
+    return folds
 
 
 def _add_calibrate(sub) -> None:
@@ -424,6 +435,13 @@ def _add_calibrate(sub) -> None:
     p.add_argument("--starts", type=number(0, None, integer=True), default=32,
                    help="Sobol points of the bounds screened for the start (0: none)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    from .study.calibrate import RESIDUALS
+
+    p.add_argument("--residual", choices=RESIDUALS, default="log",
+                   help="log: log(predicted/measured) (default; /(sigma/|measured|) with a <column>_sigma); "
+                        "relative: (predicted-measured)/|measured|; absolute: /sigma or the column's rms")
+    p.add_argument("--validate", type=_folds, default=0, metavar="K",
+                   help="K-fold cross-validation after the fit (K >= the points: leave-one-out; default 0: none)")
     g = p.add_argument_group("from a recording (rosbag2 MCAP)")
     g.add_argument("--bag", type=Path, default=None, help="recording to extract the steady windows from")
     _add_recorded_inputs(g)
