@@ -266,18 +266,18 @@ def _changed_lines(before: str, after: str):
 def test_calibrated_yaml_is_the_input_with_only_the_fitted_values_changed(config, tmp_path):
     text = DEFAULT_CONFIG.read_text()
     params = cal.parse_fits(["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10",
-                             "mesh.damping_ratio=0.02:0.15", "gear_pair.mass[1]=5:15", "reliefs.long.amount=0.01:0.05"],
+                             "mesh.zeta_m=0.02:0.15", "gear_pair.mass[1]=5:15", "reliefs.long.amount=0.01:0.05"],
                             config, RAW)
     values = [0.0336123456, 2.987654321e9, 0.0421234567, 11.23456789, 3.3e-5]
     header = ["# Calibrated by a test", "# second line"]
     out = cal.calibrated_yaml(text, params, values, header)
     removed, added = _changed_lines(text, out)
-    fitted = ("  face_width:", "  mass:", "  bearing_stiffness:", "  damping_ratio: 0.07", "  long:")
+    fitted = ("  face_width:", "  mass:", "  bearing_stiffness:", "  zeta_m: 0.07", "  long:")
     assert len(removed) == len(fitted) and all(any(line.startswith(f) for f in fitted) for line in removed)
     assert added[:2] == header and len(added) == len(removed) + len(header)
     new = {f: next(a for a in added if a.startswith(f)) for f in ("  face_width:", "  mass:", "  bearing_stiffness:",
                                                                    "  long:")}
-    assert any(a.startswith("  damping_ratio: 0.0421234567 # zeta_m (constant form)") for a in added)
+    assert any(a.startswith("  zeta_m: 0.0421234567       # damping ratio of the torsional mesh mode") for a in added)
     # the same unit and notation as the input, comments kept at their column where there is room
     assert new["  face_width:"] == ("  face_width: 33.6123456 mm           # a solid steel disc of the given masses "
                                     "is 23-24 mm wide")
@@ -288,7 +288,7 @@ def test_calibrated_yaml_is_the_input_with_only_the_fitted_values_changed(config
     back = load_config(tmp_path / "c.yaml")
     assert back.gear_pair.face_width == pytest.approx(values[0], rel=1e-8)
     assert back.supports.bearing_stiffness == pytest.approx((values[1], values[1]), rel=1e-8)
-    assert back.mesh.damping_ratio == pytest.approx(values[2], rel=1e-9)
+    assert back.mesh.zeta_m == pytest.approx(values[2], rel=1e-9)
     assert back.gear_pair.mass == pytest.approx((6.5, values[3]), rel=1e-8)
     assert back.reliefs["long"].amount == pytest.approx(values[4], rel=1e-8)
     # a value written over two lines is not rewritten in place: the round-trip dump keeps the comments
@@ -582,7 +582,7 @@ def validated(config, runner):
     """Two parameters on six points of a rig that differs from the defaults in those two only
     (a correct model), three columns with 2 % noise, 3-fold."""
     truth = config_json(with_changes(config, {"gear_pair.face_width": 1.4 * config.gear_pair.face_width,
-                                              "mesh.damping_ratio": 0.6 * config.mesh.damping_ratio}))
+                                              "mesh.zeta_m": 0.6 * config.mesh.zeta_m}))
     rows = pd.DataFrame(runner.run([(truth, Point("none", s, t)) for s, t in CV_POINTS]))
     table = rows[["speed_rpm", "torque_nm"] + CV_COLUMNS].copy()
     rng = np.random.default_rng(24)
