@@ -31,14 +31,14 @@ import math
 from .jit import compiled, inlined
 
 from .layout import (
-    ACOS_C1, ACOS_C2, ACOS_C3, ALPHA_REF, ALPHA_T, BACKLASH, BLOWUP, CB1, CB2, CD, COS_AT, COS_REF,
-    CR1, CR2, ECC1, ECC2, GYRO, GYRO_STANDARD, GYRO_STUDY, INV_ALPHA_T, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,
-    INV_M1, INV_M2, INV_PITCH1, INV_RB1, INV_RB2, IZ1, IZ2, KB1, KB2, KR1, KR2, K_CONST, MESH_MASS,
-    MESH_DIRECTION, MESH_PHASE, MESH_ROLL_START, MESH_XI, N_DAMPING, OUT_ATE, OUT_BEARING_X1, OUT_BEARING_X2, OUT_BEARING_Y1, OUT_BEARING_Y2, BACK_PHASE, DAMPING_FORM, DAMPING_STUDY, DAMPING_TABLE, INV_DAMPING_TORQUE_STEP, NMESH, NOUT, NQ, NSTATE, OUT_BACKLASH, OUT_CASE, OUT_CENTER,
-    OUT_DEFLECTION, OUT_DTE, OUT_FORCE, OUT_PRESSURE, OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2,
-    RIGID_INV_MASS, RIGID_W1, RIGID_W2, ROLL_END, ROLL_REF, STATUS_BLOWUP, STATUS_OK, TAU,
-    TIP2_REACH, TX1, TX2, TY1, TY2, TZ1, TZ2, VTX1, VTX2, VTY1, VTY2, VTZ1, VTZ2, VX1, VX2, VY1, VY2,
-    WRAP1, X1, X2, Y1, Y2,
+    ALPHA_T, BACKLASH, BACK_PHASE, BLOWUP, CB1, CB2, CD, COS_AT, CR1, CR2, DAMPING_FORM, DAMPING_STUDY,
+    DAMPING_TABLE, ECC1, ECC2, GYRO, GYRO_STANDARD, GYRO_STUDY, INV_DAMPING_TORQUE_STEP, INV_IR1, INV_IR2, INV_IZ1,
+    INV_IZ2, INV_M1, INV_M2, INV_PITCH1, INV_RB1, INV_RB2, IZ1, IZ2, KB1, KB2, KR1, KR2, K_CONST, MESH_DIRECTION,
+    MESH_MASS, MESH_PHASE, MESH_ROLL_START, MESH_XI, NMESH, NOUT, NQ, NSTATE, N_DAMPING, OUT_ATE, OUT_BACKLASH,
+    OUT_BEARING_X1, OUT_BEARING_X2, OUT_BEARING_Y1, OUT_BEARING_Y2, OUT_CASE, OUT_CENTER, OUT_DEFLECTION, OUT_DTE,
+    OUT_FORCE, OUT_PRESSURE, OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2, RIGID_INV_MASS, RIGID_W1, RIGID_W2,
+    ROLL_END, ROLL_REF, SIN_AT, STATUS_BLOWUP, STATUS_OK, TAU, TIP2_REACH, TX1, TX2, TY1, TY2, TZ1, TZ2, VTX1, VTX2, VTY1,
+    VTY2, VTZ1, VTZ2, VX1, VX2, VY1, VY2, WRAP1, X1, X2, Y1, Y2,
 )
 from .mesh import (
     MAX_PAIRS, contact_case, load_sharing, pairs_in_contact, small_deflection_stiffness,
@@ -57,41 +57,51 @@ def load_torque(torque1, accel1, P):
 
 @compiled
 def _rotate(c, s, d):
-    """(cos, sin) of (a + d) from those of a; a series for the small d of one RK4 stage."""
-    d2 = d * d
-    if d2 < 2.5e-5:
-        # |d| < 5e-3, the vibratory angle of a loaded pair (static deflection included) plus
-        # a stage's nominal advance: to d^4 (cos) and d^5 (sin), error < d^6/720 < 2.2e-17,
-        # a tenth of the last bit of cos (about 1), d^7/5040 < 1.6e-20 of sin.
-        cd = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0))
-        sd = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0)))
-    elif d2 < 0.0025:
-        # |d| < 0.05: to d^8 (cos) and d^9 (sin), error < 1e-16.
-        cd = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0 + d2 * (-1.0 / 720.0 + d2 * (1.0 / 40320.0))))
-        sd = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0 + d2 * (-1.0 / 5040.0 + d2 * (1.0 / 362880.0)))))
-    else:
-        cd, sd = math.cos(d), math.sin(d)
+    """(cos, sin) of (a + d) from those of a (the angle-sum formulas)."""
+    cd, sd = math.cos(d), math.sin(d)
     return c * cd - s * sd, s * cd + c * sd
 
 
 @compiled
-def _acos_near(c, P):
-    """acos(c) by its cubic Taylor series about COS_REF (error ~ d^4, below 1e-12 rad for
-    the centre distance changes of a running pair); exact acos when far from it."""
-    d = c - P[COS_REF]
-    if abs(d) > 1e-3:
-        return math.acos(c)
-    return P[ALPHA_REF] - d * (P[ACOS_C1] + d * (P[ACOS_C2] + d * P[ACOS_C3]))
+def _sin_less_angle(x):
+    """sin(x) - x (rad), by its series where the two nearly cancel (|x| < 0.1: the next
+    term, x^13/13!, is below 1e-19 of the first); directly beyond."""
+    if abs(x) >= 0.1:
+        return math.sin(x) - x
+    x2 = x * x
+    return -x * x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0 * (1.0 - x2 / 110.0))))
 
 
 @compiled
-def _asin_small(x):
-    """asin(x), by its series for the tiny centre-line angles of a running pair (error
-    < 35 x^9 / 1152 < 1e-28 for |x| < 1e-3); exact asin beyond."""
-    if abs(x) > 1e-3:
-        return math.asin(x)
-    x2 = x * x
-    return x * (1.0 + x2 * (1.0 / 6.0 + x2 * (3.0 / 40.0 + x2 * (5.0 / 112.0))))
+def backlash_geometry(stretch, P):
+    """Dynamic pressure angle and backlash at the centre distance L = L_t + ``stretch`` (m),
+    L_t = (rb1 + rb2) / cos(alpha_t) the distance at which the pressure angle is alpha_t
+    (MODEL.md §2). Returns (alpha - alpha_t (rad), b~ - b (m), L sin(alpha) (m)).
+
+    b~ = b + (rb1 + rb2)(inv alpha - inv alpha_t), inv x = tan x - x, evaluated as written
+    is the small difference of nearly equal numbers, with alpha from an acos near
+    cos(alpha_t): a 1e-12 m stretch kept 5 of its 16 digits. Here every difference is
+    formed from the stretch itself (R = rb1 + rb2, T = L_t sin(alpha_t), delta = alpha - alpha_t):
+
+    * L sin(alpha) = sqrt(L^2 - R^2) = sqrt(T^2 + stretch (L + L_t));
+    * sin(delta) = cos(alpha_t) (L sin(alpha) - T) / L
+                 = cos(alpha_t) stretch (L + L_t) / (L (L sin(alpha) + T));
+    * R (inv alpha - inv alpha_t) = R (sin(delta) / (cos(alpha) cos(alpha_t)) - delta)
+                 = (delta (L_t sin^2(alpha_t) + stretch) + L (sin(delta) - delta)) / cos(alpha_t),
+      from cos(alpha) = R / L and 1 - cos(alpha) cos(alpha_t) = (L_t sin^2(alpha_t) + stretch) / L.
+    """
+    rbsum = P[RB1] + P[RB2]
+    cos_t, sin_t = P[COS_AT], P[SIN_AT]
+    standard = rbsum / cos_t
+    if stretch < rbsum - standard:  # centres closer than rb1 + rb2: no involute action exists
+        stretch = rbsum - standard
+    centre = standard + stretch
+    reach = standard * sin_t
+    line = math.sqrt(max(reach * reach + stretch * (centre + standard), 0.0))
+    sin_delta = cos_t * stretch * (centre + standard) / (centre * (line + reach))
+    delta = math.asin(sin_delta)
+    opening = (delta * (standard * sin_t * sin_t + stretch) + centre * _sin_less_angle(delta)) / cos_t
+    return delta, opening, line
 
 
 @compiled
@@ -109,36 +119,33 @@ def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
 
     From the geometric centres (bearing centre plus eccentricity at the total angles, whose
     cos/sin are c_i, s_i, spinning at spin_i rad/s). Returns (L (m), cos and sin of the
-    centre line's angle, cos and sin of the dynamic pressure angle alpha, alpha (rad),
+    centre line's angle, sin of the dynamic pressure angle alpha, alpha - alpha_t (rad),
     gamma (rad), b~ (m), db~/dt (m/s), dL/dthz1 and dL/dthz2 (m/rad)).
     """
     e1, e2 = P[ECC1], P[ECC2]
-    rbsum = P[RB1] + P[RB2]
     tau = P[TAU]
     # along the centre line at the load point: the rocking about y moves it by tau thy
-    u = P[CD] + y[X2] - y[X1] + e2 * c2 - e1 * c1 - tau * (y[TY1] - y[TY2])
+    shift = y[X2] - y[X1] + e2 * c2 - e1 * c1 - tau * (y[TY1] - y[TY2])
+    u = P[CD] + shift
     v = y[Y2] - y[Y1] + e2 * s2 - e1 * s1
     du = y[VX2] - y[VX1] - e2 * spin2 * s2 + e1 * spin1 * s1 - tau * (y[VTY1] - y[VTY2])
     dv = y[VY2] - y[VY1] + e2 * spin2 * c2 - e1 * spin1 * c1
     L = math.sqrt(u * u + v * v)
     inv_L = 1.0 / L
     cg, sg = u * inv_L, v * inv_L
-    cos_a = rbsum * inv_L
-    if cos_a >= 1.0:  # centres closer than rb1 + rb2: no involute action exists
-        cos_a = 1.0 - 1e-12
-    sin_a = math.sqrt(1.0 - cos_a * cos_a)
-    alpha = _acos_near(cos_a, P)
-    # inv(alpha) - inv(alpha_t) as the small difference of tan and alpha: ill-conditioned
-    # (a rounding of tan moves b~ by ~1e-17 m), but it is the form whose rounding the
-    # kernel's results are compared against (test_kernel_speed_equivalence)
-    backlash = P[BACKLASH] + rbsum * (sin_a / cos_a - alpha - P[INV_ALPHA_T])
+    # L less the distance of alpha = alpha_t, from its parts (L - u = v^2 / (L + u)), not
+    # as the difference of two distances of 0.2 m (backlash_geometry)
+    stretch = (P[CD] - (P[RB1] + P[RB2]) / P[COS_AT]) + shift + v * v / (L + u)
+    delta, opening, line = backlash_geometry(stretch, P)
+    backlash = P[BACKLASH] + opening
+    sin_a = line * inv_L
     dL = cg * du + sg * dv
     dbacklash = sin_a * dL
-    gamma = _asin_small(sg)  # = atan(v / u) for u > 0, without a second division
+    gamma = math.atan2(v, u)
     # dL/dthz_i through the eccentric geometric centres
     dL_tz1 = e1 * (cg * s1 - sg * c1)
     dL_tz2 = e2 * (sg * c2 - cg * s2)
-    return L, cg, sg, cos_a, sin_a, alpha, gamma, backlash, dbacklash, dL_tz1, dL_tz2
+    return L, cg, sg, sin_a, delta, gamma, backlash, dbacklash, dL_tz1, dL_tz2
 
 
 @compiled
@@ -157,11 +164,11 @@ def _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P):
 
 
 @inlined
-def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone):
+def _mesh_position(angle1, back, L, sin_a, delta, gamma, P, table, k_pairs, relief, zone):
     """Where the mesh is (MODEL.md §3, README "Mesh position"): fills the pairs in contact.
 
     Drive flanks: gear 1's roll of the newest pair is ROLL_REF + angle1 + (Phi - Phi_ref),
-    Phi = alpha - gamma. Back flanks (``back``) mesh along the other line of action, the
+    Phi = alpha - gamma (``delta`` = alpha - alpha_t). Back flanks (``back``) mesh along the other line of action, the
     mirror image about the centre line (Phi_b = alpha + gamma), and their contact point
     moves against the rotation: roll = ROLL_REF + BACK_PHASE - angle1 + (alpha - alpha_t)
     + gamma (README "Back flanks"). Symmetric teeth: the same stiffness table and reliefs.
@@ -171,10 +178,10 @@ def _mesh_position(angle1, back, L, sin_a, alpha, gamma, P, table, k_pairs, reli
     pairs in contact).
     """
     if back:
-        phase = P[BACK_PHASE] - angle1 + (alpha - P[ALPHA_T]) + gamma
+        phase = P[BACK_PHASE] - angle1 + delta + gamma
         direction = -1.0
     else:
-        phase = angle1 + ((alpha - P[ALPHA_T]) - gamma)
+        phase = angle1 + (delta - gamma)
         direction = 1.0
     roll_newest = P[ROLL_REF] + wrap_positive(phase, P[PITCH1], P[INV_PITCH1])
     roll_start = (L * sin_a - P[TIP2_REACH]) * P[INV_RB1]
@@ -329,13 +336,13 @@ def _derivatives(y, angle1, rot, advance1, speed1, accel1, torque1, load2, const
     c1, s1 = _rotate(rot[0], rot[1], advance1 + y[TZ1])
     c2, s2 = _rotate(rot[2], rot[3], y[TZ2] - advance1 * ratio)
 
-    L, cg, sg, cos_a, sin_a, alpha, gamma, backlash, dbacklash, dL_tz1, dL_tz2 = _centre_geometry(
+    L, cg, sg, sin_a, delta, gamma, backlash, dbacklash, dL_tz1, dL_tz2 = _centre_geometry(
         y, c1, s1, c2, s2, spin1, spin2, P)
     dte, ddte = _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P)
     side, f, df = _flank_deflection(dte, ddte, backlash, dbacklash)
     # the flanks in contact, or in the gap the nearer ones
     phase, direction, roll_start, n_pairs = _mesh_position(
-        angle1, side < 0.0 or (side == 0.0 and dte < 0.0), L, sin_a, alpha, gamma, P, table, k_pairs, relief, zone)
+        angle1, side < 0.0 or (side == 0.0 and dte < 0.0), L, sin_a, delta, gamma, P, table, k_pairs, relief, zone)
     force, stiffness, case = _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs, record)
     sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads(y, P)
 
@@ -344,7 +351,7 @@ def _derivatives(y, angle1, rot, advance1, speed1, accel1, torque1, load2, const
         mesh[OUT_DTE] = dte
         mesh[OUT_STIFFNESS] = stiffness
         mesh[OUT_BACKLASH] = backlash
-        mesh[OUT_PRESSURE] = alpha
+        mesh[OUT_PRESSURE] = P[ALPHA_T] + delta
         mesh[OUT_CENTER] = L
         mesh[OUT_CASE] = case
         mesh[OUT_DEFLECTION] = f
@@ -559,22 +566,82 @@ def _mesh_event_split(mesh, speed_a, speed_b, dt, P):
 def _blown_up(y, P):
     """True when the state is non-finite, or its torsional DTE or a bearing displacement
     exceeds P[BLOWUP] (m)."""
-    # A NaN or inf anywhere makes a sum non-finite. Four partial sums, not one running sum:
-    # a chain of twenty dependent additions would hold the next step's work back until
-    # the check resolves.
-    sum0, sum1, sum2, sum3 = 0.0, 0.0, 0.0, 0.0
-    for i in range(0, NSTATE, 4):  # NSTATE = 20, a multiple of 4
-        sum0 += y[i]
-        sum1 += y[i + 1]
-        sum2 += y[i + 2]
-        sum3 += y[i + 3]
-    if not math.isfinite((sum0 + sum1) + (sum2 + sum3)):
-        return True
+    for i in range(NSTATE):
+        if not math.isfinite(y[i]):
+            return True
     limit = P[BLOWUP]
     torsion = P[RB1] * y[TZ1] + P[RB2] * y[TZ2]
     if abs(torsion) > limit or abs(y[X1]) > limit or abs(y[Y1]) > limit:
         return True
     return abs(y[X2]) > limit or abs(y[Y2]) > limit
+
+
+@inlined
+def _step(y, angle, rot, speed_a, speed_b, torque_a, torque_b, accel, load_a, damping_a, dt, events, P, table, work):
+    """One RK4 step of dt (s) from y (in place); returns the nominal angle at its end (rad).
+
+    A tooth pair entering or leaving contact makes the stiffness jump, which RK4 only
+    integrates to first order when the jump falls inside a step. With ``events``, a step that
+    contains one is taken in two parts, split at the event (:func:`_mesh_event_split`), so
+    the grid of steps (and of output samples) stays regular. Inputs as :func:`_rk4_stages`.
+    """
+    k_pairs = work[WORK_PAIR_K:WORK_PAIR_RELIEF]
+    relief = work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE]
+    zone = work[WORK_PAIR_ZONE:WORK_STAGE1]
+    stage1 = work[WORK_STAGE1:WORK_STAGE2]
+    mesh = work[WORK_MESH:WORK_ROT]
+    # the first slope; its mesh values tell where the flanks in contact are
+    _derivatives(y, angle, rot, 0.0, speed_a, accel, torque_a, load_a, damping_a, P, table, k_pairs, relief, zone,
+                 stage1, mesh, True)
+    split = _mesh_event_split(mesh, speed_a, speed_b, dt, P) if events else math.nan
+    if math.isnan(split):
+        h, speed_e, torque_e = dt, speed_b, torque_b
+    else:  # the first part ends at the event
+        h = split
+        speed_e = speed_a + (speed_b - speed_a) * (split / dt)
+        torque_e = torque_a + (torque_b - torque_a) * (split / dt)
+    angle = _rk4_stages(y, angle, rot, speed_a, speed_e, torque_a, torque_e, accel, load_a, damping_a, h, P, table,
+                        work)
+    if not math.isnan(split):
+        angle = _rest_of_step(y, angle, rot, speed_e, speed_b, torque_e, torque_b, accel, dt - split, P, table, work)
+    return angle
+
+
+@compiled
+def _rest_of_step(y, angle, rot, speed_e, speed_b, torque_e, torque_b, accel, h, P, table, work):
+    """The part of a split step after its mesh event (:func:`_step`): h (s) from the event's
+    state y, angle (rad), speed_e (rad/s) and torque_e (N m) to the step's end. A call, not
+    compiled into the step loop: it runs twice a mesh period, and a second copy of the RK4
+    stages there made the first compile take 140 s of CPU instead of 40 s."""
+    load_e, damping_e = _torque_terms(torque_e, accel, P)
+    _derivatives(y, angle, rot, 0.0, speed_e, accel, torque_e, load_e, damping_e, P, table,
+                 work[WORK_PAIR_K:WORK_PAIR_RELIEF], work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE],
+                 work[WORK_PAIR_ZONE:WORK_STAGE1], work[WORK_STAGE1:WORK_STAGE2], work[WORK_MESH:WORK_ROT], False)
+    return _rk4_stages(y, angle, rot, speed_e, speed_b, torque_e, torque_b, accel, load_e, damping_e, h, P, table, work)
+
+
+@compiled
+def _step_inputs(speed_knots, torque_knots, segment, position, spacing, inv_spacing):
+    """Speed (rad/s) and torque (N m) at the start and the end of the step that starts
+    ``position`` steps into knot interval ``segment``, then the interval and position of its end."""
+    seg_b, pos_b = (segment, position + 1) if position + 1 < spacing else (segment + 1, 0)
+    speed_a = _knot(speed_knots, segment, position, inv_spacing)
+    speed_b = _knot(speed_knots, seg_b, pos_b, inv_spacing)
+    torque_a = _knot(torque_knots, segment, position, inv_spacing)
+    torque_b = _knot(torque_knots, seg_b, pos_b, inv_spacing)
+    return speed_a, speed_b, torque_a, torque_b, seg_b, pos_b
+
+
+@compiled
+def _write_sample(y, angle1, rot, speed1, torque1, P, table, work, out, row):
+    """Row ``row`` of ``out``: the mesh outputs of the state y at gear 1's nominal angle
+    angle1 (rad, ``rot`` its rotation), speed1 (rad/s) and input torque torque1 (N m).
+    The outputs do not depend on the angular acceleration: none is given."""
+    mesh = work[WORK_MESH:WORK_ROT]
+    derivatives(y, angle1, rot, speed1, 0.0, torque1, P, table, work[WORK_PAIR_K:WORK_PAIR_RELIEF],
+                work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE], work[WORK_PAIR_ZONE:WORK_STAGE1], work[WORK_TRIAL:WORK_LAST], mesh)
+    for c in range(NOUT):
+        out[row, c] = mesh[c]
 
 
 @compiled
@@ -587,24 +654,14 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     nominal rotation are re-evaluated exactly every ``resync`` steps (a block: one call of
     several blocks then computes exactly what one call per block computes). Every
     ``stride``-th step the mesh outputs of the new state go into a row of ``out`` (shape
-    (>= n_steps // stride, NOUT)); ``work`` is float64 scratch of WORK_SIZE.
-
-    Mesh events: a tooth pair entering or leaving contact makes the stiffness jump, which
-    RK4 only integrates to first order when the jump falls inside a step. A step that
-    contains one is split at the event (:func:`_mesh_event_split`), so the grid of output
-    samples stays regular.
+    (>= n_steps // stride, NOUT)); ``work`` is float64 scratch of WORK_SIZE. Steps that
+    hold a mesh event are split there (:func:`_step`).
 
     Returns (status, steps_done, rows_written, angle1): STATUS_OK, or STATUS_BLOWUP when the
     state became non-finite or its DTE or a displacement exceeded P[BLOWUP]; then ``y``
     holds the last good state and angle1 its nominal angle.
     """
-    k_pairs = work[WORK_PAIR_K:WORK_PAIR_RELIEF]
-    relief = work[WORK_PAIR_RELIEF:WORK_PAIR_ZONE]
-    zone = work[WORK_PAIR_ZONE:WORK_STAGE1]
-    stage1 = work[WORK_STAGE1:WORK_STAGE2]
-    trial = work[WORK_TRIAL:WORK_LAST]
     last = work[WORK_LAST:WORK_MESH]
-    mesh = work[WORK_MESH:WORK_ROT]
     rot = work[WORK_ROT:WORK_ROT_END]
     wrap = P[WRAP1]
     inv_wrap = 1.0 / wrap
@@ -614,55 +671,23 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
     inv_dt = 1.0 / dt
     events = P[K_CONST] <= 0.0  # a constant mesh stiffness has no events
     rows = 0
-    pending = False
     nominal_rotation(angle1, P, rot)
-    seg_a, pos_a = 0, 0  # knot interval and steps into it, kept without integer division
+    segment, position = 0, 0  # knot interval and steps into it, kept without integer division
     to_resync, to_sample = resync, stride  # steps left until the next resync, the next sample
     torque_terms_at = (math.nan, math.nan)  # (torque, acceleration) of load_a, damping_a
     load_a, damping_a = 0.0, 0.0
     for step in range(n_steps):
-        seg_b, pos_b = (seg_a, pos_a + 1) if pos_a + 1 < spacing else (seg_a + 1, 0)
-        speed_a = _knot(speed_knots, seg_a, pos_a, inv_spacing)
-        speed_b = _knot(speed_knots, seg_b, pos_b, inv_spacing)
-        torque_a = _knot(torque_knots, seg_a, pos_a, inv_spacing)
-        torque_b = _knot(torque_knots, seg_b, pos_b, inv_spacing)
-        seg_a, pos_a = seg_b, pos_b
+        speed_a, speed_b, torque_a, torque_b, segment, position = _step_inputs(
+            speed_knots, torque_knots, segment, position, spacing, inv_spacing)
         for i in range(NSTATE):
             last[i] = y[i]
         accel = (speed_b - speed_a) * inv_dt
         if torque_a != torque_terms_at[0] or accel != torque_terms_at[1]:  # steady: as the step before
             torque_terms_at = (torque_a, accel)
             load_a, damping_a = _torque_terms(torque_a, accel, P)
-        # The step, in one part or, split at a mesh event, in two that run through the same
-        # (inlined) right-hand sides: the part from the step's start, then from the event.
-        angle, speed_s, torque_s, load_s, damping_s = angle1, speed_a, torque_a, load_a, damping_a
-        h, speed_e, torque_e = dt, speed_b, torque_b  # the part's length and its end's inputs
-        split = math.nan
-        for part in range(2):
-            _derivatives(y, angle, rot, 0.0, speed_s, accel, torque_s, load_s, damping_s, P, table, k_pairs, relief,
-                         zone, stage1, mesh, True)
-            if part == 0:
-                if pending:
-                    for c in range(NOUT):
-                        out[rows, c] = mesh[c]
-                    rows += 1
-                    pending = False
-                split = _mesh_event_split(mesh, speed_a, speed_b, dt, P) if events else math.nan
-                if not math.isnan(split):
-                    frac = split / dt
-                    h = split
-                    speed_e = speed_a + (speed_b - speed_a) * frac
-                    torque_e = torque_a + (torque_b - torque_a) * frac
-            angle = _rk4_stages(y, angle, rot, speed_s, speed_e, torque_s, torque_e, accel, load_s, damping_s, h, P,
-                                table, work)
-            if part == 1 or math.isnan(split):
-                break
-            # the rest of the step, from the event
-            speed_s, torque_s = speed_e, torque_e
-            load_s, damping_s = _torque_terms(torque_s, accel, P)
-            h, speed_e, torque_e = dt - split, speed_b, torque_b
+        angle = _step(y, angle1, rot, speed_a, speed_b, torque_a, torque_b, accel, load_a, damping_a, dt, events, P,
+                      table, work)
         _remove_rigid_rotation(y, P)
-
         if _blown_up(y, P):
             for i in range(NSTATE):
                 y[i] = last[i]
@@ -674,17 +699,10 @@ def run_block(y, angle1, speed_knots, torque_knots, dt, n_steps, stride, P, tabl
             nominal_rotation(angle1, P, rot)
         if to_resync == 0:
             to_resync = resync
-
-        # A sample is due: the next step's first stage evaluates the mesh at this very state
-        # (outputs do not depend on the input rates), so it is written from there.
         to_sample -= 1
         if to_sample == 0:
             to_sample = stride
-            pending = rows < out.shape[0]
-    if pending:
-        derivatives(y, angle1, rot, speed_knots[-1], 0.0, torque_knots[-1], P, table, k_pairs, relief, zone, trial,
-                    mesh)
-        for c in range(NOUT):
-            out[rows, c] = mesh[c]
-        rows += 1
+            if rows < out.shape[0]:
+                _write_sample(y, angle1, rot, speed_b, torque_b, P, table, work, out, rows)
+                rows += 1
     return STATUS_OK, n_steps, rows, angle1
