@@ -49,7 +49,9 @@ NSTATE = 20
     WRAP1,             # gear 1 angle period after which the pair repeats (rad)
     BLOWUP,            # |DTE| or |displacement| beyond which the state has blown up (m)
     COS_AT, SIN_AT,    # cos, sin of alpha_t
-    ALPHA_REF,         # pressure angle at the centre distance CD (rad): series centre
+    # ALPHA_REF..ACOS_C3 (and INV_ALPHA_T) are no longer read by the kernel, which forms the
+    # backlash from the centre-distance stretch (kernel.backlash_geometry); still packed
+    ALPHA_REF,         # pressure angle at the centre distance CD (rad)
     COS_REF,           # cos(ALPHA_REF) = (rb1 + rb2) / CD
     ACOS_C1, ACOS_C2, ACOS_C3,  # Taylor coefficients of acos about COS_REF
     INV_M1, INV_M2, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,  # reciprocals: the hot path multiplies
