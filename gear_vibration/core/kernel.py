@@ -57,9 +57,35 @@ def load_torque(torque1, accel1, P):
 
 @compiled
 def _rotate(c, s, d):
-    """(cos, sin) of (a + d) from those of a (the angle-sum formulas)."""
-    cd, sd = math.cos(d), math.sin(d)
+    """(cos, sin) of (a + d) from those of a; a series for the small d of one RK4 stage.
+
+    The series instead of math.cos and math.sin (sixteen calls a step): worth FIGURE_ROTATE
+    (bench_kernel.py --baseline, issue 20)."""
+    d2 = d * d
+    if d2 < 2.5e-5:
+        # |d| < 5e-3, the vibratory angle of a loaded pair (static deflection included) plus
+        # a stage's nominal advance: to d^4 (cos) and d^5 (sin), error < d^6/720 < 2.2e-17,
+        # a tenth of the last bit of cos (about 1), d^7/5040 < 1.6e-20 of sin.
+        cd = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0))
+        sd = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0)))
+    elif d2 < 0.0025:
+        # |d| < 0.05: to d^8 (cos) and d^9 (sin), error < 1e-16.
+        cd = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0 + d2 * (-1.0 / 720.0 + d2 * (1.0 / 40320.0))))
+        sd = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0 + d2 * (-1.0 / 5040.0 + d2 * (1.0 / 362880.0)))))
+    else:
+        cd, sd = math.cos(d), math.sin(d)
     return c * cd - s * sd, s * cd + c * sd
+
+
+@compiled
+def _asin_small(x):
+    """asin(x), by its series for the tiny angles of a running pair (centre line, pressure
+    angle change: error < 35 x^9 / 1152 < 1e-28 for |x| < 1e-3); exact asin beyond.
+    Instead of math.asin and math.atan2: worth FIGURE_ASIN (bench_kernel.py --baseline)."""
+    if abs(x) > 1e-3:
+        return math.asin(x)
+    x2 = x * x
+    return x * (1.0 + x2 * (1.0 / 6.0 + x2 * (3.0 / 40.0 + x2 * (5.0 / 112.0))))
 
 
 @compiled
@@ -99,7 +125,7 @@ def backlash_geometry(stretch, P):
     reach = standard * sin_t
     line = math.sqrt(max(reach * reach + stretch * (centre + standard), 0.0))
     sin_delta = cos_t * stretch * (centre + standard) / (centre * (line + reach))
-    delta = math.asin(sin_delta)
+    delta = _asin_small(sin_delta)
     opening = (delta * (standard * sin_t * sin_t + stretch) + centre * _sin_less_angle(delta)) / cos_t
     return delta, opening, line
 
@@ -141,7 +167,7 @@ def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
     sin_a = line * inv_L
     dL = cg * du + sg * dv
     dbacklash = sin_a * dL
-    gamma = math.atan2(v, u)
+    gamma = _asin_small(sg)  # = atan(v / u) for u > 0
     # dL/dthz_i through the eccentric geometric centres
     dL_tz1 = e1 * (cg * s1 - sg * c1)
     dL_tz2 = e2 * (sg * c2 - cg * s2)
