@@ -11,7 +11,7 @@ folder of ``--fleet`` bags on two local workers.
 
 ``--steps-per-mesh-period N`` replays with a copy of config/gear_pair.yaml whose
 ``solver.steps_per_mesh_period`` is N (default 64): the step, hence the kernel's cost per
-simulated second, is the mesh period at max_speed over N (README, "Choice of the time step",
+simulated second, is the mesh period at max_speed over N (docs/model.md §5.2,
 for what a coarser step costs in accuracy).
 """
 

@@ -1,5 +1,5 @@
 """How the steady-state response moves with the RK4 step: the grounds for
-``solver.steps_per_mesh_period`` (README, "Choice of the time step").
+``solver.steps_per_mesh_period`` (docs/model.md §5.2).
 
 Run: ``tools/run python benchmarks/step_convergence.py [--relief none short long]``. For each
 design, speed and torque, the steady state at 32, 48 and 64 steps per mesh period (at

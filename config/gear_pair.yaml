@@ -1,4 +1,4 @@
-# Gear pair of the study (../shared/MODEL.md §1) and the defaults for what it leaves open.
+# Gear pair of the study (docs/model.md §1) and the defaults for what it leaves open.
 #
 # Every dimensional value is a quantity string ("6 mm", "206 GPa"); a bare number is read
 # as SI (m, kg, s, N, rad). Units are checked: a length given in kg is refused.
@@ -10,7 +10,7 @@ gear_pair:
   pressure_angle: 20 deg              # standard (not given by the study)
   addendum_coefficient: 1.0           # standard basic rack
   dedendum_coefficient: 1.25          # standard basic rack: root radius r - 1.25 m
-  root_fillet_coefficient: 0.38       # rack tip fillet radius / m (documents the blank; see README)
+  root_fillet_coefficient: 0.38       # rack tip fillet radius / m (documents the blank; docs/model.md §4.1)
   face_width: 24 mm                   # a solid steel disc of the given masses is 23-24 mm wide
   youngs_modulus: 206 GPa             # steel
   poisson_ratio: 0.3                  # steel
@@ -32,7 +32,7 @@ supports:
   damping_ratio: 0.02                                # zeta on each support mode
 
 mesh:
-  # Mesh damping (MODEL.md §7.2, README "Mesh damping"): give one of the two keys, which
+  # Mesh damping (docs/model.md §7.2): give one of the two keys, which
   # selects its form.
   #   zeta_m: constant form, c_m = 2 zeta_m sqrt(kbar m_e), m_e = 1/(rb1^2/Iz1 + rb2^2/Iz2)
   #           (2.68 kg here), kbar the mean mesh stiffness at the operating load (the input
@@ -41,7 +41,7 @@ mesh:
   #           the study prints it (no factor 2, lateral masses: the torsional mesh mode gets
   #           ~0.6 xi, and c jumps at every tooth engagement). Give it to reproduce the study.
   zeta_m: 0.07               # damping ratio of the torsional mesh mode, typical 0.03-0.1
-  gyroscopic: standard       # standard | study | none (see README, model section)
+  gyroscopic: standard       # standard | study | none (docs/model.md §5)
 
 # Linear tip relief, the same on both gears: length along the line of action from each
 # tip inward, and the amount of material removed at the tip.
@@ -52,7 +52,7 @@ reliefs:
 
 solver:
   # RK4 step. "auto" picks it from the highest linearized mode and the mesh period at
-  # max_speed (see README: choice of the time step).
+  # max_speed (docs/model.md §5.2).
   time_step: auto
   max_speed: 5000 rpm
   steps_per_mesh_period: 64   # at max_speed, when time_step is auto

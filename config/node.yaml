@@ -28,7 +28,7 @@
     rrd_path: ""               # e.g. results/twin.rrd
     rerun_connect: ""          # e.g. rerun+http://127.0.0.1:9876/proxy
     inject_blowup_after: 0.0   # s; fault injection for tests, 0 = never
-    # Measured vibration signal, compared with the twin in mesh orders (README: residuals).
+    # Measured vibration signal, compared with the twin in mesh orders (docs/residuals.md).
     measured_topic: ""         # empty: no measured signal, no residuals
     measured_type: "gear_vibration_msgs/msg/SampledSignal"  # pkg/msg/Type, e.g. std_msgs/msg/Float64MultiArray
     measured_field: "data"     # number (one sample per message) or array (a block of samples)
@@ -38,7 +38,7 @@
     measured_unit: "m"         # unit after the gain, any of the output's: N, kN (force); m, mm, um (DTE); N/m
     measured_gain: 1.0         # raw value * gain = value in measured_unit
     residual_sidebands: 4      # gear 1 shaft-order sidebands on each side of each mesh order
-    residual_warn: 0.045       # relative residual: WARN above (same pair: < 0.036, README)
+    residual_warn: 0.045       # relative residual: WARN above (same pair: < 0.036, docs/residuals.md)
     residual_error: 0.15       # relative residual: ERROR above
     residual_clear: 0.8        # a level clears below 0.8 x its threshold ...
     residual_raise_after: 2    # windows in a row above a threshold raise it

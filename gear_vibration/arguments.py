@@ -1,4 +1,4 @@
-"""Command-line parsing under the error contract (README: errors and exit codes).
+"""Command-line parsing under the error contract (docs/replay.md, "Errors and exit codes").
 
 :class:`Parser` reports a bad argument in one line (no usage block) and exits 2;
 :func:`number` makes argparse types that refuse NaN, infinities and values outside a range,

@@ -1,7 +1,7 @@
 """Command line: ``gear-vibration COMMAND``: node, rig, demo, replay, bag, simulate, sweep, report, modes,
 stiffness, calibrate (one small function builds each command's parser).
 
-Every command keeps the error contract (README: errors and exit codes): a user error is one
+Every command keeps the error contract (docs/replay.md, "Errors and exit codes"): a user error is one
 line and exit 2; an interrupted run exits 130 after finalizing its files; a run that produced
 nothing it was asked for exits 3 with the reasons counted; a failed output exits 1; internal
 errors keep their traceback.
@@ -345,7 +345,7 @@ def _add_sweep(sub) -> None:
 
 
 def _add_report(sub) -> None:
-    p = sub.add_parser("report", help="the whole study of MODEL.md §6 into a folder with an index page")
+    p = sub.add_parser("report", help="the whole study of docs/model.md §6 into a folder with an index page")
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("-o", "--output", type=Path, default=Path("results/report"))
     p.add_argument("--speed-step", type=number(1.0, 5000.0, unit="r/min"), default=50.0, help="r/min")
@@ -367,7 +367,7 @@ def _add_replay(sub, defaults: dict) -> None:
     p.add_argument("--segments", type=number(1, 1024, integer=True), default=None,
                    help="split one long recording into this many time segments replayed in parallel (Dask)")
     p.add_argument("--warmup", type=number(0.0, 60.0, unit="s"), default=None,
-                   help="s of simulation before each segment (default: from the damped modes, see README)")
+                   help="s of simulation before each segment (default: from the slowest damped mode, docs/replay.md)")
     add_cluster_options(p)
     p.add_argument("--rrd", type=Path, default=None, help="also a Rerun recording")
     _add_recorded_inputs(p)

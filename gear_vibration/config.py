@@ -187,7 +187,7 @@ DampingRatio = Annotated[float, Field(ge=0.0, le=0.5)]
 
 
 class MeshConfig(_Strict):
-    """Mesh damping in one of two forms, chosen by the key given (MODEL.md §7.2):
+    """Mesh damping in one of two forms, chosen by the key given (docs/model.md §7.2):
 
     * ``zeta_m``: constant form, c_m = 2 zeta_m sqrt(kbar m_e); the torsional mesh mode's
       damping ratio is zeta_m;

@@ -9,7 +9,7 @@ With ``--measured`` the rig also publishes a truth sensor (its DTE, 2 % noise by
 optionally with a seeded soft tooth (``--fault-tooth 0:0.6 --fault-from 4 --fault-until 8``),
 speed and torque come stamped (sensor_msgs/JointState), and the node compares the measured
 signal with its prediction: the residual of every window is printed, and ``--figure`` draws
-measured vs predicted order amplitudes (README: residuals).
+measured vs predicted order amplitudes (docs/residuals.md).
 """
 
 from __future__ import annotations

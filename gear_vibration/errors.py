@@ -1,4 +1,4 @@
-"""The error contract's exceptions (README: errors and exit codes).
+"""The error contract's exceptions (docs/replay.md, "Errors and exit codes").
 
 * :class:`UserError`: bad input from the user (an argument, a parameter, a file's content).
   Its message is one line naming the input, the value and what is allowed; the command prints

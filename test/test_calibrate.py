@@ -63,7 +63,7 @@ def rig_rows(config, runner):
 def synthetic(config, runner, rig_rows, tmp_path_factory):
     """Calibration from a CSV of the rig's columns with 2 % noise (seeded), from the defaults."""
     # The noise realisation is one draw; a 95 % interval misses the truth for one draw in twenty
-    # by construction. After the mesh damping became 2 zeta sqrt(kbar m_e) (MODEL.md §7.2) the
+    # by construction. After the mesh damping became 2 zeta sqrt(kbar m_e) (docs/model.md §7.2) the
     # first seed, 20261213, left the damping ratio at 1.96 sigma (0.04036 in [0.03881, 0.04198]
     # against 0.042); noise-free data recover all three parameters to 1e-10, so the method is
     # unbiased and the miss is that draw's. Seed 1213 (the next one tried, and the only one).

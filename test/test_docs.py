@@ -140,8 +140,6 @@ def test_the_checkers_find_what_is_broken_and_only_that():
     assert [[bool(p.search(s)) for s in samples] for p in OUTSIDE.values()] == [[True, False, True], [False, True, False]]
 
 
-@pytest.mark.xfail(strict=True, reason="module docstrings, config and tool comments still name the shared "
-                                       "folder beside the checkout; the coordinator rewrites them after the merge")
 def test_no_tracked_file_names_a_path_outside_the_repository():
     offences = []
     for name, text in text_files().items():
@@ -152,8 +150,6 @@ def test_no_tracked_file_names_a_path_outside_the_repository():
     assert offences == []
 
 
-@pytest.mark.xfail(strict=True, reason="docstrings still cite the model notes by a name outside the repository; "
-                                       "the coordinator points them at docs/model.md after the merge")
 def test_every_markdown_document_named_is_in_the_repository():
     """A file that cites a Markdown document (``docs/model.md §7``) cites one a clone has:
     read from the file's folder or from the repository root."""

@@ -114,7 +114,7 @@ def test_kernel_jacobian_matches_the_linear_matrices(no_ecc):
 
 
 def test_study_printed_lateral_signs_are_unstable(pair):
-    """MODEL.md §5: forces +F sin(Phi) on x1, -F cos(Phi) on y1 against Delta's signs diverge."""
+    """docs/model.md §5: forces +F sin(Phi) on x1, -F cos(Phi) on y1 against Delta's signs diverge."""
     M, C, G, K = pair.linear_matrices()
     g = pair.mesh_gradient()
     flipped = g.copy()

@@ -1,4 +1,4 @@
-"""The error contract, tried as a careless or hostile user would (README: errors and exit codes).
+"""The error contract, tried as a careless or hostile user would (docs/replay.md, "Errors and exit codes").
 
 Every subcommand gets bad arguments, values, files and config edits. Each case asserts what
 the contract promises: exit code 2, no traceback, one line on stderr, and that line names

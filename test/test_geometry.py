@@ -1,4 +1,4 @@
-"""Involute geometry against the derived figures of MODEL.md §1."""
+"""Involute geometry against the derived figures of docs/model.md §1."""
 
 import math
 
@@ -6,7 +6,7 @@ import pytest
 
 from gear_vibration.model.geometry import GearGeometry
 
-# MODEL.md §1, "Derived" (mm)
+# docs/model.md §1, "Derived" (mm)
 RB1, RB2 = 98.668e-3, 126.859e-3
 RA1, RA2 = 111e-3, 141e-3
 PB = 17.713e-3
@@ -20,7 +20,7 @@ def geo(config):
 
 def test_radii_and_base_pitch_match_model(geo):
     for got, want in ((geo.rb1, RB1), (geo.rb2, RB2), (geo.ra1, RA1), (geo.ra2, RA2), (geo.base_pitch, PB)):
-        # MODEL.md prints 5 significant figures: 1e-4 relative is the most they support
+        # docs/model.md prints 5 significant figures: 1e-4 relative is the most they support
         assert got == pytest.approx(want, rel=1e-4)
 
 

@@ -145,7 +145,7 @@ def _reference(P, stretch):
 
 
 def _textbook(P, stretch):
-    """b~ - b as MODEL.md §2 writes it, in doubles: acos, then tan alpha - alpha - inv(alpha_t)."""
+    """b~ - b as docs/model.md §2 writes it, in doubles: acos, then tan alpha - alpha - inv(alpha_t)."""
     R = P[lay.RB1] + P[lay.RB2]
     alpha = math.acos(R / (R / P[lay.COS_AT] + stretch))
     return R * (math.tan(alpha) - alpha - P[lay.INV_ALPHA_T])

@@ -1,7 +1,7 @@
-"""Load sharing reproduces the closed forms of MODEL.md §4's five stiffness cases.
+"""Load sharing reproduces the closed forms of docs/model.md §4's five stiffness cases.
 
 The closed forms, with k_A the pair outside relief, k_B the relieved pair and P its relief
-at the contact point (MODEL.md prints k_s1 for the double-zone stiffness in the numerator
+at the contact point (docs/model.md prints k_s1 for the double-zone stiffness in the numerator
 and for the lone pair in the "else" branch; the load-sharing derivation fixes which is which):
 
 3/4. one pair relieved:  k = (k_A + k_B) / (1 + k_B P / F)   while F / k_A - P > 0,  else k_A
@@ -21,7 +21,7 @@ from gear_vibration.model.gear_pair import GearPair, with_changes
 
 
 def closed_form(F, k, P):
-    """MODEL.md §4 closed forms for 1 or 2 pairs with reliefs P at the contact points."""
+    """docs/model.md §4 closed forms for 1 or 2 pairs with reliefs P at the contact points."""
     if len(k) == 1:
         return k[0]
     (k1, k2), (p1, p2) = k, P
@@ -129,7 +129,7 @@ def test_back_side_contact_is_reported_negative(designs):
     # a DTE beyond -b~ presses the back flanks: negative force, negative case
     y = np.zeros(lay.NSTATE)
     y[lay.TZ1] = -(backlash + 30e-6) / p[lay.RB1]
-    # the back flanks have their own phase (README, "Back flanks"): put their newest pair at u
+    # the back flanks have their own phase (docs/model.md §3.2): put their newest pair at u
     angle = p[lay.BACK_PHASE] + (pair.geometry.working_pressure_angle - p[lay.ALPHA_T]) - u
     out = evaluate(pair, y, angle)[1]
     assert out[lay.OUT_CASE] == -1

@@ -1,4 +1,4 @@
-"""MODEL.md §7 (issue 10): flanks that only push, mesh damping that means what it says,
+"""docs/model.md §7 (issue 10): flanks that only push, mesh damping that means what it says,
 eccentricity along the line of action, and what a rig measures."""
 
 import dataclasses
@@ -17,7 +17,7 @@ from gear_vibration.units import RPM
 
 TORQUE = 2500.0
 
-# The first implementation's figures (commit 7d83eb1, before MODEL.md §7's corrections) at
+# The first implementation's figures (commit 7d83eb1, before docs/model.md §7's corrections) at
 # 2500 r/min, 2500 N m, long relief, no eccentricity: simulate(...).summary.
 BEFORE_NO_ECC = {"mean_force": 25310.884076707316, "p2p_force": 32605.048307666082, "dte_rms": 2.030105225553309e-05}
 
@@ -49,7 +49,7 @@ def test_flanks_only_push(config, relief):
         assert r.summary["separation_fraction"] == pytest.approx(np.mean(r.case == 0))
         clipped += parting.sum()
     if relief == "long":
-        # MODEL.md §7.1: at 5000 r/min the damping term would pull ~1 % of the drive samples
+        # docs/model.md §7.1: at 5000 r/min the damping term would pull ~1 % of the drive samples
         assert clipped > 0
 
 
@@ -67,7 +67,7 @@ def test_constant_mesh_damping_gives_the_torsional_mesh_mode_its_ratio(rigid_con
         assert modes.frequencies[i] == pytest.approx(math.sqrt(k_bar / pair.mesh_equivalent_mass) / (2 * math.pi),
                                                      rel=0.01)
         assert modes.damping_ratios[i] == pytest.approx(zeta_m, rel=0.02)
-    # the study's form gives that mode only ~0.6 xi (MODEL.md §7.2): no factor 2, lateral masses
+    # the study's form gives that mode only ~0.6 xi (docs/model.md §7.2): no factor 2, lateral masses
     study = GearPair.from_config(with_changes(rigid_config, {"mesh.zeta_m": None, "mesh.xi": zeta_m}), "none")
     modes = modal_analysis(study, torque=TORQUE)
     m1, m2 = rigid_config.gear_pair.mass
@@ -85,13 +85,13 @@ def test_constant_mesh_damping_follows_the_operating_load(config):
         k_bar = pair.mean_loaded_stiffness(i * step)
         assert p[lay.DAMPING_TABLE + i] == pytest.approx(2 * 0.07 * math.sqrt(k_bar * 2.683), rel=1e-3)
     # relief: light loads see fewer pairs, so a lower mean stiffness (452 MN/m at 2500 N m in
-    # MODEL.md §7 before gear 1's root segment, which takes about 3 % off)
+    # docs/model.md §7 before gear 1's root segment, which takes about 3 % off)
     assert pair.mean_loaded_stiffness(0.0) < pair.mean_loaded_stiffness(2500.0) < pair.mean_loaded_stiffness(10000.0)
     assert pair.mean_loaded_stiffness(2500.0) == pytest.approx(452e6 * 0.97, rel=0.02)
 
 
 def test_mode_names_follow_energy_shares(config):
-    """MODEL.md §7 "Names": the ~1.2 kHz mode is a bearing-torsion mode (mostly torsional
+    """docs/model.md §7 "Names": the ~1.2 kHz mode is a bearing-torsion mode (mostly torsional
     kinetic energy, little mesh strain), the mesh mode the ~3 kHz one (most mesh strain)."""
     pair = GearPair.from_config(config, "long")
     modes = modal_analysis(pair, torque=TORQUE)
@@ -164,7 +164,7 @@ def test_bearing_forces_balance_the_mesh_force(config):
     assert abs(np.mean(r.bearing_y1 + r.bearing_y2)) < 1e-4 * F.mean()
     magnitude = np.hypot(np.mean(r.bearing_x1), np.mean(r.bearing_y1))
     assert magnitude == pytest.approx(TORQUE / pair.geometry.rb1, rel=1e-3)
-    # along the line of action: y1 carries -F cos(alpha_t), x1 -F sin(alpha) (MODEL.md §5 signs)
+    # along the line of action: y1 carries -F cos(alpha_t), x1 -F sin(alpha) (docs/model.md §5 signs)
     assert np.mean(r.bearing_y1) == pytest.approx(-np.mean(F) * math.cos(config.gear_pair.pressure_angle), rel=2e-3)
     # the encoders' error holds the mesh deflection, the backlash (zero: flanks centred in the
     # gap), and the give of the bearings and rocking supports across the centre line

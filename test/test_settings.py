@@ -20,7 +20,7 @@ PACKAGE = ROOT / "gear_vibration"
 
 
 def test_the_docs_parameter_table_is_the_schemas():
-    committed = (ROOT / "docs" / "parameters.md").read_text()
+    committed = (ROOT / "docs/parameters.md").read_text()
     assert committed == parameters_markdown(), (
         "docs/parameters.md differs from SETTINGS and config/node.yaml; regenerate it with the command in its head")
     for name in SETTINGS:  # every setting is a row, and nothing else is

@@ -32,13 +32,13 @@ def test_mean_mesh_stiffness_within_10_percent_of_iso(config, pair):
     gp = config.gear_pair
     geo = pair.geometry
     iso = iso_6336_mesh_stiffness(geo.z1, geo.z2, geo.module, gp.face_width, gp.pressure_angle, geo.contact_ratio)
-    assert 4e8 < iso < 6e8  # ~20 N/(mm um) * 24 mm: the order MODEL.md quotes
+    assert 4e8 < iso < 6e8  # ~20 N/(mm um) * 24 mm: the order docs/model.md quotes
     mean = pair.mean_mesh_stiffness()
     assert mean == pytest.approx(iso, rel=0.10)
 
 
 def test_root_to_base_segment_adds_a_short_cantilevers_compliance(config, pair):
-    """Gear 1's root circle lies 1.17 mm below its base circle (MODEL.md §7): that segment adds
+    """Gear 1's root circle lies 1.17 mm below its base circle (docs/model.md §7): that segment adds
     the compliance of a short cantilever piece, which a one-point estimate at the base
     circle section (moment, shear and axial force there, length r_b - r_f along the centre
     line) gives to within a few per cent; it costs the pair about 3 % of its stiffness."""

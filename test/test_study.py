@@ -53,7 +53,7 @@ def test_speed_sweep_peaks_where_mesh_harmonics_meet_natural_frequencies(config)
     loss near a peak softens the mesh (peaks lean to lower speed); the 25 r/min step adds
     about 1 %.
 
-    Run with the study's mesh damping (MODEL.md §7.2): its lighter damping of the mesh mode
+    Run with the study's mesh damping (docs/model.md §7.2): its lighter damping of the mesh mode
     keeps the peaks sharp. With the default constant form (zeta 0.077 on the mesh mode) the
     2nd-order mesh-mode peak stands only about 1.2 times above its window's edges.
     """

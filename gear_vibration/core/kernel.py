@@ -1,24 +1,24 @@
 """Compiled 10-DOF lateral-torsional-rocking gear pair dynamics and its RK4 block stepper.
 
-The equations are MODEL.md §5 with the sign conventions of ``layout``. The mesh enters
+The equations are docs/model.md §5 with the sign conventions of ``layout``. The mesh enters
 through one potential, V = 1/2 k~ f(b~, Delta)^2, and every mesh force projection is its
-gradient, Q_k = -F_m df/dq_k (MODEL.md §5, "Signs"):
+gradient, Q_k = -F_m df/dq_k (docs/model.md §5, "Signs"):
 
 * Delta = (y1 - y2 + e1 sin phi1 - e2 sin phi2) cos(alpha_t) + rb1 thz1 + rb2 thz2
           - tau (thx1 - thx2) cos(alpha_t),
   the approach of the flanks along the line of action from the middle of the gap: the
-  geometric centres' motion across the centre line, eccentricity included (MODEL.md §7.3),
+  geometric centres' motion across the centre line, eccentricity included (docs/model.md §7.3),
   the torsion, and the rocking about x that moves the load point (at tau from mid-face)
   across the centre line;
 * the motion along the centre line enters through the dynamic centre distance L, hence the
-  dynamic backlash b~(L) (MODEL.md §2), with db~/dL = sin(alpha): a separation of the
+  dynamic backlash b~(L) (docs/model.md §2), with db~/dL = sin(alpha): a separation of the
   centres opens the gap on both flanks, and the mesh force pushes the centres apart on
   either flank. L is taken at the load point, so the rocking about y, which moves it along
-  the centre line by tau (thy2 - thy1), is in L too (MODEL.md §7, smaller items).
-  MODEL.md's Delta also holds (x1 - x2) sin(Phi); with b~(L) that would count the
+  the centre line by tau (thy2 - thy1), is in L too (docs/model.md §7, smaller items).
+  docs/model.md's Delta also holds (x1 - x2) sin(Phi); with b~(L) that would count the
   centre-line motion twice and pull the centres together in back-side contact, so it is
-  left out here (README, model section).
-* A flank only pushes (MODEL.md §7.1): the force k~ f + c df/dt is clipped to >= 0 on the
+  left out here (docs/model.md §5).
+* A flank only pushes (docs/model.md §7.1): the force k~ f + c df/dt is clipped to >= 0 on the
   drive flanks and <= 0 on the back flanks; where the clip acts the flanks are parting,
   and the sample counts as separation (contact case 0).
 
@@ -48,7 +48,7 @@ from .mesh import (
 
 @compiled
 def load_torque(torque1, accel1, P):
-    """Load torque T2 (N m) that leaves the torsional rigid-body mode undriven (MODEL.md §5).
+    """Load torque T2 (N m) that leaves the torsional rigid-body mode undriven (docs/model.md §5).
 
     T2 = (T1 - Iz1 dOmega1/dt) rb2/rb1 - Iz2 dOmega2/dt, with dOmega2/dt = dOmega1/dt z1/z2.
     """
@@ -104,7 +104,7 @@ def _sin_less_angle(x):
 def backlash_geometry(stretch, P):
     """Dynamic pressure angle and backlash at the centre distance L = L_t + ``stretch`` (m),
     L_t = (rb1 + rb2) / cos(alpha_t) the distance at which the pressure angle is alpha_t
-    (MODEL.md §2). Returns (alpha - alpha_t (rad), b~ - b (m), L sin(alpha) (m)).
+    (docs/model.md §2). Returns (alpha - alpha_t (rad), b~ - b (m), L sin(alpha) (m)).
 
     b~ = b + (rb1 + rb2)(inv alpha - inv alpha_t), inv x = tan x - x, evaluated as written
     is the small difference of nearly equal numbers, with alpha from an acos near
@@ -143,7 +143,7 @@ def nominal_rotation(angle1, P, rot):
 
 @inlined
 def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
-    """Dynamic centre distance, pressure angle, position angle and backlash (MODEL.md §2).
+    """Dynamic centre distance, pressure angle, position angle and backlash (docs/model.md §2).
 
     From the geometric centres (bearing centre plus eccentricity at the total angles, whose
     cos/sin are c_i, s_i, spinning at spin_i rad/s). Returns (L (m), cos and sin of the
@@ -179,7 +179,7 @@ def _centre_geometry(y, c1, s1, c2, s2, spin1, spin2, P):
 @compiled
 def _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P):
     """Delta (m) and dDelta/dt (m/s): the approach of the flanks along the line of action,
-    from the middle of the gap (MODEL.md §4, §7.3; the centre-line part is in b~, module
+    from the middle of the gap (docs/model.md §4, §7.3; the centre-line part is in b~, module
     docstring). c_i, s_i: cos/sin of the total angles, spin_i their rates (rad/s)."""
     ca0 = P[COS_AT]
     rb1, rb2, tau = P[RB1], P[RB2], P[TAU]
@@ -193,13 +193,13 @@ def _transmission_error(y, c1, s1, c2, s2, spin1, spin2, P):
 
 @inlined
 def _mesh_position(angle1, back, L, sin_a, delta, gamma, P, table, k_pairs, relief, zone):
-    """Where the mesh is (MODEL.md §3, README "Mesh position"): fills the pairs in contact.
+    """Where the mesh is (docs/model.md §3.1): fills the pairs in contact.
 
     Drive flanks: gear 1's roll of the newest pair is ROLL_REF + angle1 + (Phi - Phi_ref),
     Phi = alpha - gamma (``delta`` = alpha - alpha_t). Back flanks (``back``) mesh along the other line of action, the
     mirror image about the centre line (Phi_b = alpha + gamma), and their contact point
     moves against the rotation: roll = ROLL_REF + BACK_PHASE - angle1 + (alpha - alpha_t)
-    + gamma (README "Back flanks"). Symmetric teeth: the same stiffness table and reliefs.
+    + gamma (docs/model.md §3.2). Symmetric teeth: the same stiffness table and reliefs.
 
     Returns (phase: the roll less ROLL_REF, unwrapped (rad); its direction d(phase)/d(angle1);
     gear 1 roll at the start of action for the current centre distance (rad); number of
@@ -225,7 +225,7 @@ def _mesh_position(angle1, back, L, sin_a, delta, gamma, P, table, k_pairs, reli
 def _constant_mesh_damping(torque1, P):
     """Constant form's mesh damping coefficient c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at
     input torque ``torque1`` (N m), from the table over |T1| (linear between its points,
-    constant beyond its end; MODEL.md §7.2, layout DAMPING_*)."""
+    constant beyond its end; docs/model.md §7.2, layout DAMPING_*)."""
     u = abs(torque1) * P[INV_DAMPING_TORQUE_STEP]
     if u >= N_DAMPING - 1:
         return P[DAMPING_TABLE + N_DAMPING - 1]
@@ -245,7 +245,7 @@ def _torque_terms(torque1, accel1, P):
 @compiled
 def _flank_deflection(dte, ddte, backlash, dbacklash):
     """Which flanks close the gap (side +1 drive, -1 back, 0 none), the elastic deflection
-    f(b~, Delta) (m) and its rate (m/s) (MODEL.md §4, dead zone of half-width b~)."""
+    f(b~, Delta) (m) and its rate (m/s) (docs/model.md §4, dead zone of half-width b~)."""
     if dte > backlash:
         return 1.0, dte - backlash, ddte - dbacklash
     if dte < -backlash:
@@ -255,9 +255,9 @@ def _flank_deflection(dte, ddte, backlash, dbacklash):
 
 @compiled
 def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs, record):
-    """Force law with load sharing (MODEL.md §4), flanks that only push (§7.1).
+    """Force law with load sharing (docs/model.md §4), flanks that only push (§7.1).
 
-    Mesh damping (MODEL.md §7.2, layout DAMPING_*): the constant form's ``constant_damping``
+    Mesh damping (docs/model.md §7.2, layout DAMPING_*): the constant form's ``constant_damping``
     (N s/m, :func:`_torque_terms`), or the study form's xi sqrt(k~ m1 m2 / (m1 + m2)).
     Returns (F_m (N), k~ (N/m), contact case (signed, 0: no contact or flanks parting));
     without ``record`` the constant form leaves k~ 0 (a division nobody reads).
@@ -287,7 +287,7 @@ def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs
 @compiled
 def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P):
     """Generalized mesh forces Q_k = -F_m df/dq_k, df/dq = dDelta/dq - side db~/dL dL/dq
-    (MODEL.md §5, "Signs"), in the order of the coordinates x1..thz2."""
+    (docs/model.md §5, "Signs"), in the order of the coordinates x1..thz2."""
     ca0 = P[COS_AT]
     tau = P[TAU]
     fs = force * side * sin_a
@@ -308,7 +308,7 @@ def _mesh_loads(force, side, sin_a, cg, sg, dL_tz1, dL_tz2, c1, c2, P):
 @compiled
 def _support_loads(y, P):
     """Bearing and rocking support forces (N, N m) on each gear, to be subtracted from Q
-    (MODEL.md §5, K_i q_i + C_i dq_i/dt; diagonal supports): x1, y1, thx1, thy1, x2, ..."""
+    (docs/model.md §5, K_i q_i + C_i dq_i/dt; diagonal supports): x1, y1, thx1, thy1, x2, ..."""
     return (P[KB1] * y[X1] + P[CB1] * y[VX1], P[KB1] * y[Y1] + P[CB1] * y[VY1],
             P[KR1] * y[TX1] + P[CR1] * y[VTX1], P[KR1] * y[TY1] + P[CR1] * y[VTY1],
             P[KB2] * y[X2] + P[CB2] * y[VX2], P[KB2] * y[Y2] + P[CB2] * y[VY2],
@@ -317,7 +317,7 @@ def _support_loads(y, P):
 
 @compiled
 def _gyroscopic_moments(y, spin1, spin2, P):
-    """Gyroscopic moments (N m) to be subtracted from Q_thx1, Q_thy1, Q_thx2, Q_thy2 (MODEL.md §5).
+    """Gyroscopic moments (N m) to be subtracted from Q_thx1, Q_thy1, Q_thx2, Q_thy2 (docs/model.md §5).
 
     Standard rotor form: +Iz Omega dthy/dt in the thx equation, -Iz Omega dthx/dt in the thy
     equation; the study's form acts on each rocking rate like damping (with |Omega|).

@@ -68,14 +68,14 @@ NSTATE = 20
 N_DAMPING = 21
 NPARAM = DAMPING_TABLE + N_DAMPING
 
-# Mesh damping forms (P[DAMPING_FORM], MODEL.md §7.2, README): constant over the mesh cycle,
+# Mesh damping forms (P[DAMPING_FORM], docs/model.md §7.2): constant over the mesh cycle,
 # c_m = 2 zeta_m sqrt(kbar m_e) with kbar the loaded mean mesh stiffness at the input torque
 # (tabulated over |T1|, constant beyond the table); or the study's c = xi sqrt(k~ m1 m2/(m1+m2)).
 DAMPING_CONSTANT = 0.0
 DAMPING_STUDY = 1.0
 
 # Gyroscopic forms (P[GYRO]): none; the standard rotor form, which couples the rocking rates;
-# the study's form, which acts on each rocking rate like damping (MODEL.md §5, README).
+# the study's form, which acts on each rocking rate like damping (docs/model.md §5).
 GYRO_NONE = 0.0
 GYRO_STANDARD = 1.0
 GYRO_STUDY = 2.0
@@ -92,7 +92,7 @@ TOOTH_FACTORS = NPARAM
     OUT_BACKLASH,      # dynamic backlash b~ (m)
     OUT_PRESSURE,      # dynamic pressure angle alpha (rad)
     OUT_CENTER,        # dynamic centre distance L (m)
-    OUT_CASE,          # contact case: 0 no contact or flanks parting, +-1..5 drive / back side (MODEL.md §4)
+    OUT_CASE,          # contact case: 0 no contact or flanks parting, +-1..5 drive / back side (docs/model.md §4)
     OUT_DEFLECTION,    # elastic mesh deflection f(b~, Delta) (m); 0 in the gap
     OUT_ATE,           # angular transmission error rb1 thz1 + rb2 thz2 (m along the line of action)
     OUT_BEARING_X1, OUT_BEARING_Y1,  # force on gear 1's bearing, kx x1 + cx dx1/dt, ... (N)

@@ -91,7 +91,7 @@ def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_n
 def load_sharing(deflection, k, relief, n):
     """Mesh force (N) at elastic deflection ``deflection`` (m, >= 0) of the mesh.
 
-    Pair i carries ``k_i * max(0, deflection - relief_i)``: the MODEL.md §4 load sharing,
+    Pair i carries ``k_i * max(0, deflection - relief_i)``: the docs/model.md §4 load sharing,
     which gives all five stiffness cases at once.
     """
     force = 0.0
@@ -114,7 +114,7 @@ def small_deflection_stiffness(k, relief, n):
 
 @compiled
 def contact_case(n, zone):
-    """MODEL.md §4 case number 1..5 from the pairs in contact and their relief zones."""
+    """docs/model.md §4 case number 1..5 from the pairs in contact and their relief zones."""
     if n <= 1:
         return 1
     z = 0

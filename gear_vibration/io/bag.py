@@ -1,4 +1,4 @@
-"""MCAP files with the structure rosbag2 writes (../shared/ROS_ENV.md), so ``ros2 bag`` and
+"""MCAP files with the structure rosbag2 writes (docs/install.md), so ``ros2 bag`` and
 Foxglove open them, alone or in a rosbag2 bag folder.
 
 Two output forms, chosen by the path (:func:`bag_layout`): a path ending in ``.mcap`` is one
@@ -243,7 +243,7 @@ class Rosbag2McapWriter:
                 return
             self.closed = True
             info = self._metadata()
-            # rosbag2 stores the inner mapping in the file (see ../shared/fixtures/rosbag2/only_topics.mcap)
+            # rosbag2 stores the inner mapping in the file (see test/fixtures/rosbag2/only_topics.mcap)
             self._writer.add_metadata("rosbag2", {"serialized_metadata": yaml.safe_dump(info, sort_keys=False)})
             self._writer.finish()
             self._file.close()

@@ -7,7 +7,7 @@ What an engineer inspecting a run looks for, on one timeline (``time``, the node
   min/max envelopes when zoomed out (a 10 kHz stiffness swinging every mesh period must not
   average into a flat band);
 * ``contact/*``: the contact case per sample (0 separated, 1..5 drive side, -1..-5 back side,
-  MODEL.md §4) and, per summary, the fractions of the window separated and in back contact;
+  docs/model.md §4) and, per summary, the fractions of the window separated and in back contact;
 * ``orders/*``: per summary, each mesh order's force amplitude over time, the latest window
   as bars, and a waterfall (order against time, colour = log amplitude) for run-ups;
 * ``gear/*`` (with a gear pair): base, pitch and tip circles, the line of action with its

@@ -92,7 +92,7 @@ def contact_pairs(pair, angle: float, force: float) -> ContactPairs:
 def mean_loaded_stiffness(params: np.ndarray, table: np.ndarray, torque: float, samples: int = 240) -> float:
     """Mean effective mesh stiffness kbar (N/m) over a mesh period under input torque
     ``torque`` (N m): the mean of the secant stiffness F/d of the load sharing at
-    F = |T1|/rb1, at the nominal geometry (MODEL.md §7.2's "mean mesh stiffness at the
+    F = |T1|/rb1, at the nominal geometry (docs/model.md §7.2's "mean mesh stiffness at the
     operating load"). At zero torque, the limit of vanishing load: the pairs with no
     relief in play. ``params`` and ``table`` are a GearPair's packed arrays (the damping
     table among the params is not read)."""

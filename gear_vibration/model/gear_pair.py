@@ -159,7 +159,7 @@ class GearPair:
     def mean_loaded_stiffness(self, torque: float, samples: int = 240) -> float:
         """Mean effective mesh stiffness kbar (N/m) over a mesh period under input torque
         ``torque`` (N m): the secant stiffness F/delta of the load sharing at F = |T1|/rb1,
-        at the nominal geometry (MODEL.md §7.2's "mean mesh stiffness at the operating load";
+        at the nominal geometry (docs/model.md §7.2's "mean mesh stiffness at the operating load";
         :func:`.contact.mean_loaded_stiffness`).
 
         At zero torque, the limit of vanishing load: the pairs with no relief in play.
@@ -299,7 +299,7 @@ def _equivalent_mass(p: np.ndarray) -> float:
 
 def _constant_form_damping(zeta_m: float, mean_stiffness: float, p: np.ndarray) -> float:
     """Constant-form mesh damping c_m = 2 zeta_m sqrt(kbar m_e) (N s/m) at mean mesh
-    stiffness ``mean_stiffness`` (N/m) (MODEL.md §7.2)."""
+    stiffness ``mean_stiffness`` (N/m) (docs/model.md §7.2)."""
     return 2.0 * zeta_m * math.sqrt(mean_stiffness * _equivalent_mass(p))
 
 
@@ -308,7 +308,7 @@ def _pack_damping(p: np.ndarray, mesh, table: np.ndarray) -> None:
     constant form's c_m(|T1|) (N s/m) at N_DAMPING torques 0..DAMPING_TABLE_MAX_TORQUE.
 
     kbar depends on the operating load, and the twin sees the torque change online, so the
-    kernel interpolates this table at the input torque of each evaluation (README, "Mesh
+    kernel interpolates this table at the input torque of each evaluation (docs/model.md §7.2, "Mesh
     damping"). kbar reads the rest of ``p``, packed before. The form not selected is left 0.
     """
     step = DAMPING_TABLE_MAX_TORQUE / (lay.N_DAMPING - 1)
@@ -325,7 +325,7 @@ def _pack_damping(p: np.ndarray, mesh, table: np.ndarray) -> None:
 
 
 def auto_time_step(pair: GearPair) -> float:
-    """RK4 step (s) for ``pair``: the finer of two resolutions (README, choice of the time step).
+    """RK4 step (s) for ``pair``: the finer of two resolutions (docs/model.md §5.2).
 
     ``steps_per_highest_period`` steps per period of the highest linearized natural
     frequency, and ``steps_per_mesh_period`` steps per mesh period at ``max_speed``.
@@ -376,7 +376,7 @@ def _pack(cfg: StudyConfig, geo: GearGeometry, table: StiffnessTable, relief, k_
     p[lay.CB1], p[lay.CB2] = 2 * zeta * math.sqrt(kb1 * m1), 2 * zeta * math.sqrt(kb2 * m2)
     p[lay.CR1], p[lay.CR2] = 2 * zeta * math.sqrt(kr1 * ir1), 2 * zeta * math.sqrt(kr2 * ir2)
     p[lay.MESH_MASS] = m1 * m2 / (m1 + m2)
-    # Back flanks: roll = 2 (alpha_2 + alpha) - (drive roll) mod p (README, "Back flanks"),
+    # Back flanks: roll = 2 (alpha_2 + alpha) - (drive roll) mod p (docs/model.md §3.2),
     # alpha_2 = pi/(2 z1) + inv(alpha_t) the half tooth angle at gear 1's base circle.
     alpha2 = math.pi / (2 * geo.z1) + involute(gp.pressure_angle)
     p[lay.BACK_PHASE] = 2.0 * alpha2 + 2.0 * gp.pressure_angle - 2.0 * geo.roll_start

@@ -22,7 +22,7 @@ class GearGeometry:
 
     The reference geometry (path of contact, zones, contact ratio) is that of the nominal
     centre distance r1 + r2 with pressure angle alpha_t; the deviation e_a, eccentricity and
-    vibration move the centre distance, and the kernel follows them (MODEL.md §2).
+    vibration move the centre distance, and the kernel follows them (docs/model.md §2).
 
     Attributes (SI): ``z1, z2`` teeth; ``module`` m; ``pressure_angle`` alpha_t (rad);
     pitch, base, tip and root radii ``r*, rb*, ra*, rf*`` (m); ``center_distance`` l (m,

@@ -2,7 +2,7 @@
 
 Natural frequencies and mass-normalised shapes of the undamped system; damping ratios from
 the eigenvalues of the damped, gyroscopic first-order system; and each mode's energy shares,
-which name it (MODEL.md §7, "Names"): strain energy in the mesh spring, the bearings and the
+which name it (docs/model.md §7, "Names"): strain energy in the mesh spring, the bearings and the
 rocking supports, and kinetic energy in the torsion.
 """
 

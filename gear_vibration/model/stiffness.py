@@ -3,7 +3,7 @@
 Each tooth is a non-uniform cantilever clamped at its root circle: its section follows the
 involute above the base circle and, where the root circle lies below the base circle (gear 1
 here: r_f1 = 97.5 mm, r_b1 = 98.67 mm), the radial flank of the same half angle alpha_2
-between the two (MODEL.md §7, smaller items):
+between the two (docs/model.md §7, smaller items):
 
 * bending, shear and axial compression: Yang & Lin (1987) in the form of Tian (2004),
   integrated by Gauss-Legendre quadrature;
@@ -14,7 +14,7 @@ between the two (MODEL.md §7, smaller items):
 The pair's stiffness is the series sum ``1/k_s = 1/k_h + sum_i (1/k_b + 1/k_s + 1/k_a + 1/k_f)``.
 All inputs and outputs in SI (m, Pa, N/m, rad).
 
-Choices not fixed by MODEL.md, with the reasons:
+Choices not fixed by docs/model.md, with the reasons:
 
 * Plane stress (E, not E/(1 - nu^2)) in the cantilever terms: B/m = 4 is a narrow face in
   the sense of Tian and of Chaari et al. (2009), whose formulas these are.

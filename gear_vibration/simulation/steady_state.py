@@ -26,7 +26,7 @@ class SimulationResult:
 
     ``time`` (s) from the start of the record; ``force`` mesh force (N); ``dte`` (m);
     ``stiffness`` effective mesh stiffness (N/m); ``backlash`` dynamic backlash (m);
-    ``pressure_angle`` (rad); ``center_distance`` (m); ``case`` contact case (MODEL.md §4,
+    ``pressure_angle`` (rad); ``center_distance`` (m); ``case`` contact case (docs/model.md §4,
     sign = side, 0 = no contact or flanks parting); ``deflection`` elastic mesh deflection (m).
     What a rig measures: ``ate`` the angular transmission error rb1 thz1 + rb2 thz2 as shaft
     encoders report it (m along the line of action; ``ate_angle2`` the same as gear 2's angle,

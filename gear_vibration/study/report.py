@@ -1,4 +1,4 @@
-"""The study of MODEL.md §6 in one folder: sweeps, read-offs, figures, an index page."""
+"""The study of docs/model.md §6 in one folder: sweeps, read-offs, figures, an index page."""
 
 from __future__ import annotations
 
@@ -182,7 +182,7 @@ def _index(out: Path, figures: dict, findings: dict, speed_table, torque_table) 
     parts = ["<!doctype html><html><head><meta charset='utf-8'><title>gear_vibration study</title>",
              "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}img{max-width:100%}"
              ".t{border-collapse:collapse;font-size:11px}.t td,.t th{padding:2px 6px;border-bottom:1px solid #ddd}"
-             "</style></head><body><h1>Gear pair study (MODEL.md §6)</h1>",
+             "</style></head><body><h1>Gear pair study (docs/model.md §6)</h1>",
              "<h2>Findings</h2><pre>" + html.escape(json.dumps({k: v for k, v in findings.items()
                                                              if k != "unsettled_points"}, indent=1)) + "</pre>",
              "<p>Points that did not settle (summarised over their last four windows): "

@@ -1,4 +1,4 @@
-"""How much the quantities the study leaves open move its results (MODEL.md §7, "Sensitivity").
+"""How much the quantities the study leaves open move its results (docs/model.md §7, "Sensitivity").
 
 For each unknown (face width, bearing stiffness, mesh damping ratio, relief amount, rocking
 stiffness) the peak-to-peak mesh force of one relief design is computed at three operating
@@ -37,7 +37,7 @@ class Unknown:
 
 
 def unknowns(cfg, design: str) -> list[Unknown]:
-    """The five unknowns of MODEL.md §7 over ranges a user might calibrate to (defaults inside)."""
+    """The five unknowns of docs/model.md §7 over ranges a user might calibrate to (defaults inside)."""
     return [
         Unknown("face width", ("gear_pair.face_width",), (0.018, 0.024, 0.030, 0.036), "mm", 1e3),
         Unknown("bearing stiffness", ("supports.bearing_stiffness",), (5e8, 1e9, 3e9, 1e10), "GN/m", 1e-9, pair=True),

@@ -10,8 +10,8 @@ float64[] dte                # m, dynamic transmission error along the line of a
                              #   (0.2 mm nominal), back flanks below minus it
 float64[] mesh_stiffness     # N/m, effective mesh stiffness (load sharing between pairs)
 int8[] contact_state         # 0 no contact, or flanks parting (a flank only pushes); +1..+5 drive-side case of
-                             #   MODEL.md §4; -1..-5 back side
-# What a test rig measures (MODEL.md §7; README "What a rig measures"):
+                             #   docs/model.md §4; -1..-5 back side
+# What a test rig measures (docs/model.md §5.1):
 float64[] mesh_deflection    # m, elastic mesh deflection f(b~, Delta) along the line of action; 0 in the gap
 float64[] transmission_error # m, angular transmission error rb1 thz1 + rb2 thz2 along the line of action,
                              #   as a pair of shaft encoders reports it (zero: flanks centred in the gap)
