@@ -510,15 +510,10 @@ def main(argv=None) -> int:
         return code
     except SystemExit as exc:  # argparse: --help (0) or a refused argument (2, already said)
         return exc.code if isinstance(exc.code, int) else EXIT_USER
-    except UserError as exc:
+    except (UserError, NothingProduced, OutputError) as exc:
         print(f"{prog}: error: {' '.join(str(exc).strip().splitlines())}", file=sys.stderr)
-        return EXIT_USER
-    except NothingProduced as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_NOTHING
-    except OutputError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_OUTPUT
+        return EXIT_USER if isinstance(exc, UserError) else EXIT_NOTHING if isinstance(exc, NothingProduced) \
+            else EXIT_OUTPUT
     except KeyboardInterrupt as exc:
         print(f"{prog}: interrupted{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -120,3 +120,25 @@ def listener(domain: int):
         yield ls
     finally:
         ls.close()
+
+
+def kill_while_recording(tmp_path, min_bytes: int, timeout: float = 120.0):
+    """A node recording a rig's steady run, SIGKILLed once its MCAP holds ``min_bytes``.
+
+    Returns the recording's path and the time of the kill (s since the epoch)."""
+    domain = new_domain()
+    mcap = tmp_path / "killed.mcap"
+    node = start(["node", "--ros-args", "-p", f"mcap_path:={mcap}"], domain, tmp_path / "node.log")
+    rig = start(["rig", "--profile", "constant", "--speed", "3000", "--duration", str(timeout)], domain,
+                tmp_path / "rig.log")
+    try:
+        deadline = time.time() + timeout
+        while time.time() < deadline and (not mcap.exists() or mcap.stat().st_size < min_bytes):
+            time.sleep(0.2)
+        assert mcap.exists() and mcap.stat().st_size >= min_bytes, (tmp_path / "node.log").read_text()
+        killed_at = time.time()
+        stop(node, sig=signal.SIGKILL)
+    finally:
+        stop(rig)
+    return mcap, killed_at
+

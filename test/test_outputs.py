@@ -16,7 +16,7 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from conftest import ROOT
 from gear_vibration.cli import main
-from rosgraph import graph_env, listener, new_domain, start, stop, wait_for_log
+from rosgraph import graph_env, kill_while_recording, listener, new_domain, start, stop, wait_for_log
 from support.telemetry import write_rig_bag
 
 
@@ -238,18 +238,7 @@ def test_a_node_whose_disk_fills_keeps_predicting_and_says_so(small_disk, tmp_pa
 def test_bag_recover_makes_a_killed_nodes_recording_read_whole(tmp_path):
     from rosbags.highlevel import AnyReader
 
-    domain = new_domain()
-    mcap = tmp_path / "killed.mcap"
-    node = _node(domain, mcap, tmp_path / "node.log")
-    rig = start(["rig", "--profile", "constant", "--speed", "3000", "--duration", "30"], domain, tmp_path / "rig.log")
-    try:
-        deadline = time.time() + 40
-        while time.time() < deadline and (not mcap.exists() or mcap.stat().st_size < 400_000):
-            time.sleep(0.2)
-        assert mcap.exists() and mcap.stat().st_size >= 400_000, (tmp_path / "node.log").read_text()
-        stop(node, sig=signal.SIGKILL)
-    finally:
-        stop(rig)
+    mcap, _ = kill_while_recording(tmp_path, 400_000)
     linear = _stream_read(mcap)
     assert len(linear) > 200
     out = tmp_path / "recovered.mcap"

@@ -276,14 +276,17 @@ def test_installed_node_started_as_ros2_run_would_publishes_predictions(workspac
     for path in (module, config, params, msgs):
         assert path.resolve().is_relative_to(install), path
     exe = prefix / "lib" / PACKAGE / "twin_node"
-    domain = int(env["ROS_DOMAIN_ID"])
-    with listener(domain) as ls:
-        log = tmp_path / "node.log"
-        node = subprocess.Popen([str(exe)], cwd=elsewhere, env=env, stdout=open(log, "w"),
+    # an empty numba cache: the node compiles its kernel before "twin of", beside pip_copy's
+    # own cold compile, so allow minutes on a shared two-core machine
+    _run_installed_node(exe, elsewhere, env, tmp_path / "node.log")
+
+
+def _run_installed_node(exe, cwd, env, log) -> None:
+    """Start an installed ``twin_node`` in ``cwd``, feed it 5 s of inputs, check what it published."""
+    with listener(int(env["ROS_DOMAIN_ID"])) as ls:
+        node = subprocess.Popen([str(exe)], cwd=cwd, env=env, stdout=open(log, "w"),
                                 stderr=subprocess.STDOUT, start_new_session=True)
         try:
-            # an empty numba cache: the node compiles its kernel before "twin of", beside
-            # pip_copy's own cold compile, so allow minutes on a shared two-core machine
             assert wait_for_log(log, "twin of", 300), log.read_text()
             _feed(ls, seconds=5.0)
         finally:
@@ -463,14 +466,4 @@ def test_pip_installed_copy_runs_outside_the_checkout(pip_copy):
     # the node (pip puts the ROS executables into bin/), defaults from the installed params file
     env = dict(env, **{k: v for k, v in graph_env(new_domain()).items() if k.startswith("ROS")})
     tmp = pip_copy["tmp"]
-    with listener(int(env["ROS_DOMAIN_ID"])) as ls:
-        log = tmp / "node.log"
-        node = subprocess.Popen([str(venv / "bin" / "twin_node")], cwd=elsewhere, env=env, stdout=open(log, "w"),
-                                stderr=subprocess.STDOUT, start_new_session=True)
-        try:
-            assert wait_for_log(log, "twin of", 180), log.read_text()
-            _feed(ls, seconds=5.0)
-        finally:
-            assert stop(node) == 0, log.read_text()
-        blocks = list(ls.blocks)
-    _check_predictions(blocks, log.read_text())
+    _run_installed_node(venv / "bin" / "twin_node", elsewhere, env, tmp / "node.log")
