@@ -53,6 +53,12 @@ def main() -> None:
 
 
 def run(args, tmp: Path) -> None:
+    bag, short, pair, src = _serial_figures(args, tmp)
+    _dask_figures(args, tmp, bag, short, pair, src)
+
+
+def _serial_figures(args, tmp: Path):
+    """The serial replay against the twin alone, in one run; the bags, pair and options used."""
     config_path = None
     if args.steps_per_mesh_period is not None:
         import yaml
@@ -97,13 +103,32 @@ def run(args, tmp: Path) -> None:
           f"(start-up {startup:.2f} s)")
     print(f"  twin alone    : {alone:.1f} simulated s per wall s (same blocks, no files): the loop runs at "
           f"{report.simulated / max(wall - startup, 1e-9) / alone:.2f} of it")
+    return bag, short, pair, src
 
+
+def _cpu_seconds() -> float:
+    """CPU time (s) of this process and every process below it (scheduler, nannies, workers)."""
+    import psutil
+
+    total = 0.0
+    for proc in [psutil.Process()] + psutil.Process().children(recursive=True):
+        try:
+            times = proc.cpu_times()
+        except psutil.NoSuchProcess:
+            continue
+        total += times.user + times.system
+    return total
+
+
+def _dask_figures(args, tmp: Path, bag: Path, short: Path, pair, src: dict) -> None:
+    """Segmented replays on one and two local workers, and a fleet of bags on two."""
     from dask.distributed import LocalCluster
 
     from gear_vibration.cluster import ClusterOptions
     from gear_vibration.replay.fleet import replay_many, replay_segments
 
-    del src["progress"]
+    src = {k: v for k, v in src.items() if k != "progress"}
+    rpm, torque = args.rpm, args.torque
     folder = tmp / "fleet"
     folder.mkdir()
     for k in range(args.fleet):
@@ -113,19 +138,6 @@ def run(args, tmp: Path) -> None:
 
     print(f"  segments start {default_warmup(pair):.3f} s early (warm-up from the damped "
           "modes), so each computes that much more than its share")
-    import psutil
-
-    def cpu_seconds() -> float:
-        """CPU time (s) of this process and every process below it (scheduler, nannies, workers)."""
-        total = 0.0
-        for proc in [psutil.Process()] + psutil.Process().children(recursive=True):
-            try:
-                times = proc.cpu_times()
-            except psutil.NoSuchProcess:
-                continue
-            total += times.user + times.system
-        return total
-
     rates = {}
     for workers in (1, 2):
         # A cluster started and warmed first (workers up, kernel loaded from numba's cache by a
@@ -136,10 +148,10 @@ def run(args, tmp: Path) -> None:
             options = ClusterOptions(scheduler=lc.scheduler_address)
             replay_segments(short, tmp / f"warm{workers}", workers, cluster=options, progress=False, **src)
             started = time.perf_counter() - t0
-            t0, cpu0 = time.perf_counter(), cpu_seconds()
+            t0, cpu0 = time.perf_counter(), _cpu_seconds()
             segs = replay_segments(bag, tmp / f"segments{workers}", args.segments, cluster=options, progress=False,
                                    **src)
-            wall_s, cpu_s = time.perf_counter() - t0, cpu_seconds() - cpu0
+            wall_s, cpu_s = time.perf_counter() - t0, _cpu_seconds() - cpu0
             rates[workers] = segs["simulated_s"].sum() / wall_s
             if segs["repaired"].any():
                 print(f"  ({int(segs['repaired'].sum())} of {args.segments} segments settled on another response than "
