@@ -452,9 +452,9 @@ def test_calibrated_config_and_report(config, synthetic, tmp_path):
     assert "face_width: " in text and " mm" in text.split("face_width: ")[1].splitlines()[0]
     removed, added = _changed_lines(DEFAULT_CONFIG.read_text(), text)  # only the fitted lines, and the header
     keys = {line.split(":")[0].strip() for line in removed}  # the backlash's line only if its value moved
-    assert {"face_width", "bearing_stiffness", "damping_ratio"} <= keys <= {"face_width", "bearing_stiffness",
-                                                                           "damping_ratio", "backlash"}
-    assert any(line.startswith("  damping_ratio: 0.07 ") for line in removed)  # the mesh's, not the supports'
+    assert {"face_width", "bearing_stiffness", "zeta_m"} <= keys <= {"face_width", "bearing_stiffness",
+                                                                     "zeta_m", "backlash"}
+    assert any(line.startswith("  zeta_m: 0.07 ") for line in removed)  # the mesh's, not the supports'
     assert len(removed) == len(keys)
     assert all(a.startswith("#") for a in added[:len(added) - len(removed)])
     assert "cost " in added[0] and "measurements.csv" in added[0] and "log residual" in added[0]

@@ -88,6 +88,13 @@ def refuse_unknown_parameters(names) -> None:
                         "of config/node.yaml (docs/parameters.md)")
 
 
+# Inputs: sensor-data QoS (best effort, volatile: any telemetry publisher matches), but a
+# reader queue of 1 s at 200 Hz instead of its 5 samples: a callback thread held up for more
+# than 25 ms (a busy machine, the first block) would otherwise lose samples nobody resends.
+INPUT_QOS = QoSProfile(depth=200, reliability=qos_profile_sensor_data.reliability,
+                       durability=qos_profile_sensor_data.durability, history=qos_profile_sensor_data.history)
+
+
 class TwinNode(Node):
     """Subscribes to speed and torque, publishes predictions, summaries and diagnostics.
 
@@ -147,11 +154,11 @@ class TwinNode(Node):
         self.outputs = {"prediction": self.pub_block, "summary": self.pub_summary}
 
         if self.p["input_type"] == "float64":
-            self.create_subscription(Float64, self.p["speed_topic"], self._on_speed, qos_profile_sensor_data)
-            self.create_subscription(Float64, self.p["torque_topic"], self._on_torque, qos_profile_sensor_data)
+            self.create_subscription(Float64, self.p["speed_topic"], self._on_speed, INPUT_QOS)
+            self.create_subscription(Float64, self.p["torque_topic"], self._on_torque, INPUT_QOS)
             inputs = [(self.p["speed_topic"], "std_msgs/msg/Float64"), (self.p["torque_topic"], "std_msgs/msg/Float64")]
         else:
-            self.create_subscription(JointState, self.p["joint_topic"], self._on_joint_state, qos_profile_sensor_data)
+            self.create_subscription(JointState, self.p["joint_topic"], self._on_joint_state, INPUT_QOS)
             inputs = [(self.p["joint_topic"], "sensor_msgs/msg/JointState")]
         # the measured vibration signal (optional): compared with the twin in mesh orders
         self.residual = None
