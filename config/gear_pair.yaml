@@ -15,6 +15,12 @@ gear_pair:
   youngs_modulus: 206 GPa             # steel
   poisson_ratio: 0.3                  # steel
   bore_to_root_ratio: 0.5             # shaft bore radius / root radius (fillet foundation)
+  # blank: given (mass and inertias below, as entered) | solid (solid discs of the pitch radius,
+  # the face width and the shaft bore of bore_to_root_ratio, of this density: they then follow
+  # a change of face width or module; the values below are not used). Solid discs with the
+  # bore weigh 5.1/8.7 kg at 24 mm, so the study's masses are kept as given.
+  blank: given
+  density: 7850 kg/m^3                # steel, for blank: solid
   mass: [6.5 kg, 10.2 kg]
   # The study prints the inertias in kg*mm^2; that cannot hold (a 6.5 kg steel disc of
   # 105 mm pitch radius has Iz ~ 0.036 kg*m^2), so they are read as kg*m^2.
@@ -41,6 +47,7 @@ mesh:
   #             and c jumps at every tooth engagement). Select it to reproduce the study.
   damping_ratio: 0.07        # zeta_m (constant form) or xi (study form), typical 0.03-0.1
   damping_form: constant     # constant | study
+  stiffness_scale: 1.0       # factor on the computed tooth-pair stiffness (a slow roll identifies it)
   gyroscopic: standard       # standard | study | none (see README, model section)
 
 # Linear tip relief, the same on both gears: length along the line of action from each

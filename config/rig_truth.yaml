@@ -12,3 +12,4 @@ sensor:
   sample_rate: 10000.0      # Hz
   noise: 0.0                # relative Gaussian noise: std / std of the signal over a block
   seed: 1                   # noise seed (a run is reproducible)
+  gain: 1.0                 # sensor gain error: it reports gain x the true value (1.0: exact)

@@ -142,6 +142,7 @@ LinearStiffness = Annotated[float, _quantity("N/m")]
 AngularStiffness = Annotated[float, _quantity("N*m/rad")]
 Duration = Annotated[float, _quantity("s")]
 Speed = Annotated[float, _quantity("rad/s")]
+Density = Annotated[float, _quantity("kg/m**3")]
 
 
 def _pair(kind, **limits):
@@ -165,6 +166,9 @@ class GearPairConfig(_Strict):
     youngs_modulus: Annotated[Pressure, Field(gt=1e9, le=1e12)]
     poisson_ratio: Annotated[float, Field(gt=0.0, lt=0.5)]
     bore_to_root_ratio: Annotated[float, Field(ge=0.1, le=0.9)]
+    # given: mass and inertias as entered; solid: those of solid discs (model/blank.py)
+    blank: Literal["given", "solid"] = "given"
+    density: Annotated[Density, Field(gt=100.0, le=25000.0)] = 7850.0
     mass: _pair(Mass, gt=0.0, le=1e4)
     rocking_inertia: _pair(Inertia, gt=0.0, le=1e3)
     polar_inertia: _pair(Inertia, gt=0.0, le=1e3)
@@ -212,6 +216,8 @@ class SupportConfig(_Strict):
 
 class MeshConfig(_Strict):
     damping_ratio: Annotated[float, Field(ge=0.0, le=0.5)]
+    # factor on the computed tooth-pair stiffness: what a slow roll identifies (study/identify.py)
+    stiffness_scale: Annotated[float, Field(gt=0.05, le=20.0)] = 1.0
     damping_form: Literal["constant", "study"] = "constant"
     gyroscopic: Literal["standard", "study", "none"] = "standard"
 

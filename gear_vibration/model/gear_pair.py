@@ -21,6 +21,7 @@ from ..core import layout as lay
 from ..errors import UserError
 from ..core.kernel import derivatives, nominal_rotation
 from ..core.mesh import MAX_PAIRS, pairs_in_contact, wrap_positive
+from .blank import with_blanks
 from .geometry import GearGeometry, involute
 from .stiffness import StiffnessTable, tabulate_pair_stiffness
 
@@ -50,8 +51,9 @@ def _cached_geometry(gear_pair) -> GearGeometry:
 
 
 @lru_cache(maxsize=16)
-def _cached_table(gear_pair, points: int) -> StiffnessTable:
-    return tabulate_pair_stiffness(_cached_geometry(gear_pair), gear_pair, points)
+def _cached_table(gear_pair, points: int, scale: float = 1.0) -> StiffnessTable:
+    table = tabulate_pair_stiffness(_cached_geometry(gear_pair), gear_pair, points)
+    return dataclasses.replace(table, values=table.values * scale)  # mesh.stiffness_scale
 
 
 @dataclass(frozen=True)
@@ -82,10 +84,10 @@ class GearPair:
         ``constant_stiffness`` (N/m) replaces the time-varying mesh stiffness by a constant
         one (one pair, no relief): the linear system of the modal analysis.
         """
-        cfg = cfg or load_config()
+        cfg = with_blanks(cfg or load_config())  # gear_pair.blank: masses as entered or of solid discs
         gp = cfg.gear_pair
         geo = _cached_geometry(gp)  # one geometry per gear pair, shared with its stiffness table
-        table = _cached_table(gp, cfg.solver.stiffness_table_points)
+        table = _cached_table(gp, cfg.solver.stiffness_table_points, cfg.mesh.stiffness_scale)
         rel = cfg.relief(relief)
         params = _pack(cfg, geo, table, rel, constant_stiffness)
         # The pair before its time step: its modes and loaded stiffness choose the step and

@@ -502,6 +502,9 @@ def calibrate(cfg: StudyConfig, params: list[Parameter], meas: Measurements, *, 
             warnings.append(f"{p.name} is not identifiable from these measurements: {reasons[j]}")
         elif at_bound[j]:
             warnings.append(f"{p.name} {reasons[j]}")
+    from ..model.blank import blank_warnings
+
+    warnings += blank_warnings(cfg, apply_values(cfg, params, values), [p.field for p in params])
     failed = int((~np.isfinite(after) & obj.mask).sum())
     if failed:
         warnings.append(f"{failed} predicted values at the estimate are missing (simulation failed)")
@@ -716,16 +719,20 @@ def add_parser(sub) -> None:
     g.add_argument("--settle", type=float, default=0.5, help="s dropped at the start of each window")
     g.add_argument("--min-window", type=float, default=0.5, help="s of window left after --settle")
     g.add_argument("--extract-only", action="store_true", help="write the table from --bag and stop")
+    from .identify import add_identify_options
+
+    add_identify_options(p)
     p.set_defaults(func=cmd_calibrate)
 
 
 def cmd_calibrate(args) -> int:
     from ..io.bag import BagError
+    from .identify import IdentificationError
     from .measurements import MeasurementError
 
     try:
         return _run(args)
-    except (CalibrationError, MeasurementError, ConfigError, BagError) as exc:
+    except (CalibrationError, MeasurementError, ConfigError, BagError, IdentificationError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
 
@@ -738,6 +745,10 @@ def _run(args) -> int:
     config_path = args.config or DEFAULT_CONFIG
     cfg = load_config(config_path)
     raw = yaml.safe_load(Path(config_path).read_text())
+    if args.static_bag or args.runup_bag:  # from a slow roll and a run-up: study/identify.py
+        from .identify import run_identification
+
+        return run_identification(args, cfg, raw)
     if not args.fit and not args.extract_only:
         raise CalibrationError("calibrate: give at least one --fit PATH=LO:HI")
     params = parse_fits(args.fit, cfg, raw) if args.fit else []

@@ -9,7 +9,8 @@ seeded Gaussian noise. Faults it can seed (``config/rig_truth.yaml``):
   softer), through :meth:`GearPair.with_tooth_stiffness` (the kernel scales every pair that
   tooth is in);
 * any configuration change by dotted path (``changes: {gear_pair.eccentricity: [0.15 mm,
-  0.05 mm]}``: larger eccentricity).
+  0.05 mm]}``: larger eccentricity; ``{reliefs.long.amount: 0.026 mm}``: a profile error);
+* a sensor gain error (``gain: 1.03``: the sensor reads 3 % high) and noise.
 
 The truth is stepped by an :class:`~gear_vibration.twin.twin.OnlineTwin` of its own, so a
 sensor output means the same Block attribute as in the twin (:data:`.residual.OUTPUTS`).
@@ -17,7 +18,7 @@ sensor output means the same Block attribute as in the twin (:data:`.residual.OU
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,7 @@ class TruthSpec:
     sample_rate: float      # Hz
     noise: float            # std / std of the signal over a block
     seed: int
+    gain: float = 1.0       # the sensor's gain error: it reports gain x the value (1: exact)
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides) -> "TruthSpec":
@@ -54,7 +56,7 @@ class TruthSpec:
             values = {k: ({} if v is None and k in ("changes", "tooth_stiffness") else v) for k, v in values.items()}
             values.update({k: v for k, v in overrides.items() if v is not None})
             unknown = set(values) - set(cls.__dataclass_fields__)
-            missing = set(cls.__dataclass_fields__) - set(values)
+            missing = {f.name for f in fields(cls) if f.default is MISSING} - set(values)
             if unknown or missing:
                 raise ConfigError(f"{path}: unknown truth settings {sorted(unknown)}, missing {sorted(missing)}")
             spec = cls(**values)
@@ -72,6 +74,8 @@ class TruthSpec:
             raise ConfigError(f"truth sensor sample_rate {self.sample_rate!r} Hz: allowed 100 .. 200000")
         if not 0.0 <= self.noise <= 1.0:
             raise ConfigError(f"truth sensor noise {self.noise!r}: allowed 0 .. 1 (relative)")
+        if not 0.5 <= self.gain <= 2.0:
+            raise ConfigError(f"truth sensor gain {self.gain!r}: allowed 0.5 .. 2 (a gain error, 1: none)")
 
     def pairs(self, relief: str) -> tuple[GearPair, GearPair]:
         """The truth without and with its seeded faults (``relief`` unless the file names one)."""
@@ -123,7 +127,7 @@ class TruthSensor:
         # the faults live in the packed parameters: the state carries over unchanged
         self.model.stepper.pair = self.faulty if faulty else self.healthy
         block = self.model.advance(speed, torque)
-        x = np.asarray(getattr(block, self.attribute), dtype=np.float64).copy()
+        x = self.spec.gain * np.asarray(getattr(block, self.attribute), dtype=np.float64)
         if self.spec.noise > 0.0:
             x += self.spec.noise * float(np.std(x)) * self.rng.standard_normal(x.size)
         return x
