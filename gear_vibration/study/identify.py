@@ -20,8 +20,8 @@ off it in two stages, and so does this module:
     frequencies and peak heights give the bearing stiffness (pair fitted as one: gear 2
     keeps its ratio) and the mesh damping ratio.
 
-Stage (a) needs the bearing stiffness that (b) finds and (b) the mesh that (a) finds, so the
-two alternate (``rounds``). Harmonics are fitted by least squares on the angle of gear 1
+Stage (a) needs the bearing stiffness that (b) finds and (b) the mesh that (a) finds: each is
+fitted in turn (``rounds``), then both together, each weighted by its own scatter. Harmonics are fitted by least squares on the angle of gear 1
 integrated from the speed record, together with both shafts' orders and the first mesh
 sidebands, so a window needs no whole number of revolutions: the eccentricities' once per
 revolution TE (tens of um, against a ripple of about 1 um) does not leak into the mesh orders.
@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -267,21 +268,24 @@ class Estimate:
                 "ci95_low": self.low, "ci95_high": self.high}
 
 
-def _fit_log(residuals, fields: list[str], initial: list[float], bounds: list[tuple[float, float]]) -> list[Estimate]:
-    """Bounded least squares of ``residuals(values)`` in log coordinates; linearized intervals."""
-    from scipy import stats
-    from scipy.optimize import least_squares
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the identification: the fields it fits (bounds SI) and its log-ratio
+    residuals and model predictions at a configuration."""
 
-    lo, hi = np.log([b[0] for b in bounds]), np.log([b[1] for b in bounds])
-    u0 = np.clip(np.log(initial), lo + 1e-9, hi - 1e-9)
-    fit = least_squares(lambda u: residuals(np.exp(u)), u0, bounds=(lo, hi), diff_step=1e-3, x_scale=1.0,
-                        xtol=1e-6, ftol=1e-8, max_nfev=30)
-    dof = max(fit.fun.size - len(u0), 1)
-    s2 = float(fit.fun @ fit.fun) / dof
-    cov = s2 * np.linalg.pinv(fit.jac.T @ fit.jac)
-    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, dof)) * np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    return [Estimate(f, float(math.exp(u)), float(math.exp(max(u - h, l))), float(math.exp(min(u + h, t))), v0)
-            for f, u, h, l, t, v0 in zip(fields, fit.x, half, lo, hi, initial)]
+    name: str
+    fields: tuple[str, ...]
+    bounds: tuple[tuple[float, float], ...]
+    residuals: Callable[[StudyConfig], np.ndarray]
+    predict: Callable[[StudyConfig], np.ndarray]
+
+
+def _value(cfg: StudyConfig, path: str) -> float:
+    """A field's value (SI; gear 1's of a pair)."""
+    node = cfg.model_dump()
+    for p in path.split("."):
+        node = node[p]
+    return float(node[0] if isinstance(node, (tuple, list)) else node)
 
 
 def _configured(cfg: StudyConfig, values: dict) -> StudyConfig:
@@ -297,75 +301,113 @@ def _configured(cfg: StudyConfig, values: dict) -> StudyConfig:
     return with_changes(cfg, changes)
 
 
-def fit_static(cfg: StudyConfig, relief: str, windows: list[StaticWindow]) -> tuple[list[Estimate], np.ndarray]:
-    """Stage (a): stiffness scale, relief amount and length; returns the estimates and the
-    model's (mean, orders) per window at them."""
+def fit_stage(cfg: StudyConfig, stage: Stage) -> StudyConfig:
+    """``cfg`` with ``stage``'s fields fitted (bounded least squares in log coordinates), the others held."""
+    from scipy.optimize import least_squares
+
+    lo, hi = np.log(np.array(stage.bounds)).T
+    u0 = np.clip(np.log([_value(cfg, f) for f in stage.fields]), lo + 1e-9, hi - 1e-9)
+
+    def at(u):
+        return _configured(cfg, dict(zip(stage.fields, np.exp(u))))
+
+    fit = least_squares(lambda u: stage.residuals(at(u)), u0, bounds=(lo, hi), diff_step=1e-3, x_scale=1.0,
+                        xtol=1e-6, ftol=1e-8, max_nfev=30)
+    return at(fit.x)
+
+
+def _scatter(stage: Stage, cfg: StudyConfig) -> float:
+    """The rms of ``stage``'s residuals at ``cfg`` per degree of freedom, inflated for
+    residuals that follow each other (:func:`_correlation_inflation`)."""
+    r = stage.residuals(cfg)
+    return math.sqrt(float(r @ r) / max(r.size - len(stage.fields), 1) * _correlation_inflation(r))
+
+
+def joint_stage(stages: list[Stage], cfg: StudyConfig) -> Stage:
+    """All ``stages`` as one: every field, each stage's residuals in units of its scatter at ``cfg``.
+
+    The slow roll's quasi-static model misses a few per cent of what the truth does at 120
+    r/min (the shafts' eccentricities, the lowest support modes), the run-up's twin hardly
+    anything: weighted by their scatter, each stage counts as much as it fits.
+    """
+    scatter = [max(_scatter(s, cfg), 1e-12) for s in stages]
+    return Stage("joint", tuple(f for s in stages for f in s.fields), tuple(b for s in stages for b in s.bounds),
+                 lambda c: np.concatenate([s.residuals(c) / w for s, w in zip(stages, scatter)]),
+                 lambda c: [s.predict(c) for s in stages])
+
+
+def joint_estimates(initial: StudyConfig, cfg: StudyConfig, joint: Stage, step: float = 1e-3) -> list[Estimate]:
+    """``joint``'s fields at ``cfg`` with linearized 95 % intervals: (J^T J)^-1 in log
+    coordinates (its residuals are in units of their scatter), Student's t of its degrees of freedom."""
+    from scipy import stats
+
+    u = np.log([_value(cfg, f) for f in joint.fields])
+    r0 = joint.residuals(cfg)
+    J = np.column_stack([(joint.residuals(_configured(cfg, {f: math.exp(u[j] + step)})) - r0) / step
+                         for j, f in enumerate(joint.fields)])
+    dof = max(J.shape[0] - len(u), 1)
+    sd = np.sqrt(np.clip(np.diag(np.linalg.pinv(J.T @ J)), 0.0, None))
+    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, dof)) * sd
+    return [Estimate(f, math.exp(x), max(math.exp(x - h), b[0]), min(math.exp(x + h), b[1]), _value(initial, f))
+            for f, x, h, b in zip(joint.fields, u, half, joint.bounds)]
+
+
+def _correlation_inflation(residuals: np.ndarray) -> float:
+    """(1 + rho) / (1 - rho), rho the lag-1 autocorrelation of ``residuals`` (0 .. 0.99): a
+    smooth misfit along an order track is not that many independent errors, and its variance
+    counts that many times fewer (the AR(1) number of independent samples, n (1 - rho) / (1 + rho))."""
+    r = residuals - residuals.mean()
+    rho = float(r[1:] @ r[:-1] / (r @ r)) if r.size > 2 and r @ r > 0 else 0.0
+    rho = min(max(rho, 0.0), 0.99)
+    return (1.0 + rho) / (1.0 - rho)
+
+
+def static_stage(relief: str, windows: list[StaticWindow], contact_length: float) -> Stage:
+    """Stage (a): stiffness scale, relief amount and length from the slow roll's windows; the
+    model's (mean TE less backlash, mesh orders) per window from the static equilibria."""
     from ..model.gear_pair import GearPair, with_changes
 
-    base = with_changes(cfg, {"gear_pair.eccentricity": (0.0, 0.0)})  # a shaft order, fitted out of the data
-    backlash = cfg.gear_pair.backlash
-    fields = [SCALE_FIELD, f"reliefs.{relief}.amount", f"reliefs.{relief}.length"]
-    rel = cfg.relief(relief)
-    if rel.amount == 0.0:
-        raise IdentificationError(f"relief {relief!r} has none: stage (a) identifies a relief's amount and length")
-    measured = np.array([[w.mean - backlash, *w.orders] for w in windows])
-    contact = _contact_length(cfg)
-
-    def model(values):
-        pair = GearPair.from_config(_configured(base, dict(zip(fields, values))), relief)
+    def predict(cfg):
+        no_eccentricity = with_changes(cfg, {"gear_pair.eccentricity": (0.0, 0.0)})  # fitted out of the data
+        pair = GearPair.from_config(no_eccentricity, relief)
         rows = [static_te(pair, w.torque) for w in windows]
-        return np.array([[m - backlash, *o] for m, o in rows])
+        return np.array([[m - cfg.gear_pair.backlash, *o] for m, o in rows])
 
-    def residuals(values):
-        return np.log(np.maximum(model(values), 1e-15) / measured).ravel()
+    def residuals(cfg):
+        measured = np.array([[w.mean - cfg.gear_pair.backlash, *w.orders] for w in windows])
+        return np.log(np.maximum(predict(cfg), 1e-15) / measured).ravel()
 
-    estimates = _fit_log(residuals, fields, [cfg.mesh.stiffness_scale, rel.amount, rel.length],
-                         [(0.2, 5.0), (1e-6, 2e-4), (2e-4, 0.45 * contact)])
-    return estimates, model([e.value for e in estimates])
-
-
-def _contact_length(cfg: StudyConfig) -> float:
-    from ..model.geometry import GearGeometry
-
-    return GearGeometry.from_config(cfg.gear_pair).contact_length
+    return Stage("slow roll", (SCALE_FIELD, f"reliefs.{relief}.amount", f"reliefs.{relief}.length"),
+                 ((0.2, 5.0), (1e-6, 2e-4), (2e-4, 0.45 * contact_length)), residuals, predict)
 
 
-def fit_dynamic(cfg: StudyConfig, relief: str, record: RigRecord, track: OrderTrack) -> tuple[list[Estimate], np.ndarray]:
-    """Stage (b): bearing stiffness and mesh damping ratio from the run-up's order track,
-    each candidate's track that of the twin run through the same run-up (near the mesh
-    resonance the response is not linear: a relief unloads, the peak leans and jumps);
-    returns the estimates and the model's track at them."""
+def dynamic_stage(relief: str, record: RigRecord, track: OrderTrack) -> Stage:
+    """Stage (b): bearing stiffness and mesh damping ratio from the run-up's order track, each
+    candidate's track that of the twin run through the same run-up (near the mesh resonance
+    the response is not linear: a relief unloads, the peak leans and jumps)."""
     from ..model.gear_pair import GearPair
 
-    fields = [BEARING_FIELD, DAMPING_FIELD]
-    z1, z2 = cfg.gear_pair.teeth
-    measured = np.log(track.amplitude[:, 0])
-
-    def model(values):
-        pair = GearPair.from_config(_configured(cfg, dict(zip(fields, values))), relief)
-        predicted = order_track(simulated_record(pair, record), z1, z2)
+    def predict(cfg):
+        z1, z2 = cfg.gear_pair.teeth
+        predicted = order_track(simulated_record(GearPair.from_config(cfg, relief), record), z1, z2)
         return np.interp(track.times, predicted.times, predicted.amplitude[:, 0])
 
-    estimates = _fit_log(lambda v: np.log(model(v)) - measured, fields,
-                         [cfg.supports.bearing_stiffness[0], cfg.mesh.damping_ratio], [(1e7, 1e11), (1e-3, 0.45)])
-    return estimates, model([e.value for e in estimates])
+    def residuals(cfg):
+        return np.log(predict(cfg) / track.amplitude[:, 0])
+
+    return Stage("run-up", (BEARING_FIELD, DAMPING_FIELD), ((1e7, 1e11), (1e-3, 0.45)), residuals, predict)
 
 
 @dataclass
 class Identification:
-    """Both stages' estimates, the identified configuration and what they were fitted to."""
+    """The identified configuration, its estimates and what they were fitted to."""
 
     config: StudyConfig
-    static: list[Estimate]
-    dynamic: list[Estimate]
+    estimates: list[Estimate]
     windows: list[StaticWindow] = field(default_factory=list)
-    static_model: np.ndarray | None = None
+    static_model: np.ndarray | None = None     # per window: mean TE less backlash, mesh orders (m)
     track: OrderTrack | None = None
-    track_model: np.ndarray | None = None
-
-    @property
-    def estimates(self) -> list[Estimate]:
-        return self.static + self.dynamic
+    track_model: np.ndarray | None = None      # the twin's first mesh order at the track's times (m)
 
     def window_table(self):
         import pandas as pd
@@ -381,41 +423,47 @@ class Identification:
 
     def write(self, folder: Path) -> list[Path]:
         """windows.csv (the slow roll's), order_track.csv (the run-up's), estimates.csv."""
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        written = []
-        if self.windows:
-            written.append(folder / "windows.csv")
-            self.window_table().to_csv(written[-1], index=False)
-        if self.track is not None:
-            table = self.track.table()
-            table["te_order1_model_m"] = self.track_model
-            written.append(folder / "order_track.csv")
-            table.to_csv(written[-1], index=False)
-        written.append(folder / "estimates.csv")
         import pandas as pd
 
-        pd.DataFrame([e.row() for e in self.estimates]).to_csv(written[-1], index=False)
-        return written
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        tables = {"estimates.csv": pd.DataFrame([e.row() for e in self.estimates])}
+        if self.windows:
+            tables["windows.csv"] = self.window_table()
+        if self.track is not None:
+            tables["order_track.csv"] = self.track.table().assign(te_order1_model_m=self.track_model)
+        for name, table in tables.items():
+            table.to_csv(folder / name, index=False)
+        return [folder / name for name in tables]
 
 
 def identify(cfg: StudyConfig, relief: str, static: RigRecord | None = None, runup: RigRecord | None = None,
-             rounds: int = 2) -> Identification:
-    """Both stages from the recordings given (either may be None), alternated ``rounds`` times."""
+             rounds: int = 1) -> Identification:
+    """Both stages from the recordings given (either may be None): each fitted in turn
+    ``rounds`` times (each needs what the other finds), then together (:func:`joint_stage`),
+    with the intervals of the joint fit."""
     if static is None and runup is None:
         raise IdentificationError("identification needs a slow-roll or a run-up recording")
+    if static is not None and cfg.relief(relief).amount == 0.0:
+        raise IdentificationError(f"relief {relief!r} has none: the slow roll identifies a relief's amount and length")
     z1, z2 = cfg.gear_pair.teeth
     windows = static_windows(static, z1, z2) if static is not None else []
     track = order_track(runup, z1, z2) if runup is not None else None
-    result = Identification(cfg, [], [], windows, None, track, None)
-    for _ in range(rounds if static is not None and runup is not None else 1):
-        if windows:
-            result.static, result.static_model = fit_static(result.config, relief, windows)
-            result.config = _configured(result.config, {e.field: e.value for e in result.static})
-        if track is not None:
-            result.dynamic, result.track_model = fit_dynamic(result.config, relief, runup, track)
-            result.config = _configured(result.config, {e.field: e.value for e in result.dynamic})
-    return result
+    from ..model.geometry import GearGeometry
+
+    contact_length = GearGeometry.from_config(cfg.gear_pair).contact_length
+    stages = ([static_stage(relief, windows, contact_length)] if windows else []) + \
+             ([dynamic_stage(relief, runup, track)] if track is not None else [])
+    fitted = cfg
+    for _ in range(rounds):
+        for stage in stages:
+            fitted = fit_stage(fitted, stage)
+    if len(stages) > 1:
+        fitted = fit_stage(fitted, joint_stage(stages, fitted))
+    # the intervals weigh each stage by its scatter at the joint estimate, where it fits less well
+    return Identification(fitted, joint_estimates(cfg, fitted, joint_stage(stages, fitted)), windows,
+                          stages[0].predict(fitted) if windows else None, track,
+                          stages[-1].predict(fitted) if track is not None else None)
 
 
 # -- command line ------------------------------------------------------------------------------
@@ -429,7 +477,7 @@ def add_identify_options(parser) -> None:
     g.add_argument("--measured-topic", default="/rig/measured", help="SampledSignal topic of the encoder TE")
     g.add_argument("--measured-gain", type=float, default=1.0,
                    help="signal x gain = TE in m (e.g. a housing accelerometer's calibrated transfer)")
-    g.add_argument("--rounds", type=int, default=2, help="alternations of the two stages")
+    g.add_argument("--rounds", type=int, default=1, help="stage-by-stage fits before the joint one")
 
 
 def run_identification(args, cfg: StudyConfig, raw: dict) -> int:
