@@ -336,20 +336,42 @@ def joint_stage(stages: list[Stage], cfg: StudyConfig) -> Stage:
                  lambda c: [s.predict(c) for s in stages])
 
 
-def joint_estimates(initial: StudyConfig, cfg: StudyConfig, joint: Stage, step: float = 1e-3) -> list[Estimate]:
-    """``joint``'s fields at ``cfg`` with linearized 95 % intervals: (J^T J)^-1 in log
-    coordinates (its residuals are in units of their scatter), Student's t of its degrees of freedom."""
-    from scipy import stats
+def joint_estimates(initial: StudyConfig, cfg: StudyConfig, stages: list[Stage], step: float = 1e-3) -> list[Estimate]:
+    """Every stage's fields at ``cfg`` with 95 % intervals, the wider of two linearized ones
+    in log coordinates, each stage's residuals in units of its scatter at ``cfg``:
 
+    * the joint fit's, (J^T J)^-1 over all residuals and fields: what one stage leaves
+      uncertain reaches the other's fields (the run-up's bearing stiffness depends on the
+      mesh stiffness);
+    * the field's own stage's, its rows and fields only: the run-up's order track pins the
+      mesh stiffness far more tightly than the slow roll, whose quasi-static model is a few
+      per cent from its data; the joint interval alone would claim the run-up's precision
+      for a value the slow roll pulls on.
+    """
+
+    joint = joint_stage(stages, cfg)
     u = np.log([_value(cfg, f) for f in joint.fields])
     r0 = joint.residuals(cfg)
     J = np.column_stack([(joint.residuals(_configured(cfg, {f: math.exp(u[j] + step)})) - r0) / step
                          for j, f in enumerate(joint.fields)])
-    dof = max(J.shape[0] - len(u), 1)
-    sd = np.sqrt(np.clip(np.diag(np.linalg.pinv(J.T @ J)), 0.0, None))
-    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, dof)) * sd
+    half = _half_widths(J)
+    row, column = 0, 0
+    for s in stages:
+        rows = s.residuals(cfg).size
+        own = slice(column, column + len(s.fields))
+        half[own] = np.maximum(half[own], _half_widths(J[row:row + rows, own]))
+        row, column = row + rows, own.stop
     return [Estimate(f, math.exp(x), max(math.exp(x - h), b[0]), min(math.exp(x + h), b[1]), _value(initial, f))
             for f, x, h, b in zip(joint.fields, u, half, joint.bounds)]
+
+
+def _half_widths(J: np.ndarray) -> np.ndarray:
+    """95 % half widths of a fit whose residuals are in units of their scatter: Student's t
+    of its degrees of freedom times sqrt(diag (J^T J)^-1)."""
+    from scipy import stats
+
+    dof = max(J.shape[0] - J.shape[1], 1)
+    return float(stats.t.ppf(0.5 + CONFIDENCE / 2, dof)) * np.sqrt(np.clip(np.diag(np.linalg.pinv(J.T @ J)), 0, None))
 
 
 def _correlation_inflation(residuals: np.ndarray) -> float:
@@ -461,7 +483,7 @@ def identify(cfg: StudyConfig, relief: str, static: RigRecord | None = None, run
     if len(stages) > 1:
         fitted = fit_stage(fitted, joint_stage(stages, fitted))
     # the intervals weigh each stage by its scatter at the joint estimate, where it fits less well
-    return Identification(fitted, joint_estimates(cfg, fitted, joint_stage(stages, fitted)), windows,
+    return Identification(fitted, joint_estimates(cfg, fitted, stages), windows,
                           stages[0].predict(fitted) if windows else None, track,
                           stages[-1].predict(fitted) if track is not None else None)
 
