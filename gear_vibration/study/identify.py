@@ -397,7 +397,9 @@ def static_stage(relief: str, windows: list[StaticWindow], contact_length: float
 
     def residuals(cfg):
         measured = np.array([[w.mean - cfg.gear_pair.backlash, *w.orders] for w in windows])
-        return np.log(np.maximum(predict(cfg), 1e-15) / measured).ravel()
+        # the mesh orders only: the mean TE carries the backlash, which the shafts' eccentricities
+        # move over a revolution (the truth's mean at 500 N m sits 7 % above the static model's)
+        return np.log(np.maximum(predict(cfg)[:, 1:], 1e-15) / measured[:, 1:]).ravel()
 
     return Stage("slow roll", (SCALE_FIELD, f"reliefs.{relief}.amount", f"reliefs.{relief}.length"),
                  ((0.2, 5.0), (1e-6, 2e-4), (2e-4, 0.45 * contact_length)), residuals, predict)
