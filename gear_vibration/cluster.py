@@ -1,7 +1,7 @@
 """Dask clusters for the studies, calibration and fleet replay: local by default, remote on request.
 
 Every command that spreads work (``sweep``, ``report``, ``calibrate``, ``replay`` of many bags)
-takes the same options and connects through :func:`dask_client`:
+takes the same options (:func:`add_cluster_options`) and connects through :func:`dask_client`:
 
 * no scheduler: a local cluster of single-threaded worker processes, one per core (the
   kernel is serial, so a process per core is what scales);
@@ -16,6 +16,7 @@ takes the same options and connects through :func:`dask_client`:
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import threading
@@ -23,6 +24,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from .arguments import number, scheduler_address
 from .errors import UserError
 
 
@@ -60,10 +62,40 @@ class ClusterOptions:
         return security
 
 
+def _quiet_dask() -> None:
+    """Keep Dask's own log lines off the user's terminal; the command reports what matters.
+
+    A worker slow to stop on a busy machine ("Worker process still alive after 4.0 seconds,
+    killing"), a task's "Compute Failed" with its traceback (the client raises the task's own
+    refusal in one line), a closing nanny: all are expected events. Errors still show. Worker
+    processes read the level from the environment when they import distributed."""
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+
+
+def add_cluster_options(parser) -> None:
+    """Where the work runs, as options of a command: local cores, or a tcp:// / tls:// scheduler."""
+    parser.add_argument("--scheduler", type=scheduler_address, default=None,
+                        help="Dask scheduler, tcp://host:8786 or tls://host:8786 (default: local worker processes)")
+    parser.add_argument("--workers", type=number(1, 256, integer=True), default=None,
+                        help="local worker processes (default: one per core)")
+    parser.add_argument("--tls-ca-file", type=Path, default=None,
+                        help="tls://: the CA that signed the scheduler's certificate")
+    parser.add_argument("--tls-cert", type=Path, default=None, help="tls://: this client's certificate (PEM)")
+    parser.add_argument("--tls-key", type=Path, default=None, help="tls://: this client's private key (PEM)")
+
+
+def cluster_options(args) -> ClusterOptions:
+    """The :class:`ClusterOptions` of parsed :func:`add_cluster_options`."""
+    return ClusterOptions(scheduler=args.scheduler, workers=args.workers, tls_ca_file=args.tls_ca_file,
+                          tls_cert=args.tls_cert, tls_key=args.tls_key)
+
+
 @contextmanager
 def dask_client(options: ClusterOptions | None = None):
     """A connected ``distributed.Client`` for the duration of the block; a local cluster is
     started and stopped with it."""
+    _quiet_dask()
     from distributed import Client, LocalCluster
 
     options = options or ClusterOptions()
@@ -81,7 +113,10 @@ def dask_client(options: ClusterOptions | None = None):
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
         try:
             cluster = LocalCluster(n_workers=options.workers or os.cpu_count() or 1, threads_per_worker=1,
-                                   processes=True, dashboard_address=None)
+                                   processes=True, dashboard_address=None,
+                                   # no dashboard; the scheduler's health/metrics server on a free
+                                   # loopback port (default :8787 warns when another cluster has it)
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         finally:
             if main:
                 signal.signal(signal.SIGINT, previous)

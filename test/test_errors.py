@@ -1,4 +1,4 @@
-"""The error contract, tried as a careless or hostile user would (README: errors and exit codes).
+"""The error contract, tried as a careless or hostile user would (docs/replay.md, "Errors and exit codes").
 
 Every subcommand gets bad arguments, values, files and config edits. Each case asserts what
 the contract promises: exit code 2, no traceback, one line on stderr, and that line names
@@ -76,6 +76,15 @@ BAD = [
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--max-torque", "ten"], ["--max-torque", "ten", "not a number"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--gap", "wait"], ["--gap", "wait", "hold", "restart"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed-unit", "rps"], ["--speed-unit", "rps", "rpm"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--torque-unit", "kg"],
+     ["--torque-unit", "'kg' is not a unit of torque", "kN*m"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured-sample-period", "2"],
+     ["--measured-sample-period", "2", "<= 1 s"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured-gain", "inf"], ["--measured-gain", "inf", "finite"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured-output", "speed"],
+     ["--measured-output", "speed", "mesh_force"]),
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured", "/rig/speed", "--measured-output", "mesh_force",
+      "--measured-unit", "um"], ["measured unit 'um' is not a unit of mesh_force", "allowed N, kN"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--relief", "medium"], ["relief", "medium", "none, short, long"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed", "/rig/speed:data[0]"],
      ["'data'", "not an array", "[0]"]),
@@ -259,6 +268,7 @@ def test_node_refuses_bad_parameters_in_one_line(tmp_path):
         ("block_rate:=fast", "parameter block_rate = 'fast': allowed a number"),
         ("joint_index:=1.5", "parameter joint_index = 1.5: allowed a whole number"),
         ("gap:=wait", "parameter gap = 'wait': allowed hold or restart"),
+        ("blok_rate:=10", "parameter blok_rate is not a parameter of the node (did you mean block_rate?)"),
         ("relief:=medium", "relief design 'medium' is not defined"),
         # a folder is a bag folder's name: refused when it holds anything (rosbag2 refuses it too)
         (f"mcap_path:={tmp_path}", f"parameter mcap_path = '{tmp_path}': bag folder {tmp_path} already exists and is not empty"),

@@ -17,7 +17,7 @@ from support.telemetry import write_measured_rig_bag
 # error (the long relief 0.025 mm deep, not 0.02 mm), a sensor reading 3 % high, 2 % noise;
 # and the parameters the calibration is to find: bearing stiffness and mesh damping.
 TRUTH_CHANGES = {"reliefs.long.amount": 2.5e-5, "supports.bearing_stiffness": [1.4e9, 1.4e9],
-                 "mesh.damping_ratio": 0.05}
+                 "mesh.zeta_m": 0.05}
 TOOTH_STIFFNESS = {0: 1.08, 5: 0.94, 11: 1.05, 17: 0.92, 23: 1.06, 29: 0.95}
 GRID = [(speed, torque) for torque in (1500.0, 3000.0) for speed in (3500.0, 4200.0, 4900.0, 5600.0)]
 HOLD = 0.45      # s at each operating point: 0.25 s to settle, 0.2 s measured
@@ -48,7 +48,7 @@ def test_held_out_points_are_predicted_as_well_as_the_fit_claims(tmp_path):
     fit_rows = [i for i in range(len(GRID)) if (i + i // 4) % 2 == 0]
     held_rows = [i for i in range(len(GRID)) if i not in fit_rows]
     cfg = load_config()
-    params = parse_fits(["supports.bearing_stiffness=0.3e9:5e9", "mesh.damping_ratio=0.01:0.2"], cfg,
+    params = parse_fits(["supports.bearing_stiffness=0.3e9:5e9", "mesh.zeta_m=0.01:0.2"], cfg,
                         cfg.model_dump())
     meas = measurements_from_table(table.iloc[fit_rows].reset_index(drop=True), "truth grid, fit half", "long")
     result = calibrate(cfg, params, meas, cache_dir=tmp_path / "cache", workers=2, starts=0, max_iterations=12,

@@ -16,7 +16,7 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from conftest import ROOT
 from gear_vibration.cli import main
-from rosgraph import graph_env, listener, new_domain, start, stop, wait_for_log
+from rosgraph import graph_env, kill_while_recording, listener, new_domain, start, stop, wait_for_log
 from support.telemetry import write_rig_bag
 
 
@@ -48,18 +48,25 @@ def long_bag(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_replay_to_a_full_disk_stops_within_5_s(long_bag, tmp_path, capsys):
-    warm = write_rig_bag(tmp_path / "short.mcap", lambda t: 2000.0, lambda t: 1500.0, 0.5)
-    assert main(["replay", str(warm), "-o", str(tmp_path / "warm.mcap"), "-q"]) == 0  # imports, kernel, pair
+def test_replay_to_a_full_disk_stops_at_the_first_failed_write(long_bag, tmp_path, capsys):
+    """The replay stops when the disk refuses, not at the end of the recording: it spends a
+    small part of the processor time the whole two minutes would cost (measured as processor
+    time of this process, which a busy machine does not inflate as it does wall time)."""
+    sample = write_rig_bag(tmp_path / "sample.mcap", lambda t: 2000.0 + 10.0 * t, lambda t: 1500.0, 10.0)
+    main(["replay", str(sample), "-o", str(tmp_path / "warm.mcap"), "-q"])  # imports, kernel, pair
+    cpu = time.process_time()
+    assert main(["replay", str(sample), "-o", str(tmp_path / "sample-out.mcap"), "-q"]) == 0
+    per_recorded_second = (time.process_time() - cpu) / 10.0
     capsys.readouterr()
     result = {}
     run = threading.Thread(target=lambda: result.update(code=main(["replay", str(long_bag), "-o", "/dev/full", "-q"])),
                            daemon=True)
-    t0 = time.monotonic()
+    cpu = time.process_time()
     run.start()
-    run.join(timeout=5.0)
-    assert not run.is_alive(), "replay to /dev/full still running after 5 s"
-    assert time.monotonic() - t0 < 5.0
+    run.join(timeout=300.0)  # a hang guard only
+    assert not run.is_alive(), "replay to /dev/full still running after 300 s"
+    spent = time.process_time() - cpu
+    assert spent < 0.25 * 120.0 * per_recorded_second, (spent, per_recorded_second)
     err = capsys.readouterr().err
     assert result["code"] == 1 and "cannot write -o /dev/full: No space left on device" in err, err
     assert "Traceback" not in err
@@ -231,18 +238,7 @@ def test_a_node_whose_disk_fills_keeps_predicting_and_says_so(small_disk, tmp_pa
 def test_bag_recover_makes_a_killed_nodes_recording_read_whole(tmp_path):
     from rosbags.highlevel import AnyReader
 
-    domain = new_domain()
-    mcap = tmp_path / "killed.mcap"
-    node = _node(domain, mcap, tmp_path / "node.log")
-    rig = start(["rig", "--profile", "constant", "--speed", "3000", "--duration", "30"], domain, tmp_path / "rig.log")
-    try:
-        deadline = time.time() + 40
-        while time.time() < deadline and (not mcap.exists() or mcap.stat().st_size < 400_000):
-            time.sleep(0.2)
-        assert mcap.exists() and mcap.stat().st_size >= 400_000, (tmp_path / "node.log").read_text()
-        stop(node, sig=signal.SIGKILL)
-    finally:
-        stop(rig)
+    mcap, _ = kill_while_recording(tmp_path, 400_000)
     linear = _stream_read(mcap)
     assert len(linear) > 200
     out = tmp_path / "recovered.mcap"

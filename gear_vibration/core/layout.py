@@ -49,7 +49,9 @@ NSTATE = 20
     WRAP1,             # gear 1 angle period after which the pair repeats (rad)
     BLOWUP,            # |DTE| or |displacement| beyond which the state has blown up (m)
     COS_AT, SIN_AT,    # cos, sin of alpha_t
-    ALPHA_REF,         # pressure angle at the centre distance CD (rad): series centre
+    # ALPHA_REF..ACOS_C3 (and INV_ALPHA_T) are no longer read by the kernel, which forms the
+    # backlash from the centre-distance stretch (kernel.backlash_geometry); still packed
+    ALPHA_REF,         # pressure angle at the centre distance CD (rad)
     COS_REF,           # cos(ALPHA_REF) = (rb1 + rb2) / CD
     ACOS_C1, ACOS_C2, ACOS_C3,  # Taylor coefficients of acos about COS_REF
     INV_M1, INV_M2, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,  # reciprocals: the hot path multiplies
@@ -66,14 +68,14 @@ NSTATE = 20
 N_DAMPING = 21
 NPARAM = DAMPING_TABLE + N_DAMPING
 
-# Mesh damping forms (P[DAMPING_FORM], MODEL.md §7.2, README): constant over the mesh cycle,
+# Mesh damping forms (P[DAMPING_FORM], docs/model.md §7.2): constant over the mesh cycle,
 # c_m = 2 zeta_m sqrt(kbar m_e) with kbar the loaded mean mesh stiffness at the input torque
 # (tabulated over |T1|, constant beyond the table); or the study's c = xi sqrt(k~ m1 m2/(m1+m2)).
 DAMPING_CONSTANT = 0.0
 DAMPING_STUDY = 1.0
 
 # Gyroscopic forms (P[GYRO]): none; the standard rotor form, which couples the rocking rates;
-# the study's form, which acts on each rocking rate like damping (MODEL.md §5, README).
+# the study's form, which acts on each rocking rate like damping (docs/model.md §5).
 GYRO_NONE = 0.0
 GYRO_STANDARD = 1.0
 GYRO_STUDY = 2.0
@@ -90,7 +92,7 @@ TOOTH_FACTORS = NPARAM
     OUT_BACKLASH,      # dynamic backlash b~ (m)
     OUT_PRESSURE,      # dynamic pressure angle alpha (rad)
     OUT_CENTER,        # dynamic centre distance L (m)
-    OUT_CASE,          # contact case: 0 no contact or flanks parting, +-1..5 drive / back side (MODEL.md §4)
+    OUT_CASE,          # contact case: 0 no contact or flanks parting, +-1..5 drive / back side (docs/model.md §4)
     OUT_DEFLECTION,    # elastic mesh deflection f(b~, Delta) (m); 0 in the gap
     OUT_ATE,           # angular transmission error rb1 thz1 + rb2 thz2 (m along the line of action)
     OUT_BEARING_X1, OUT_BEARING_Y1,  # force on gear 1's bearing, kx x1 + cx dx1/dt, ... (N)

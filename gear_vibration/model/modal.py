@@ -2,18 +2,20 @@
 
 Natural frequencies and mass-normalised shapes of the undamped system; damping ratios from
 the eigenvalues of the damped, gyroscopic first-order system; and each mode's energy shares,
-which name it (MODEL.md §7, "Names"): strain energy in the mesh spring, the bearings and the
+which name it (docs/model.md §7, "Names"): strain energy in the mesh spring, the bearings and the
 rocking supports, and kinetic energy in the torsion.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
 from ..core import layout as lay
+from ..units import RPM
 
 DOF_NAMES = ("x1", "y1", "thx1", "thy1", "thz1", "x2", "y2", "thx2", "thy2", "thz2")
 _TORSION = (lay.TZ1, lay.TZ2)
@@ -48,6 +50,15 @@ class ModalResult:
     mesh_stiffness: float
     speed: float
     torque: float = 0.0
+    stiffness_given: bool = False  # mesh_stiffness passed in, not the loaded mean at ``torque``
+
+    def header(self) -> str:
+        """One line naming the state linearised at: the load, its mesh stiffness and the speed."""
+        rpm = self.speed / RPM
+        if self.stiffness_given:
+            return f"linearized at a given mesh stiffness {self.mesh_stiffness:.4g} N/m, {rpm:.0f} r/min"
+        return (f"linearized at the static equilibrium under input torque {self.torque:g} N m "
+                f"(mean loaded mesh stiffness {self.mesh_stiffness:.4g} N/m), {rpm:.0f} r/min")
 
     def lowest_torsional(self, threshold: float = 0.5) -> float:
         """Lowest frequency (Hz) of a mode whose kinetic energy is mostly torsional."""
@@ -122,4 +133,20 @@ def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None
         mesh_stiffness=k_m,
         speed=speed,
         torque=torque,
+        stiffness_given=mesh_stiffness is not None,
     )
+
+
+def decay_time(pair, tolerance: float = 1e-3) -> float:
+    """Time (s) for every linearized mode of ``pair`` to decay to ``tolerance`` of its start:
+    ln(1/tolerance)/sigma_min, sigma = -Re(lambda) of each damped eigenvalue (at rest, the
+    unloaded mean mesh stiffness), the torsional rigid-body pair left out.
+
+    A replay segment starts from static equilibrium instead of the serial run's state; the
+    difference is a free vibration that decays as exp(-sigma t) in each mode, so this is
+    its warm-up. For the study pair with the short relief the slowest mode decays at
+    sigma = 156 /s: 44 ms at 1e-3 (6.9 time constants).
+    """
+    sigma = -modal_analysis(pair).eigenvalues.real
+    sigma = sigma[sigma > 1e-6 * sigma.max()]  # without the torsional rigid-body pair
+    return float(math.log(1.0 / tolerance) / sigma.min())

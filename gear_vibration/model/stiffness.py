@@ -3,7 +3,7 @@
 Each tooth is a non-uniform cantilever clamped at its root circle: its section follows the
 involute above the base circle and, where the root circle lies below the base circle (gear 1
 here: r_f1 = 97.5 mm, r_b1 = 98.67 mm), the radial flank of the same half angle alpha_2
-between the two (MODEL.md §7, smaller items):
+between the two (docs/model.md §7, smaller items):
 
 * bending, shear and axial compression: Yang & Lin (1987) in the form of Tian (2004),
   integrated by Gauss-Legendre quadrature;
@@ -14,7 +14,7 @@ between the two (MODEL.md §7, smaller items):
 The pair's stiffness is the series sum ``1/k_s = 1/k_h + sum_i (1/k_b + 1/k_s + 1/k_a + 1/k_f)``.
 All inputs and outputs in SI (m, Pa, N/m, rad).
 
-Choices not fixed by MODEL.md, with the reasons:
+Choices not fixed by docs/model.md, with the reasons:
 
 * Plane stress (E, not E/(1 - nu^2)) in the cantilever terms: B/m = 4 is a narrow face in
   the sense of Tian and of Chaari et al. (2009), whose formulas these are.
@@ -138,13 +138,30 @@ def hertz_stiffness(face_width: float, youngs_modulus: float, poisson_ratio: flo
     return math.pi * youngs_modulus * face_width / (4.0 * (1.0 - poisson_ratio**2))
 
 
+def read_only(values: np.ndarray) -> np.ndarray:
+    """``values`` if already read-only, else a read-only float64 copy (the caller's array stays
+    its own): what a frozen model object holds."""
+    if values.flags.writeable or values.dtype != np.float64:
+        values = np.array(values, dtype=np.float64)
+        values.flags.writeable = False
+    return values
+
+
 @dataclass(frozen=True)
 class StiffnessTable:
-    """Single tooth pair stiffness k_s (N/m) on a uniform grid of gear 1's roll angle (rad)."""
+    """Single tooth pair stiffness k_s (N/m) on a uniform grid of gear 1's roll angle (rad);
+    read-only (one table is shared by every pair of the same gears)."""
 
     roll_start: float
     roll_step: float
     values: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "values", read_only(self.values))  # frozen: the one place a field is set
+
+    def __setstate__(self, state):
+        # numpy does not pickle the flag: a table sent to a worker arrives read-only too
+        self.__dict__.update(state, values=read_only(state["values"]))
 
     @property
     def rolls(self) -> np.ndarray:

@@ -6,14 +6,16 @@ on its own thread against the node's clock (ROS time: /clock with use_sim_time).
 
 Run: ``gear-vibration node [--ros-args -p name:=value ...]``; parameters default from
 ``config/node.yaml``. Every parameter is checked at start-up against its range in
-:data:`~gear_vibration.twin.settings.PARAMETERS` (an integer is fine for a real number:
-``block_rate:=100``); a bad one, an unwritable recording path, or one that another process is
-recording to (an exclusive lock), refuses the start in one line, exit 2. A recording that
+:data:`~gear_vibration.twin.settings.SETTINGS` (an integer is fine for a real number:
+``block_rate:=100``); a bad one, a name that is not a setting (``blok_rate:=10``), an
+unwritable recording path, or one that another process is recording to (an exclusive lock),
+refuses the start in one line, exit 2. A recording that
 fails later (disk full) stops the recording, not the twin: /diagnostics reports it as ERROR.
 """
 
 from __future__ import annotations
 
+import difflib
 import signal
 import sys
 import threading
@@ -36,33 +38,54 @@ from gear_vibration_msgs.msg import MeshPredictionBlock, VibrationResidual, Vibr
 from ..config import DEFAULT_CONFIG, DEFAULT_NODE_PARAMS, load_config
 from ..errors import UserError
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
+from ..io.measured import MeasuredSource
 from ..io.paths import PathLock, check_distinct, check_writable
+from ..io.recorder import Recorder
 from ..model.gear_pair import GearPair
 from ..twin.residual import build_tracker, si_scale
-from ..twin.settings import NODE_NAME, PARAMETERS, Parameter, TwinSettings, check_parameter, node_parameters
+from ..twin.settings import NODE_NAME, SETTINGS, Setting, TwinSettings, check_parameter, node_parameters
 from ..twin.timeline import MEASURED, SPEED, TORQUE, TimelineState
 from ..twin.twin import build_twin
-from ..units import RPM
-from .measured import MeasuredSource, message_type
-from .messages import PREDICTION_TYPE, RESIDUAL_TYPE, SUMMARY_TYPE, block_message, residual_message, summary_message
+from ..units import unit_factor
+from .measured import message_type
+from .messages import twin_messages
 
 DEFAULT_PARAMS = DEFAULT_NODE_PARAMS
 
 
-def _descriptor(name: str, param: Parameter) -> ParameterDescriptor:
-    """What ``ros2 param describe`` shows: description, range, read-only (the twin reads its
-    parameters once, at start-up). Dynamically typed, so that ``block_rate:=100`` (an
-    integer for a real number) is not refused by rclpy: it is applied after our own check
+# Parameters every rclpy node declares itself: not the twin's, but not unknown either.
+ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def parameter_descriptor(setting: Setting) -> ParameterDescriptor:
+    """What ``ros2 param describe`` shows, from the setting's one definition: description
+    and unit, range or choices, read-only (the twin reads its parameters once, at start-up).
+    Dynamically typed, so that ``block_rate:=100`` (an integer for a real number) is not
+    refused by rclpy: it is applied after our own check
     (:func:`~gear_vibration.twin.settings.check_parameter`), which takes it as 100.0 and
     refuses a bad value in one line."""
-    d = ParameterDescriptor(name=name, description=param.description, dynamic_typing=True, read_only=True)
-    if param.limits is not None:
-        lo, hi = param.limits
-        if isinstance(lo, int) and isinstance(hi, int):
-            d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
-        else:
-            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    unit = f", {setting.unit}" if setting.unit else ""
+    d = ParameterDescriptor(name=setting.name, description=setting.description + unit, dynamic_typing=True,
+                            read_only=True)
+    if setting.choices:
+        d.additional_constraints = "one of " + ", ".join(setting.choices)
+    if setting.low is not None and setting.kind is int:
+        d.integer_range = [IntegerRange(from_value=setting.low, to_value=setting.high, step=1)]
+    elif setting.low is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(setting.low), to_value=float(setting.high),
+                                                     step=0.0)]
     return d
+
+
+def refuse_unknown_parameters(names) -> None:
+    """A parameter given to the node that is not one of its settings is a typing error
+    (``blok_rate:=10``): refused by name, with the setting it was probably meant to be."""
+    unknown = sorted(set(names) - set(SETTINGS) - set(ROS_PARAMETERS))
+    if unknown:
+        guess = difflib.get_close_matches(unknown[0], SETTINGS, n=1)
+        hint = f" (did you mean {guess[0]}?)" if guess else ""
+        raise UserError(f"parameter {unknown[0]} is not a parameter of the node{hint}: allowed the parameters "
+                        "of config/node.yaml (docs/parameters.md)")
 
 
 class TwinNode(Node):
@@ -74,31 +97,33 @@ class TwinNode(Node):
     """
 
     def __init__(self):
-        super().__init__(NODE_NAME)
+        # every parameter given (the params file, -p name:=value) is declared, so that one
+        # that is not a setting can be refused by name
+        super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True)
+        refuse_unknown_parameters(self.get_parameters_by_prefix(""))
         defaults = node_parameters()
         self.p = {}
-        for name, param in PARAMETERS.items():
-            # declared untyped and unranged, checked by us, then described in full
-            self.declare_parameter(name, defaults[name], ParameterDescriptor(name=name, dynamic_typing=True))
+        for name, setting in SETTINGS.items():
+            # one not given is declared untyped and unranged; each is checked by us, then described in full
+            if not self.has_parameter(name):
+                self.declare_parameter(name, defaults[name], ParameterDescriptor(name=name, dynamic_typing=True))
             self.p[name] = check_parameter(name, self.get_parameter(name).value)
-            self.set_descriptor(name, _descriptor(name, param))
+            self.set_descriptor(name, parameter_descriptor(setting))
         settings = TwinSettings.from_parameters(self.p)
         cfg = load_config(self.p["config_file"] or None)
         self.pair = GearPair.from_config(cfg, settings.relief)
         self.twin, self.timeline = build_twin(self.pair, settings)
-        self.speed_scale = RPM if self.p["speed_unit"] == "rpm" else 1.0
+        self.speed_scale = unit_factor(self.p["speed_unit"], "rad/s", "parameter speed_unit")
         self.frame = f"{self.pair.geometry.z1}x{self.pair.geometry.z2}/{self.pair.relief_name}"
         # One lock around reading the clock and feeding the timeline, and around asking it:
         # a block then gets exactly the inputs received up to its end, as the replay sees them.
         self.lock = threading.Lock()
-        self.published = {"prediction": 0, "summary": 0}
 
         # Recording paths: checked and locked before anything is truncated.
         check_distinct({"config_file": self.p["config_file"] or DEFAULT_CONFIG},
                        {"mcap_path": self.p["mcap_path"] or None, "rrd_path": self.p["rrd_path"] or None})
         self.locks = []
-        self.recording_error = None  # why the MCAP recording stopped, if it failed
-        self._recording_lock = threading.Lock()
+        self.closing_error = None  # why the MCAP recording could not be finalized, if it failed
         try:
             for name in ("mcap_path", "rrd_path"):
                 if self.p[name]:
@@ -107,26 +132,19 @@ class TwinNode(Node):
         except UserError:
             self._release_locks()
             raise
-        self.bag = Rosbag2McapWriter(Path(self.p["mcap_path"])) if self.p["mcap_path"] else None
-        self.rerun = None
+        bag = Rosbag2McapWriter(Path(self.p["mcap_path"])) if self.p["mcap_path"] else None
+        rerun = None
         if self.p["rrd_path"] or self.p["rerun_connect"]:
             from ..io.rerun_log import RerunLog
 
-            self.rerun = RerunLog("gear_vibration", self.p["rrd_path"] or None, self.p["rerun_connect"] or None,
-                                  pair=self.pair, n_orders=self.p["mesh_orders"])
+            rerun = RerunLog("gear_vibration", self.p["rrd_path"] or None, self.p["rerun_connect"] or None,
+                             pair=self.pair, n_orders=self.p["mesh_orders"])
 
         reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_block = self.create_publisher(MeshPredictionBlock, "~/prediction", reliable)
         self.pub_summary = self.create_publisher(VibrationSummary, "~/summary", reliable)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.topics = {
-            "prediction": self.pub_block.topic_name,
-            "summary": self.pub_summary.topic_name,
-        }
-        if self.bag:
-            self.bag.add_topic(self.topics["prediction"], PREDICTION_TYPE, QOS_RELIABLE)
-            self.bag.add_topic(self.topics["summary"], SUMMARY_TYPE, QOS_RELIABLE)
-            self.bag.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", QOS_RELIABLE)
+        self.outputs = {"prediction": self.pub_block, "summary": self.pub_summary}
 
         if self.p["input_type"] == "float64":
             self.create_subscription(Float64, self.p["speed_topic"], self._on_speed, qos_profile_sensor_data)
@@ -139,9 +157,19 @@ class TwinNode(Node):
         self.residual = None
         if self.p["measured_topic"]:
             self._setup_measured(settings, inputs)
-        if self.bag:
+        # every block, summary and residual goes out through one recorder, the replay's too
+        self.recorder = Recorder(twin_messages(), self.frame, bag=bag, rerun=rerun,
+                                 topics={name: pub.topic_name for name, pub in self.outputs.items()},
+                                 residuals=self.residual is not None,
+                                 publish=lambda name, msg: self.outputs[name].publish(msg),
+                                 clock_ns=lambda: self.get_clock().now().nanoseconds,
+                                 on_stopped=self._recording_stopped)
+        if bag:
+            bag.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", QOS_RELIABLE)
+            if self.residual is not None:
+                bag.add_topic(self.p["measured_topic"], self.p["measured_type"], QOS_RELIABLE)
             for topic, type_name in inputs:
-                self.bag.add_topic(topic, type_name, QOS_BEST_EFFORT)
+                bag.add_topic(topic, type_name, QOS_BEST_EFFORT)
 
         self.create_timer(1.0, self._publish_diagnostics)
         self.running = True
@@ -190,13 +218,8 @@ class TwinNode(Node):
         self.residual = build_tracker(settings, self.twin, self.p["measured_sample_period"])
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.create_subscription(msg_type, self.p["measured_topic"], self._on_measured, reliable)
-        self.pub_residual = self.create_publisher(VibrationResidual,
-                                                  "~/residual", QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-        self.topics["residual"] = self.pub_residual.topic_name
-        self.published["residual"] = 0
-        if self.bag:
-            self.bag.add_topic(self.topics["residual"], RESIDUAL_TYPE, QOS_RELIABLE)
-            self.bag.add_topic(self.p["measured_topic"], self.p["measured_type"], QOS_RELIABLE)
+        self.outputs["residual"] = self.create_publisher(
+            VibrationResidual, "~/residual", QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
 
     def _on_measured(self, msg) -> None:
         with self.lock:
@@ -207,8 +230,8 @@ class TwinNode(Node):
                 self.get_logger().warn(f"measured signal on {self.p['measured_topic']}: {exc}", throttle_duration_sec=5.0)
                 return
             self.timeline.feed(MEASURED, ns * 1e-9, block)
-        if self.bag:
-            self.bag.write(self.p["measured_topic"], serialize_message(msg), ns)
+        if self.recorder.recording:
+            self.recorder.write(self.p["measured_topic"], serialize_message(msg), ns)
 
     def _receive(self, topic: str, msg, samples, stamp) -> None:
         """Feed a message's speed and torque samples to the timeline at their receive time; the
@@ -219,32 +242,13 @@ class TwinNode(Node):
             age = t - stamp if stamp is not None else None
             for kind, value in samples:
                 self.timeline.feed(kind, t, value, age)
-        if self.bag:
-            self._record(topic, serialize_message(msg), ns)
+        if self.recorder.recording:
+            self.recorder.write(topic, serialize_message(msg), ns)
 
     # -- the recording ----------------------------------------------------------------------
-    def _record(self, topic: str, data: bytes, ns: int) -> None:
-        """Write one message to the MCAP; a failing write (disk full, I/O error) stops the
-        recording, never the twin or the callbacks."""
-        bag = self.bag
-        if bag is None:
-            return
-        try:
-            bag.write(topic, data, ns)
-        except OSError as exc:
-            self._recording_failed(bag, exc)
-
-    def _recording_failed(self, bag, exc: OSError) -> None:
-        with self._recording_lock:
-            if self.bag is not bag:
-                return  # the other thread saw it first
-            self.bag = None
-            self.recording_error = f"{exc.strerror or exc} (errno {exc.errno}) writing {self.p['mcap_path']}"
-        self.get_logger().error(f"recording stopped: {self.recording_error}; the twin goes on predicting")
-        try:
-            bag.close()
-        except Exception:  # the footer fails on the same full disk; the chunks written stay readable
-            pass
+    def _recording_stopped(self, error: str) -> None:
+        """A failing write (disk full, I/O error) stops the recording, never the twin or the callbacks."""
+        self.get_logger().error(f"recording stopped: {error}; the twin goes on predicting")
 
     def _release_locks(self) -> None:
         for lock in self.locks:
@@ -269,34 +273,14 @@ class TwinNode(Node):
             [(block, summary)] = self.twin.run([plan])
             if block.blown_up:
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
-            self._publish(self.pub_block, self.topics["prediction"], block_message(block, plan.origin, self.frame))
-            self.published["prediction"] += 1
-            if self.rerun:
-                self.rerun.log_block(block, int(round(plan.origin * 1e9)))
-            if summary:
-                stamp = plan.origin + block.end_time
-                msg = summary_message(summary, stamp, self.frame, real_time_factor=self.twin.real_time_factor,
-                                      overruns=self.timeline.counters.overruns, rejected=plan.rejected,
-                                      blowups=self.twin.blowups)
-                self._publish(self.pub_summary, self.topics["summary"], msg)
-                self.published["summary"] += 1
-                if self.rerun:
-                    self.rerun.log_summary(summary, int(round(stamp * 1e9)))
-            if self.residual is not None:
-                self._publish_residual(self.residual.add(plan, block, summary))
-
-    def _publish_residual(self, r) -> None:
-        if r is None:
-            return
-        self._publish(self.pub_residual, self.topics["residual"], residual_message(r, self.frame))
-        self.published["residual"] += 1
-        if self.rerun and r.valid:
-            self.rerun.log_residual(int(round(r.end * 1e9)), r.orders, r.measured, r.predicted, r.residual, r.unit)
+            residual = self.residual.add(plan, block, summary) if self.residual is not None else None
+            self.recorder.record(plan, block, summary, residual, real_time_factor=self.twin.real_time_factor,
+                                 overruns=self.timeline.counters.overruns, blowups=self.twin.blowups)
 
     def _publish(self, publisher, topic: str, msg) -> None:
         publisher.publish(msg)
-        if self.bag:
-            self._record(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
+        if self.recorder.recording:
+            self.recorder.write(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
 
     def _publish_diagnostics(self) -> None:
         timeline, gate, counters = self.timeline, self.timeline.gate, self.timeline.counters
@@ -317,7 +301,7 @@ class TwinNode(Node):
             "rejected_inputs": str(gate.total_rejected),
             "stale_periods": str(counters.stale_periods),
             **{f"rejected_{k}": str(v) for k, v in gate.rejected.items()},
-            "published_predictions": str(self.published["prediction"]),
+            "published_predictions": str(self.recorder.counts["prediction"]),
         }
         if self.twin.compute_time > 0:  # no figure before the first block was computed
             values["real_time_factor"] = f"{self.twin.real_time_factor:.2f}"
@@ -349,14 +333,15 @@ class TwinNode(Node):
         """The MCAP recording's own status: OK while it records, ERROR with the reason once it failed."""
         status = DiagnosticStatus(name="gear_vibration: recording", hardware_id=self.frame)
         path = self.p["mcap_path"]
-        bag = self.bag
-        if self.recording_error:
-            status.level, status.message = DiagnosticStatus.ERROR, f"recording stopped: {self.recording_error}"
+        bag = self.recorder.bag
+        error = self.recorder.error or self.closing_error
+        if error:
+            status.level, status.message = DiagnosticStatus.ERROR, f"recording stopped: {error}"
         elif path:
             status.level, status.message = DiagnosticStatus.OK, "recording"
         else:
             status.level, status.message = DiagnosticStatus.OK, "not recording (mcap_path empty)"
-        values = {"mcap_path": path, "recording": str(bag is not None).lower(), "error": self.recording_error or ""}
+        values = {"mcap_path": path, "recording": str(bag is not None).lower(), "error": error or ""}
         if bag is not None:
             values["messages"] = str(sum(bag.counts.values()))
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
@@ -367,18 +352,15 @@ class TwinNode(Node):
         self.running = False
         if self.thread.is_alive():
             self.thread.join(timeout=5.0)
-        bag, self.bag = self.bag, None
-        if bag:
-            try:
-                bag.close()
-            except OSError as exc:
-                self.recording_error = f"{exc.strerror or exc} closing {self.p['mcap_path']}"
-                self.get_logger().error(f"recording not finalized: {self.recording_error}")
-        if self.rerun:
-            self.rerun.close()
+        try:
+            self.recorder.close()
+        except OSError as exc:
+            self.closing_error = f"{exc.strerror or exc} closing {self.p['mcap_path']}"
+            self.get_logger().error(f"recording not finalized: {self.closing_error}")
         self._release_locks()
+        published = self.recorder.counts
         self.get_logger().info(
-            f"closed: published prediction={self.published['prediction']} summary={self.published['summary']}; "
+            f"closed: published prediction={published['prediction']} summary={published['summary']}; "
             f"{self.timeline.gate.total_rejected} inputs rejected, {self.timeline.counters.overruns} overruns, "
             f"{self.twin.blowups} blow-ups")
 

@@ -46,7 +46,7 @@ from ..units import RPM
 
 SCALE_FIELD = "mesh.stiffness_scale"
 BEARING_FIELD = "supports.bearing_stiffness"
-DAMPING_FIELD = "mesh.damping_ratio"
+DAMPING_FIELD = "mesh.zeta_m"
 STATIC_ORDERS = 2          # mesh orders of the static TE that stage (a) fits
 STATIC_SAMPLES = 32        # static equilibria per mesh period of the model
 TRACK_MESH_PERIODS = 60    # mesh periods per order-track window of the run-up
@@ -491,19 +491,6 @@ def identify(cfg: StudyConfig, relief: str, static: RigRecord | None = None, run
 
 
 # -- command line ------------------------------------------------------------------------------
-def add_identify_options(parser) -> None:
-    """``calibrate``'s options for identification from a slow roll and a run-up."""
-    g = parser.add_argument_group(
-        "from a slow roll and a run-up (rosbag2 MCAP; MEASUREMENTS is then the folder the windows, "
-        "order track and estimates are written to)")
-    g.add_argument("--static-bag", type=Path, default=None, help="slow roll at a few steady torques")
-    g.add_argument("--runup-bag", type=Path, default=None, help="run-up at one torque through the mesh resonance")
-    g.add_argument("--measured-topic", default="/rig/measured", help="SampledSignal topic of the encoder TE")
-    g.add_argument("--measured-gain", type=float, default=1.0,
-                   help="signal x gain = TE in m (e.g. a housing accelerometer's calibrated transfer)")
-    g.add_argument("--rounds", type=int, default=1, help="stage-by-stage fits before the joint one")
-
-
 def run_identification(args, cfg: StudyConfig, raw: dict) -> int:
     """``calibrate FOLDER --static-bag ... --runup-bag ...``: identify, write the tables and the config."""
     if args.rounds < 1:

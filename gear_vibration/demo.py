@@ -1,14 +1,15 @@
 """The main job: the twin node against a simulated rig run-up, writing MCAP and Rerun files.
 
-Starts ``gear-vibration node`` and ``gear-vibration rig`` as separate processes on a private
-DDS domain (loopback only), lets the rig ramp from 0 to 5000 r/min at 2500 N m, stops the
-node with SIGINT so it closes its files, then reads the MCAP back and prints a summary.
+A launcher that talks no ROS itself: starts ``gear-vibration node`` and ``gear-vibration rig``
+as separate processes on a private DDS domain (loopback only), lets the rig ramp from 0 to
+5000 r/min at 2500 N m, stops the node with SIGINT so it closes its files, then reads the MCAP
+back (decoded from its own schemas) and prints a summary.
 
 With ``--measured`` the rig also publishes a truth sensor (its DTE, 2 % noise by default),
 optionally with a seeded soft tooth (``--fault-tooth 0:0.6 --fault-from 4 --fault-until 8``),
 speed and torque come stamped (sensor_msgs/JointState), and the node compares the measured
 signal with its prediction: the residual of every window is printed, and ``--figure`` draws
-measured vs predicted order amplitudes (README: residuals).
+measured vs predicted order amplitudes (docs/residuals.md).
 """
 
 from __future__ import annotations
@@ -24,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..arguments import Parser, number
-from ..config import load_config
-from ..twin.settings import node_parameters
-from ..units import RPM
+from .arguments import Parser, number
+from .config import load_config
+from .twin.settings import node_parameters
+from .units import RPM
 
 # s the node may lag with --measured (two real-time kernels on one host) before it skips ahead;
 # the demo waits as long after the rig stops
@@ -54,16 +55,11 @@ def wait_for_log(path: Path, text: str, timeout: float, process=None) -> bool:
 
 def summarize_mcap(path: Path, bins_rpm: float = 500.0) -> str:
     """Peak-to-peak mesh force per speed band, read back from the twin's MCAP."""
-    from rclpy.serialization import deserialize_message
-
-    from gear_vibration_msgs.msg import MeshPredictionBlock
-
-    from ..io.bag import iter_raw, recorded_topics
+    from .io.bag import iter_decoded, recorded_topics
 
     counts = {t.name: t.count for t in recorded_topics(path).values()}
     speed, p2p, mean = [], [], []
-    for _, _, data in iter_raw(path, ["/gear_vibration/prediction"]):
-        msg = deserialize_message(data, MeshPredictionBlock)
+    for _, _, msg, _ in iter_decoded(path, ["/gear_vibration/prediction"]):
         speed.append(msg.input_speed / RPM)
         p2p.append(np.ptp(msg.mesh_force))
         mean.append(np.mean(msg.mesh_force))
@@ -77,7 +73,7 @@ def summarize_mcap(path: Path, bins_rpm: float = 500.0) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def build_parser() -> Parser:
     params = node_parameters()
     p = Parser(prog="gear-vibration demo", description=__doc__.splitlines()[0])
     p.add_argument("--speed", type=number(0.0, params["max_speed"], low_open=True, unit="r/min"), default=5000.0,
@@ -97,6 +93,11 @@ def main(argv=None) -> int:
     m.add_argument("--fault-until", type=float, default=float("inf"), help="s")
     m.add_argument("--measured-noise", type=float, default=0.02, help="relative sensor noise")
     m.add_argument("--figure", type=Path, default=None, help="PNG of measured vs predicted order amplitudes")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     # Everything the node would refuse is refused here, before two processes are started.
     load_config().relief(args.relief)
@@ -166,38 +167,39 @@ def main(argv=None) -> int:
         windows = read_residuals(mcap, t0)
         print(format_residuals(windows))
         if args.figure and windows:
-            from ..study.plots import plot_residual_orders
-
-            params = node_parameters()
-            valid = [i for i, w in enumerate(windows) if w["valid"]]
-            healthy = [i for i in valid if windows[i]["time"] < args.fault_from] or valid[:1]
-            faulty = [i for i in valid if args.fault_from + 1.0 < windows[i]["time"] < args.fault_until]
-            marks = [healthy[-1]] + ([faulty[len(faulty) // 2]] if faulty and args.fault_tooth else [])
-            shown = [windows[i] for i in valid]
-            index = {i: k for k, i in enumerate(valid)}
-            plot_residual_orders(shown, args.figure, params["residual_warn"], params["residual_error"],
-                                 marks=[index[i] for i in marks])
-            print(f"figure: {args.figure}")
+            _plot_residuals(windows, args)
     return 0 if rc == 0 else 1
 
 
+def _plot_residuals(windows: list[dict], args) -> None:
+    """Measured vs predicted order amplitudes of the valid windows, the last healthy one and
+    (with a seeded fault) one in the middle of the fault marked."""
+    from .study.plots import plot_residual_orders
+
+    params = node_parameters()
+    valid = [i for i, w in enumerate(windows) if w["valid"]]
+    healthy = [i for i in valid if windows[i]["time"] < args.fault_from] or valid[:1]
+    faulty = [i for i in valid if args.fault_from + 1.0 < windows[i]["time"] < args.fault_until]
+    marks = [healthy[-1]] + ([faulty[len(faulty) // 2]] if faulty and args.fault_tooth else [])
+    shown = [windows[i] for i in valid]
+    index = {i: k for k, i in enumerate(valid)}
+    plot_residual_orders(shown, args.figure, params["residual_warn"], params["residual_error"],
+                         marks=[index[i] for i in marks])
+    print(f"figure: {args.figure}")
+
+
 def read_residuals(mcap: Path, t0: float = 0.0) -> list[dict]:
-    """The node's residual windows from its MCAP (time from ``t0`` s, epoch)."""
-    from rclpy.serialization import deserialize_message
-
-    from gear_vibration_msgs.msg import VibrationResidual
-
-    from ..io.bag import iter_raw
+    """The node's residual windows from its MCAP (time from ``t0`` s, epoch), in time order."""
+    from .io.bag import iter_decoded
 
     out = []
-    for _, _, data in iter_raw(mcap, ["/gear_vibration/residual"]):
-        m = deserialize_message(data, VibrationResidual)
+    for _, _, m, _ in iter_decoded(mcap, ["/gear_vibration/residual"]):
         out.append({"time": m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 - t0, "valid": m.valid,
                     "speed": m.speed, "orders": list(m.orders), "measured": list(m.measured_amplitude),
                     "predicted": list(m.predicted_amplitude), "residual": m.residual,
                     "mesh_residual": m.mesh_residual, "sideband_residual": m.sideband_residual,
                     "coherence": m.coherence_mean, "level": int(m.level), "unit": m.unit})
-    return out
+    return sorted(out, key=lambda w: w["time"])
 
 
 def format_residuals(windows: list[dict]) -> str:
