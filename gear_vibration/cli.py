@@ -453,7 +453,22 @@ def _add_calibrate(sub) -> None:
     g.add_argument("--settle", type=number(0.0, unit="s"), default=0.5, help="s dropped at the start of each window")
     g.add_argument("--min-window", type=number(0.0, unit="s"), default=0.5, help="s of window left after --settle")
     g.add_argument("--extract-only", action="store_true", help="write the table from --bag and stop")
+    _add_identify_options(p)
     p.set_defaults(func=cmd_calibrate)
+
+
+def _add_identify_options(p) -> None:
+    """``calibrate``'s options for identification from a slow roll and a run-up (study/identify.py)."""
+    g = p.add_argument_group(
+        "from a slow roll and a run-up (rosbag2 MCAP; MEASUREMENTS is then the folder the windows, "
+        "order track and estimates are written to)")
+    g.add_argument("--static-bag", type=Path, default=None, help="slow roll at a few steady torques")
+    g.add_argument("--runup-bag", type=Path, default=None, help="run-up at one torque through the mesh resonance")
+    g.add_argument("--measured-topic", default="/rig/measured", help="SampledSignal topic of the encoder TE")
+    g.add_argument("--measured-gain", type=number(-1e12, 1e12), default=1.0,
+                   help="signal x gain = TE in m (e.g. a housing accelerometer's calibrated transfer)")
+    g.add_argument("--rounds", type=number(1, 20, integer=True), default=1,
+                   help="stage-by-stage fits before the joint one")
 
 
 def cmd_calibrate(args) -> int:

@@ -23,6 +23,7 @@ from ..core.kernel import derivatives, nominal_rotation
 from ..core.mesh import MAX_PAIRS
 from .contact import mean_loaded_stiffness
 from .design import check_design
+from .blank import with_blanks
 from .geometry import GearGeometry, involute
 from .stiffness import StiffnessTable, read_only, tabulate_pair_stiffness
 
@@ -57,8 +58,9 @@ def _cached_geometry(gear_pair) -> GearGeometry:
 
 
 @lru_cache(maxsize=16)
-def _cached_table(gear_pair, points: int) -> StiffnessTable:
-    return tabulate_pair_stiffness(_cached_geometry(gear_pair), gear_pair, points)
+def _cached_table(gear_pair, points: int, scale: float = 1.0) -> StiffnessTable:
+    table = tabulate_pair_stiffness(_cached_geometry(gear_pair), gear_pair, points)
+    return dataclasses.replace(table, values=table.values * scale)  # mesh.stiffness_scale
 
 
 @dataclass(frozen=True)
@@ -98,10 +100,10 @@ class GearPair:
         ``constant_stiffness`` (N/m) replaces the time-varying mesh stiffness by a constant
         one (one pair, no relief): the linear system of the modal analysis.
         """
-        cfg = check_design(cfg or load_config())
+        cfg = check_design(with_blanks(cfg or load_config()))  # gear_pair.blank: masses as entered or of solid discs
         gp = cfg.gear_pair
         geo = _cached_geometry(gp)  # one geometry per gear pair, shared with its stiffness table
-        table = _cached_table(gp, cfg.solver.stiffness_table_points)
+        table = _cached_table(gp, cfg.solver.stiffness_table_points, cfg.mesh.stiffness_scale)
         rel = cfg.relief(relief)
         params = _pack(cfg, geo, table, rel, constant_stiffness)
         if cfg.solver.time_step != "auto":

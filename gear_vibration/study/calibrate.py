@@ -775,6 +775,9 @@ def calibrate(cfg: StudyConfig, params: list[Parameter], meas: Measurements, *, 
     r = obj.weighted(after)
     unc = linearised_uncertainty(params, u, J, r, fit.active_mask)
     warnings = uncertainty_warnings(params, unc)
+    from ..model.blank import blank_warnings
+
+    warnings += blank_warnings(cfg, apply_values(cfg, params, obj.values(u)), [p.field for p in params])
     failed = int((~np.isfinite(after) & obj.mask).sum())
     if failed:
         warnings.append(f"{failed} predicted values at the estimate are missing (simulation failed)")
@@ -1052,6 +1055,10 @@ def cmd_calibrate(args) -> int:
     config_path = args.config or DEFAULT_CONFIG
     cfg = load_config(config_path)
     raw = yaml.safe_load(Path(config_path).read_text())
+    if args.static_bag or args.runup_bag:  # from a slow roll and a run-up: study/identify.py
+        from .identify import run_identification
+
+        return run_identification(args, cfg, raw)
     if not args.fit and not args.extract_only:
         raise CalibrationError("calibrate: give at least one --fit PATH=LO:HI")
     params = parse_fits(args.fit, cfg, raw) if args.fit else []
