@@ -151,7 +151,8 @@ def _textbook(P, stretch):
     return R * (math.tan(alpha) - alpha - P[lay.INV_ALPHA_T])
 
 
-STRETCHES = [s * m for m in (1e-15, 1e-12, 1e-9, 1e-6, 1e-4, 1e-3, 1e-2) for s in (1.0, -1.0)]  # m
+STRETCHES = [s * m for m in (1e-15, 1e-12, 1e-9, 1e-6, 1e-4, 2.9e-4, 1e-3, 1e-2) for s in (1.0, -1.0)]  # m
+# (2.9e-4 m: just inside the reach of the kernel's series in the stretch, where it is least accurate)
 
 
 def test_dynamic_backlash_is_accurate_to_the_last_digits(pair):

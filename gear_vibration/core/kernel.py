@@ -34,10 +34,10 @@ from .layout import (
     ALPHA_T, BACKLASH, BACK_PHASE, BLOWUP, CB1, CB2, CD, COS_AT, CR1, CR2, DAMPING_FORM, DAMPING_STUDY,
     DAMPING_TABLE, ECC1, ECC2, GYRO, GYRO_STANDARD, GYRO_STUDY, INV_DAMPING_TORQUE_STEP, INV_IR1, INV_IR2, INV_IZ1,
     INV_IZ2, INV_M1, INV_M2, INV_PITCH1, INV_RB1, INV_RB2, IZ1, IZ2, KB1, KB2, KR1, KR2, K_CONST, MESH_DIRECTION,
-    MESH_MASS, MESH_PHASE, MESH_ROLL_START, MESH_XI, NMESH, NOUT, NQ, NSTATE, N_DAMPING, OUT_ATE, OUT_BACKLASH,
+    MESH_MASS, MESH_PHASE, MESH_ROLL_START, MESH_XI, NMESH, NOUT, N_STRETCH_TERMS, NQ, NSTATE, N_DAMPING, OUT_ATE, OUT_BACKLASH,
     OUT_BEARING_X1, OUT_BEARING_X2, OUT_BEARING_Y1, OUT_BEARING_Y2, OUT_CASE, OUT_CENTER, OUT_DEFLECTION, OUT_DTE,
     OUT_FORCE, OUT_PRESSURE, OUT_STIFFNESS, PITCH1, PSI1, PSI2, RATIO, RB1, RB2, RIGID_INV_MASS, RIGID_W1, RIGID_W2,
-    ROLL_END, ROLL_REF, SIN_AT, STATUS_BLOWUP, STATUS_OK, TAU, TIP2_REACH, TX1, TX2, TY1, TY2, TZ1, TZ2, VTX1, VTX2, VTY1,
+    ROLL_END, ROLL_REF, SIN_AT, STATUS_BLOWUP, STATUS_OK, STRETCH_SERIES, STRETCH_SERIES_REACH, TAU, TIP2_REACH, TX1, TX2, TY1, TY2, TZ1, TZ2, VTX1, VTX2, VTY1,
     VTY2, VTZ1, VTZ2, VX1, VX2, VY1, VY2, WRAP1, X1, X2, Y1, Y2,
 )
 from .mesh import (
@@ -117,7 +117,22 @@ def backlash_geometry(stretch, P):
     * R (inv alpha - inv alpha_t) = R (sin(delta) / (cos(alpha) cos(alpha_t)) - delta)
                  = (delta (L_t sin^2(alpha_t) + stretch) + L (sin(delta) - delta)) / cos(alpha_t),
       from cos(alpha) = R / L and 1 - cos(alpha) cos(alpha_t) = (L_t sin^2(alpha_t) + stretch) / L.
+
+    Within STRETCH_SERIES_REACH of L_t, where a running pair stays (eccentricity and
+    vibration), the three come from their Taylor series in the stretch instead (layout
+    STRETCH_SERIES, model.geometry.stretch_series): no square root, division or branch.
+    Their radius of convergence is L_t - R (about 12 mm at 20 deg), so nine terms leave a
+    relative error of about 1e-15 at the reach, below 5e-16 within 0.2 mm. The series instead
+    of the exact form is worth 15 %: with the exact form a step took 1.15 times as long (median
+    of 30 finely interleaved rounds, quartiles 1.11-1.18; issue 20).
     """
+    if abs(stretch) < STRETCH_SERIES_REACH:
+        delta, opening, line = 0.0, 0.0, 0.0
+        for k in range(N_STRETCH_TERMS - 1, -1, -1):  # Horner, from the highest power
+            delta = delta * stretch + P[STRETCH_SERIES + k]
+            opening = opening * stretch + P[STRETCH_SERIES + N_STRETCH_TERMS + k]
+            line = line * stretch + P[STRETCH_SERIES + 2 * N_STRETCH_TERMS + k]
+        return delta, opening, line
     rbsum = P[RB1] + P[RB2]
     cos_t, sin_t = P[COS_AT], P[SIN_AT]
     standard = rbsum / cos_t

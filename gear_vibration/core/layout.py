@@ -49,11 +49,6 @@ NSTATE = 20
     WRAP1,             # gear 1 angle period after which the pair repeats (rad)
     BLOWUP,            # |DTE| or |displacement| beyond which the state has blown up (m)
     COS_AT, SIN_AT,    # cos, sin of alpha_t
-    # ALPHA_REF..ACOS_C3 (and INV_ALPHA_T) are no longer read by the kernel, which forms the
-    # backlash from the centre-distance stretch (kernel.backlash_geometry); still packed
-    ALPHA_REF,         # pressure angle at the centre distance CD (rad)
-    COS_REF,           # cos(ALPHA_REF) = (rb1 + rb2) / CD
-    ACOS_C1, ACOS_C2, ACOS_C3,  # Taylor coefficients of acos about COS_REF
     INV_M1, INV_M2, INV_IR1, INV_IR2, INV_IZ1, INV_IZ2,  # reciprocals: the hot path multiplies
     INV_TABLE_DROLL,
     INV_PITCH1,
@@ -64,9 +59,16 @@ NSTATE = 20
     INV_DAMPING_TORQUE_STEP,  # 1 / torque step (1/(N m)) of the damping table
     BACK_PHASE,        # back flanks: gear 1 roll (less ROLL_REF) at zero nominal angle (rad)
     DAMPING_TABLE,     # first of N_DAMPING entries: constant form's c_m (N s/m) at |T1| = 0, step, ...
-) = range(65)
+) = range(60)
 N_DAMPING = 21
-NPARAM = DAMPING_TABLE + N_DAMPING
+# The dynamic backlash near the standard centre distance, as Taylor series in the stretch
+# L - (rb1 + rb2) / cos(alpha_t) (m), for |stretch| < STRETCH_SERIES_REACH (kernel.backlash_geometry):
+# N_STRETCH_TERMS coefficients (powers 0, 1, ...) each of alpha - alpha_t (rad), b~ - b (m)
+# and L sin(alpha) (m), in that order.
+STRETCH_SERIES = DAMPING_TABLE + N_DAMPING
+N_STRETCH_TERMS = 9
+STRETCH_SERIES_REACH = 3e-4
+NPARAM = STRETCH_SERIES + 3 * N_STRETCH_TERMS
 
 # Mesh damping forms (P[DAMPING_FORM], docs/model.md §7.2): constant over the mesh cycle,
 # c_m = 2 zeta_m sqrt(kbar m_e) with kbar the loaded mean mesh stiffness at the input torque

@@ -23,7 +23,7 @@ from ..core.kernel import derivatives, nominal_rotation
 from ..core.mesh import MAX_PAIRS
 from .contact import mean_loaded_stiffness
 from .design import check_design
-from .geometry import GearGeometry, involute
+from .geometry import GearGeometry, involute, stretch_series
 from .stiffness import StiffnessTable, read_only, tabulate_pair_stiffness
 
 GYRO_CODES = {"none": lay.GYRO_NONE, "standard": lay.GYRO_STANDARD, "study": lay.GYRO_STUDY}
@@ -395,11 +395,8 @@ def _pack(cfg: StudyConfig, geo: GearGeometry, table: StiffnessTable, relief, k_
     p[lay.WRAP1] = 2.0 * math.pi * geo.z2 / math.gcd(geo.z1, geo.z2)
     p[lay.BLOWUP] = BLOWUP_LIMIT
     p[lay.COS_AT], p[lay.SIN_AT] = math.cos(gp.pressure_angle), math.sin(gp.pressure_angle)
-    p[lay.ALPHA_REF] = a_ref = geo.working_pressure_angle
-    c, sn = math.cos(a_ref), math.sin(a_ref)
-    p[lay.COS_REF] = (geo.rb1 + geo.rb2) / geo.center_distance
-    # acos(c_ref + d) = a_ref - d (C1 + d (C2 + d C3)) + O(d^4)
-    p[lay.ACOS_C1], p[lay.ACOS_C2], p[lay.ACOS_C3] = 1 / sn, c / (2 * sn**3), (1 + 2 * c * c) / (6 * sn**5)
+    p[lay.STRETCH_SERIES:lay.STRETCH_SERIES + 3 * lay.N_STRETCH_TERMS] = stretch_series(
+        p[lay.RB1] + p[lay.RB2], p[lay.COS_AT], p[lay.SIN_AT], lay.N_STRETCH_TERMS)
     for inv, val in ((lay.INV_M1, m1), (lay.INV_M2, m2), (lay.INV_IR1, ir1), (lay.INV_IR2, ir2),
                      (lay.INV_IZ1, gp.polar_inertia[0]), (lay.INV_IZ2, gp.polar_inertia[1]),
                      (lay.INV_TABLE_DROLL, table.roll_step), (lay.INV_PITCH1, geo.angular_pitch1)):

@@ -16,6 +16,41 @@ def involute(angle: float) -> float:
     return math.tan(angle) - angle
 
 
+def _product(a: list, b: list) -> list:
+    """Coefficients of the product of two power series, to the length of ``a``."""
+    return [sum(a[i] * b[k - i] for i in range(k + 1)) for k in range(len(a))]
+
+
+def _quotient(a: list, b: list) -> list:
+    """Coefficients of the power series a / b (b[0] != 0), to the length of ``a``."""
+    q: list = []
+    for k in range(len(a)):
+        q.append((a[k] - sum(q[i] * b[k - i] for i in range(k))) / b[0])
+    return q
+
+
+def stretch_series(rb_sum: float, cos_t: float, sin_t: float, terms: int) -> list:
+    """Taylor coefficients (powers 0..terms-1 of the stretch s = L - L_t, m) of alpha - alpha_t
+    (rad), (rb1 + rb2)(inv alpha - inv alpha_t) (m) and L sin(alpha) (m), concatenated; L_t =
+    rb_sum / cos_t the centre distance of pressure angle alpha_t (docs/model.md §2).
+
+    From l = L sin(alpha) = sqrt(L^2 - R^2) (R = rb_sum): l^2 = T^2 + 2 L_t s + s^2 with T =
+    L_t sin(alpha_t), d(alpha)/dL = R / (L l) and d(R inv alpha)/dL = l / L; every
+    coefficient is formed from sums of products, none as a difference of close numbers.
+    """
+    standard = rb_sum / cos_t
+    centre = [standard, 1.0] + [0.0] * (terms - 2)
+    line = [standard * sin_t]  # the square root of l^2, term by term
+    squared = [line[0] ** 2, 2.0 * standard, 1.0] + [0.0] * (terms - 3)
+    for k in range(1, terms):
+        line.append((squared[k] - sum(line[i] * line[k - i] for i in range(1, k))) / (2.0 * line[0]))
+    angle_rate = _quotient([rb_sum] + [0.0] * (terms - 1), _product(centre, line))
+    opening_rate = _quotient(line, centre)
+    angle = [0.0] + [angle_rate[k - 1] / k for k in range(1, terms)]
+    opening = [0.0] + [opening_rate[k - 1] / k for k in range(1, terms)]
+    return angle + opening + line
+
+
 @dataclass(frozen=True)
 class GearGeometry:
     """Geometry of an unshifted standard spur gear pair.
