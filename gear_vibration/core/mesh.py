@@ -61,7 +61,9 @@ def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_n
     roll_end = P[ROLL_END]
     length = P[RELIEF_LEN]
     slope = P[RELIEF_SLOPE]
-    n_teeth = P.shape[0] - TOOTH_FACTORS  # 0: no per-tooth factors
+    # 0: no per-tooth factors. TOOTH_FACTORS (= layout.NPARAM) is frozen into numba's cache of
+    # this file, which only notices changes of this file: a longer P must come with an edit here.
+    n_teeth = P.shape[0] - TOOTH_FACTORS
     n = 0
     for j in range(-1, 3):
         roll = roll_newest + j * pitch
