@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from rosgraph import new_domain, start, stop
 
-START_RPM = 300.0  # the rig's first sample is the only one at this speed: a run-up from it
+START_RPM = 300.0  # r/min: a run-up from here, so the rig's first sample is the slowest
 
 
 def _recorded(mcap) -> dict:
@@ -51,7 +51,9 @@ def test_a_first_start_with_an_empty_kernel_cache_records_every_rig_sample(tmp_p
     lost = {topic: sent - len(got["times"].get(topic, [])) for topic in ("/rig/speed", "/rig/torque")}
     # best-effort on loopback between two live processes: nothing is lost (a loss is named here)
     assert lost == {"/rig/speed": 0, "/rig/torque": 0}, (sent, lost)
-    assert min(got["speeds"]) == pytest.approx(START_RPM), "the rig's first sample is missing"
+    # the first sample is the only one within the rig's first period (5 ms) of the run-up
+    first_period = (2000.0 - START_RPM) / 3.0 / 200.0  # r/min the ramp climbs in one period
+    assert START_RPM <= min(got["speeds"]) < START_RPM + first_period, "the rig's first sample is missing"
     first_input, first_block = got["times"]["/rig/speed"][0], got["times"]["/gear_vibration/prediction"][0]
     # one block (25 ms) after the first input, plus its computation and publication
     assert 0.0 < first_block - first_input < 0.1, (first_input, first_block)
