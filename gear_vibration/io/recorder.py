@@ -9,11 +9,12 @@ hands in its publishers as ``publish``.
 
 A failing bag (disk full) either raises (the replay stops, within a chunk) or, with
 ``on_stopped``, stops the recording and not the caller (the node goes on predicting; ``error``
-says why the recording stopped).
+says why the recording stopped). A failing Rerun file does the same (``rerun_error``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from dataclasses import dataclass
 from typing import Callable
@@ -70,6 +71,8 @@ class Recorder:
         self.topics, self.publish, self.clock_ns, self.on_stopped = topics, publish, clock_ns, on_stopped
         self.counts = {"prediction": 0, "summary": 0, **({"residual": 0} if residuals else {})}
         self.error: str | None = None  # why the recording stopped (on_stopped), if it failed
+        self.rerun_error: str | None = None  # why the Rerun file stopped (on_stopped), if it failed
+        self._stopped_rerun = None  # a Rerun recording whose file failed: still closed at the end
         self._failing = threading.Lock()
         if bag is not None:
             for name in self.counts:
@@ -103,6 +106,17 @@ class Recorder:
             if rerun and residual.valid:
                 rerun.log_residual(_ns(residual.end), residual.orders, residual.measured, residual.predicted,
                                    residual.residual, residual.unit)
+        if rerun and rerun.error is not None:
+            self._rerun_failed(rerun)
+
+    def _rerun_failed(self, rerun) -> None:
+        """The Rerun file could not be written: raise (the replay) or stop logging to it."""
+        exc = rerun.error
+        if self.on_stopped is None:
+            raise OSError(exc.errno, exc.strerror, str(rerun.path))
+        self.rerun, self._stopped_rerun = None, rerun
+        self.rerun_error = f"{exc.strerror or exc} (errno {exc.errno}) writing {rerun.path}"
+        self.on_stopped(self.rerun_error)
 
     def _send(self, name: str, msg, log_ns: int | None) -> None:
         if self.publish is not None:
@@ -145,3 +159,6 @@ class Recorder:
         finally:
             if self.rerun:
                 self.rerun.close()
+            if self._stopped_rerun is not None:
+                with contextlib.suppress(OSError):  # already said (on_stopped)
+                    self._stopped_rerun.close()

@@ -20,11 +20,18 @@ recording time (``flush_span``), so the file holds about one chunk per series pe
 Sending runs on a thread of its own, so the caller's loop only appends to buffers.
 A clean :meth:`RerunLog.close` writes the RRD footer (``rerun rrd verify`` checks it); a
 killed process leaves the chunks written so far, readable without the footer.
+
+The SDK's file sink does not write the file itself: it writes into a pipe, and this process
+copies the pipe into the file (:class:`_PipedFile`). Rerun's own file writer, on a full disk
+or /dev/full, logs Rust errors to the terminal, raises a RuntimeError on the next flush and
+then hangs the recording stream for good; here a failed write is an OSError like any other
+(:attr:`RerunLog.error`), and the pipe is drained on, so the SDK never sees it.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import queue
 import threading
 import warnings
@@ -151,6 +158,51 @@ class _Buffer:
         return stamps, rows
 
 
+class _PipedFile:
+    """The file at ``path``, fed from a pipe whose write end the SDK's FileSink opens (as
+    ``/dev/fd/N``): a thread copies what arrives. The first failed write (disk full) is kept
+    in :attr:`error`; what arrives after it is read and dropped, so the SDK never blocks."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.error: OSError | None = None
+        self.file = open(path, "wb")  # its own errors (permissions, a folder) raise here
+        read_end, self.write_end = os.pipe()
+        self._thread = threading.Thread(target=self._copy, args=(read_end,), name="rerun_file", daemon=True)
+        self._thread.start()
+
+    @property
+    def sink_path(self) -> str:
+        return f"/dev/fd/{self.write_end}"
+
+    def sink_opened(self) -> None:
+        """The SDK has opened the pipe itself (set_sinks does, before it returns): our write
+        end is closed, so that the copy ends when the SDK closes its own."""
+        if self.write_end is not None:
+            os.close(self.write_end)
+            self.write_end = None
+
+    def _copy(self, read_end: int) -> None:
+        with open(read_end, "rb", buffering=0) as src:
+            while data := src.read(1 << 16):
+                if self.error is None:
+                    try:
+                        self.file.write(data)
+                    except OSError as exc:
+                        self.error = exc
+        try:
+            self.file.close()
+        except OSError as exc:
+            self.error = self.error or exc
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Wait for the copy to end (the SDK has closed the pipe); raise the write error, if any."""
+        self.sink_opened()
+        self._thread.join(timeout)
+        if self.error is not None:
+            raise OSError(self.error.errno, self.error.strerror, str(self.path))
+
+
 class RerunLog:
     """One recording, saved to ``path`` (.rrd) and/or streamed to a viewer at ``connect``
     (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy).
@@ -182,13 +234,20 @@ class RerunLog:
         self._sender = threading.Thread(target=self._send_loop, name="rerun_sender", daemon=True)
         self._sender.start()
         sinks = []
+        self._file = None
+        self.path = Path(path) if path is not None else None
         if path is not None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(path)))  # with the footer on close: an index of the chunks
+            self._file = _PipedFile(Path(path))
+            sinks.append(rr.FileSink(self._file.sink_path))  # with the footer on close: an index of the chunks
         if connect:
             sinks.append(rr.GrpcSink(connect))
-        if sinks:
-            self.rec.set_sinks(*sinks, default_blueprint=blueprint(pair))
+        try:
+            if sinks:
+                self.rec.set_sinks(*sinks, default_blueprint=blueprint(pair))
+        finally:
+            if self._file is not None:
+                self._file.sink_opened()
         for entity, (label, colour, aggregation) in SERIES.items():
             self.rec.log(entity, rr.SeriesLines(names=label, colors=[colour], aggregation_policy=aggregation),
                          static=True)
@@ -261,8 +320,14 @@ class RerunLog:
             self._waterfall_ticks += 1
         self._maybe_flush(stamp_ns)
 
+    @property
+    def error(self) -> OSError | None:
+        """Why the .rrd file could not be written (disk full), or None."""
+        return self._file.error if self._file is not None else None
+
     def close(self) -> None:
-        """Send what is buffered, then flush and close the sinks (the file gets its footer)."""
+        """Send what is buffered, then flush and close the sinks (the file gets its footer).
+        Raises OSError naming the file when it could not be written."""
         if self.closed:
             return
         self.closed = True
@@ -271,6 +336,8 @@ class RerunLog:
         self._sender.join()
         self.rec.flush()
         self.rec.disconnect()
+        if self._file is not None:
+            self._file.close()
 
     # -- buffering ------------------------------------------------------------------------------
     def _add(self, entity: str, stamps_ns, **components) -> None:

@@ -64,6 +64,13 @@ class _Outputs:
             self.release()
             raise
 
+    def which(self, exc: OSError, output_path, rrd_path) -> str:
+        """The option and path an OSError of a writer concerns: the .rrd's names its file
+        (io.rerun_log), the MCAP writer's none."""
+        if rrd_path and exc.filename is not None and Path(exc.filename) == self.targets[-1].path:
+            return f"--rrd {rrd_path}"
+        return f"-o {output_path}"
+
     def commit(self) -> None:
         self.recorder.close()
         for target in self.targets:
@@ -242,8 +249,8 @@ def predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outpu
                     outputs.discard()
                 finished = True
         except OSError as exc:
-            raise OutputError(f"cannot write -o {output_path}"
-                              f"{' or --rrd ' + str(rrd_path) if rrd_path else ''}: {exc.strerror or exc}") from None
+            raise OutputError(f"cannot write {outputs.which(exc, output_path, rrd_path)}: "
+                              f"{exc.strerror or exc}") from None
         finally:
             if not finished:
                 writer.abandon()

@@ -364,8 +364,8 @@ class TwinNode(Node):
             self.thread.join(timeout=5.0)
         try:
             self.recorder.close()
-        except OSError as exc:
-            self.closing_error = f"{exc.strerror or exc} closing {self.p['mcap_path']}"
+        except OSError as exc:  # the .rrd's error names its file, the MCAP writer's none
+            self.closing_error = f"{exc.strerror or exc} closing {exc.filename or self.p['mcap_path']}"
             self.get_logger().error(f"recording not finalized: {self.closing_error}")
         self._release_locks()
         published = self.recorder.counts
