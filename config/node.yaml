@@ -26,6 +26,7 @@
     max_hold: 5.0              # s; silence longer than this ends the segment even under gap hold
     mcap_path: ""              # e.g. results/twin.mcap
     rrd_path: ""               # e.g. results/twin.rrd
+    overwrite: false           # true: an existing mcap_path / rrd_path file is replaced; false: refused
     rerun_connect: ""          # e.g. rerun+http://127.0.0.1:9876/proxy
     inject_blowup_after: 0.0   # s; fault injection for tests, 0 = never
     # Measured vibration signal, compared with the twin in mesh orders (docs/residuals.md).

@@ -202,9 +202,11 @@ def cmd_replay(args) -> int:
         raise UserError(f"--warmup {args.warmup:g}: the kernel's start before a time segment; allowed only with "
                         "--segments (a whole replay starts where the recording starts)")
     _measured_options(args)
-    kwargs = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque), speed_unit=args.speed_unit,
-                  torque_unit=args.torque_unit, config_path=args.config, relief=args.relief,
-                  measured=Source.parse(args.measured) if args.measured else None)
+    sources = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque),
+                   measured=Source.parse(args.measured) if args.measured else None)
+    _refuse_shared_sources(sources)
+    kwargs = dict(**sources, speed_unit=args.speed_unit, torque_unit=args.torque_unit, config_path=args.config,
+                  relief=args.relief)
     kwargs.update({name: SETTINGS[name].to_si(getattr(args, name)) for name in REPLAY_SETTINGS})  # max_speed: rad/s
     if args.segments or len(args.input) > 1 or any(_is_collection(p) for p in args.input):
         return _replay_at_scale(args, kwargs)
@@ -213,6 +215,17 @@ def cmd_replay(args) -> int:
     if report.blocks == 0:
         raise NothingProduced(report.why_nothing())
     return 0
+
+
+def _refuse_shared_sources(sources: dict) -> None:
+    """Speed, torque and the measured signal each from a field of its own: ``--torque
+    /rig/speed`` would take the speed for the torque (the node refuses the same topics)."""
+    named = [(name, src) for name, src in sources.items() if src is not None]
+    for i, (name, src) in enumerate(named):
+        for other, earlier in named[:i]:
+            if src == earlier:
+                raise UserError(f"--{name} {src.topic}:{src.field}: the same topic and field as --{other}; allowed "
+                                f"a signal of its own (each of --speed, --torque and --measured names another)")
 
 
 def _measured_options(args) -> None:

@@ -27,6 +27,7 @@ import numpy as np
 
 from .arguments import Parser, number
 from .config import load_config
+from .errors import UserError
 from .io.paths import check_writable
 from .twin.settings import node_parameters
 from .units import RPM
@@ -85,14 +86,19 @@ def build_parser() -> Parser:
     p.add_argument("--hold", type=number(0.0, 3600.0, unit="s"), default=5.0, help="time at the final speed, s")
     p.add_argument("--relief", default=params["relief"], help="relief design (default from config/node.yaml)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default results/demo-<time>)")
-    p.add_argument("--start", type=float, default=0.0, help="rig speed at the start, r/min")
+    p.add_argument("--start", type=number(0.0, params["max_speed"], unit="r/min"), default=0.0,
+                   help="rig speed at the start, r/min")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the twin.mcap and twin.rrd of an earlier demo in --out (default: refused)")
     p.add_argument("--config", type=Path, default=None, help="gear pair YAML of the twin and the truth")
     m = p.add_argument_group("measured signal")
     m.add_argument("--measured", action="store_true", help="the rig publishes a truth sensor; the node compares")
     m.add_argument("--fault-tooth", action="append", default=[], metavar="TOOTH:FACTOR", help="e.g. 0:0.6")
     m.add_argument("--fault-from", type=float, default=0.0, help="s")
     m.add_argument("--fault-until", type=float, default=float("inf"), help="s")
-    m.add_argument("--measured-noise", type=float, default=0.02, help="relative sensor noise")
+    # the truth sensor's range (twin/truth.py): the rig would refuse anything else, in its log only
+    m.add_argument("--measured-noise", type=number(0.0, 1.0), default=None,
+                   help="relative sensor noise, 0 .. 1 (default 0.02)")
     m.add_argument("--figure", type=Path, default=None, help="PNG of measured vs predicted order amplitudes")
     return p
 
@@ -100,26 +106,32 @@ def build_parser() -> Parser:
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
-    # Everything the node would refuse is refused here, before two processes are started.
+    # Everything the node or the rig would refuse is refused here, before two processes are started.
     load_config().relief(args.relief)
+    _refuse_measured_options_without_measured(args)
     # results/ of the working directory (the checkout for README's command; never the package)
     out = (args.out or Path("results") / f"demo-{datetime.now():%Y%m%d-%H%M%S}").resolve()
     check_writable(out, "--out", folder=True)  # a file, a read-only folder: one line, before any process
-    out.mkdir(exist_ok=True)
     mcap, rrd = out / "twin.mcap", out / "twin.rrd"
+    for earlier in (mcap, rrd):
+        if earlier.exists() and not args.overwrite:
+            raise UserError(f"--out {out}: holds {earlier.name} of an earlier demo; allowed a new folder, or "
+                            "--overwrite to replace it")
+    out.mkdir(exist_ok=True)
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(100, 200)), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                ROS_LOCALHOST_ONLY="1", PYTHONUNBUFFERED="1")
     print(f"starting the twin node (relief {args.relief}) ...", flush=True)
     interrupted = False
     node_args = ["node", "--ros-args", "-p", f"mcap_path:={mcap}", "-p", f"rrd_path:={rrd}",
-                 "-p", f"relief:={args.relief}"]
+                 "-p", f"relief:={args.relief}", "-p", f"overwrite:={str(args.overwrite).lower()}"]
     rig_extra = []
     if args.config:
         node_args += ["-p", f"config_file:={args.config.resolve()}"]
     if args.measured:
         node_args += ["-p", "measured_topic:=/rig/measured", "-p", "input_type:=joint_state", "-p", "speed_unit:=rad/s",
                       "-p", f"max_lag:={LATE_NODE_LAG}"]
-        rig_extra = ["--joint-state", "--measured", "--measured-noise", str(args.measured_noise),
+        noise = args.measured_noise if args.measured_noise is not None else 0.02
+        rig_extra = ["--joint-state", "--measured", "--measured-noise", str(noise),
                      "--fault-from", str(args.fault_from), "--fault-until", str(args.fault_until)]
         rig_extra += [a for f in args.fault_tooth for a in ("--fault-tooth", f)]
         if args.config:
@@ -141,6 +153,8 @@ def main(argv=None) -> int:
             time.sleep(1.0)
             print(f"\r  {time.time() - t0:5.1f} / {total:.0f} s", end="", flush=True)
         print()
+        if rig.returncode != 0:  # it refused or failed: its reason, not an empty recording's
+            raise UserError(f"the rig stopped (exit {rig.returncode}): {_last_line(out / 'rig.log')}")
         time.sleep(0.5)
         if args.measured:  # a busy machine makes the node late: it catches up within max_lag
             time.sleep(LATE_NODE_LAG)
@@ -168,6 +182,21 @@ def main(argv=None) -> int:
         if args.figure and windows:
             _plot_residuals(windows, args)
     return 0 if rc == 0 else 1
+
+
+def _refuse_measured_options_without_measured(args) -> None:
+    """The measured signal's options mean nothing without --measured: refused, not ignored."""
+    given = [(name, value) for name, value in (("--measured-noise", args.measured_noise),
+                                                ("--figure", args.figure))
+             if value is not None] + [("--fault-tooth", f) for f in args.fault_tooth]
+    if given and not args.measured:
+        name, value = given[0]
+        raise UserError(f"{name} {value}: an option of the measured signal; allowed only with --measured")
+
+
+def _last_line(log: Path) -> str:
+    lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()] if log.exists() else []
+    return lines[-1].strip() if lines else "no output"
 
 
 def _plot_residuals(windows: list[dict], args) -> None:

@@ -8,8 +8,9 @@ Run: ``gear-vibration node [--ros-args -p name:=value ...]``; parameters default
 ``config/node.yaml``. Every parameter is checked at start-up against its range in
 :data:`~gear_vibration.twin.settings.SETTINGS` (an integer is fine for a real number:
 ``block_rate:=100``); a bad one, a name that is not a setting (``blok_rate:=10``), an
-unwritable recording path, or one that another process is recording to (an exclusive lock),
-refuses the start in one line, exit 2. A recording that
+unwritable recording path, one that another process is recording to (an exclusive lock), an
+existing recording without ``overwrite:=true``, or the measured signal on an input's topic,
+refuses the start in one line, exit 2, before any file is opened. A recording that
 fails later (disk full) stops the recording, not the twin: /diagnostics reports it as ERROR.
 """
 
@@ -39,7 +40,7 @@ from ..config import DEFAULT_CONFIG, DEFAULT_NODE_PARAMS, load_config
 from ..errors import UserError
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
 from ..io.measured import MeasuredSource
-from ..io.paths import PathLock, check_distinct, check_writable
+from ..io.paths import PathLock, check_distinct, check_writable, is_regular_target
 from ..io.recorder import Recorder
 from ..model.gear_pair import GearPair
 from ..twin.residual import build_tracker, si_scale
@@ -88,6 +89,28 @@ def refuse_unknown_parameters(names) -> None:
                         "of config/node.yaml (docs/parameters.md)")
 
 
+def refuse_existing_recording(name: str, path: str) -> None:
+    """An earlier recording at ``path`` is not truncated unless ``overwrite:=true`` says so
+    (an empty file or a device such as /dev/null holds nothing to lose)."""
+    p = Path(path)
+    if is_regular_target(p) and p.is_file() and p.stat().st_size > 0:
+        raise UserError(f"parameter {name} = {path!r} is an existing recording ({p.stat().st_size} bytes): allowed "
+                        "a new path, or -p overwrite:=true to replace it")
+
+
+def refuse_shared_topics(p: dict) -> None:
+    """The inputs and the measured signal each on a topic of its own: ``measured_topic:=/rig/speed``
+    would subscribe a second type to the speed's topic (rcl refuses it with a traceback), and
+    ``torque_topic`` equal to ``speed_topic`` would take every speed for a torque."""
+    inputs = ["speed_topic", "torque_topic"] if p["input_type"] == "float64" else ["joint_topic"]
+    named = inputs + (["measured_topic"] if p["measured_topic"] else [])
+    for i, name in enumerate(named):
+        for other in named[:i]:
+            if p[name] == p[other]:
+                raise UserError(f"parameter {name} = {p[name]!r} is also {other}: allowed a topic of its own "
+                                f"({', '.join(named)} each name another)")
+
+
 # Inputs: sensor-data QoS (best effort, volatile: any telemetry publisher matches), but a
 # reader queue of 1 s at 200 Hz instead of its 5 samples: a callback thread held up for more
 # than 25 ms (a busy machine, the first block) would otherwise lose samples nobody resends.
@@ -116,6 +139,7 @@ class TwinNode(Node):
                 self.declare_parameter(name, defaults[name], ParameterDescriptor(name=name, dynamic_typing=True))
             self.p[name] = check_parameter(name, self.get_parameter(name).value)
             self.set_descriptor(name, parameter_descriptor(setting))
+        refuse_shared_topics(self.p)
         settings = TwinSettings.from_parameters(self.p)
         cfg = load_config(self.p["config_file"] or None)
         self.pair = GearPair.from_config(cfg, settings.relief)
@@ -154,6 +178,9 @@ class TwinNode(Node):
                 if self.p[name]:
                     check_writable(self.p[name], f"parameter {name}", bag=name == "mcap_path")
                     self.locks.append(PathLock(self.p[name], f"parameter {name}"))
+                    # after the lock: a live node's file is refused as such, not as an old one
+                    if not self.p["overwrite"]:
+                        refuse_existing_recording(name, self.p[name])
         except UserError:
             self._release_locks()
             raise

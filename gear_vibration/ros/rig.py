@@ -65,7 +65,8 @@ def build_parser() -> Parser:
                    help="seed a tooth of gear 1 with this stiffness factor, e.g. 0:0.6 (40 %% softer)")
     m.add_argument("--fault-from", type=float, default=0.0, help="s: the seeded faults act from this time ...")
     m.add_argument("--fault-until", type=float, default=float("inf"), help="... until this time, s")
-    m.add_argument("--measured-noise", type=float, default=None, help="relative sensor noise (default: truth file)")
+    m.add_argument("--measured-noise", type=number(0.0, 1.0), default=None,
+                   help="relative sensor noise, 0 .. 1 (default: truth file)")
     m.add_argument("--measured-output", default=None, help="twin output measured (default: truth file)")
     m.add_argument("--truth-config", default=None, help="gear pair YAML of the truth (default: truth file's)")
     return p

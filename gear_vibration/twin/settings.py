@@ -28,7 +28,7 @@ NODE_NAME = "gear_vibration"
 class Setting:
     """A twin setting, as the node's ROS parameter and the replay's option of the same name.
 
-    ``kind``: float, int or str; ``unit``: the unit its value is given in (r/min for speeds;
+    ``kind``: float, int, str or bool; ``unit``: the unit its value is given in (r/min for speeds;
     ``""`` for none), :attr:`si` the factor to SI; ``low``, ``high``: the range (None: any);
     ``choices``: the strings allowed (empty: any); ``replay_option``: the replay's command
     line takes it as ``--name-with-dashes``. The default is in ``config/node.yaml``.
@@ -51,7 +51,7 @@ class Setting:
         if self.choices:
             *first, last = self.choices
             return f"{', '.join(first)} or {last}" if first else last
-        return {str: "a string", float: "a number", int: "a whole number"}[self.kind]
+        return {str: "a string", float: "a number", int: "a whole number", bool: "true or false"}[self.kind]
 
     @property
     def si(self) -> float:
@@ -95,6 +95,8 @@ SETTINGS = _table(
     Setting("mcap_path", str, "rosbag2 output for inputs and predictions: a path ending in .mcap is one MCAP "
             "file, any other a new bag folder (metadata.yaml + <name>_0.mcap); empty: none"),
     Setting("rrd_path", str, "Rerun recording file (.rrd); empty: none (rerun_connect may be set as well)"),
+    Setting("overwrite", bool, "true: an existing mcap_path or rrd_path file is replaced; false: refused "
+            "(an earlier recording is never truncated unasked)"),
     Setting("rerun_connect", str, "gRPC URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy"),
     Setting("inject_blowup_after", float, "fault injection for tests: poison the state once after this much "
             "simulated time (0: never)", "s", 0.0, 1.0e6),
@@ -147,11 +149,15 @@ def check_parameter(name: str, value):
     parameters, the replay's settings and the Python API.
 
     An integer is accepted for a real-valued setting (``block_rate:=100``); a real number
-    is accepted for an integer one only when it is whole. Booleans are never numbers.
+    is accepted for an integer one only when it is whole. Booleans are never numbers, and
+    only booleans (``overwrite:=true``) are booleans.
     """
     setting = SETTINGS[name]
     allowed = None
-    if setting.kind is str:
+    if setting.kind is bool:
+        if not isinstance(value, bool):
+            allowed = setting.allowed
+    elif setting.kind is str:
         if not isinstance(value, str):
             allowed = "a string"
         elif setting.choices and value not in setting.choices:
