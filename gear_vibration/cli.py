@@ -248,7 +248,9 @@ def _is_collection(path: Path) -> bool:
     """A glob pattern or a folder of recordings (a rosbag2 bag folder is one recording)."""
     import glob
 
-    return glob.has_magic(str(path)) or (path.is_dir() and not (path / "metadata.yaml").exists())
+    from .io.bag import is_bag_folder
+
+    return glob.has_magic(str(path)) or (path.is_dir() and not is_bag_folder(path))
 
 
 def _refuse_mcap_output(output: Path, what: str) -> None:
@@ -287,13 +289,16 @@ def _replay_at_scale(args, kwargs) -> int:
     print(f"replayed {len(table)} {'segments' if args.segments else 'recordings'}: {table['simulated_s'].sum():.1f} s "
           f"of telemetry, {table['blocks'].sum()} blocks ({rate:.1f} simulated s per wall s of the slowest task) "
           f"-> {summary}")
+    what = "segments" if args.segments else "recordings"
     if table["blocks"].sum() == 0:
-        raise NothingProduced("no recording gave a prediction block; see " + str(summary))
-    empty = table.loc[table["blocks"] == 0, "input"].tolist() if not args.segments else []
-    if empty:  # a fleet with recordings that gave nothing: the others are written, but it did not all work
-        names = ", ".join(Path(p).name for p in empty[:5]) + (", ..." if len(empty) > 5 else "")
-        raise NothingProduced(f"{len(empty)} of {len(table)} recordings gave no prediction block ({names}): their "
-                              f"inputs were all rejected or missing; see the rejected counts in {summary}")
+        raise NothingProduced(f"no {what[:-1]} gave a prediction block; see the rejected counts in {summary}")
+    # a fleet or a segmented replay with parts that gave nothing: the others are written, but it did not all work
+    empty = table.loc[table["blocks"] == 0, "segment" if args.segments else "input"].tolist()
+    if empty:
+        names = ", ".join(f"segment {p}" if args.segments else Path(p).name for p in empty[:5])
+        raise NothingProduced(f"{len(empty)} of {len(table)} {what} gave no prediction block ({names}"
+                              f"{', ...' if len(empty) > 5 else ''}): their inputs were all rejected or missing; "
+                              f"see the rejected counts in {summary}")
     return 0
 
 

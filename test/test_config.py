@@ -122,7 +122,12 @@ def test_a_relief_longer_than_the_path_of_contact_is_refused(config):
     raw["reliefs"]["deep"] = {"length": f"{contact * 1e3 + 0.5} mm", "amount": "0.02 mm"}
     with pytest.raises(ConfigError, match=r"reliefs.deep.length = .* not shorter than the path of contact"):
         GearPair.from_config(parse_config(raw), "deep")
-    raw["reliefs"]["deep"]["length"] = f"{contact * 1e3 - 0.5} mm"  # just inside: accepted
+    # on both gears' tips: the two zones together longer than the path (issue 22, case 9)
+    raw["reliefs"]["deep"]["length"] = f"{contact * 1e3 - 0.5} mm"
+    with pytest.raises(ConfigError, match=r"reliefs.deep.length = .* mm on each gear's tip: the two relief zones .* "
+                                          r"longer than the path of contact \(\d+\.\d{3} mm\)"):
+        GearPair.from_config(parse_config(raw), "deep")
+    raw["reliefs"]["deep"]["length"] = f"{contact * 1e3 / 2 - 0.5} mm"  # just inside: accepted
     GearPair.from_config(parse_config(raw), "deep")
 
 

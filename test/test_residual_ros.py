@@ -87,7 +87,8 @@ def test_same_pair_with_2_percent_noise_stays_under_5_percent_over_a_run_up_and_
     assert max(speeds) - min(speeds) > 500 and max(speeds) > 1500  # the windows span the run-up
     assert max(r.residual for r in valid) < 0.05, [round(r.residual, 4) for r in valid]
     assert all(r.level == 0 for r in residuals)
-    assert diags and all(_level(s) == 0 for s in diags)  # no WARN on /diagnostics
+    # no WARN on /diagnostics (STALE, 3: no measured data once the rig has stopped)
+    assert diags and all(_level(s) in (0, 3) for s in diags)
 
     # the replay of the node's recording gives the same residual messages (same windows)
     out = tmp_path / "replay.mcap"
@@ -147,7 +148,8 @@ def test_a_tooth_40_percent_softer_raises_warn_within_three_windows_and_clears(t
     assert any(r.level == 1 for r in after_on), [(round(r.residual, 3), r.level) for r in after_on]
     assert all(r.residual > warn and r.sideband_residual > r.mesh_residual for r in during)
     assert any(_level(s) == 1 for s in diags)  # /diagnostics says WARN
-    assert late and late[-1].level == 0 and _level(diags[-1]) == 0  # back to the same pair: cleared
+    compared = [s for s in diags if _level(s) != 3]  # STALE: the rig has stopped, no measured data
+    assert late and late[-1].level == 0 and _level(compared[-1]) == 0  # back to the same pair: cleared
 
 
 def test_replay_refuses_a_bag_without_the_measured_topic_with_its_listing(tmp_path, capsys):

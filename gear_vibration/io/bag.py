@@ -672,16 +672,53 @@ class Rosbag2BagReader(BagReader):
         self._reader.close()
 
 
+def bag_folder_mcap(folder) -> Path | None:
+    """The one MCAP file of a rosbag2 bag folder, read as a file of its own (None: not such a folder).
+
+    * A bag whose metadata.yaml names one MCAP file: rosbags maps the metadata's topics to
+      the file's channels by position, so a bag whose channels are in another order (rosbag2's
+      own talker bag) reads as no message at all; the file's own channels do not mislead.
+    * A folder without metadata.yaml holding ``<folder>_0.mcap`` alone: what a killed ``ros2
+      bag record`` (or node) leaves, metadata.yaml being written at close. One recording, not
+      a folder of recordings.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return None
+    meta = folder / "metadata.yaml"
+    if not meta.exists():
+        killed = folder / f"{folder.name}_0.mcap"
+        return killed if sorted(folder.glob("*.mcap")) == [killed] and killed.is_file() else None
+    try:
+        info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+        files = [folder / name for name in info["relative_file_paths"]]
+        storage = info.get("storage_identifier")
+    except Exception:  # not a metadata.yaml rosbags would read either: rosbags says why
+        return None
+    if storage == "mcap" and len(files) == 1 and files[0].suffix == ".mcap" and files[0].is_file():
+        return files[0]
+    return None
+
+
+def is_bag_folder(path) -> bool:
+    """A folder that is one recording: with metadata.yaml, or a killed recorder's (:func:`bag_folder_mcap`)."""
+    path = Path(path)
+    return path.is_dir() and ((path / "metadata.yaml").exists() or bag_folder_mcap(path) is not None)
+
+
 def open_bag(path) -> BagReader:
     """A reader for ``path``: an MCAP file, a rosbag2 bag folder, or a sqlite3 .db3 file.
 
     Raises :class:`BagError` (one line, naming the path) for anything else: a missing path, an
-    empty or non-MCAP file, a folder that is not a bag.
+    empty or non-MCAP file, a folder that is not a bag. A bag folder of one MCAP file is read
+    as that file (:func:`bag_folder_mcap`), any other through ``rosbags``.
     """
     path = Path(path)
     if not path.exists():
         raise BagError(f"{path} does not exist: allowed an MCAP file, a .db3 file or a rosbag2 bag folder")
-    if path.is_dir() or path.suffix == ".db3":
+    if path.is_dir() and (single := bag_folder_mcap(path)) is not None:
+        path = single
+    elif path.is_dir() or path.suffix == ".db3":
         return Rosbag2BagReader(path)
     if not path.is_file():
         raise BagError(f"{path} is not a regular file: allowed an MCAP file, a .db3 file or a rosbag2 bag folder")

@@ -3,7 +3,8 @@
 The configuration (``gear_vibration.config``) checks each field on its own: types, units,
 ranges. Whether the teeth then mesh as the model assumes is geometry, so it is checked here:
 one or two tooth pairs in contact (contact ratio in (1, 2)), no undercut, no interference
-(contact on the involutes only) and every relief shorter than the path of contact.
+(contact on the involutes only) and every relief shorter than the path of contact, the
+relief zones of the two tips together no longer than it.
 Each broken rule is a one-line :class:`~gear_vibration.config.ConfigError`.
 """
 
@@ -26,6 +27,11 @@ def check_design(cfg: StudyConfig) -> StudyConfig:
             raise ConfigError(
                 f"{INVALID}reliefs.{name}.length = {r.length * 1e3:g} mm is not shorter than the path of contact "
                 f"({contact * 1e3:.3f} mm): the relief would take the whole flank out of contact")
+        if 2.0 * r.length > contact:  # the same relief on both gears' tips, from each end of the path
+            raise ConfigError(
+                f"{INVALID}reliefs.{name}.length = {r.length * 1e3:.6g} mm on each gear's tip: the two relief zones "
+                f"({2.0 * r.length * 1e3:.6g} mm) are longer than the path of contact ({contact * 1e3:.3f} mm); "
+                f"allowed at most {contact * 1e3 / 2.0:.3f} mm, half of it (no point of a flank relieved from both tips)")
     return cfg
 
 

@@ -34,7 +34,7 @@ import pandas as pd
 
 from ..cluster import ClusterOptions, dask_client
 from ..errors import OutputError, UserError
-from ..io.bag import BagError, recorded_time_range, recorded_time_range_ns
+from ..io.bag import BagError, is_bag_folder, recorded_time_range, recorded_time_range_ns
 from ..twin.settings import TwinSettings
 
 # Segments must equal the serial replay within this, on every block's mean and peak-to-peak
@@ -57,7 +57,7 @@ def expand_inputs(specs) -> list[Path]:
         if not matches:
             raise BagError(f"input {spec}: matches no file")
         for m in map(Path, matches):
-            if m.is_dir() and not (m / "metadata.yaml").exists():
+            if m.is_dir() and not is_bag_folder(m):
                 inner = sorted(p for p in m.iterdir() if p.suffix == ".mcap" or (p / "metadata.yaml").exists())
                 if not inner:
                     raise BagError(f"input folder {m}: holds no .mcap file and no bag folder (allowed: a rosbag2 "

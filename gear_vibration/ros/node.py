@@ -354,12 +354,10 @@ class TwinNode(Node):
         """The residual alarm's level (its rules and hysteresis live in twin/residual.py)."""
         r, alarm = self.residual.last, self.residual.alarm
         status = DiagnosticStatus(name="gear_vibration: residual", hardware_id=self.frame)
-        status.level = bytes([alarm.level])
-        words = {0: "measured matches the twin", 1: "measured departs from the twin (residual_warn)",
-                 2: "measured departs far from the twin (residual_error)"}
-        status.message = words[alarm.level] if r is not None else "no residual yet"
+        level, status.message = self.residual.status(self.p["measured_topic"])
+        status.level = bytes([level])
         values = {"output": self.residual.output, "windows": str(self.residual.windows),
-                  "raised": str(alarm.raised)}
+                  "raised": str(alarm.raised), "windows_without_measured_data": str(self.residual.silent)}
         if r is not None:
             values.update(valid=str(r.valid), residual=f"{r.residual:.4f}", mesh_residual=f"{r.mesh_residual:.4f}",
                           sideband_residual=f"{r.sideband_residual:.4f}", coherence=f"{r.coherence_mean:.3f}")

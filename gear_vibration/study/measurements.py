@@ -120,6 +120,15 @@ def measurements_from_table(table: pd.DataFrame, source: str, relief: str = "non
         row, j = bad[0]
         raise MeasurementError(f"measurements {source}: {columns[j]} = {float(values[row, j]):g} in row {row + 1}; "
                                "allowed a finite value, or an empty cell (not measured)")
+    # every response column is a magnitude (peak-to-peak, rms, an order's amplitude, a mean
+    # force at a positive torque) or a fraction of the window
+    for j, c in enumerate(columns):
+        high = 1.0 if c.endswith("_fraction") else math.inf
+        bad = np.flatnonzero((values[:, j] < 0) | (values[:, j] > high))
+        if bad.size:
+            allowed = "0 .. 1 (a fraction)" if high == 1.0 else "≥ 0 (a magnitude), or an empty cell (not measured)"
+            raise MeasurementError(f"measurements {source}: {c} = {float(values[bad[0], j]):.6g} in row {bad[0] + 1}; "
+                                   f"allowed {allowed}")
     sigma = np.full_like(values, np.nan)
     for j, c in enumerate(columns):
         if f"{c}_sigma" in table.columns:

@@ -75,7 +75,8 @@ OUTPUTS = {
 MIN_REVOLUTIONS = 2      # coherence needs at least two one-revolution segments
 NYQUIST_MARGIN = 0.4     # orders above this fraction of a sample rate are left out
 MIN_COVERAGE = 0.98      # measured samples must cover this share of the analysed span
-OK, WARN, ERROR = 0, 1, 2  # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
+OK, WARN, ERROR, STALE = 0, 1, 2, 3  # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
+NO_MEASURED_DATA = "no measured data in the window"  # Residual.reason of a silent sensor
 
 
 def si_scale(output: str, unit: str, gain: float = 1.0) -> float:
@@ -202,6 +203,7 @@ class Residual:
     sideband_residual: float = 0.0
     coherence_mean: float = 0.0
     level: int = OK              # after the alarm's hysteresis
+    reason: str = ""             # why the window has no residual (valid False)
 
     @property
     def ratio(self) -> np.ndarray:
@@ -244,16 +246,20 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
     """
     t_k, w_k = _knots(*speed_knots)
     (t_p, x_p, sp_p), (t_m, x_m, sp_m) = predicted, measured
-    invalid = Residual(end=end, output=output, unit=unit, valid=False)
+    def invalid(reason: str) -> Residual:
+        return Residual(end=end, output=output, unit=unit, valid=False, reason=reason)
+
     start = max(end - window, t_k[0] if t_k.size else end)
     sel_p = (t_p >= start) & (t_p <= end)
     sel_m = (t_m >= start) & (t_m <= end)
-    if sel_p.sum() < 2 or sel_m.sum() < 2 or t_k.size < 2:
-        return invalid
+    if sel_m.sum() < 2:
+        return invalid(NO_MEASURED_DATA)
+    if sel_p.sum() < 2 or t_k.size < 2:
+        return invalid("no prediction in the window")
     t_p, x_p, t_m, x_m = t_p[sel_p], x_p[sel_p], t_m[sel_m], x_m[sel_m]
     lo, hi = max(t_p[0], t_m[0]), min(t_p[-1], t_m[-1])
     if hi <= lo:
-        return invalid
+        return invalid("the measured and predicted samples do not overlap")
     angle_p, speed_p = _rotation(t_k, w_k)
     angle_m, speed_m = angle_p, speed_p
     if measured_speed is not None:
@@ -264,14 +270,14 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
     thm_lo, thm_hi = angle_m(np.array([lo, hi]))
     revolutions = int(math.floor(min(th_hi - th_lo, thm_hi - thm_lo) / (2.0 * math.pi) + 1e-9))
     if revolutions < MIN_REVOLUTIONS:
-        return invalid
+        return invalid(f"fewer than {MIN_REVOLUTIONS} revolutions in the window")
     q, side = order_set(z1, mesh_orders, sidebands)
     top_speed = float(np.max(speed_p(np.linspace(lo, hi, 64))))
     f_limit = NYQUIST_MARGIN / max(sp_p, sp_m)
     keep = q * top_speed / (2.0 * math.pi) < f_limit
     q, side = q[keep], side[keep]
     if q.size == 0:
-        return invalid
+        return invalid("no mesh order below the sample rates' limit")
     th_p, th_m = angle_p(t_p), angle_m(t_m)
     spec_p = angle_spectrum(th_p, x_p, speed_p(t_p) * sp_p, th_lo, revolutions, q)
     spec_m = angle_spectrum(th_m, x_m, speed_m(t_m) * sp_m, thm_lo, revolutions, q)
@@ -290,8 +296,10 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
     # clock time at the end of the whole revolutions (the angle inverted on a fine grid)
     t_hi = float(np.interp(th_lo + 2.0 * math.pi * revolutions, theta_grid, grid))
     n_meas = int(np.sum((th_m >= thm_lo) & (th_m < thm_lo + 2.0 * math.pi * revolutions)))
-    if norm <= 0.0 or n_meas * sp_m < MIN_COVERAGE * (t_hi - lo):
-        return invalid  # nothing predicted, or measured samples missing (a lost message)
+    if norm <= 0.0:
+        return invalid("nothing predicted at the orders compared")
+    if n_meas * sp_m < MIN_COVERAGE * (t_hi - lo):
+        return invalid("measured samples missing in the window (a lost message)")
     return Residual(
         end=end, output=output, unit=unit, valid=True, window=t_hi - lo, revolutions=revolutions,
         speed=2.0 * math.pi * revolutions / (t_hi - lo), measured_samples=n_meas,
@@ -397,6 +405,7 @@ class ResidualTracker:
         self._origin = None
         self.last: Residual | None = None
         self.windows = 0
+        self.silent = 0  # windows in a row without measured data
 
     def add(self, plan, block, summary: dict | None) -> Residual | None:
         """One twin block (and the summary after it, if any); the residual when one was due."""
@@ -424,7 +433,21 @@ class ResidualTracker:
         result.level = self.alarm.update(result.residual if result.valid else None)
         self.last = result
         self.windows += 1
+        self.silent = self.silent + 1 if result.reason == NO_MEASURED_DATA else 0
         return result
+
+    def status(self, topic: str) -> tuple[int, str]:
+        """The diagnostic level and message of the last window: the alarm's words for a
+        residual; STALE (not OK: nothing was compared) while no measured data arrives on ``topic``."""
+        r, level = self.last, self.alarm.level
+        if r is None:
+            return level, "no residual yet"
+        if self.silent:
+            return STALE, f"no measured data on {topic} in the last {self.silent} windows: nothing compared"
+        if not r.valid:
+            return level, f"no residual in the last window ({r.reason})"
+        return level, {OK: "measured matches the twin", WARN: "measured departs from the twin (residual_warn)",
+                       ERROR: "measured departs far from the twin (residual_error)"}[level]
 
     def compare(self, end: float, window: float) -> Residual:
         knots = np.asarray(self._knots, dtype=np.float64).reshape(-1, 2)

@@ -12,13 +12,16 @@ from gear_vibration.twin.timeline import MEASURED, SPEED, TORQUE
 
 
 def run_loop(twin, timeline, settings, truth, speed_of, torque: float, duration: float, *, faulty_between=(0.0, 0.0),
-             rate: float = 200.0, latency: float = 1e-3, t0: float = 1000.0):
+             rate: float = 200.0, latency: float = 1e-3, t0: float = 1000.0, measured_until: float = float("inf"),
+             tracker=None):
     """Residuals of every summary window (list of twin.residual.Residual) over ``duration`` s.
 
     ``speed_of(t)``: gear 1 speed (rad/s) at rig time t (s); ``faulty_between``: rig times
-    (s) during which the truth's seeded faults are on.
+    (s) during which the truth's seeded faults are on; ``measured_until``: rig time (s) after
+    which the sensor is silent (speed and torque go on); ``tracker``: the residual tracker
+    (default: built here).
     """
-    tracker = build_tracker(settings, twin)
+    tracker = tracker if tracker is not None else build_tracker(settings, twin)
     events = []  # (receive time, kind, value)
     for k in range(int(duration * rate) + 1):
         t = k / rate
@@ -28,6 +31,8 @@ def run_loop(twin, timeline, settings, truth, speed_of, torque: float, duration:
     n_blocks = int(duration / truth.block_duration)
     for j in range(n_blocks):
         start, end = j * truth.block_duration, (j + 1) * truth.block_duration
+        if start >= measured_until:
+            break
         faulty = faulty_between[0] <= start < faulty_between[1]
         x = truth.block(speed_of(end), torque, faulty)
         # the truth's first sample is one sample period into the block (as the twin's)
