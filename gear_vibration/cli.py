@@ -144,7 +144,7 @@ def cmd_sweep(args) -> int:
     if stop < args.start:
         raise UserError(f"--stop {stop:g} is below --start {args.start:g}: allowed --stop >= --start")
     if (stop - args.start) / step > 100000:
-        raise UserError(f"--step {step:g} from {args.start:g} to {stop:g} makes {(stop - args.start) / step:.0f} "
+        raise UserError(f"--step {step:g} from {args.start:g} to {stop:g} makes {(stop - args.start) / step:.6g} "
                         "points: allowed at most 100000")
     out = args.output or Path(f"results/sweep_{args.kind}.csv")
     from .io.paths import check_distinct

@@ -51,8 +51,10 @@ class ClusterOptions:
             for name in ("tls_ca_file", "tls_cert", "tls_key"):
                 path = getattr(self, name)
                 if path is None or not Path(path).is_file():
-                    raise ClusterError(f"--{name.replace('_', '-')} = {path}: a tls:// scheduler needs the CA file, "
-                                       "the client certificate and its key, each an existing file")
+                    given = "not given" if path is None else f"{path}: no such file"
+                    raise ClusterError(f"--{name.replace('_', '-')} {given}: a tls:// scheduler needs the CA file, "
+                                       "the client certificate and its key (--tls-ca-file, --tls-cert, --tls-key), "
+                                       "each an existing file")
             return Security(tls_ca_file=str(self.tls_ca_file), tls_client_cert=str(self.tls_cert),
                             tls_client_key=str(self.tls_key), require_encryption=True)
         security = Security()  # from Dask's configuration

@@ -273,21 +273,30 @@ class StudyConfig(_Strict):
             ) from None
 
 
+def _field_name(loc) -> str:
+    """A field's dotted name; pydantic's tags of a union's members (``literal['auto']``,
+    ``function-after[functools.partial(<function ...>)]``) are no part of it."""
+    return ".".join(str(p) for p in loc if not (isinstance(p, str) and re.search(r"[\[(<]", p)))
+
+
 def _describe(error: ValidationError) -> str:
-    """One line: every bad field with its value and what is allowed."""
-    parts = []
+    """One line: every bad field with its value and what is allowed (each member of a union
+    that refused it, joined by "or"; numbers to 6 significant digits)."""
+    parts: dict[tuple, list[str]] = {}
     for e in error.errors():
-        field = ".".join(str(p) for p in e["loc"])
+        field = _field_name(e["loc"])
         value = e.get("input")
         msg = e["msg"].removeprefix("Value error, ")
         ctx = e.get("ctx") or {}
-        allowed = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("ge", "gt", "le", "lt"))
+        allowed = ", ".join(f"{k} {v:.6g}" if isinstance(v, float) else f"{k} {v}" for k, v in ctx.items()
+                            if k in ("ge", "gt", "le", "lt"))
+        msg = re.sub(r"(?<![\w.])\d+\.\d{7,}(e[+-]?\d+)?", lambda m: f"{float(m.group()):.6g}", msg)
         if isinstance(value, dict):  # a whole section (a rule across its fields)
-            part = f"{field}: {msg}" if field else msg
+            head = f"{field}: " if field else ""
         else:
-            part = f"{field} = {value!r}: {msg}"
-        parts.append(part + (f" (allowed: {allowed}, SI units)" if allowed else ""))
-    return INVALID + "; ".join(parts)
+            head = f"{field} = {value!r}: "
+        parts.setdefault((head,), []).append(msg + (f" (allowed: {allowed}, SI units)" if allowed else ""))
+    return INVALID + "; ".join(head + " or ".join(dict.fromkeys(msgs)) for (head,), msgs in parts.items())
 
 
 def parse_config(data: dict) -> StudyConfig:

@@ -83,7 +83,7 @@ BAD = [
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured-gain", "inf"], ["--measured-gain", "inf", "finite"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured-output", "speed"],
      ["--measured-output", "speed", "mesh_force"]),
-    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured", "/rig/speed", "--measured-output", "mesh_force",
+    (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured", "/rig/temperature", "--measured-output", "mesh_force",
       "--measured-unit", "um"], ["measured unit 'um' is not a unit of mesh_force", "allowed N, kN"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--relief", "medium"], ["relief", "medium", "none, short, long"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--speed", "/rig/speed:data[0]"],

@@ -142,7 +142,7 @@ def _check_memory(pair: GearPair, speed: float, window_steps: int, stride: int, 
         window = window_steps * dt
         cause = (f"a window is the hunting period, {pair.hunting_mesh_periods} mesh periods = {window:.3g} s "
                  f"of {dt * 1e6:.3g} us steps" if pair.is_eccentric else f"a window is {window:.3g} s of {dt * 1e6:.3g} us steps")
-        raise UserError(f"speed {speed / RPM:g} r/min needs {need / 2**30:.1f} GiB of samples ({cause}); allowed at "
+        raise UserError(f"speed {speed / RPM:g} r/min needs {need / 2**30:.6g} GiB of samples ({cause}); allowed at "
                         f"most {MAX_RECORD_BYTES / 2**30:.0f} GiB: raise the speed (or remove the eccentricity)")
 
 

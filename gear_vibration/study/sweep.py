@@ -21,6 +21,7 @@ import pandas as pd
 
 from ..analysis.measures import RIG_CHANNELS, channel_orders
 from ..cluster import ClusterOptions, dask_client
+from ..errors import UserError
 from ..units import RPM
 
 N_ORDERS = 5
@@ -94,6 +95,22 @@ def torque_points(reliefs, start: float, stop: float, step: float, speed: float)
     return [Point(r, float(speed), float(t)) for r in reliefs for t in torques]
 
 
+@dataclass
+class _Refused:
+    """What a point's task returns for a refusal of its own (a UserError: a speed whose
+    window would not fit in memory), instead of raising it: a raising task makes its worker
+    log "Compute Failed" with the traceback before the command's one line."""
+
+    error: Exception
+
+
+def _run_point_refusing(config: str, point: Point):
+    try:
+        return run_point(config, point)
+    except UserError as exc:
+        return _Refused(exc)
+
+
 class PointRunner:
     """Runs (configuration JSON, point) pairs on Dask through the per-point JSON cache.
 
@@ -138,10 +155,12 @@ class PointRunner:
             bar.update(len(rows))
         if todo:
             client = self._connect()
-            futures = {client.submit(run_point, *tasks[i], pure=False): i for i in todo}
+            futures = {client.submit(_run_point_refusing, *tasks[i], pure=False): i for i in todo}
             for fut in as_completed(futures):
                 i = futures[fut]
                 rows[i] = row = fut.result()
+                if isinstance(row, _Refused):  # raised here, in one line, not as a worker's "Compute Failed"
+                    raise row.error
                 if self.cache:
                     # write then rename: a killed run leaves whole files only
                     f = self.cache / f"{_key(*tasks[i])}.json"
