@@ -41,6 +41,9 @@ def inputs(tmp_path_factory):
     (d / "GOOD.mcap").write_bytes(b"an earlier replay's output, 3.1 MB in the issue")
     (d / "plain.txt").write_text("a file, not a folder\n")
     (d / "head.mcap").write_bytes((d / "rig.mcap").read_bytes()[:120])  # killed before its first message
+    config = DEFAULT_CONFIG.read_text()
+    (d / "relief20.yaml").write_text(config.replace("long:  {length: 6 mm,", "long:  {length: 20 mm,"))
+    (d / "fast.yaml").write_text(config.replace("time_step: auto", "time_step: fast"))
     return d
 
 
@@ -84,6 +87,27 @@ CASES = [
     # 8. a figure to a full device is an output that could not be written, not "figure: /dev/full"
     ("8", ["stiffness", "--samples", "200", "--plot", "/dev/full"], 1,
      ["cannot write --plot /dev/full: No space left on device"]),
+    # 7. the Rerun file on a full device: one line (was "Failed to encode LogMsg" and a traceback)
+    ("7", ["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--rrd", "/dev/full", "-q"], 1,
+     ["cannot write --rrd /dev/full: No space left on device"]),
+    # 7. the rig's refusal up front, not in rig.log and then "zero-size array"
+    ("7", ["demo", "--measured", "--measured-noise", "5", "--out", "{t}/demo"], 2,
+     ["--measured-noise", "5", ">= 0 and <= 1"]),
+    # 9. a source given twice: the speed taken for the torque
+    ("9", ["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--torque", "/rig/speed", "-q"], 2,
+     ["--torque /rig/speed:data", "the same topic and field as --speed"]),
+    # 9. the same relief on both tips: two 20 mm zones on a path of contact of some 30 mm
+    ("9", ["simulate", "--speed", "3000", "--torque", "1000", "--config", "{d}/relief20.yaml"], 2,
+     ["reliefs.long.length = 20 mm on each gear's tip", "longer than the path of contact (", " mm)"]),
+    # 11. numbers in a refusal to 6 significant digits (was 5000 / 1e-300 in 300 digits)
+    ("11", ["sweep", "speed", "--start", "0", "--stop", "5000", "--step", "1e-300", "-o", "{t}/s.csv",
+            "--cache", "{t}/cache"], 2, ["--step 1e-300", "makes 5e+303 points", "at most 100000"]),
+    # 11. a union's refusal without pydantic's validator reprs
+    ("11", ["simulate", "--speed", "3000", "--torque", "1000", "--config", "{d}/fast.yaml"], 2,
+     ["solver.time_step = 'fast': Input should be 'auto' or cannot read 'fast' as a quantity"]),
+    # 11. a missing certificate is "not given", not "--tls-ca-file = None"
+    ("11", ["sweep", "speed", "--scheduler", "tls://127.0.0.1:9", "--tls-cert", "{d}/cfg.yaml", "-o", "{t}/s.csv",
+            "--cache", "{t}/cache"], 2, ["--tls-ca-file not given", "a tls:// scheduler needs the CA file"]),
 ]
 
 
@@ -94,6 +118,8 @@ def _check_case(argv, code, words, d, t, capsys):
     assert got == code, err
     said = [line for line in err.strip().splitlines() if not PROGRESS.match(line)]
     assert len(said) == 1 and "Traceback" not in err, err
+    # case 11: no 300-digit number, no validator repr, no "= None" for an option not given
+    assert not re.search(r"\d{13,}", err) and "<function" not in err and "= None" not in err, err
     for w in words:
         assert w in err, (w, err)
     assert _fingerprint(d) == before  # inputs and the old output as they were, nothing left beside them
@@ -299,6 +325,7 @@ def test_a_scheduler_address_that_is_no_scheduler_is_refused_within_its_timeout(
 # 9. nonsense accepted: ranges and option combinations that mean nothing, refused in one line
 TABLES = {
     "inf.csv": "speed_rpm,torque_nm,p2p_force_n\n1000,2500,3e4\n2000,2500,inf\n",
+    "negative.csv": "speed_rpm,torque_nm,p2p_force_n\n1000,2500,3e4\n2000,2500,-5\n",
     "fast.csv": "speed_rpm,torque_nm,p2p_force_n\n1000,2500,3e4\n1e9,2500,4e4\n",
 }
 NONSENSE = [
@@ -308,6 +335,7 @@ NONSENSE = [
                                                                      "empty cell (not measured)"]),
     (["calibrate", "{t}/fast.csv", "--fit", FIT, "-o", "{t}/c.yaml"],
      ["speed_rpm = 1e+09 in row 2", "0 .. 30000 r/min"]),
+    (["calibrate", "{t}/negative.csv", "--fit", FIT, "-o", "{t}/c.yaml"], ["p2p_force_n = -5 in row 2", "≥ 0"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured-gain", "2"],
      ["--measured-gain 2", "allowed only with --measured"]),
     (["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--measured-sample-period", "0.001"],
@@ -387,3 +415,98 @@ def test_a_node_that_refuses_to_start_has_opened_nothing(tmp_path):
     assert "measured_type" in run.stderr and "Traceback" not in run.stderr, run.stderr[-2000:]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old.mcap"]  # no .lock, no .rrd
     assert old.read_bytes() == b"an earlier recording"
+
+
+# 10. bag folders: a killed recorder's (no metadata.yaml) is one recording; rosbag2's own reads whole
+
+
+def test_a_killed_recorders_bag_folder_is_one_recording(inputs, tmp_path, capsys):
+    """What a SIGKILLed ``ros2 bag record`` leaves: NAME/NAME_0.mcap and no metadata.yaml
+    (written at close). Read as that recording, not refused as a folder of several."""
+    from gear_vibration.io.bag import open_bag
+
+    folder = tmp_path / "rosbag2_killed"
+    folder.mkdir()
+    (folder / "rosbag2_killed_0.mcap").write_bytes((inputs / "rig.mcap").read_bytes())
+    reader = open_bag(folder)
+    assert sum(1 for _ in reader.messages(["/rig/speed", "/rig/torque"])) == 2 * 400
+    assert main(["replay", str(folder), "-o", str(tmp_path / "out.mcap"), "-q"]) == 0, capsys.readouterr().err
+    assert "predictions: 80 blocks" in capsys.readouterr().out
+
+
+def test_rosbag2s_own_bag_folder_reads_the_messages_of_its_mcap(tmp_path):
+    """rosbag2's talker bag (test/fixtures/rosbag2): its metadata.yaml lists the topics in
+    another order than the file's channels; read through rosbags the folder gave 0 messages
+    where the .mcap alone gives 10."""
+    from conftest import ROOT
+    from gear_vibration.io.bag import open_bag
+
+    fixtures = ROOT / "test" / "fixtures" / "rosbag2"
+    folder = tmp_path / "talker"
+    folder.mkdir()
+    (folder / "talker.mcap").write_bytes((fixtures / "talker.mcap").read_bytes())
+    (folder / "metadata.yaml").write_bytes((fixtures / "talker.metadata.yaml").read_bytes())
+
+    def strings(path):
+        return [msg.data for _, _, msg, _ in open_bag(path).messages(["/topic"])]
+
+    alone = strings(folder / "talker.mcap")
+    assert len(alone) == 10 and strings(folder) == alone
+
+
+# 9. a residual with no measured data is not "measured matches the twin"
+
+
+def test_windows_without_measured_data_are_stale_not_a_match():
+    """The sensor goes silent after 1.5 s while speed and torque go on: each window after
+    it says why it has no residual, and the status is STALE, "no measured data", where it
+    stayed "OK, measured matches the twin"."""
+    from support.residual_loop import run_loop
+
+    from gear_vibration.model.gear_pair import GearPair
+    from gear_vibration.twin.residual import NO_MEASURED_DATA, OK, STALE, build_tracker
+    from gear_vibration.twin.settings import TwinSettings
+    from gear_vibration.twin.truth import TruthSensor, TruthSpec
+    from gear_vibration.twin.twin import build_twin
+    from gear_vibration.units import RPM
+
+    settings = TwinSettings.defaults()
+    twin, timeline = build_twin(GearPair.from_config(None, settings.relief), settings)
+    spec = TruthSpec.load(None, noise=0.02)
+    truth = TruthSensor(spec, *spec.pairs(settings.relief), twin.block_duration)
+    tracker = build_tracker(settings, twin)
+    t0, silent_from = 1000.0, 1.5
+    results = run_loop(twin, timeline, settings, truth, lambda t: 1200 * RPM, 2500.0, 4.0, t0=t0,
+                       measured_until=silent_from, tracker=tracker)
+    assert any(r.valid for r in results)  # compared while the data came
+    silent = [r for r in results if r.end - settings.summary_window > t0 + silent_from + 0.05]
+    assert len(silent) >= 2 and all(not r.valid and r.reason == NO_MEASURED_DATA for r in silent)
+    level, message = tracker.status("/rig/measured")
+    assert level == STALE and tracker.alarm.level == OK, (level, message)
+    assert message == f"no measured data on /rig/measured in the last {tracker.silent} windows: nothing compared"
+    assert tracker.silent >= len(silent)  # and the window across the silence's start, if it had too few samples
+
+
+# 9. a segmented replay's reads of a bag with a flipped byte: no ZstdError, a warning
+
+
+def test_the_ranges_a_segmented_replay_reads_skip_a_damaged_chunk(multi_chunk_bag, tmp_path):
+    """A segmented replay reads the recording in time ranges (one per segment). A flipped
+    byte at any of 40 places, each range read: no exception (a ZstdError or CRC error
+    escaped the range reads), and the damage is said whenever messages were lost."""
+    from gear_vibration.io.bag import open_bag, recorded_time_range_ns
+
+    data = multi_chunk_bag.read_bytes()
+    start, end = recorded_time_range_ns(multi_chunk_bag)
+    edges = [start + (end + 1 - start) * k // 2 for k in range(3)]
+    topics = ["/rig/speed", "/rig/torque"]
+    whole = [sum(1 for _ in open_bag(multi_chunk_bag).messages(topics, a, b)) for a, b in zip(edges, edges[1:])]
+    damaged_path = tmp_path / "damaged.mcap"
+    for k in range(40):
+        damaged = bytearray(data)
+        damaged[k * len(data) // 40] ^= 0xFF
+        damaged_path.write_bytes(bytes(damaged))
+        for (a, b), n in zip(zip(edges, edges[1:]), whole):
+            reader = open_bag(damaged_path)
+            got = sum(1 for _ in reader.messages(topics, a, b))
+            assert got <= n and (got == n or reader.warning()), (k, got, n)
