@@ -510,3 +510,172 @@ def test_the_ranges_a_segmented_replay_reads_skip_a_damaged_chunk(multi_chunk_ba
             reader = open_bag(damaged_path)
             got = sum(1 for _ in reader.messages(topics, a, b))
             assert got <= n and (got == n or reader.warning()), (k, got, n)
+
+
+# Slow: real processes. Each starts several at once (independent of each other), then reads each.
+
+
+def _run_all(argvs, env=None, timeout=300):
+    """``gear-vibration ARGV`` for each of ``argvs``, side by side; their CompletedProcess-like
+    (returncode, stderr) in order."""
+    import sys
+
+    from conftest import ROOT
+
+    procs = [subprocess.Popen([sys.executable, "-m", "gear_vibration", *argv], cwd=ROOT, env=env, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for argv in argvs]
+    return [(p.returncode, err) for p in procs for _, err in [p.communicate(timeout=timeout)]]
+
+
+@pytest.mark.slow
+def test_a_node_refuses_an_existing_recording_unless_told_to_overwrite_it(tmp_path):
+    """Case 2: ``mcap_path:=EXISTING`` truncated 1600 messages to 34 without a word. Now an
+    existing recording is refused before any file is opened, unless ``overwrite:=true``;
+    and (case 7) the measured signal on an input's topic is refused, not an RCLError."""
+    from rosgraph import graph_env, new_domain, start, stop, wait_for_log
+
+    old_mcap, old_rrd = tmp_path / "old.mcap", tmp_path / "old.rrd"
+    old_mcap.write_bytes(b"an earlier recording")
+    old_rrd.write_bytes(b"an earlier Rerun recording")
+    before = _fingerprint(tmp_path)
+    refusals = [
+        (["-p", f"mcap_path:={old_mcap}"],
+         f"parameter mcap_path = '{old_mcap}' is an existing recording (20 bytes): allowed a new path, or -p "
+         "overwrite:=true to replace it"),
+        (["-p", f"mcap_path:={tmp_path / 'new.mcap'}", "-p", f"rrd_path:={old_rrd}"],
+         f"parameter rrd_path = '{old_rrd}' is an existing recording"),
+        (["-p", "measured_topic:=/rig/speed"], "parameter measured_topic = '/rig/speed' is also speed_topic"),
+        (["-p", "torque_topic:=/rig/speed"], "parameter torque_topic = '/rig/speed' is also speed_topic"),
+        (["-p", "overwrite:=1"], "parameter overwrite = 1: allowed true or false"),
+    ]
+    env = graph_env(new_domain())
+    for (args, words), (code, err) in zip(refusals, _run_all([["node", "--ros-args", *a] for a, _ in refusals], env)):
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert code == 2 and len(lines) == 1 and words in lines[0], (args, err[-2000:])
+        assert "Traceback" not in err and "RCLError" not in err
+    assert _fingerprint(tmp_path) == before  # nothing truncated, no new.mcap, no .lock left
+    # told to: the old file is replaced by the node's recording
+    domain = new_domain()
+    node = start(["node", "--ros-args", "-p", f"mcap_path:={old_mcap}", "-p", "overwrite:=true"], domain,
+                 tmp_path / "node.log")
+    try:
+        assert wait_for_log(tmp_path / "node.log", "twin of", 120, node), (tmp_path / "node.log").read_text()
+    finally:
+        assert stop(node) == 0, (tmp_path / "node.log").read_text()[-2000:]
+    from mcap.reader import make_reader
+
+    with open(old_mcap, "rb") as f:
+        assert "/diagnostics" in {c.topic for c in make_reader(f).get_summary().channels.values()}
+
+
+@pytest.mark.slow
+def test_sigterm_to_demo_stops_its_node_and_rig(tmp_path):
+    """Case 5: SIGTERM to ``demo`` left its node and rig recording (80 s later). Now it stops
+    both as on Ctrl-C: when it has exited, neither child runs, the node's files are whole and
+    nothing temporary is left."""
+    import signal
+    import sys
+    import time
+
+    import psutil
+    from mcap.reader import make_reader
+
+    from conftest import ROOT
+
+    out = tmp_path / "demo"
+    demo = subprocess.Popen([sys.executable, "-m", "gear_vibration", "demo", "--ramp", "30", "--hold", "1", "--out",
+                             str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    parent = psutil.Process(demo.pid)
+    deadline = time.time() + 180  # a hang guard: the node compiles or loads its kernel first
+    children = []
+    while time.time() < deadline and demo.poll() is None:
+        children = parent.children()
+        if len(children) == 2 and (out / "rig.log").exists():  # the node is up, the rig started
+            break
+        time.sleep(0.2)
+    assert len(children) == 2, demo.communicate(timeout=30)
+    time.sleep(1.0)  # the rig publishing, the node recording
+    demo.send_signal(signal.SIGTERM)
+    _, err = demo.communicate(timeout=120)
+    assert demo.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err, err
+    running = [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
+    assert not running, (running, err)
+    assert not [p.name for p in out.iterdir() if "partial" in p.name or p.name.endswith(".lock")], list(out.iterdir())
+    with open(out / "twin.mcap", "rb") as f:
+        assert make_reader(f).get_summary() is not None  # finalized: summary and footer
+
+
+@pytest.mark.slow
+def test_a_node_whose_rerun_disk_fills_goes_on_and_closes_without_a_traceback(tmp_path):
+    """Case 7: Rust errors, then a traceback at close. Now the .rrd goes through a pipe this
+    process writes: the full disk is one error line in the log, the twin goes on, the close
+    is clean (exit 0)."""
+    from rosgraph import new_domain, start, stop, wait_for_log
+
+    domain = new_domain()
+    with _mounted(tmp_path / "m", "size=64k") as m:
+        node = start(["node", "--ros-args", "-p", f"rrd_path:={m / 'twin.rrd'}"], domain, tmp_path / "node.log")
+        rig = None
+        try:
+            assert wait_for_log(tmp_path / "node.log", "twin of", 120, node), (tmp_path / "node.log").read_text()
+            rig = start(["rig", "--profile", "constant", "--speed", "3000", "--duration", "8"], domain,
+                        tmp_path / "rig.log")
+            assert wait_for_log(tmp_path / "node.log", "No space left on device", 60, node)
+            assert rig.wait(timeout=60) == 0
+        finally:
+            if rig is not None:
+                stop(rig)
+            code = stop(node, timeout=60)
+    log = (tmp_path / "node.log").read_text()
+    assert code == 0, log[-3000:]
+    assert "Traceback" not in log and "re_sdk" not in log and "RuntimeError" not in log, log[-3000:]
+    assert f"recording stopped: No space left on device (errno 28) writing {m / 'twin.rrd'}" in log, log[-3000:]
+    assert "closed: published prediction=" in log
+
+
+@pytest.mark.slow
+def test_cluster_commands_say_their_refusal_and_warnings_in_their_own_lines(multi_chunk_bag, tmp_path):
+    """Case 11: a sweep point's refusal came after Dask's "Compute Failed ... Traceback"
+    block; case 7: ``--segments 2`` of a bag with a flipped byte raised a ZstdError where the
+    serial replay warns; case 9: a segmented replay whose segments gave nothing exited 0."""
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64, String
+
+    from gear_vibration.io.bag import QOS_BEST_EFFORT, Rosbag2McapWriter
+
+    damaged = bytearray(multi_chunk_bag.read_bytes())
+    damaged[len(damaged) // 2] ^= 0xFF
+    (tmp_path / "damaged.mcap").write_bytes(bytes(damaged))
+    # inputs for the first 2 s of a 9 s recording: the second of two segments has none
+    early = Rosbag2McapWriter(tmp_path / "early.mcap")
+    for topic, kind in (("/rig/speed", "std_msgs/msg/Float64"), ("/rig/torque", "std_msgs/msg/Float64"),
+                        ("/chatter", "std_msgs/msg/String")):
+        early.add_topic(topic, kind, QOS_BEST_EFFORT)
+    t0 = 1_700_000_000 * 10**9
+    for k in range(400):
+        early.write("/rig/speed", serialize_message(Float64(data=1500.0)), t0 + k * 5_000_000)
+        early.write("/rig/torque", serialize_message(Float64(data=800.0)), t0 + k * 5_000_000 + 1000)
+    for k in range(10):
+        early.write("/chatter", serialize_message(String(data="still recording")), t0 + (2 + 0.8 * k) * 10**9)
+    early.close()
+    runs = _run_all([
+        ["sweep", "speed", "--reliefs", "none", "--start", "0", "--stop", "0.0001", "--step", "0.0001", "--torque",
+         "1000", "--workers", "1", "--cache", str(tmp_path / "cache"), "-o", str(tmp_path / "slow.csv")],
+        ["replay", str(tmp_path / "damaged.mcap"), "-o", str(tmp_path / "segments"), "--segments", "2", "--workers",
+         "1", "-q"],
+        ["replay", str(tmp_path / "early.mcap"), "-o", str(tmp_path / "early"), "--segments", "2", "--workers", "1",
+         "--max-hold", "1", "-q"],
+    ])
+    lines = [[line for line in err.splitlines() if line.strip() and not PROGRESS.match(line.split("\r")[-1])]
+             for _, err in runs]
+    (sweep_code, _), (damaged_code, _), (early_code, _) = runs
+    assert sweep_code == 2 and len(lines[0]) == 1 and "speed 0.0001 r/min needs" in lines[0][0], runs[0][1][-3000:]
+    assert not (tmp_path / "slow.csv").exists()
+    assert damaged_code == 0 and len(lines[1]) == 1 and lines[1][0].startswith("warning: ") \
+        and "is damaged" in lines[1][0], runs[1][1][-3000:]
+    assert early_code == 3 and lines[2] == [
+        "gear-vibration replay: error: 1 of 2 segments gave no prediction block (segment 1): their inputs were all "
+        f"rejected or missing; see the rejected counts in {tmp_path / 'early' / 'segments.csv'}"], runs[2][1][-3000:]
+    for _, err in runs:
+        assert "Traceback" not in err and "Compute Failed" not in err and "ZstdError" not in err, err[-3000:]
