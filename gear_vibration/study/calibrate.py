@@ -1074,6 +1074,9 @@ def cmd_calibrate(args) -> int:
     config_path = args.config or DEFAULT_CONFIG
     cfg = load_config(config_path)
     raw = yaml.safe_load(Path(config_path).read_text())
+    speed, torque = (f"{t}:{f or 'data'}" for t, _, f in (args.speed.partition(":"), args.torque.partition(":")))
+    if speed == torque and (args.bag or args.static_bag or args.runup_bag):
+        raise CalibrationError(f"--torque {torque}: the same topic and field as --speed; allowed a signal of its own")
     if args.static_bag or args.runup_bag:  # from a slow roll and a run-up: study/identify.py
         from .identify import run_identification
 
