@@ -107,8 +107,11 @@ def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     # Everything the node or the rig would refuse is refused here, before two processes are started.
-    load_config().relief(args.relief)
+    load_config(args.config).relief(args.relief)  # the twin's and the truth's configuration
     _refuse_measured_options_without_measured(args)
+    if args.ramp + args.hold <= 0.0:  # the rig would refuse a run of no duration, after the node started
+        raise UserError(f"--ramp {args.ramp:g} --hold {args.hold:g}: the rig runs --ramp + --hold s; allowed a total "
+                        "> 0 s")
     # results/ of the working directory (the checkout for README's command; never the package)
     out = (args.out or Path("results") / f"demo-{datetime.now():%Y%m%d-%H%M%S}").resolve()
     check_writable(out, "--out", folder=True)  # a file, a read-only folder: one line, before any process

@@ -93,6 +93,8 @@ CASES = [
     # 7. the rig's refusal up front, not in rig.log and then "zero-size array"
     ("7", ["demo", "--measured", "--measured-noise", "5", "--out", "{t}/demo"], 2,
      ["--measured-noise", "5", ">= 0 and <= 1"]),
+    ("7", ["demo", "--ramp", "0", "--hold", "0", "--out", "{t}/demo"], 2, ["--ramp 0 --hold 0", "allowed a total > 0 s"]),
+    ("9", ["demo", "--fault-tooth", "0:0.6", "--out", "{t}/demo"], 2, ["--fault-tooth 0:0.6", "allowed only with --measured"]),
     # 9. a source given twice: the speed taken for the torque
     ("9", ["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--torque", "/rig/speed", "-q"], 2,
      ["--torque /rig/speed:data", "the same topic and field as --speed"]),

@@ -166,7 +166,8 @@ class _PipedFile:
     def __init__(self, path: Path):
         self.path = path
         self.error: OSError | None = None
-        self.file = open(path, "wb")  # its own errors (permissions, a folder) raise here
+        # unbuffered: what came through the pipe is in the file at once (a killed process loses none of it)
+        self.file = open(path, "wb", buffering=0)  # its own errors (permissions, a folder) raise here
         read_end, self.write_end = os.pipe()
         self._thread = threading.Thread(target=self._copy, args=(read_end,), name="rerun_file", daemon=True)
         self._thread.start()
