@@ -235,9 +235,10 @@ def test_log_residual_weighs_over_and_under_prediction_alike():
     # a prediction of zero (or a failed one) for a positive quantity scores the failure residual
     failed = cal.cell_residuals(np.array([[0.0], [np.nan], [4e4]]), measured, log, "log")
     assert list(failed[:, 0]) == [cal.FAILED_RESIDUAL, cal.FAILED_RESIDUAL, 0.0]
-    with pytest.raises(cal.CalibrationError, match=r"p2p_force_n = -1.0 in row 2; the log residual needs measured "
+    # (a negative one is refused with the table: issue 22, case 9)
+    with pytest.raises(cal.CalibrationError, match=r"p2p_force_n = 0.0 in row 2; the log residual needs measured "
                                                    r"values > 0"):
-        cal.residual_scales(_table([1e4, -1.0, 4e4], sigma=[1.0, 1.0, 1.0]), "log")
+        cal.residual_scales(_table([1e4, 0.0, 4e4], sigma=[1.0, 1.0, 1.0]), "log")
 
 
 def _two_parameters(config):
