@@ -93,8 +93,10 @@ CASES = [
     # 7. the rig's refusal up front, not in rig.log and then "zero-size array"
     ("7", ["demo", "--measured", "--measured-noise", "5", "--out", "{t}/demo"], 2,
      ["--measured-noise", "5", ">= 0 and <= 1"]),
-    ("7", ["demo", "--ramp", "0", "--hold", "0", "--out", "{t}/demo"], 2, ["--ramp 0 --hold 0", "allowed a total > 0 s"]),
-    ("9", ["demo", "--fault-tooth", "0:0.6", "--out", "{t}/demo"], 2, ["--fault-tooth 0:0.6", "allowed only with --measured"]),
+    ("7", ["demo", "--ramp", "0", "--hold", "0", "--out", "{t}/demo"], 2,
+     ["--ramp 0 --hold 0", "allowed a total > 0 s"]),
+    ("9", ["demo", "--fault-tooth", "0:0.6", "--out", "{t}/demo"], 2,
+     ["--fault-tooth 0:0.6", "allowed only with --measured"]),
     # 9. a source given twice: the speed taken for the torque
     ("9", ["replay", "{d}/rig.mcap", "-o", "{t}/o.mcap", "--torque", "/rig/speed", "-q"], 2,
      ["--torque /rig/speed:data", "the same topic and field as --speed"]),
@@ -661,14 +663,24 @@ def test_cluster_commands_say_their_refusal_and_warnings_in_their_own_lines(mult
     for k in range(10):
         early.write("/chatter", serialize_message(String(data="still recording")), t0 + (2 + 0.8 * k) * 10**9)
     early.close()
-    runs = _run_all([
-        ["sweep", "speed", "--reliefs", "none", "--start", "0", "--stop", "0.0001", "--step", "0.0001", "--torque",
-         "1000", "--workers", "1", "--cache", str(tmp_path / "cache"), "-o", str(tmp_path / "slow.csv")],
-        ["replay", str(tmp_path / "damaged.mcap"), "-o", str(tmp_path / "segments"), "--segments", "2", "--workers",
-         "1", "-q"],
-        ["replay", str(tmp_path / "early.mcap"), "-o", str(tmp_path / "early"), "--segments", "2", "--workers", "1",
-         "--max-hold", "1", "-q"],
-    ])
+    # Dask's default dashboard port taken (another cluster's): no "Port 8787 is already in use"
+    import socket
+
+    taken = socket.socket()
+    try:
+        taken.bind(("127.0.0.1", 8787))
+        taken.listen()
+    except OSError:  # already taken by someone else: as good for this test
+        pass
+    with contextlib.closing(taken):
+        runs = _run_all([
+            ["sweep", "speed", "--reliefs", "none", "--start", "0", "--stop", "0.0001", "--step", "0.0001", "--torque",
+             "1000", "--workers", "1", "--cache", str(tmp_path / "cache"), "-o", str(tmp_path / "slow.csv")],
+            ["replay", str(tmp_path / "damaged.mcap"), "-o", str(tmp_path / "segments"), "--segments", "2", "--workers",
+             "1", "-q"],
+            ["replay", str(tmp_path / "early.mcap"), "-o", str(tmp_path / "early"), "--segments", "2", "--workers", "1",
+             "--max-hold", "1", "-q"],
+        ])
     lines = [[line for line in err.splitlines() if line.strip() and not PROGRESS.match(line.split("\r")[-1])]
              for _, err in runs]
     (sweep_code, _), (damaged_code, _), (early_code, _) = runs
@@ -681,3 +693,4 @@ def test_cluster_commands_say_their_refusal_and_warnings_in_their_own_lines(mult
         f"rejected or missing; see the rejected counts in {tmp_path / 'early' / 'segments.csv'}"], runs[2][1][-3000:]
     for _, err in runs:
         assert "Traceback" not in err and "Compute Failed" not in err and "ZstdError" not in err, err[-3000:]
+        assert "8787" not in err, err[-3000:]

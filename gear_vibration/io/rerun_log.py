@@ -30,6 +30,9 @@ then hangs the recording stream for good; here a failed write is an OSError like
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import math
 import os
 import queue
@@ -161,7 +164,14 @@ class _Buffer:
 class _PipedFile:
     """The file at ``path``, fed from a pipe whose write end the SDK's FileSink opens (as
     ``/dev/fd/N``): a thread copies what arrives. The first failed write (disk full) is kept
-    in :attr:`error`; what arrives after it is read and dropped, so the SDK never blocks."""
+    in :attr:`error`; what arrives after it is read and dropped, so the SDK never blocks.
+
+    The copy must keep up with the SDK's writer, which runs without the GIL: the pipe holds
+    a megabyte, and each turn of the thread moves as much of it as is there with
+    ``os.splice`` (in the kernel, one system call with the GIL released); a target splice
+    does not take (a device) gets read and write."""
+
+    PIPE_BYTES = 1 << 20
 
     def __init__(self, path: Path):
         self.path = path
@@ -169,6 +179,8 @@ class _PipedFile:
         # unbuffered: what came through the pipe is in the file at once (a killed process loses none of it)
         self.file = open(path, "wb", buffering=0)  # its own errors (permissions, a folder) raise here
         read_end, self.write_end = os.pipe()
+        with contextlib.suppress(OSError, AttributeError):  # above the system's pipe-max-size: 64 KiB it is
+            fcntl.fcntl(read_end, fcntl.F_SETPIPE_SZ, self.PIPE_BYTES)
         self._thread = threading.Thread(target=self._copy, args=(read_end,), name="rerun_file", daemon=True)
         self._thread.start()
 
@@ -184,17 +196,33 @@ class _PipedFile:
             self.write_end = None
 
     def _copy(self, read_end: int) -> None:
-        with open(read_end, "rb", buffering=0) as src:
-            while data := src.read(1 << 16):
+        splice = getattr(os, "splice", None)
+        try:
+            while True:
+                if self.error is None and splice is not None:
+                    try:
+                        if splice(read_end, self.file.fileno(), self.PIPE_BYTES) == 0:
+                            break  # the SDK closed the pipe
+                        continue
+                    except OSError as exc:
+                        if exc.errno not in (errno.EINVAL, errno.ENOSYS):
+                            self.error = exc
+                            continue
+                        splice = None  # a target splice does not write to: read and write
+                data = os.read(read_end, self.PIPE_BYTES)
+                if not data:
+                    break
                 if self.error is None:
                     try:
                         self.file.write(data)
                     except OSError as exc:
                         self.error = exc
-        try:
-            self.file.close()
-        except OSError as exc:
-            self.error = self.error or exc
+        finally:
+            os.close(read_end)
+            try:
+                self.file.close()
+            except OSError as exc:
+                self.error = self.error or exc
 
     def close(self, timeout: float = 30.0) -> None:
         """Wait for the copy to end (the SDK has closed the pipe); raise the write error, if any."""

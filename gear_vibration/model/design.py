@@ -31,7 +31,8 @@ def check_design(cfg: StudyConfig) -> StudyConfig:
             raise ConfigError(
                 f"{INVALID}reliefs.{name}.length = {r.length * 1e3:.6g} mm on each gear's tip: the two relief zones "
                 f"({2.0 * r.length * 1e3:.6g} mm) are longer than the path of contact ({contact * 1e3:.3f} mm); "
-                f"allowed at most {contact * 1e3 / 2.0:.3f} mm, half of it (no point of a flank relieved from both tips)")
+                f"allowed at most {contact * 1e3 / 2.0:.3f} mm, half of it (no point of a flank relieved from "
+                "both tips)")
     return cfg
 
 
