@@ -144,7 +144,7 @@ def cmd_sweep(args) -> int:
     if stop < args.start:
         raise UserError(f"--stop {stop:g} is below --start {args.start:g}: allowed --stop >= --start")
     if (stop - args.start) / step > 100000:
-        raise UserError(f"--step {step:g} from {args.start:g} to {stop:g} makes {(stop - args.start) / step:.0f} "
+        raise UserError(f"--step {step:g} from {args.start:g} to {stop:g} makes {(stop - args.start) / step:.6g} "
                         "points: allowed at most 100000")
     out = args.output or Path(f"results/sweep_{args.kind}.csv")
     from .io.paths import check_distinct
@@ -202,9 +202,11 @@ def cmd_replay(args) -> int:
         raise UserError(f"--warmup {args.warmup:g}: the kernel's start before a time segment; allowed only with "
                         "--segments (a whole replay starts where the recording starts)")
     _measured_options(args)
-    kwargs = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque), speed_unit=args.speed_unit,
-                  torque_unit=args.torque_unit, config_path=args.config, relief=args.relief,
-                  measured=Source.parse(args.measured) if args.measured else None)
+    sources = dict(speed=Source.parse(args.speed), torque=Source.parse(args.torque),
+                   measured=Source.parse(args.measured) if args.measured else None)
+    _refuse_shared_sources(sources)
+    kwargs = dict(**sources, speed_unit=args.speed_unit, torque_unit=args.torque_unit, config_path=args.config,
+                  relief=args.relief)
     kwargs.update({name: SETTINGS[name].to_si(getattr(args, name)) for name in REPLAY_SETTINGS})  # max_speed: rad/s
     if args.segments or len(args.input) > 1 or any(_is_collection(p) for p in args.input):
         return _replay_at_scale(args, kwargs)
@@ -213,6 +215,17 @@ def cmd_replay(args) -> int:
     if report.blocks == 0:
         raise NothingProduced(report.why_nothing())
     return 0
+
+
+def _refuse_shared_sources(sources: dict) -> None:
+    """Speed, torque and the measured signal each from a field of its own: ``--torque
+    /rig/speed`` would take the speed for the torque (the node refuses the same topics)."""
+    named = [(name, src) for name, src in sources.items() if src is not None]
+    for i, (name, src) in enumerate(named):
+        for other, earlier in named[:i]:
+            if src == earlier:
+                raise UserError(f"--{name} {src.topic}:{src.field}: the same topic and field as --{other}; allowed "
+                                f"a signal of its own (each of --speed, --torque and --measured names another)")
 
 
 def _measured_options(args) -> None:
@@ -235,7 +248,9 @@ def _is_collection(path: Path) -> bool:
     """A glob pattern or a folder of recordings (a rosbag2 bag folder is one recording)."""
     import glob
 
-    return glob.has_magic(str(path)) or (path.is_dir() and not (path / "metadata.yaml").exists())
+    from .io.bag import is_bag_folder
+
+    return glob.has_magic(str(path)) or (path.is_dir() and not is_bag_folder(path))
 
 
 def _refuse_mcap_output(output: Path, what: str) -> None:
@@ -274,13 +289,16 @@ def _replay_at_scale(args, kwargs) -> int:
     print(f"replayed {len(table)} {'segments' if args.segments else 'recordings'}: {table['simulated_s'].sum():.1f} s "
           f"of telemetry, {table['blocks'].sum()} blocks ({rate:.1f} simulated s per wall s of the slowest task) "
           f"-> {summary}")
+    what = "segments" if args.segments else "recordings"
     if table["blocks"].sum() == 0:
-        raise NothingProduced("no recording gave a prediction block; see " + str(summary))
-    empty = table.loc[table["blocks"] == 0, "input"].tolist() if not args.segments else []
-    if empty:  # a fleet with recordings that gave nothing: the others are written, but it did not all work
-        names = ", ".join(Path(p).name for p in empty[:5]) + (", ..." if len(empty) > 5 else "")
-        raise NothingProduced(f"{len(empty)} of {len(table)} recordings gave no prediction block ({names}): their "
-                              f"inputs were all rejected or missing; see the rejected counts in {summary}")
+        raise NothingProduced(f"no {what[:-1]} gave a prediction block; see the rejected counts in {summary}")
+    # a fleet or a segmented replay with parts that gave nothing: the others are written, but it did not all work
+    empty = table.loc[table["blocks"] == 0, "segment" if args.segments else "input"].tolist()
+    if empty:
+        names = ", ".join(f"segment {p}" if args.segments else Path(p).name for p in empty[:5])
+        raise NothingProduced(f"{len(empty)} of {len(table)} {what} gave no prediction block ({names}"
+                              f"{', ...' if len(empty) > 5 else ''}): their inputs were all rejected or missing; "
+                              f"see the rejected counts in {summary}")
     return 0
 
 
@@ -539,8 +557,21 @@ def _dispatch(argv: list[str]) -> int:
         from .demo import main as demo_main
 
         return demo_main(argv[1:])
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # said by the command's own parser ("gear-vibration sweep: ..."), not the top level's
+        _command_parser(parser, args).error(f"unrecognized arguments: {' '.join(extra)}")
     return args.func(args)
+
+
+def _command_parser(parser: argparse.ArgumentParser, args) -> argparse.ArgumentParser:
+    """The (sub)parser of the command ``args`` ran (``bag recover``: the innermost)."""
+    for name in ("command", "bag_command"):
+        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        if sub is None or getattr(args, name, None) not in sub.choices:
+            break
+        parser = sub.choices[getattr(args, name)]
+    return parser
 
 
 @contextlib.contextmanager

@@ -20,11 +20,21 @@ recording time (``flush_span``), so the file holds about one chunk per series pe
 Sending runs on a thread of its own, so the caller's loop only appends to buffers.
 A clean :meth:`RerunLog.close` writes the RRD footer (``rerun rrd verify`` checks it); a
 killed process leaves the chunks written so far, readable without the footer.
+
+The SDK's file sink does not write the file itself: it writes into a pipe, and this process
+copies the pipe into the file (:class:`_PipedFile`). Rerun's own file writer, on a full disk
+or /dev/full, logs Rust errors to the terminal, raises a RuntimeError on the next flush and
+then hangs the recording stream for good; here a failed write is an OSError like any other
+(:attr:`RerunLog.error`), and the pipe is drained on, so the SDK never sees it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import math
+import os
 import queue
 import threading
 import warnings
@@ -151,6 +161,77 @@ class _Buffer:
         return stamps, rows
 
 
+class _PipedFile:
+    """The file at ``path``, fed from a pipe whose write end the SDK's FileSink opens (as
+    ``/dev/fd/N``): a thread copies what arrives. The first failed write (disk full) is kept
+    in :attr:`error`; what arrives after it is read and dropped, so the SDK never blocks.
+
+    The copy must keep up with the SDK's writer, which runs without the GIL: the pipe holds
+    a megabyte, and each turn of the thread moves as much of it as is there with
+    ``os.splice`` (in the kernel, one system call with the GIL released); a target splice
+    does not take (a device) gets read and write."""
+
+    PIPE_BYTES = 1 << 20
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.error: OSError | None = None
+        # unbuffered: what came through the pipe is in the file at once (a killed process loses none of it)
+        self.file = open(path, "wb", buffering=0)  # its own errors (permissions, a folder) raise here
+        read_end, self.write_end = os.pipe()
+        with contextlib.suppress(OSError, AttributeError):  # above the system's pipe-max-size: 64 KiB it is
+            fcntl.fcntl(read_end, fcntl.F_SETPIPE_SZ, self.PIPE_BYTES)
+        self._thread = threading.Thread(target=self._copy, args=(read_end,), name="rerun_file", daemon=True)
+        self._thread.start()
+
+    @property
+    def sink_path(self) -> str:
+        return f"/dev/fd/{self.write_end}"
+
+    def sink_opened(self) -> None:
+        """The SDK has opened the pipe itself (set_sinks does, before it returns): our write
+        end is closed, so that the copy ends when the SDK closes its own."""
+        if self.write_end is not None:
+            os.close(self.write_end)
+            self.write_end = None
+
+    def _copy(self, read_end: int) -> None:
+        splice = getattr(os, "splice", None)
+        try:
+            while True:
+                if self.error is None and splice is not None:
+                    try:
+                        if splice(read_end, self.file.fileno(), self.PIPE_BYTES) == 0:
+                            break  # the SDK closed the pipe
+                        continue
+                    except OSError as exc:
+                        if exc.errno not in (errno.EINVAL, errno.ENOSYS):
+                            self.error = exc
+                            continue
+                        splice = None  # a target splice does not write to: read and write
+                data = os.read(read_end, self.PIPE_BYTES)
+                if not data:
+                    break
+                if self.error is None:
+                    try:
+                        self.file.write(data)
+                    except OSError as exc:
+                        self.error = exc
+        finally:
+            os.close(read_end)
+            try:
+                self.file.close()
+            except OSError as exc:
+                self.error = self.error or exc
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Wait for the copy to end (the SDK has closed the pipe); raise the write error, if any."""
+        self.sink_opened()
+        self._thread.join(timeout)
+        if self.error is not None:
+            raise OSError(self.error.errno, self.error.strerror, str(self.path))
+
+
 class RerunLog:
     """One recording, saved to ``path`` (.rrd) and/or streamed to a viewer at ``connect``
     (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy).
@@ -182,13 +263,20 @@ class RerunLog:
         self._sender = threading.Thread(target=self._send_loop, name="rerun_sender", daemon=True)
         self._sender.start()
         sinks = []
+        self._file = None
+        self.path = Path(path) if path is not None else None
         if path is not None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(path)))  # with the footer on close: an index of the chunks
+            self._file = _PipedFile(Path(path))
+            sinks.append(rr.FileSink(self._file.sink_path))  # with the footer on close: an index of the chunks
         if connect:
             sinks.append(rr.GrpcSink(connect))
-        if sinks:
-            self.rec.set_sinks(*sinks, default_blueprint=blueprint(pair))
+        try:
+            if sinks:
+                self.rec.set_sinks(*sinks, default_blueprint=blueprint(pair))
+        finally:
+            if self._file is not None:
+                self._file.sink_opened()
         for entity, (label, colour, aggregation) in SERIES.items():
             self.rec.log(entity, rr.SeriesLines(names=label, colors=[colour], aggregation_policy=aggregation),
                          static=True)
@@ -261,8 +349,14 @@ class RerunLog:
             self._waterfall_ticks += 1
         self._maybe_flush(stamp_ns)
 
+    @property
+    def error(self) -> OSError | None:
+        """Why the .rrd file could not be written (disk full), or None."""
+        return self._file.error if self._file is not None else None
+
     def close(self) -> None:
-        """Send what is buffered, then flush and close the sinks (the file gets its footer)."""
+        """Send what is buffered, then flush and close the sinks (the file gets its footer).
+        Raises OSError naming the file when it could not be written."""
         if self.closed:
             return
         self.closed = True
@@ -271,6 +365,8 @@ class RerunLog:
         self._sender.join()
         self.rec.flush()
         self.rec.disconnect()
+        if self._file is not None:
+            self._file.close()
 
     # -- buffering ------------------------------------------------------------------------------
     def _add(self, entity: str, stamps_ns, **components) -> None:
