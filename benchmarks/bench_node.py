@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -50,21 +51,34 @@ def _standalone_child(seconds: float) -> None:
     twin, _ = build_twin(GearPair.from_config(relief=RELIEF), TwinSettings.defaults(relief=RELIEF))
     twin.start(SPEED_RPM * RPM, TORQUE)
     twin.advance(twin.speed, twin.torque)
-    twin.simulated = twin.compute_time = 0.0
-    t0 = clock.perf_counter()
+    twin.simulated = twin.compute_time = twin.compute_cpu = 0.0
+    t0, blocks = clock.perf_counter(), 0
     while clock.perf_counter() - t0 < seconds:
         twin.advance(twin.speed, twin.torque)
-    print(json.dumps({"rtf": twin.real_time_factor}))
+        blocks += 1
+    print(json.dumps({"rtf": twin.real_time_factor, "kernel_ms": twin.compute_time / blocks * 1e3,
+                      "kernel_cpu_ms": twin.compute_cpu / blocks * 1e3}))
 
 
-def standalone_twin(seconds: float) -> float:
-    """Real-time factor of the node's twin stepped alone in a child process: simulated s per
-    s of kernel work, counted as the node counts it (OnlineTwin.real_time_factor)."""
+def standalone_twin(seconds: float) -> dict:
+    """The node's twin stepped alone in a child process: its real-time factor ``rtf``
+    (simulated s per s of kernel work, counted as the node counts it:
+    OnlineTwin.real_time_factor) and the kernel's wall and CPU time per block (ms)."""
     run = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--standalone-child", str(seconds)],
                          capture_output=True, text=True, env=dict(os.environ), cwd=Path(__file__).resolve().parents[1])
     if run.returncode:
         raise SystemExit(f"stand-alone twin failed:\n{run.stderr[-2000:]}")
-    return json.loads(run.stdout.strip().splitlines()[-1])["rtf"]
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def profiler(pid: int, seconds: float, out: str) -> subprocess.Popen:
+    """py-spy sampling the node's threads (native frames too, idle ones counted) for ``seconds``."""
+    spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+    if not Path(spy).exists():
+        raise SystemExit("--profile needs py-spy: pip install py-spy")
+    return subprocess.Popen([spy, "record", "--pid", str(pid), "--native", "--threads", "--idle", "--rate", "200",
+                             "--duration", str(int(seconds)), "--format", "raw", "--output", out],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def main() -> None:
@@ -74,6 +88,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=200.0)
+    ap.add_argument("--profile", metavar="OUT.txt",
+                    help="record the node's threads with py-spy (native frames, idle too) while it is measured, "
+                         "as collapsed stacks (pip install py-spy)")
     args = ap.parse_args()
     from std_msgs.msg import Float64
 
@@ -93,6 +110,7 @@ def main() -> None:
             speed_pub.publish(Float64(data=SPEED_RPM))
             torque_pub.publish(Float64(data=TORQUE))
             time.sleep(1 / args.rate)
+        spy = profiler(node.pid, args.seconds, args.profile) if args.profile else None
         cpu0, wall0 = proc.cpu_times(), time.time()
         n_blocks0 = len(ls.blocks)
         k = 0
@@ -105,6 +123,8 @@ def main() -> None:
             torque_pub.publish(Float64(data=marker))
             time.sleep(max(0.0, t0 + k / args.rate - time.time()))
         cpu1, wall1 = proc.cpu_times(), time.time()
+        if spy is not None:
+            spy.wait(timeout=60)
         time.sleep(1.0)
         diag = ls.last_diagnostic()
         summaries = list(ls.summaries)
@@ -113,6 +133,13 @@ def main() -> None:
         node.send_signal(signal.SIGINT)
         node.wait(timeout=30)
     alone_after = standalone_twin(10.0)
+    report(args, blocks, received, sent, summaries, diag, alone_before, alone_after, (cpu0, cpu1, wall0, wall1))
+
+
+def report(args, blocks, received, sent, summaries, diag, before, after, usage) -> None:
+    """Print the figures of one run (see the module's docstring)."""
+    cpu0, cpu1, wall0, wall1 = usage
+    alone_before, alone_after = before["rtf"], after["rtf"]
 
     first_use = {}
     for b, t in zip(blocks, received):
@@ -135,6 +162,11 @@ def main() -> None:
     print(f"  inputs used / sent     : {len(first_use)} / {len(sent)} (held inputs: one block uses the latest)")
     print(f"  latency input -> block : median {np.median(lat) * 1e3:.1f} ms, p99 {np.percentile(lat, 99) * 1e3:.1f} ms")
     print(f"  node CPU               : {cpu * 100:.0f} % of one core")
+    print("  twin thread, per block : kernel {} ms wall ({} ms CPU), Python around it {} ms, recording {} ms".format(
+        *(diag.get(k, "?") for k in ("kernel_ms_per_block", "kernel_cpu_ms_per_block", "python_ms_per_block",
+                                     "record_ms_per_block"))))
+    print(f"  stand-alone, per block : kernel {0.5 * (before['kernel_ms'] + after['kernel_ms']):.3f} ms wall "
+          f"({0.5 * (before['kernel_cpu_ms'] + after['kernel_cpu_ms']):.3f} ms CPU)")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Shared fixtures: the study's gear pair and variants of it; the fast tier's guard."""
 
 import multiprocessing.process
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,12 @@ from gear_vibration.model.gear_pair import GearPair, with_changes
 
 ROOT = Path(__file__).resolve().parent.parent
 ROSBAG2_FIXTURES = ROOT / "test" / "fixtures" / "rosbag2"  # recordings rosbag2 itself made
+
+# A suite started in the background by a shell without job control (`nohup ... &`, some CI
+# runners) inherits SIGINT ignored, and so would every process it starts: a test's Ctrl-C
+# would then reach nothing. The processes the tests start get a terminal's SIGINT.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")

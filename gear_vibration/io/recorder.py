@@ -57,7 +57,8 @@ class Recorder:
     rerun : a :class:`~gear_vibration.io.rerun_log.RerunLog` or None.
     topics : the output topic of each of prediction, summary and residual.
     residuals : the caller computes residuals (the residual topic is registered).
-    publish : ``publish(name, message)`` for each message, before it is recorded (the node).
+    publish : ``publish(name, data)`` for each message, its serialized (CDR) bytes, before it is
+        recorded (the node).
     clock_ns : the log time (ns) of a message recorded without one (the node's clock).
     on_stopped : ``on_stopped(error)``: a failing bag stops the recording instead of raising, and
         this hears why (the node, which goes on predicting).
@@ -105,11 +106,14 @@ class Recorder:
                                    residual.residual, residual.unit)
 
     def _send(self, name: str, msg, log_ns: int | None) -> None:
+        # Serialized once: the bytes are published as they are (rclpy takes serialized
+        # messages) and recorded, instead of the middleware converting the message again.
+        data = self.messages.serialize(msg) if self.publish is not None or self.bag is not None else None
         if self.publish is not None:
-            self.publish(name, msg)
+            self.publish(name, data)
         self.counts[name] += 1
         if self.bag is not None:
-            self.write(self.topics[name], self.messages.serialize(msg), self.clock_ns() if log_ns is None else log_ns)
+            self.write(self.topics[name], data, self.clock_ns() if log_ns is None else log_ns)
 
     def write(self, topic: str, data: bytes, log_ns: int) -> None:
         """Record one serialized message of any registered topic (inputs, diagnostics)."""

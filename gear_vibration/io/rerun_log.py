@@ -187,6 +187,10 @@ class RerunLog:
             sinks.append(rr.FileSink(str(path)))  # with the footer on close: an index of the chunks
         if connect:
             sinks.append(rr.GrpcSink(connect))
+        # A file alone: the sender waits until each batch is written, so that a producer
+        # faster than the disk (a replay, a busy machine) waits in the bounded outbox instead
+        # of piling encoded chunks up in the SDK. A viewer may be away: never waited for.
+        self._wait_for_file = path is not None and not connect
         if sinks:
             self.rec.set_sinks(*sinks, default_blueprint=blueprint(pair))
         for entity, (label, colour, aggregation) in SERIES.items():
@@ -303,6 +307,8 @@ class RerunLog:
                 return
             try:
                 self._send(batch)
+                if self._wait_for_file:
+                    self.rec.flush(timeout_sec=60.0)
             except Exception as exc:  # a recording must never stop the twin
                 warnings.warn(f"Rerun: could not send {len(batch)} series: {exc}", RuntimeWarning)
 

@@ -88,6 +88,29 @@ def refuse_unknown_parameters(names) -> None:
                         "of config/node.yaml (docs/parameters.md)")
 
 
+class ThreadTimes:
+    """Where the twin's thread spends its time, summed over blocks (s of wall time): computing
+    a block (the kernel call and the Python around it) and recording it (messages, their
+    publication, MCAP and Rerun). With the kernel's own wall and CPU time (OnlineTwin) the
+    diagnostics give the figures per block, so a slow node can be told from a slow kernel."""
+
+    def __init__(self):
+        self.blocks, self.block, self.record = 0, 0.0, 0.0
+
+    def add(self, block: float, record: float) -> None:
+        self.blocks += 1
+        self.block += block
+        self.record += record
+
+    def per_block_ms(self, twin) -> dict:
+        """Per block (ms): the kernel's wall and CPU time, the rest of computing it, recording it."""
+        n = max(self.blocks, 1)
+        return {"kernel_ms_per_block": twin.compute_time / n * 1e3,
+                "kernel_cpu_ms_per_block": twin.compute_cpu / n * 1e3,
+                "python_ms_per_block": (self.block - twin.compute_time) / n * 1e3,
+                "record_ms_per_block": self.record / n * 1e3}
+
+
 # Inputs: sensor-data QoS (best effort, volatile: any telemetry publisher matches), but a
 # reader queue of 1 s at 200 Hz instead of its 5 samples: a callback thread held up for more
 # than 25 ms (a busy machine, the first block) would otherwise lose samples nobody resends.
@@ -181,6 +204,7 @@ class TwinNode(Node):
             for topic, type_name in inputs:
                 bag.add_topic(topic, type_name, QOS_BEST_EFFORT)
 
+        self.thread_times = ThreadTimes()
         self.create_timer(1.0, self._publish_diagnostics)
         self.running = True
         self.thread = threading.Thread(target=self._run, name="gear_vibration_twin", daemon=True)
@@ -276,6 +300,7 @@ class TwinNode(Node):
             if plan is None:
                 time.sleep(min(max(wait, 0.0), 0.005) if wait is not None else 0.005)
                 continue
+            t0 = time.perf_counter()
             if self.timeline.counters.skips > skips:
                 skips = self.timeline.counters.skips
                 self.get_logger().warn(f"twin too far behind the clock: skipping ahead "
@@ -284,13 +309,16 @@ class TwinNode(Node):
             if block.blown_up:
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
             residual = self.residual.add(plan, block, summary) if self.residual is not None else None
+            t1 = time.perf_counter()
             self.recorder.record(plan, block, summary, residual, real_time_factor=self.twin.real_time_factor,
                                  overruns=self.timeline.counters.overruns, blowups=self.twin.blowups)
+            self.thread_times.add(block=t1 - t0, record=time.perf_counter() - t1)
 
     def _publish(self, publisher, topic: str, msg) -> None:
-        publisher.publish(msg)
+        data = serialize_message(msg)  # once, for the publisher and the recording
+        publisher.publish(data)
         if self.recorder.recording:
-            self.recorder.write(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
+            self.recorder.write(topic, data, self.get_clock().now().nanoseconds)
 
     def _publish_diagnostics(self) -> None:
         timeline, gate, counters = self.timeline, self.timeline.gate, self.timeline.counters
@@ -315,6 +343,7 @@ class TwinNode(Node):
         }
         if self.twin.compute_time > 0:  # no figure before the first block was computed
             values["real_time_factor"] = f"{self.twin.real_time_factor:.2f}"
+            values.update({k: f"{v:.3f}" for k, v in self.thread_times.per_block_ms(self.twin).items()})
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         statuses = [status, self._recording_status()]
         if self.residual is not None:

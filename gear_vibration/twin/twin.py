@@ -78,6 +78,8 @@ class OnlineTwin:
         self.time = 0.0             # s of simulated time in the current segment
         self.simulated = 0.0        # s of simulated time in all segments
         self.compute_time = 0.0     # s of wall time in the kernel
+        self.compute_cpu = 0.0      # s of the calling thread's CPU time in the kernel (compute_time
+                                    # less the time it waited: for a core, for the GIL on return)
         self._earlier_blowups = 0   # blow-ups in earlier segments
         self.n_orders = n_orders
         self._window_blocks = max(1, int(round(summary_window / self.block_duration)))
@@ -182,9 +184,10 @@ class OnlineTwin:
         saved = (self.stepper.state.copy(), self.stepper.angle, self.stepper.time, self.stepper.blowups)
         knots_w = np.concatenate([[self.speed], np.asarray(speeds, dtype=np.float64)])
         knots_t = np.concatenate([[self.torque], np.asarray(torques, dtype=np.float64)])
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         result = self.stepper.step(self.steps * k, knots_w, knots_t, self.stride, resync=self.steps)
         self.compute_time += time.perf_counter() - t0
+        self.compute_cpu += time.thread_time() - cpu0
         if result.blown_up and k > 1:
             self.stepper.state, self.stepper.angle, self.stepper.time, self.stepper.blowups = saved
             return [self.advance(w, t) for w, t in zip(speeds, torques)]
