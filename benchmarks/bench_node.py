@@ -12,7 +12,17 @@ and measures, from one run:
   drifts; the two stand-alone figures bracket the node's);
 * latency from publishing an input to receiving the first prediction block whose
   ``input_torque`` is that input's marker (median and 99th percentile);
-* the node process's CPU use (share of one core), from psutil.
+* the same twin stand-alone but paced as the node's is, one block due every block duration of
+  wall time and asleep in between: a core that idles between blocks runs the kernel slower
+  (measured here: some 9 % more CPU per block than back to back), so this separates what
+  real-time pacing costs from what the node costs;
+* the node process's CPU use (share of one core), from psutil;
+* where the node's twin thread spends a block (its /diagnostics): the kernel's wall and CPU
+  time, the Python around the kernel call, the recording (messages, MCAP, Rerun).
+
+``--profile OUT.txt`` also samples the node's threads with py-spy (native frames, idle too)
+while it is measured, as collapsed stacks; sampling pauses the process, so that run's
+figures are not the node's own.
 """
 
 from __future__ import annotations
@@ -38,9 +48,10 @@ from rosgraph import listener, new_domain, start, wait_for_log  # noqa: E402
 SPEED_RPM, TORQUE, RELIEF = 5000.0, 2500.0, "long"
 
 
-def _standalone_child(seconds: float) -> None:
+def _standalone_child(seconds: float, paced: bool) -> None:
     """In the child: step the node's twin (its default settings) at the benchmark's speed and
-    torque for ``seconds`` of wall time; print its real-time factor."""
+    torque for ``seconds`` of wall time, back to back or ``paced`` as the node is (one block due
+    every block duration of wall time, the thread asleep in between); print its figures."""
     import time as clock
 
     from gear_vibration.model.gear_pair import GearPair
@@ -56,16 +67,20 @@ def _standalone_child(seconds: float) -> None:
     while clock.perf_counter() - t0 < seconds:
         twin.advance(twin.speed, twin.torque)
         blocks += 1
+        if paced:
+            clock.sleep(max(0.0, t0 + blocks * twin.block_duration - clock.perf_counter()))
     print(json.dumps({"rtf": twin.real_time_factor, "kernel_ms": twin.compute_time / blocks * 1e3,
                       "kernel_cpu_ms": twin.compute_cpu / blocks * 1e3}))
 
 
-def standalone_twin(seconds: float) -> dict:
-    """The node's twin stepped alone in a child process: its real-time factor ``rtf``
-    (simulated s per s of kernel work, counted as the node counts it:
-    OnlineTwin.real_time_factor) and the kernel's wall and CPU time per block (ms)."""
-    run = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--standalone-child", str(seconds)],
-                         capture_output=True, text=True, env=dict(os.environ), cwd=Path(__file__).resolve().parents[1])
+def standalone_twin(seconds: float, paced: bool = False) -> dict:
+    """The node's twin stepped alone in a child process (back to back, or ``paced`` at the
+    node's block rate): its real-time factor ``rtf`` (simulated s per s of kernel work, counted
+    as the node counts it: OnlineTwin.real_time_factor) and the kernel's wall and CPU time per
+    block (ms)."""
+    run = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--standalone-child", str(seconds),
+                          str(int(paced))], capture_output=True, text=True, env=dict(os.environ),
+                         cwd=Path(__file__).resolve().parents[1])
     if run.returncode:
         raise SystemExit(f"stand-alone twin failed:\n{run.stderr[-2000:]}")
     return json.loads(run.stdout.strip().splitlines()[-1])
@@ -81,9 +96,44 @@ def profiler(pid: int, seconds: float, out: str) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+ROLES = (("TwinNode._run", "twin thread"), ("spin_once", "executor (main)"), ("_send_loop", "Rerun sender"))
+IDLE = ("clock_nanosleep", "time_sleep", "epoll_wait", "WaitSet", "Condition.wait", "Queue.get", "acquire_lock")
+
+
+def profile_breakdown(path: str) -> dict:
+    """Shares of py-spy's samples (collapsed stacks, one line each: frames and a count) per
+    thread role, by what the thread was doing: in the kernel, waiting for the GIL (a wait on a
+    condition variable straight from Python or compiled code: CPython's take_gil), idle
+    (sleeping, waiting for DDS, a queue or a lock), or running Python and native code."""
+    table: dict = {}
+    for line in Path(path).read_text().splitlines():
+        stack, count = line.rsplit(" ", 1)
+        frames = [f.split(" (")[0] for f in stack.split(";")[1:]]
+        role = next((name for key, name in ROLES if any(key in f for f in frames)), "other threads")
+        waits = [i for i, f in enumerate(frames) if f.startswith("pthread_cond")]
+        if waits and not any(k in frames[waits[0] - 1] for k in IDLE + ("::",)):
+            what = "GIL wait"
+        elif any(any(k in f for k in IDLE) for f in frames[-3:]):
+            what = "idle"
+        elif any(f == "Stepper.step" for f in frames) and frames[-1].startswith("0x"):
+            what = "kernel"
+        else:
+            what = "Python and native"
+        row = table.setdefault(role, {})
+        row[what] = row.get(what, 0) + int(count)
+    return table
+
+
+def print_profile(path: str) -> None:
+    for role, row in profile_breakdown(path).items():
+        total = sum(row.values())
+        shares = ", ".join(f"{k} {v / total:.0%}" for k, v in sorted(row.items(), key=lambda kv: -kv[1]))
+        print(f"  profile, {role:15s}: {shares} ({total} samples)")
+
+
 def main() -> None:
     if sys.argv[1:2] == ["--standalone-child"]:
-        _standalone_child(float(sys.argv[2]))
+        _standalone_child(float(sys.argv[2]), sys.argv[3] == "1")
         return
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -95,6 +145,7 @@ def main() -> None:
     from std_msgs.msg import Float64
 
     alone_before = standalone_twin(10.0)
+    paced_before = standalone_twin(10.0, paced=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench_node_"))
     domain = new_domain()
     with listener(domain) as ls:
@@ -132,11 +183,15 @@ def main() -> None:
         received = list(ls.received_at[n_blocks0:])
         node.send_signal(signal.SIGINT)
         node.wait(timeout=30)
+    paced_after = standalone_twin(10.0, paced=True)
     alone_after = standalone_twin(10.0)
-    report(args, blocks, received, sent, summaries, diag, alone_before, alone_after, (cpu0, cpu1, wall0, wall1))
+    report(args, blocks, received, sent, summaries, diag, alone_before, alone_after, (cpu0, cpu1, wall0, wall1),
+           (paced_before, paced_after))
+    if args.profile:
+        print_profile(args.profile)
 
 
-def report(args, blocks, received, sent, summaries, diag, before, after, usage) -> None:
+def report(args, blocks, received, sent, summaries, diag, before, after, usage, paced) -> None:
     """Print the figures of one run (see the module's docstring)."""
     cpu0, cpu1, wall0, wall1 = usage
     alone_before, alone_after = before["rtf"], after["rtf"]
@@ -165,8 +220,12 @@ def report(args, blocks, received, sent, summaries, diag, before, after, usage) 
     print("  twin thread, per block : kernel {} ms wall ({} ms CPU), Python around it {} ms, recording {} ms".format(
         *(diag.get(k, "?") for k in ("kernel_ms_per_block", "kernel_cpu_ms_per_block", "python_ms_per_block",
                                      "record_ms_per_block"))))
-    print(f"  stand-alone, per block : kernel {0.5 * (before['kernel_ms'] + after['kernel_ms']):.3f} ms wall "
-          f"({0.5 * (before['kernel_cpu_ms'] + after['kernel_cpu_ms']):.3f} ms CPU)")
+    for name, (a, b) in (("stand-alone", (before, after)), ("paced alone", paced)):
+        print(f"  {name}, per block : kernel {0.5 * (a['kernel_ms'] + b['kernel_ms']):.3f} ms wall "
+              f"({0.5 * (a['kernel_cpu_ms'] + b['kernel_cpu_ms']):.3f} ms CPU)")
+    paced_rtf = 0.5 * (paced[0]["rtf"] + paced[1]["rtf"])
+    print(f"  node / paced alone     : {node_rtf / paced_rtf:.3f} (the same twin asleep between blocks as the "
+          f"node's is: {paced_rtf:.2f} simulated s per s of kernel work)")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ from pathlib import Path
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -439,7 +440,11 @@ def main(argv=None) -> int:
         print(f"gear_vibration node: refusing to start: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
-    executor = SingleThreadedExecutor()
+    # rclpy's events executor dispatches the callbacks from C++: at 400 inputs/s it holds the
+    # GIL far less than SingleThreadedExecutor, which rebuilds its wait set in Python for every
+    # callback (node CPU 22 % of a core instead of 34 %, benchmarks/bench_node.py), and the
+    # twin's thread waits less for the GIL when its kernel returns.
+    executor = EventsExecutor()
     executor.add_node(node)
     try:
         while rclpy.ok() and not stop.is_set():
