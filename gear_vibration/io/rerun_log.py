@@ -271,6 +271,10 @@ class RerunLog:
             sinks.append(rr.FileSink(self._file.sink_path))  # with the footer on close: an index of the chunks
         if connect:
             sinks.append(rr.GrpcSink(connect))
+        # A file alone: the sender waits until each batch is written, so that a producer
+        # faster than the disk (a replay, a busy machine) waits in the bounded outbox instead
+        # of piling encoded chunks up in the SDK. A viewer may be away: never waited for.
+        self._wait_for_file = path is not None and not connect
         try:
             if sinks:
                 self.rec.set_sinks(*sinks, default_blueprint=blueprint(pair))
@@ -399,6 +403,8 @@ class RerunLog:
                 return
             try:
                 self._send(batch)
+                if self._wait_for_file:
+                    self.rec.flush(timeout_sec=60.0)
             except Exception as exc:  # a recording must never stop the twin
                 warnings.warn(f"Rerun: could not send {len(batch)} series: {exc}", RuntimeWarning)
 

@@ -26,7 +26,8 @@ from pathlib import Path
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -109,6 +110,29 @@ def refuse_shared_topics(p: dict) -> None:
             if p[name] == p[other]:
                 raise UserError(f"parameter {name} = {p[name]!r} is also {other}: allowed a topic of its own "
                                 f"({', '.join(named)} each name another)")
+
+
+class ThreadTimes:
+    """Where the twin's thread spends its time, summed over blocks (s of wall time): computing
+    a block (the kernel call and the Python around it) and recording it (messages, their
+    publication, MCAP and Rerun). With the kernel's own wall and CPU time (OnlineTwin) the
+    diagnostics give the figures per block, so a slow node can be told from a slow kernel."""
+
+    def __init__(self):
+        self.blocks, self.block, self.record = 0, 0.0, 0.0
+
+    def add(self, block: float, record: float) -> None:
+        self.blocks += 1
+        self.block += block
+        self.record += record
+
+    def per_block_ms(self, twin) -> dict:
+        """Per block (ms): the kernel's wall and CPU time, the rest of computing it, recording it."""
+        n = max(self.blocks, 1)
+        return {"kernel_ms_per_block": twin.compute_time / n * 1e3,
+                "kernel_cpu_ms_per_block": twin.compute_cpu / n * 1e3,
+                "python_ms_per_block": (self.block - twin.compute_time) / n * 1e3,
+                "record_ms_per_block": self.record / n * 1e3}
 
 
 # Inputs: sensor-data QoS (best effort, volatile: any telemetry publisher matches), but a
@@ -208,6 +232,7 @@ class TwinNode(Node):
             for topic, type_name in inputs:
                 bag.add_topic(topic, type_name, QOS_BEST_EFFORT)
 
+        self.thread_times = ThreadTimes()
         self.create_timer(1.0, self._publish_diagnostics)
         self.running = True
         self.thread = threading.Thread(target=self._run, name="gear_vibration_twin", daemon=True)
@@ -303,6 +328,7 @@ class TwinNode(Node):
             if plan is None:
                 time.sleep(min(max(wait, 0.0), 0.005) if wait is not None else 0.005)
                 continue
+            t0 = time.perf_counter()
             if self.timeline.counters.skips > skips:
                 skips = self.timeline.counters.skips
                 self.get_logger().warn(f"twin too far behind the clock: skipping ahead "
@@ -311,13 +337,16 @@ class TwinNode(Node):
             if block.blown_up:
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
             residual = self.residual.add(plan, block, summary) if self.residual is not None else None
+            t1 = time.perf_counter()
             self.recorder.record(plan, block, summary, residual, real_time_factor=self.twin.real_time_factor,
                                  overruns=self.timeline.counters.overruns, blowups=self.twin.blowups)
+            self.thread_times.add(block=t1 - t0, record=time.perf_counter() - t1)
 
     def _publish(self, publisher, topic: str, msg) -> None:
-        publisher.publish(msg)
+        data = serialize_message(msg)  # once, for the publisher and the recording
+        publisher.publish(data)
         if self.recorder.recording:
-            self.recorder.write(topic, serialize_message(msg), self.get_clock().now().nanoseconds)
+            self.recorder.write(topic, data, self.get_clock().now().nanoseconds)
 
     def _publish_diagnostics(self) -> None:
         timeline, gate, counters = self.timeline, self.timeline.gate, self.timeline.counters
@@ -342,6 +371,7 @@ class TwinNode(Node):
         }
         if self.twin.compute_time > 0:  # no figure before the first block was computed
             values["real_time_factor"] = f"{self.twin.real_time_factor:.2f}"
+            values.update({k: f"{v:.3f}" for k, v in self.thread_times.per_block_ms(self.twin).items()})
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         statuses = [status, self._recording_status()]
         if self.residual is not None:
@@ -435,7 +465,11 @@ def main(argv=None) -> int:
         print(f"gear_vibration node: refusing to start: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
-    executor = SingleThreadedExecutor()
+    # rclpy's events executor dispatches the callbacks from C++: at 400 inputs/s it holds the
+    # GIL far less than SingleThreadedExecutor, which rebuilds its wait set in Python for every
+    # callback (node CPU 22 % of a core instead of 34 %, benchmarks/bench_node.py), and the
+    # twin's thread waits less for the GIL when its kernel returns.
+    executor = EventsExecutor()
     executor.add_node(node)
     try:
         while rclpy.ok() and not stop.is_set():
