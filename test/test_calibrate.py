@@ -563,7 +563,9 @@ def small_local(config, small_table):
 def test_calibration_on_a_scheduler_equals_the_local_run(config, small_table, small_local):
     from dask.distributed import LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+    # no dashboard: its port (8787) may be taken by another cluster on the machine
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None,
+                      scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster:
         remote = _small(config, small_table, scheduler=cluster.scheduler_address)
     assert remote.estimate == small_local.estimate
     assert np.array_equal(remote.predicted_after, small_local.predicted_after)

@@ -118,7 +118,8 @@ def test_segments_and_many_recordings_on_a_dask_scheduler_equal_local_replays(tm
     (tmp_path / "in").mkdir()
     bags = [_runup(tmp_path / "in", f"rig{k}.mcap", duration=1.5, start_ns=(1_700_000_000 + 10 * k) * 10**9)
             for k in range(3)]
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                      scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster:
         options = ClusterOptions(scheduler=cluster.scheduler_address)
         table = replay_many([tmp_path / "in"], tmp_path / "fleet", cluster=options, progress=False, **SOURCES)
         segs = replay_segments(bags[0], tmp_path / "segs", 2, cluster=options, progress=False, **SOURCES)
@@ -229,7 +230,8 @@ def test_a_segment_settled_on_the_other_of_two_responses_is_replayed_from_its_pr
 
     bag = write_rig_bag(tmp_path / "c2000.mcap", lambda t: 2000.0, lambda t: 2000.0, 8.0)
     serial = _blocks(replay(bag, tmp_path / "serial.mcap", progress=False, **SOURCES).output)
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                      scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster:
         table = replay_segments(bag, tmp_path / "segs", 4, cluster=ClusterOptions(scheduler=cluster.scheduler_address),
                                 progress=False, **SOURCES)
     assert table["repaired"].any(), "no segment settled elsewhere: the case no longer tests the check"

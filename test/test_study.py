@@ -18,7 +18,8 @@ def test_sweep_on_a_dask_scheduler_equals_the_local_run(config, tmp_path):
 
     points = speed_points(["none", "long"], 1000.0, 3000.0, 1000.0, 2500.0)
     local = run_sweep(config, points, workers=2, progress=False)
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None,
+                      scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster:
         remote = run_sweep(config, points, scheduler=cluster.scheduler_address, progress=False)
     pd.testing.assert_frame_equal(local, remote)
     assert list(local["relief"]) == ["none"] * 3 + ["long"] * 3
