@@ -96,30 +96,47 @@ def profiler(pid: int, seconds: float, out: str) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-ROLES = (("TwinNode._run", "twin thread"), ("spin_once", "executor (main)"), ("_send_loop", "Rerun sender"))
-IDLE = ("clock_nanosleep", "time_sleep", "epoll_wait", "WaitSet", "Condition.wait", "Queue.get", "acquire_lock")
+# py-spy names a thread by its Python name; the unnamed ones are native (DDS, Rerun's SDK)
+ROLES = {"gear_vibration_twin": "twin thread", "MainThread": "main (executor)", "rerun_sender": "Rerun sender",
+         "rerun_file": "Rerun file copy"}
+IDLE = ("clock_nanosleep", "epoll_wait", "splice", "WaitSet", "Condition.wait", "Queue.get")
+
+
+def _activity(frames: list[str]) -> str:
+    """What one sample of a thread was doing, from its frames (outermost first; Python ones
+    are ``name (file.py:line)``, native ones ``symbol (library)`` or an address)."""
+    if any(f.startswith("PyThread_acquire_lock_timed") for f in frames):  # a Python lock's own wait
+        return "idle" if any(f.startswith(("Condition.wait", "Queue.get")) for f in frames) else "lock wait"
+    waits = [i for i, f in enumerate(frames) if f.startswith(("pthread_cond", "sem_"))]
+    if waits and waits[0] > 0:
+        before = frames[waits[0] - 1]
+        # CPython's take_gil waits on a condition variable, called straight from Python code,
+        # from a compiled function returning (numba: an address under Stepper.step), or from
+        # native code that needs Python objects (pyarrow freeing a NumPy buffer, rclpy's
+        # message conversion)
+        if (".py:" in before or before.startswith(("lock_PyThread_acquire_lock", "arrow::py"))
+                or any(k in before for k in ("NumPyBuffer", "convert_to_py", "convert_from_py"))
+                or (before.startswith("0x") and waits[0] > 1 and frames[waits[0] - 2].startswith("Stepper.step"))):
+            return "GIL wait"
+        return "idle"
+    if any(k in f for f in frames[-3:] for k in IDLE):
+        return "idle"
+    if any(f.startswith("Stepper.step") for f in frames) and frames[-1].startswith("0x"):
+        return "kernel"
+    return "Python and native"
 
 
 def profile_breakdown(path: str) -> dict:
-    """Shares of py-spy's samples (collapsed stacks, one line each: frames and a count) per
-    thread role, by what the thread was doing: in the kernel, waiting for the GIL (a wait on a
-    condition variable straight from Python or compiled code: CPython's take_gil), idle
-    (sleeping, waiting for DDS, a queue or a lock), or running Python and native code."""
+    """Shares of py-spy's samples (collapsed stacks, one line each: the thread, its frames and
+    a count) per thread, by what it was doing (:func:`_activity`): in the kernel, waiting for
+    the GIL, waiting for a lock, idle (asleep, waiting for DDS, a queue or the disk), or
+    running Python and native code."""
     table: dict = {}
     for line in Path(path).read_text().splitlines():
         stack, count = line.rsplit(" ", 1)
-        frames = [f.split(" (")[0] for f in stack.split(";")[1:]]
-        role = next((name for key, name in ROLES if any(key in f for f in frames)), "other threads")
-        waits = [i for i, f in enumerate(frames) if f.startswith("pthread_cond")]
-        if waits and not any(k in frames[waits[0] - 1] for k in IDLE + ("::",)):
-            what = "GIL wait"
-        elif any(any(k in f for k in IDLE) for f in frames[-3:]):
-            what = "idle"
-        elif any(f == "Stepper.step" for f in frames) and frames[-1].startswith("0x"):
-            what = "kernel"
-        else:
-            what = "Python and native"
-        row = table.setdefault(role, {})
+        thread, *frames = stack.split(";")
+        row = table.setdefault(ROLES.get(thread.partition(": ")[2], "native threads"), {})
+        what = _activity(frames)
         row[what] = row.get(what, 0) + int(count)
     return table
 
