@@ -209,12 +209,25 @@ def cmd_replay(args) -> int:
                   relief=args.relief)
     kwargs.update({name: SETTINGS[name].to_si(getattr(args, name)) for name in REPLAY_SETTINGS})  # max_speed: rad/s
     if args.segments or len(args.input) > 1 or any(_is_collection(p) for p in args.input):
+        _refuse_earlier_outputs(args, {"-o": args.output})
         return _replay_at_scale(args, kwargs)
+    _refuse_earlier_outputs(args, {"-o": args.output, "--rrd": args.rrd})
     report = replay(args.input[0], args.output, rrd_path=args.rrd, progress=not args.quiet, **kwargs)
     print(report.format())
     if report.blocks == 0:
         raise NothingProduced(report.why_nothing())
     return 0
+
+
+def _refuse_earlier_outputs(args, outputs: dict) -> None:
+    """An earlier recording under an output's name is replaced only with --overwrite (an
+    output that is an input is refused as such, by the command's own check)."""
+    from .io.paths import refuse_existing_recording, same_file
+
+    inputs = (args.input if isinstance(args.input, list) else [args.input]) + [getattr(args, "config", None)]
+    for name, path in outputs.items():
+        if path is not None and not args.overwrite and not any(same_file(path, i) for i in inputs if i):
+            refuse_existing_recording(path, name, "--overwrite")
 
 
 def _refuse_shared_sources(sources: dict) -> None:
@@ -307,6 +320,7 @@ def cmd_bag_recover(args) -> int:
     from .io.paths import output_files
 
     # checked before anything is opened; a device (/dev/stdout) gets one MCAP stream
+    _refuse_earlier_outputs(args, {"-o": args.output})
     with output_files({"-o": args.output}, inputs={"IN": args.input}, stream_suffix=".mcap") as files:
         reader = recover_mcap(args.input, files["-o"])
         state = f"cut or damaged: {reader.damage}" if reader.damage else "read whole"
@@ -412,6 +426,9 @@ def _add_replay(sub, defaults: dict) -> None:
                    help="s of simulation before each segment (default: from the slowest damped mode, docs/replay.md)")
     add_cluster_options(p)
     p.add_argument("--rrd", type=Path, default=None, help="also a Rerun recording")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace existing recordings at -o and --rrd (a folder's MCAP files with several inputs "
+                        "or --segments); without it they are refused")
     _add_recorded_inputs(p)
     _add_common(p, defaults)
     p.add_argument("--measured", default=None, metavar="TOPIC[:FIELD]",
@@ -432,6 +449,7 @@ def _add_bag(sub) -> None:
                                        "so that every standard reader reads all of it")
     p.add_argument("input", type=Path, help="the MCAP file to recover (not changed)")
     p.add_argument("-o", "--output", type=Path, required=True, help="the recovered MCAP")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing recording at -o")
     p.set_defaults(func=cmd_bag_recover)
 
 

@@ -72,10 +72,19 @@ CASES = [
      ["-o", "cfg.yaml", "same file as --config"]),
     ("1", ["bag", "recover", "{d}/rig.mcap", "-o", "{d}/./rig.mcap"], 2, ["-o", "rig.mcap", "same file as IN"]),
     # 3. a replay that predicts nothing (every speed above --max-speed) leaves the old output as it was
-    ("3", ["replay", "{d}/rig.mcap", "-o", "{d}/GOOD.mcap", "-q", "--max-speed", "1000"], 3,
+    # 2, for every command that writes a recording: an earlier one is not replaced without --overwrite
+    ("2", ["replay", "{d}/rig.mcap", "-o", "{d}/GOOD.mcap", "-q"], 2,
+     ["-o = ", "GOOD.mcap", "is an existing recording (47 bytes)", "or --overwrite to replace it"]),
+    ("2", ["replay", "{d}/rig.mcap", "-o", "{t}/new.mcap", "--rrd", "{d}/GOOD.mcap", "-q"], 2,
+     ["--rrd = ", "is an existing recording", "--overwrite"]),
+    ("2", ["bag", "recover", "{d}/rig.mcap", "-o", "{d}/GOOD.mcap"], 2, ["-o = ", "is an existing recording"]),
+    ("2", ["replay", "{d}/rig.mcap", "{d}/rig.mcap", "-o", "{d}", "-q"], 2,
+     ["-o = ", "is an existing recording (a folder of", "MCAP files)"]),
+    ("3", ["replay", "{d}/rig.mcap", "-o", "{d}/GOOD.mcap", "-q", "--max-speed", "1000", "--overwrite"], 3,
      ["no prediction blocks", "out_of_range"]),
     # 4. a recording that gives nothing is a run that produced nothing, and writes nothing
-    ("4", ["bag", "recover", "{d}/head.mcap", "-o", "{d}/GOOD.mcap"], 3, ["no message could be recovered"]),
+    ("4", ["bag", "recover", "{d}/head.mcap", "-o", "{d}/GOOD.mcap", "--overwrite"], 3,
+     ["no message could be recovered"]),
     # 7. outputs that cannot be written: one line, found before the work where they can be
     ("7", ["calibrate", "{d}/meas.csv", "--fit", FIT, "-o", "{d}/plain.txt/c.yaml"], 2,
      ["-o", "plain.txt/c.yaml", "cannot create its folder"]),
@@ -134,6 +143,18 @@ def _check_case(argv, code, words, d, t, capsys):
                          ids=[f"{c}: {' '.join(a)}".replace("{d}/", "").replace("{t}/", "") for c, a, _, _ in CASES])
 def test_issue_22_case(case, argv, code, words, inputs, tmp_path, capsys):
     _check_case(argv, code, words, inputs, tmp_path, capsys)
+
+
+def test_overwrite_replaces_an_earlier_recording_whole(inputs, tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    old = tmp_path / "old.mcap"
+    old.write_bytes(b"an earlier replay's output")
+    assert main(["replay", str(inputs / "rig.mcap"), "-o", str(old), "-q", "--overwrite"]) == 0, capsys.readouterr().err
+    with open(old, "rb") as f:
+        topics = {channel.topic for _, channel, _ in make_reader(f).iter_messages()}
+    assert "/gear_vibration/prediction" in topics
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.mcap"]
 
 
 def test_a_written_output_is_whole_and_nothing_is_left_beside_it(tmp_path, capsys):

@@ -107,6 +107,21 @@ def is_regular_target(path: Path) -> bool:
         return True
 
 
+def refuse_existing_recording(path, what: str, overwrite: str) -> None:
+    """An earlier recording at ``path`` (a non-empty file, or a folder holding MCAP files) is
+    not replaced unless the user says so with ``overwrite`` (the option that does: a device
+    such as /dev/null, an empty file or folder hold nothing to lose)."""
+    p = Path(path)
+    if p.is_file() and p.stat().st_size > 0:  # a device or a FIFO is neither a file nor a folder
+        held = f"{p.stat().st_size} bytes"
+    elif p.is_dir() and any(p.rglob("*.mcap")):
+        held = f"a folder of {sum(1 for _ in p.rglob('*.mcap'))} MCAP files"
+    else:
+        return
+    raise UserError(f"{what} = {str(path)!r} is an existing recording ({held}): allowed a new path, or "
+                    f"{overwrite} to replace it")
+
+
 class AtomicOutput:
     """A temporary file beside ``target``; :meth:`commit` renames it over the target,
     :meth:`discard` removes it. ``path`` is where to write."""

@@ -41,7 +41,7 @@ from ..config import DEFAULT_CONFIG, DEFAULT_NODE_PARAMS, load_config
 from ..errors import UserError
 from ..io.bag import QOS_BEST_EFFORT, QOS_RELIABLE, Rosbag2McapWriter
 from ..io.measured import MeasuredSource
-from ..io.paths import PathLock, check_distinct, check_writable, is_regular_target
+from ..io.paths import PathLock, check_distinct, check_writable, refuse_existing_recording
 from ..io.recorder import Recorder
 from ..model.gear_pair import GearPair
 from ..twin.residual import build_tracker, si_scale
@@ -88,15 +88,6 @@ def refuse_unknown_parameters(names) -> None:
         hint = f" (did you mean {guess[0]}?)" if guess else ""
         raise UserError(f"parameter {unknown[0]} is not a parameter of the node{hint}: allowed the parameters "
                         "of config/node.yaml (docs/parameters.md)")
-
-
-def refuse_existing_recording(name: str, path: str) -> None:
-    """An earlier recording at ``path`` is not truncated unless ``overwrite:=true`` says so
-    (an empty file or a device such as /dev/null holds nothing to lose)."""
-    p = Path(path)
-    if is_regular_target(p) and p.is_file() and p.stat().st_size > 0:
-        raise UserError(f"parameter {name} = {path!r} is an existing recording ({p.stat().st_size} bytes): allowed "
-                        "a new path, or -p overwrite:=true to replace it")
 
 
 def refuse_shared_topics(p: dict) -> None:
@@ -204,7 +195,7 @@ class TwinNode(Node):
                     self.locks.append(PathLock(self.p[name], f"parameter {name}"))
                     # after the lock: a live node's file is refused as such, not as an old one
                     if not self.p["overwrite"]:
-                        refuse_existing_recording(name, self.p[name])
+                        refuse_existing_recording(self.p[name], f"parameter {name}", "-p overwrite:=true")
         except UserError:
             self._release_locks()
             raise
