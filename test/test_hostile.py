@@ -79,7 +79,7 @@ CASES = [
      ["--rrd = ", "is an existing recording", "--overwrite"]),
     ("2", ["bag", "recover", "{d}/rig.mcap", "-o", "{d}/GOOD.mcap"], 2, ["-o = ", "is an existing recording"]),
     ("2", ["replay", "{d}/rig.mcap", "{d}/rig.mcap", "-o", "{d}", "-q"], 2,
-     ["-o = ", "is an existing recording (a folder of", "MCAP files)"]),
+     ["-o = ", "is an existing recording (a folder of", "MCAP file"]),
     ("3", ["replay", "{d}/rig.mcap", "-o", "{d}/GOOD.mcap", "-q", "--max-speed", "1000", "--overwrite"], 3,
      ["no prediction blocks", "out_of_range"]),
     # 4. a recording that gives nothing is a run that produced nothing, and writes nothing

@@ -115,7 +115,8 @@ def refuse_existing_recording(path, what: str, overwrite: str) -> None:
     if p.is_file() and p.stat().st_size > 0:  # a device or a FIFO is neither a file nor a folder
         held = f"{p.stat().st_size} bytes"
     elif p.is_dir() and any(p.rglob("*.mcap")):
-        held = f"a folder of {sum(1 for _ in p.rglob('*.mcap'))} MCAP files"
+        n = sum(1 for _ in p.rglob("*.mcap"))
+        held = f"a folder of {n} MCAP file{'s' if n != 1 else ''}"
     else:
         return
     raise UserError(f"{what} = {str(path)!r} is an existing recording ({held}): allowed a new path, or "
