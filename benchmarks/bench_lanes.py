@@ -103,9 +103,9 @@ def right_hand_sides(repeats: int = 200_000) -> None:
     work = lanes.work.reshape(-1)
 
     @njit
-    def lane_loop(n, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags):
+    def lane_loop(n, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
         for _ in range(n):
-            kl.rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags)
+            kl.rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S)
 
     @njit
     def single_loop(n, y, rot, P, table, k, r, z, dydt, mesh):
@@ -114,7 +114,7 @@ def right_hand_sides(repeats: int = 200_000) -> None:
 
     lane_args = (lanes.Y.reshape(-1), work[kl.W_INPUTS * w:kl.W_STEP * w], work[kl.W_ROT * w:kl.W_ROT_END * w],
                  lanes.PL.reshape(-1), lanes.teeth.reshape(-1), lanes.TL.reshape(-1), lanes.tn,
-                 np.zeros(lay.NSTATE * w), np.zeros(lay.NMESH * w), lanes.flags)
+                 np.zeros(lay.NSTATE * w), np.zeros(lay.NMESH * w), lanes.flags, np.zeros(kl.N_SCRATCH * w))
     rot = np.array([np.cos(0.1), np.sin(0.1), 1.0, 0.0])
     single_args = (lanes.Y[:, 0].copy(), rot, pair.params, pair.table.values, np.empty(4), np.empty(4),
                    np.empty(4), np.empty(lay.NSTATE), np.empty(lay.NMESH))
@@ -135,7 +135,7 @@ def machine_code() -> None:
     code = ("import numpy as np, json; from gear_vibration.core import lanes as kl; from gear_vibration.core import layout as lay; "
             "w = kl.LANES; z = lambda n: np.zeros(n * w); "
             "kl.rhs_lanes(z(lay.NSTATE), z(kl.N_INPUTS), z(4), z(lay.NPARAM + 8), np.tile([4.0, 0.25, 0.0], (w, 1)).T.reshape(-1), z(11), "
-            "np.full(w, 10), z(lay.NSTATE), z(lay.NMESH), np.zeros(w, dtype=np.int64)); "
+            "np.full(w, 10), z(lay.NSTATE), z(lay.NMESH), np.zeros(w, dtype=np.int64), z(kl.N_SCRATCH)); "
             "print(kl.rhs_lanes.inspect_asm(kl.rhs_lanes.signatures[0]))")
     with tempfile.TemporaryDirectory(prefix="bench-lanes-asm-") as cache:
         run = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, NUMBA_CACHE_DIR=cache),

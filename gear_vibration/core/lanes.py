@@ -178,73 +178,34 @@ def _backlash_lane(stretch, PL, l, exact):
     return delta, opening, line, beyond
 
 
-@inlined
-def _pair_lane(j, roll_newest, roll_start, place0, drive, kconst, per_tooth, PL, l, teeth, TL, tn):
-    """Candidate pair j (-1..2) of kernel's pairs_in_contact for lane l: (in contact, stiffness
-    (N/m), relief (m), in gear 1's relief zone, in gear 2's), as selects."""
-    rb1 = PL[RB1 * LANES + l]
-    roll_end = PL[ROLL_END * LANES + l]
-    # a linear relief alike on both gears (simulation.lanes.lanes_can_run refuses the others)
-    length = PL[RELIEF_LEN * LANES + l]
-    slope = PL[RELIEF_SLOPE * LANES + l]
-    roll = roll_newest + j * PL[PITCH1 * LANES + l]
-    inside = not ((roll < roll_start) | (roll > roll_end))
-    # table_stiffness: linear interpolation, the end values beyond the table
-    u = (roll - PL[TABLE_ROLL0 * LANES + l]) * PL[INV_TABLE_DROLL * LANES + l]
-    n = tn[l]
-    top = n - 1.0
-    uc = select(u > 0.0, u, 0.0)  # a valid interval for the gather, whatever u is (NaN too)
-    uc = select(uc < top - 1.0, uc, top - 1.0)
-    i = int(uc)
-    w = u - i
-    inner = TL[i * LANES + l] * (1.0 - w) + TL[(i + 1) * LANES + l] * w
-    # the table's last entry is repeated in TL's last row: a load, not a gather
-    k = select(u <= 0.0, TL[0 * LANES + l], select(u >= top, TL[(TL.shape[0] // LANES - 1) * LANES + l], inner))
-    # the tooth of gear 1 in this pair, (newest - j) mod teeth (its stiffness factor and
-    # drive flank offset); a non-finite phase (a lane about to be reported blown up) reads
-    # tooth 0, not past the end
-    if per_tooth:  # a compile-time constant: the loop without per-tooth data has no gathers for it
-        nt = teeth[l]
-        place = place0 - j
-        place = select(place < 0.0, place + nt, select(place >= nt, place - nt, place))
-        at = int(select((place >= 0.0) & (place < nt), place, 0.0))
-        k *= PL[(TOOTH_FACTORS + at) * LANES + l]
-        offset = PL[(TOOTH_FACTORS + int(nt) + at) * LANES + l]
-    from_tip1 = rb1 * (roll_end - roll)
-    from_tip2 = rb1 * (roll - roll_start)
-    relieved = length > 0.0
-    zone1 = relieved & (from_tip1 < length)
-    zone2 = relieved & (from_tip2 < length)
-    # a relief zone not reached adds 0 times its depth: the kernel's fused multiply-add alike
-    relief = 0.0
-    relief += select(zone1, slope, 0.0) * (length - from_tip1)
-    relief += select(zone2, slope, 0.0) * (length - from_tip2)
-    if per_tooth:
-        relief += select(drive, offset, 0.0)
-    # K_CONST > 0: one pair of constant stiffness, no relief (the modal analysis' linear system)
-    inside = (kconst & (j == -1)) | ((not kconst) & inside)
-    k = select(kconst, PL[K_CONST * LANES + l], k)
-    relief = select(kconst, 0.0, relief)
-    zone1 = zone1 & (not kconst)
-    zone2 = zone2 & (not kconst)
-    return inside, k, relief, zone1, zone2
+# Scratch rows of one right-hand side evaluation (rhs_lanes' S, flat, row r of lane l at
+# r * LANES + l): what the geometry stage hands the table loads and the force stage. The
+# three stages are loops of their own because a load at an index computed in the lane loop
+# (the stiffness table, the tooth data) makes LLVM compute everything the index depends on
+# lane by lane in scalar code and only then form vectors; with the loads in a loop of their
+# own, reading the indices from memory, the geometry and the forces run four lanes a register
+# (the right-hand side alone: 84 -> 36 ns a lane, benchmarks/bench_lanes.py).
+(S_ROLL_NEWEST, S_ROLL_START, S_BACK, S_SIDE, S_FLANK, S_DFLANK, S_DELTA, S_BACKLASH, S_PHASE, S_CENTER, S_SIN_A,
+ S_CG, S_SG, S_C1, S_S1, S_C2, S_S2, S_SPIN1, S_SPIN2, S_DTE, S_DL_TZ1, S_DL_TZ2) = range(22)
+N_PAIRS = 4                    # candidate pairs j = -1..2 (row offset j + 1)
+S_U = 22                       # per pair: its table coordinate (intervals from the table's start)
+S_INDEX = S_U + N_PAIRS        # per pair: the interval, clamped into the table (a whole number)
+S_TOOTH = S_INDEX + N_PAIRS    # per pair: gear 1's tooth in it (a whole number)
+S_K_LO = S_TOOTH + N_PAIRS     # per pair, loaded: the table at the interval's start (N/m)
+S_K_HI = S_K_LO + N_PAIRS      # and at its end (N/m)
+S_FACTOR = S_K_HI + N_PAIRS    # per pair, loaded: the tooth's stiffness factor
+S_OFFSET = S_FACTOR + N_PAIRS  # and its drive flank offset (m)
+N_SCRATCH = S_OFFSET + N_PAIRS
 
 
 @inlined
-def _rhs_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M):
-    """kernel._derivatives for lane l: dY[i * LANES + l] and the mesh outputs M[j * LANES + l]
-    (always: a condition would put control flow into the lane loop; the inner stages pass
-    scratch).
-
-    Returns whether a series of the lane loop did not hold (then, without ``exact``, dY is not
-    the kernel's: the caller evaluates the lane again with ``exact``)."""
+def _geometry_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, tn, S):
+    """kernel._derivatives for lane l up to the stiffness table: centre line, backlash,
+    transmission error, flank deflection, mesh position and each candidate pair's table
+    interval and tooth, into S. Returns whether a series of the lane loop did not hold."""
     angle1 = inputs[IN_ANGLE * LANES + l]
     advance1 = inputs[IN_ADVANCE * LANES + l]
     speed1 = inputs[IN_SPEED * LANES + l]
-    accel1 = inputs[IN_ACCEL * LANES + l]
-    torque1 = inputs[IN_TORQUE * LANES + l]
-    load2 = inputs[IN_LOAD * LANES + l]
-    constant_damping = inputs[IN_DAMPING * LANES + l]
     ratio = PL[RATIO * LANES + l]
     e1, e2 = PL[ECC1 * LANES + l], PL[ECC2 * LANES + l]
     tau = PL[TAU * LANES + l]
@@ -272,8 +233,6 @@ def _rhs_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M):
     dL = cg * du + sg * dv
     dbacklash = sin_a * dL
     gamma, far4 = _asin_lane(sg, exact)
-    dL_tz1 = e1 * (cg * s1 - sg * c1)
-    dL_tz2 = e2 * (sg * c2 - cg * s2)
 
     # _transmission_error
     across = Y[Y1 * LANES + l] - Y[Y2 * LANES + l] + e1 * s1 - e2 * s2 - tau * (Y[TX1 * LANES + l] - Y[TX2 * LANES + l])
@@ -285,33 +244,146 @@ def _rhs_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M):
     drive_side = dte > backlash
     back_side = dte < -backlash
     side = select(drive_side, 1.0, select(back_side, -1.0, 0.0))
-    f = select(drive_side, dte - backlash, select(back_side, dte + backlash, 0.0))
-    df = select(drive_side, ddte - dbacklash, select(back_side, ddte + dbacklash, 0.0))
 
     # _mesh_position
     back = (side < 0.0) | ((side == 0.0) & (dte < 0.0))
     phase = select(back, PL[BACK_PHASE * LANES + l] - angle1 + delta + gamma, angle1 + (delta - gamma))
-    direction = select(back, -1.0, 1.0)
     pitch = PL[PITCH1 * LANES + l]
     wrapped = phase - pitch * math.floor(phase * PL[INV_PITCH1 * LANES + l])
     wrapped = select(wrapped >= pitch, wrapped - pitch, wrapped)
     roll_newest = PL[ROLL_REF * LANES + l] + wrapped
-    roll_start = (L * sin_a - PL[TIP2_REACH * LANES + l]) * PL[INV_RB1 * LANES + l]
     # kernel: tooth (newest - j) mod z1 by a division per pair; here the newest's once, by the
     # reciprocal and a correction (exact for these whole numbers), and j by a select
-    tooth_newest = math.floor(phase * PL[INV_PITCH1 * LANES + l])
     place0 = 0.0
+    nt = teeth[l]
     if per_tooth:
-        nt = teeth[l]
+        tooth_newest = math.floor(phase * PL[INV_PITCH1 * LANES + l])
         place0 = tooth_newest - nt * math.floor(tooth_newest * teeth[LANES + l])
         place0 = select(place0 >= nt, place0 - nt, select(place0 < 0.0, place0 + nt, place0))
+    top = tn[l] - 1.0
+    for p in range(N_PAIRS):
+        j = p - 1
+        # table_stiffness: an interval valid for the loads whatever u is (NaN too)
+        ut = (roll_newest + j * pitch - PL[TABLE_ROLL0 * LANES + l]) * PL[INV_TABLE_DROLL * LANES + l]
+        uc = select(ut > 0.0, ut, 0.0)
+        uc = select(uc < top - 1.0, uc, top - 1.0)
+        S[(S_U + p) * LANES + l] = ut
+        S[(S_INDEX + p) * LANES + l] = float(int(uc))
+        # the tooth of gear 1 in this pair, (newest - j) mod teeth; a non-finite phase (a lane
+        # about to be reported blown up) reads tooth 0, not past the end
+        place = place0 - j
+        place = select(place < 0.0, place + nt, select(place >= nt, place - nt, place))
+        S[(S_TOOTH + p) * LANES + l] = select((place >= 0.0) & (place < nt), place, 0.0)
+
+    S[S_ROLL_NEWEST * LANES + l] = roll_newest
+    S[S_ROLL_START * LANES + l] = (L * sin_a - PL[TIP2_REACH * LANES + l]) * PL[INV_RB1 * LANES + l]
+    S[S_BACK * LANES + l] = select(back, 1.0, 0.0)
+    S[S_SIDE * LANES + l] = side
+    S[S_FLANK * LANES + l] = select(drive_side, dte - backlash, select(back_side, dte + backlash, 0.0))
+    S[S_DFLANK * LANES + l] = select(drive_side, ddte - dbacklash, select(back_side, ddte + dbacklash, 0.0))
+    S[S_DELTA * LANES + l] = delta
+    S[S_BACKLASH * LANES + l] = backlash
+    S[S_PHASE * LANES + l] = phase
+    S[S_CENTER * LANES + l] = L
+    S[S_SIN_A * LANES + l] = sin_a
+    S[S_CG * LANES + l] = cg
+    S[S_SG * LANES + l] = sg
+    S[S_C1 * LANES + l] = c1
+    S[S_S1 * LANES + l] = s1
+    S[S_C2 * LANES + l] = c2
+    S[S_S2 * LANES + l] = s2
+    S[S_SPIN1 * LANES + l] = spin1
+    S[S_SPIN2 * LANES + l] = spin2
+    S[S_DTE * LANES + l] = dte
+    S[S_DL_TZ1 * LANES + l] = e1 * (cg * s1 - sg * c1)
+    S[S_DL_TZ2 * LANES + l] = e2 * (sg * c2 - cg * s2)
+    return far1 | far2 | far3 | far4
+
+
+@inlined
+def _table_loads_lane(l, per_tooth, PL, teeth, TL, S):
+    """The loads at the indices :func:`_geometry_lane` computed: each candidate pair's table
+    interval ends and, with per-tooth data, its tooth's factor and offset, into S."""
+    for p in range(N_PAIRS):
+        i = int(S[(S_INDEX + p) * LANES + l])
+        S[(S_K_LO + p) * LANES + l] = TL[i * LANES + l]
+        S[(S_K_HI + p) * LANES + l] = TL[(i + 1) * LANES + l]
+        if per_tooth:
+            at = int(S[(S_TOOTH + p) * LANES + l])
+            S[(S_FACTOR + p) * LANES + l] = PL[(TOOTH_FACTORS + at) * LANES + l]
+            S[(S_OFFSET + p) * LANES + l] = PL[(TOOTH_FACTORS + int(teeth[l]) + at) * LANES + l]
+
+
+@inlined
+def _pair_lane(p, drive, kconst, per_tooth, PL, l, TL, tn, S):
+    """Candidate pair j = p - 1 of kernel's pairs_in_contact for lane l: (in contact, stiffness
+    (N/m), relief (m), in gear 1's relief zone, in gear 2's), as selects."""
+    j = p - 1
+    rb1 = PL[RB1 * LANES + l]
+    roll_end = PL[ROLL_END * LANES + l]
+    roll_start = S[S_ROLL_START * LANES + l]
+    # a linear relief alike on both gears (simulation.lanes.lanes_can_run refuses the others)
+    length = PL[RELIEF_LEN * LANES + l]
+    slope = PL[RELIEF_SLOPE * LANES + l]
+    roll = S[S_ROLL_NEWEST * LANES + l] + j * PL[PITCH1 * LANES + l]
+    inside = not ((roll < roll_start) | (roll > roll_end))
+    # table_stiffness: linear interpolation, the end values beyond the table
+    u = S[(S_U + p) * LANES + l]
+    w = u - S[(S_INDEX + p) * LANES + l]
+    inner = S[(S_K_LO + p) * LANES + l] * (1.0 - w) + S[(S_K_HI + p) * LANES + l] * w
+    top = tn[l] - 1.0
+    # the table's last entry is repeated in TL's last row: a load, not a gather
+    k = select(u <= 0.0, TL[0 * LANES + l], select(u >= top, TL[(TL.shape[0] // LANES - 1) * LANES + l], inner))
+    if per_tooth:  # a compile-time constant: the loop without per-tooth data has no loads for it
+        k *= S[(S_FACTOR + p) * LANES + l]
+    from_tip1 = rb1 * (roll_end - roll)
+    from_tip2 = rb1 * (roll - roll_start)
+    relieved = length > 0.0
+    zone1 = relieved & (from_tip1 < length)
+    zone2 = relieved & (from_tip2 < length)
+    # a relief zone not reached adds 0 times its depth: the kernel's fused multiply-add alike
+    relief = 0.0
+    relief += select(zone1, slope, 0.0) * (length - from_tip1)
+    relief += select(zone2, slope, 0.0) * (length - from_tip2)
+    if per_tooth:
+        relief += select(drive, S[(S_OFFSET + p) * LANES + l], 0.0)
+    # K_CONST > 0: one pair of constant stiffness, no relief (the modal analysis' linear system)
+    inside = (kconst & (j == -1)) | ((not kconst) & inside)
+    k = select(kconst, PL[K_CONST * LANES + l], k)
+    relief = select(kconst, 0.0, relief)
+    zone1 = zone1 & (not kconst)
+    zone2 = zone2 & (not kconst)
+    return inside, k, relief, zone1, zone2
+
+
+@inlined
+def _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M):
+    """kernel._derivatives for lane l from the stiffness table on, with what S holds: load
+    sharing, mesh force, bearing and gyroscopic loads, dY[i * LANES + l] and the mesh outputs
+    M[j * LANES + l] (always: a condition would put control flow into the lane loop; the inner
+    stages pass scratch)."""
+    speed1 = inputs[IN_SPEED * LANES + l]
+    accel1 = inputs[IN_ACCEL * LANES + l]
+    torque1 = inputs[IN_TORQUE * LANES + l]
+    load2 = inputs[IN_LOAD * LANES + l]
+    constant_damping = inputs[IN_DAMPING * LANES + l]
+    ratio = PL[RATIO * LANES + l]
+    e1, e2 = PL[ECC1 * LANES + l], PL[ECC2 * LANES + l]
+    tau = PL[TAU * LANES + l]
+    rb1, rb2 = PL[RB1 * LANES + l], PL[RB2 * LANES + l]
+    ca0 = PL[COS_AT * LANES + l]
+    side, f, df = S[S_SIDE * LANES + l], S[S_FLANK * LANES + l], S[S_DFLANK * LANES + l]
+    c1, s1, c2, s2 = S[S_C1 * LANES + l], S[S_S1 * LANES + l], S[S_C2 * LANES + l], S[S_S2 * LANES + l]
+    cg, sg, sin_a = S[S_CG * LANES + l], S[S_SG * LANES + l], S[S_SIN_A * LANES + l]
+    spin1, spin2 = S[S_SPIN1 * LANES + l], S[S_SPIN2 * LANES + l]
+    back = S[S_BACK * LANES + l] != 0.0
+
     kconst = PL[K_CONST * LANES + l] > 0.0
     drive = not back
-    a0, k0, r0, g10, g20 = _pair_lane(-1, roll_newest, roll_start, place0, drive, kconst, per_tooth, PL, l, teeth, TL, tn)
-    a1, k1, r1, g11, g21 = _pair_lane(0, roll_newest, roll_start, place0, drive, kconst, per_tooth, PL, l, teeth, TL, tn)
-    a2, k2, r2, g12, g22 = _pair_lane(1, roll_newest, roll_start, place0, drive, kconst, per_tooth, PL, l, teeth, TL, tn)
-    a3, k3, r3, g13, g23 = _pair_lane(2, roll_newest, roll_start, place0, drive, kconst, per_tooth, PL, l, teeth, TL, tn)
-
+    a0, k0, r0, g10, g20 = _pair_lane(0, drive, kconst, per_tooth, PL, l, TL, tn, S)
+    a1, k1, r1, g11, g21 = _pair_lane(1, drive, kconst, per_tooth, PL, l, TL, tn, S)
+    a2, k2, r2, g12, g22 = _pair_lane(2, drive, kconst, per_tooth, PL, l, TL, tn, S)
+    a3, k3, r3, g13, g23 = _pair_lane(3, drive, kconst, per_tooth, PL, l, TL, tn, S)
     # _mesh_force, load sharing over the pairs in contact in the kernel's order (a pair not
     # in contact adds k 0 times its gap: the kernel's fused multiply-add, rounded alike)
     deflection = side * f
@@ -360,11 +432,11 @@ def _rhs_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M):
 
     # the mesh outputs: kernel's ``record``, here always (see the docstring)
     M[OUT_FORCE * LANES + l] = force
-    M[OUT_DTE * LANES + l] = dte
+    M[OUT_DTE * LANES + l] = S[S_DTE * LANES + l]
     M[OUT_STIFFNESS * LANES + l] = stiffness
-    M[OUT_BACKLASH * LANES + l] = backlash
-    M[OUT_PRESSURE * LANES + l] = PL[ALPHA_T * LANES + l] + delta
-    M[OUT_CENTER * LANES + l] = L
+    M[OUT_BACKLASH * LANES + l] = S[S_BACKLASH * LANES + l]
+    M[OUT_PRESSURE * LANES + l] = PL[ALPHA_T * LANES + l] + S[S_DELTA * LANES + l]
+    M[OUT_CENTER * LANES + l] = S[S_CENTER * LANES + l]
     M[OUT_CASE * LANES + l] = case
     M[OUT_DEFLECTION * LANES + l] = f
     M[OUT_ATE * LANES + l] = rb1 * Y[TZ1 * LANES + l] + rb2 * Y[TZ2 * LANES + l]
@@ -372,9 +444,9 @@ def _rhs_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M):
     M[OUT_BEARING_Y1 * LANES + l] = sy1
     M[OUT_BEARING_X2 * LANES + l] = sx2
     M[OUT_BEARING_Y2 * LANES + l] = sy2
-    M[MESH_PHASE * LANES + l] = phase
-    M[MESH_DIRECTION * LANES + l] = direction
-    M[MESH_ROLL_START * LANES + l] = roll_start
+    M[MESH_PHASE * LANES + l] = S[S_PHASE * LANES + l]
+    M[MESH_DIRECTION * LANES + l] = select(back, -1.0, 1.0)
+    M[MESH_ROLL_START * LANES + l] = S[S_ROLL_START * LANES + l]
 
     # _mesh_loads
     fs = force * side * sin_a
@@ -386,8 +458,8 @@ def _rhs_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M):
     qtx2 = -qtx1
     qty1 = -fs * tau * cg
     qty2 = -qty1
-    qtz1 = -force * (rb1 + e1 * c1 * ca0) + fs * dL_tz1
-    qtz2 = -force * (rb2 - e2 * c2 * ca0) + fs * dL_tz2
+    qtz1 = -force * (rb1 + e1 * c1 * ca0) + fs * S[S_DL_TZ1 * LANES + l]
+    qtz2 = -force * (rb2 - e2 * c2 * ca0) + fs * S[S_DL_TZ2 * LANES + l]
     qtz1 += torque1
     qtz2 += load2
     qx1 -= sx1
@@ -428,40 +500,48 @@ def _rhs_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M):
     dY[VTX2 * LANES + l] = qtx2 * PL[INV_IR2 * LANES + l]
     dY[VTY2 * LANES + l] = qty2 * PL[INV_IR2 * LANES + l]
     dY[VTZ2 * LANES + l] = ddphi2 + accel1 * ratio
-    return far1 | far2 | far3 | far4
 
 
 @compiled
-def _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, dY, M):
-    """One lane of :func:`rhs_lanes` with the exact (libm) branches: a call, rarely taken."""
-    _rhs_lane(l, True, True, Y, inputs, rot, PL, teeth, TL, tn, dY, M)
+def _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, dY, M, S):
+    """One lane of :func:`rhs_lanes` with the exact (libm) branches: calls, rarely taken."""
+    _geometry_lane(l, True, True, Y, inputs, rot, PL, teeth, tn, S)
+    _table_loads_lane(l, True, PL, teeth, TL, S)
+    _forces_lane(l, True, Y, inputs, PL, TL, tn, S, dY, M)
+
+
+@inlined
+def _rhs_stages(per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
+    """The three lane loops of :func:`rhs_lanes` (series only; a lane whose series do not hold is flagged)."""
+    for l in range(LANES):
+        flags[l] = _geometry_lane(l, False, per_tooth, Y, inputs, rot, PL, teeth, tn, S)
+    for l in range(LANES):
+        _table_loads_lane(l, per_tooth, PL, teeth, TL, S)
+    for l in range(LANES):
+        _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M)
 
 
 @vectorized
-def rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags):
+def rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
     """dY = f(Y) of every lane, the mesh outputs into M (NMESH rows). Every array is flat,
     row r of lane l at r * LANES + l: Y, dY (NSTATE rows); ``inputs`` (N_INPUTS rows: each
     lane's IN_* values); ``rot`` (4 rows: cos/sin of the nominal angles at IN_ANGLE -
     IN_ADVANCE, kernel.nominal_rotation); PL (TOOTH_FACTORS + 2 z rows): the parameters by
     layout's names, then z tooth stiffness factors and z drive flank offsets (ones and zeros,
     z = 4, for a lane without per-tooth data); ``teeth`` (3 rows: z, 1 / z, 1 if the lane has
-    per-tooth data, else 0); TL: stiffness
-    tables (tn[l] entries, zero-padded), then a row of each table's last entry. ``flags``
-    (LANES,) int64 scratch: the lanes evaluated again with the exact branches."""
-    n = LANES
-    # the vectorized loop: straight-line, series only; a lane whose series do not hold is flagged
+    per-tooth data, else 0); TL: stiffness tables (tn[l] entries, zero-padded), then a row of
+    each table's last entry. ``flags`` (LANES,) int64 scratch: the lanes evaluated again with
+    the exact branches; S: N_SCRATCH rows of scratch."""
     per_tooth = False
-    for l in range(n):
+    for l in range(LANES):
         per_tooth = per_tooth or teeth[2 * LANES + l] > 0.0
     if per_tooth:
-        for l in range(n):
-            flags[l] = _rhs_lane(l, False, True, Y, inputs, rot, PL, teeth, TL, tn, dY, M)
+        _rhs_stages(True, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S)
     else:  # no lane has per-tooth data: factors 1 and offsets 0 would change no bit
-        for l in range(n):
-            flags[l] = _rhs_lane(l, False, False, Y, inputs, rot, PL, teeth, TL, tn, dY, M)
-    for l in range(n):
+        _rhs_stages(False, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S)
+    for l in range(LANES):
         if flags[l]:
-            _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, dY, M)
+            _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, dY, M, S)
 
 
 # -- per-lane scalars of a step ----------------------------------------------------------------------------------
@@ -516,7 +596,8 @@ W_LOAD_B = W_SINK + NMESH        # stage 4's torque terms, kept while stages 2 a
 W_DAMPING_B = W_LOAD_B + 1
 W_TERMS_AT = W_DAMPING_B + 1     # (torque, acceleration) of the cached torque terms below
 W_TERMS = W_TERMS_AT + 2         # (load torque, damping) at W_TERMS_AT: a steady lane's step reuses them
-WORK_ROWS = W_TERMS + 2
+W_SCRATCH = W_TERMS + 2          # N_SCRATCH rows: rhs_lanes' S
+WORK_ROWS = W_SCRATCH + N_SCRATCH
 
 @compiled
 def _rotate_end(rot, rot_end, advance, ratio, l):
@@ -568,6 +649,7 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
     rot_end = work[W_ROT_END * LANES:W_INPUTS * LANES]
     inputs = work[W_INPUTS * LANES:W_STEP * LANES]
     sink = work[W_SINK * LANES:W_LOAD_B * LANES]
+    scratch = work[W_SCRATCH * LANES:WORK_ROWS * LANES]
     load_b = work[W_LOAD_B * LANES:W_DAMPING_B * LANES]
     damping_b = work[W_DAMPING_B * LANES:W_TERMS_AT * LANES]
     h = step[ST_H * LANES:(ST_H + 1) * LANES]
@@ -593,9 +675,9 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
         inputs[IN_ACCEL * LANES + l] = accel
         inputs[IN_TORQUE * LANES + l] = torque_mid
     _trial_state(trial, Y, h, stage1, 0.5)
-    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage2, sink, flags)
+    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage2, sink, flags, scratch)
     _trial_state(trial, Y, h, stage2, 0.5)
-    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage3, sink, flags)
+    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage3, sink, flags, scratch)
     for l in range(LANES):
         hl = h[l]
         speed_a, speed_b = step[ST_SPEED_A * LANES + l], step[ST_SPEED_E * LANES + l]
@@ -607,7 +689,7 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
         inputs[IN_LOAD * LANES + l] = load_b[l]
         inputs[IN_DAMPING * LANES + l] = damping_b[l]
     _trial_state(trial, Y, h, stage3, 1.0)  # 1.0 h is h exactly: the kernel's y + h k3
-    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage4, sink, flags)
+    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage4, sink, flags, scratch)
     _rk4_update(Y, h, stage1, stage2, stage3, stage4, mask)
     for l in range(LANES):
         if mask[l]:
@@ -690,7 +772,7 @@ def _flush_samples(Y, angle, counters, PL, teeth, TL, tn, out, work, flags):
     mesh = work[W_MESH * LANES:W_SINK * LANES]
     _sample_inputs(inputs, work[W_STEP * LANES:W_MESH * LANES], angle, PL)
     rhs_lanes(Y, inputs, work[W_ROT * LANES:W_ROT_END * LANES], PL, teeth, TL, tn,
-              work[W_TRIAL * LANES:W_LAST * LANES], mesh, flags)
+              work[W_TRIAL * LANES:W_LAST * LANES], mesh, flags, work[W_SCRATCH * LANES:WORK_ROWS * LANES])
     _take_samples(mesh, counters, out)
 
 
@@ -782,6 +864,7 @@ def _rest_of_step_lane(l, Y, dt, PL, teeth, TL, tn, work):
     stage4 = work[W_STAGE4 * LANES:W_TRIAL * LANES]
     trial = work[W_TRIAL * LANES:W_LAST * LANES]
     sink = work[W_SINK * LANES:W_LOAD_B * LANES]
+    scratch = work[W_SCRATCH * LANES:WORK_ROWS * LANES]
     h = dt[l] - step[ST_SPLIT * LANES + l]
     speed_a, speed_b = step[ST_SPEED_E * LANES + l], step[ST_SPEED_B * LANES + l]
     torque_a, torque_b = step[ST_TORQUE_E * LANES + l], step[ST_TORQUE_B * LANES + l]
@@ -789,7 +872,7 @@ def _rest_of_step_lane(l, Y, dt, PL, teeth, TL, tn, work):
     angle = step[ST_ANGLE * LANES + l]
     load_a, damping_a = _torque_terms_lane(torque_a, accel, PL, l)
     _set_inputs(inputs, l, angle, 0.0, speed_a, accel, torque_a, load_a, damping_a)
-    _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, stage1, sink)
+    _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, stage1, sink, scratch)
     # kernel._rk4_stages
     speed_mid = 0.5 * (speed_a + speed_b)
     torque_mid = 0.5 * (torque_a + torque_b)
@@ -807,14 +890,14 @@ def _rest_of_step_lane(l, Y, dt, PL, teeth, TL, tn, work):
     _set_inputs(inputs, l, angle + advance_mid, advance_mid, speed_mid, accel, torque_mid, load_mid, damping_mid)
     for i in range(NSTATE):
         trial[i * LANES + l] = Y[i * LANES + l] + 0.5 * h * stage1[i * LANES + l]
-    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage2, sink)
+    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage2, sink, scratch)
     for i in range(NSTATE):
         trial[i * LANES + l] = Y[i * LANES + l] + 0.5 * h * stage2[i * LANES + l]
-    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage3, sink)
+    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage3, sink, scratch)
     _set_inputs(inputs, l, angle + advance_end, advance_end, speed_b, accel, torque_b, load_b, damping_b)
     for i in range(NSTATE):
         trial[i * LANES + l] = Y[i * LANES + l] + h * stage3[i * LANES + l]
-    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage4, sink)
+    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage4, sink, scratch)
     for i in range(NSTATE):
         j = i * LANES + l
         Y[j] += h / 6.0 * (stage1[j] + 2.0 * stage2[j] + 2.0 * stage3[j] + stage4[j])
@@ -932,7 +1015,7 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
             last[i] = Y[i]
         # the first slope, whose mesh values say where the flanks in contact are, and are the
         # samples of the step before
-        rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, stage1, mesh, flags)
+        rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, stage1, mesh, flags, work[W_SCRATCH * LANES:WORK_ROWS * LANES])
         _take_samples(mesh, counters, out)
         any_split = _split_at_events(dt, PL, work, mask)
         _rk4_lanes(Y, work[W_STEP * LANES:W_MESH * LANES], rot, PL, teeth, TL, tn, work, flags, mask)
