@@ -15,7 +15,7 @@ it would leave as calls (the right-hand side, the RK4 stages, the mesh position 
 pairs in contact, the centre geometry, the event split) are ``inlined`` by numba into
 each caller, because a call passes every array as a descriptor of several words, which
 costs more than the work. The rest of a step split at a mesh event stays a call
-(``kernel._rest_of_step``): it runs twice a mesh period, and a second inlined copy of the
+(``kernel.rest_of_step``): it runs twice a mesh period, and a second inlined copy of the
 RK4 stages took the first compile from 40 s to 140 s of CPU. Numba inlines by copying the callee's IR at each call site, so
 inlining everything (nested) made the first compile take two minutes; this split takes
 about 20 s, for the same machine code in the step loop.

@@ -657,12 +657,12 @@ def _step(y, angle, rot, speed_a, speed_b, torque_a, torque_b, accel, load_a, da
     angle = _rk4_stages(y, angle, rot, speed_a, speed_e, torque_a, torque_e, accel, load_a, damping_a, h, P, table,
                         work)
     if not math.isnan(split):
-        angle = _rest_of_step(y, angle, rot, speed_e, speed_b, torque_e, torque_b, accel, dt - split, P, table, work)
+        angle = rest_of_step(y, angle, rot, speed_e, speed_b, torque_e, torque_b, accel, dt - split, P, table, work)
     return angle
 
 
 @compiled
-def _rest_of_step(y, angle, rot, speed_e, speed_b, torque_e, torque_b, accel, h, P, table, work):
+def rest_of_step(y, angle, rot, speed_e, speed_b, torque_e, torque_b, accel, h, P, table, work):
     """The part of a split step after its mesh event (:func:`_step`): h (s) from the event's
     state y, angle (rad), speed_e (rad/s) and torque_e (N m) to the step's end. A call, not
     compiled into the step loop: it runs twice a mesh period, and a second copy of the RK4

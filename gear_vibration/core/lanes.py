@@ -4,29 +4,30 @@ The same dynamics as :mod:`.kernel` (docs/model.md §5), each lane with its own 
 angle, speed and torque knots, step length, parameter vector, per-tooth data and stiffness
 table, laid out so that LLVM vectorizes across the lanes: every per-lane array is flat with
 the lane innermost (row r of lane l at r * LANES + l, LANES a compile-time constant), and the
-right-hand side of one stage is one loop over the lanes whose body is straight-line code.
-The kernel's branches become selects there (:func:`select`): the four candidate pairs
-j = -1..2 are always evaluated, with a mask for those in contact; relief zones, the flank in
-contact (backlash), the damping and gyroscopic forms and the stiffness table's ends are
-selects. The machine code of that loop is AVX2 (4 doubles a ymm register, fused
-multiply-adds, gathers for the table and the tooth data); benchmarks/bench_lanes.py --asm
-counts it.
+right-hand side of one stage is three loops over the lanes whose bodies are straight-line
+code: the geometry up to each candidate pair's place in the stiffness table, the loads at
+those places (the table, the tooth data), and the forces (:func:`rhs_lanes`; why three: the
+comment at ``S_ROLL_NEWEST``). The kernel's branches become selects there (:func:`select`):
+the four candidate pairs j = -1..2 are always evaluated, with a mask for those in contact;
+relief zones, the flank in contact (backlash), the damping and gyroscopic forms and the
+stiffness table's ends are selects. The machine code of the geometry and force loops is AVX2
+(4 doubles a ymm register, fused multiply-adds); benchmarks/bench_lanes.py --asm counts it.
+The step's bookkeeping (the inner stages' inputs, the event split, the rigid rotation, the
+blow-up check, the angle's wrap) is lane loops of selects too; what is left scalar is
+counters and what rarely happens.
 
 Three of the kernel's branches call libm (the rotation of a large angle, the centre-line
 angle beyond 1e-3 rad, the dynamic backlash beyond its series' reach); a call stops the
 loop from vectorizing. The lane loop takes the series and flags the lane; the flagged
 lanes (none in a running pair) are evaluated again, one by one, by the same code with the
-exact branches (:func:`_rhs_lane` with ``exact``). Every lane computes the single-pair
-kernel's expressions in its order; LLVM fuses a * b + c * d into one multiply-add on either
-product and decides differently here than there, so the two agree to rounding, not bit for
-bit (test/test_lanes.py).
+exact branches (:func:`_rhs_exact`). Every lane computes the single-pair kernel's
+expressions in its order; LLVM fuses a * b + c * d into one multiply-add on either product
+and decides differently here than there, so the two agree to rounding, not bit for bit
+(test/test_lanes.py).
 
 Mesh events: a lane whose step holds one takes its first part up to the event with the
-other lanes (each lane its own step length h_l), and the part after the event alone, in
-scalar code (:func:`_rest_of_step_lane`). A vector second pass in which the lanes without
-an event take a step of length 0 (which keeps their state exactly) computes the same, but
-with 8 lanes 14-22 % of the lockstep steps hold an event somewhere, and it steps all 8
-lanes for it.
+other lanes (each lane its own step length h_l), and the part after the event alone, by the
+single-pair kernel's own code on the lane's parameter vector (:func:`_rest_of_step_lane`).
 
 Imports nothing but numba, math and the core modules; reads P only by layout's names.
 """
@@ -39,7 +40,8 @@ from numba.core.cpu import CPUTargetOptions
 from numba.core.options import TargetOptions
 
 from .jit import _OPTIONS, compiled, inlined
-from .kernel import event_split, nominal_rotation  # the same event arithmetic per lane
+from .kernel import WORK_SIZE, nominal_rotation
+from .kernel import rest_of_step
 from .layout import (
     ALPHA_T, BACKLASH, BACK_PHASE, BLOWUP, CB1, CB2, CD, COS_AT, CR1, CR2, DAMPING_FORM, DAMPING_STUDY,
     DAMPING_TABLE, ECC1, ECC2, GYRO, GYRO_STANDARD, GYRO_STUDY, INV_DAMPING_TORQUE_STEP, INV_IR1, INV_IR2, INV_IZ1,
@@ -95,7 +97,8 @@ C_SAMPLE = 8    # steps left until the next sample
 C_STATUS = 9    # STATUS_OK or STATUS_BLOWUP
 C_FRESH = 10    # 1: the block has not started (run_lanes initializes it)
 C_PENDING = 11  # row + 1 of a sample the next first slope writes (0: none)
-N_COUNTERS = 12
+C_SPACING = 12  # steps between the block's knots
+N_COUNTERS = 13
 
 
 # -- the right-hand side, one lane ------------------------------------------------------------------------------
@@ -558,13 +561,44 @@ def _torque_terms_lane(torque1, accel1, PL, l):
     return load, PL[(DAMPING_TABLE + i) * LANES + l] * (1.0 - w) + PL[(DAMPING_TABLE + i + 1) * LANES + l] * w
 
 
-@compiled
-def _event_split(M, l, speed_a, speed_b, dt, PL):
-    """kernel.event_split for lane l (mesh values M[j * LANES + l] of its step start)."""
+@inlined
+def _next_event_lane(phase_a, phase_b, event, pitch, inv_pitch):
+    """kernel._next_event as selects: the first phase in (phase_a, phase_b] congruent to
+    ``event`` mod pitch, or NaN."""
+    forward = phase_b >= phase_a
+    lo = select(forward, phase_a, phase_b)
+    hi = select(forward, phase_b, phase_a)
+    first = event + pitch * math.ceil((lo - event) * inv_pitch)
+    first = select(first == lo, first + pitch, first)
+    return select((first <= hi) & (first > lo), first, math.nan)
+
+
+@inlined
+def _time_to_angle_lane(delta, speed_a, speed_b, h):
+    """kernel._time_to_angle as selects (s)."""
+    accel = (speed_b - speed_a) / h
+    steady = abs(accel * h) <= 1e-9 * max(abs(speed_a), 1e-300)
+    disc = speed_a * speed_a + 2.0 * accel * delta
+    root = math.sqrt(abs(select(disc > 0.0, disc, 0.0)))  # abs: the instruction, not libm
+    root = select(speed_a < 0.0, -root, root)
+    return select(steady, delta / speed_a, 2.0 * delta / (speed_a + root))
+
+
+@inlined
+def _event_split_lane(M, l, speed_a, speed_b, dt, PL):
+    """kernel.event_split for lane l (mesh values M[j * LANES + l] of its step start), as selects."""
     pitch = PL[PITCH1 * LANES + l]
+    inv_pitch = PL[INV_PITCH1 * LANES + l]
     roll_ref = PL[ROLL_REF * LANES + l]
-    return event_split(M[MESH_PHASE * LANES + l], M[MESH_DIRECTION * LANES + l], M[MESH_ROLL_START * LANES + l] - roll_ref,
-                       PL[ROLL_END * LANES + l] - roll_ref - pitch, pitch, PL[INV_PITCH1 * LANES + l], speed_a, speed_b, dt)
+    phase = M[MESH_PHASE * LANES + l]
+    phase_b = phase + M[MESH_DIRECTION * LANES + l] * (0.5 * dt * (speed_a + speed_b))
+    entry = _next_event_lane(phase, phase_b, M[MESH_ROLL_START * LANES + l] - roll_ref, pitch, inv_pitch)
+    leave = _next_event_lane(phase, phase_b, PL[ROLL_END * LANES + l] - roll_ref - pitch, pitch, inv_pitch)
+    use_leave = math.isnan(entry) | ((not math.isnan(leave)) & (abs(leave - phase) < abs(entry - phase)))
+    first = select(use_leave, leave, entry)
+    split = _time_to_angle_lane(abs(first - phase), speed_a, speed_b, dt)
+    inside = (not math.isnan(first)) & (split > 1e-3 * dt) & (split < (1.0 - 1e-3) * dt)
+    return select(inside, split, math.nan)
 
 
 @compiled
@@ -597,7 +631,10 @@ W_DAMPING_B = W_LOAD_B + 1
 W_TERMS_AT = W_DAMPING_B + 1     # (torque, acceleration) of the cached torque terms below
 W_TERMS = W_TERMS_AT + 2         # (load torque, damping) at W_TERMS_AT: a steady lane's step reuses them
 W_SCRATCH = W_TERMS + 2          # N_SCRATCH rows: rhs_lanes' S
-WORK_ROWS = W_SCRATCH + N_SCRATCH
+W_BLOCK = W_SCRATCH + N_SCRATCH   # per block: 1 / knot spacing, 1 / dt (1/s), 1 / the angle's wrap (1/rad)
+W_WRAPPED = W_BLOCK + 3          # the nominal angle after a step, wrapped (_settle_lanes)
+W_KERNEL = W_WRAPPED + 1  # one lane's state, rotation and kernel work, contiguous (_rest_of_step_lane)
+WORK_ROWS = W_KERNEL + (NSTATE + 4 + WORK_SIZE + LANES - 1) // LANES
 
 @compiled
 def _rotate_end(rot, rot_end, advance, ratio, l):
@@ -635,6 +672,28 @@ def _rk4_update(Y, h, stage1, stage2, stage3, stage4, mask):
             Y[j] = select(mask[l], new, Y[j])
 
 
+@vectorized
+def _mid_inputs(step, rot, rot_end, inputs, PL, flags):
+    """The inner stages' inputs of every lane (kernel._rk4_stages: the nominal angle, advance,
+    speed and torque at mid-step) and the rotation at the step's end by its series; flags[l]
+    = 1 where the series does not hold. The torque terms are the caller's."""
+    for l in range(LANES):
+        hl = step[ST_H * LANES + l]
+        speed_a, speed_b = step[ST_SPEED_A * LANES + l], step[ST_SPEED_E * LANES + l]
+        advance_mid = 0.5 * hl * speed_a + 0.125 * hl * (speed_b - speed_a)
+        advance_end = 0.5 * hl * (speed_a + speed_b)
+        c1, s1, far1 = _rotate_lane(rot[0 * LANES + l], rot[1 * LANES + l], advance_end, False)
+        c2, s2, far2 = _rotate_lane(rot[2 * LANES + l], rot[3 * LANES + l], -advance_end * PL[RATIO * LANES + l], False)
+        rot_end[0 * LANES + l], rot_end[1 * LANES + l] = c1, s1
+        rot_end[2 * LANES + l], rot_end[3 * LANES + l] = c2, s2
+        flags[l] = far1 | far2
+        inputs[IN_ANGLE * LANES + l] = step[ST_ANGLE * LANES + l] + advance_mid
+        inputs[IN_ADVANCE * LANES + l] = advance_mid
+        inputs[IN_SPEED * LANES + l] = 0.5 * (speed_a + speed_b)
+        inputs[IN_ACCEL * LANES + l] = step[ST_ACCEL * LANES + l]
+        inputs[IN_TORQUE * LANES + l] = 0.5 * (step[ST_TORQUE_A * LANES + l] + step[ST_TORQUE_E * LANES + l])
+
+
 @compiled
 def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
     """kernel._rk4_stages for every lane with mask[l]: a step of h_l = step[ST_H] from Y (in
@@ -649,31 +708,24 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
     rot_end = work[W_ROT_END * LANES:W_INPUTS * LANES]
     inputs = work[W_INPUTS * LANES:W_STEP * LANES]
     sink = work[W_SINK * LANES:W_LOAD_B * LANES]
-    scratch = work[W_SCRATCH * LANES:WORK_ROWS * LANES]
+    scratch = work[W_SCRATCH * LANES:W_BLOCK * LANES]
     load_b = work[W_LOAD_B * LANES:W_DAMPING_B * LANES]
     damping_b = work[W_DAMPING_B * LANES:W_TERMS_AT * LANES]
     h = step[ST_H * LANES:(ST_H + 1) * LANES]
+    _mid_inputs(step, rot, rot_end, inputs, PL, flags)
     for l in range(LANES):
-        hl = h[l]
-        speed_a, speed_b = step[ST_SPEED_A * LANES + l], step[ST_SPEED_E * LANES + l]
+        if flags[l]:  # the rotation's series did not hold (a step over 0.05 rad): kernel._rotate's exact branch
+            advance_end = 0.5 * h[l] * (step[ST_SPEED_A * LANES + l] + step[ST_SPEED_E * LANES + l])
+            _rotate_end(rot, rot_end, advance_end, PL[RATIO * LANES + l], l)
         torque_a, torque_b = step[ST_TORQUE_A * LANES + l], step[ST_TORQUE_E * LANES + l]
         accel = step[ST_ACCEL * LANES + l]
-        speed_mid = 0.5 * (speed_a + speed_b)
         torque_mid = 0.5 * (torque_a + torque_b)
-        advance_mid = 0.5 * hl * speed_a + 0.125 * hl * (speed_b - speed_a)
-        advance_end = 0.5 * hl * (speed_a + speed_b)
-        _rotate_end(rot, rot_end, advance_end, PL[RATIO * LANES + l], l)
         if torque_mid != torque_a:
             inputs[IN_LOAD * LANES + l], inputs[IN_DAMPING * LANES + l] = _torque_terms_lane(torque_mid, accel, PL, l)
         if torque_b == torque_mid:
             load_b[l], damping_b[l] = inputs[IN_LOAD * LANES + l], inputs[IN_DAMPING * LANES + l]
         else:
             load_b[l], damping_b[l] = _torque_terms_lane(torque_b, accel, PL, l)
-        inputs[IN_ANGLE * LANES + l] = step[ST_ANGLE * LANES + l] + advance_mid
-        inputs[IN_ADVANCE * LANES + l] = advance_mid
-        inputs[IN_SPEED * LANES + l] = speed_mid
-        inputs[IN_ACCEL * LANES + l] = accel
-        inputs[IN_TORQUE * LANES + l] = torque_mid
     _trial_state(trial, Y, h, stage1, 0.5)
     rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage2, sink, flags, scratch)
     _trial_state(trial, Y, h, stage2, 0.5)
@@ -701,36 +753,12 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
 
 
 @compiled
-def _blown_up_lane(Y, PL, l):
-    """kernel._blown_up for lane l."""
-    for i in range(NSTATE):
-        if not math.isfinite(Y[i * LANES + l]):
-            return True
-    limit = PL[BLOWUP * LANES + l]
-    torsion = PL[RB1 * LANES + l] * Y[TZ1 * LANES + l] + PL[RB2 * LANES + l] * Y[TZ2 * LANES + l]
-    if abs(torsion) > limit or abs(Y[X1 * LANES + l]) > limit or abs(Y[Y1 * LANES + l]) > limit:
-        return True
-    return abs(Y[X2 * LANES + l]) > limit or abs(Y[Y2 * LANES + l]) > limit
-
-
-@compiled
 def _nominal_rotation_lane(angle1, PL, l, rot):
     """kernel.nominal_rotation for lane l into rot[a * LANES + l]."""
     a1 = angle1 + PL[PSI1 * LANES + l]
     a2 = -angle1 * PL[RATIO * LANES + l] + PL[PSI2 * LANES + l]
     rot[0 * LANES + l], rot[1 * LANES + l] = math.cos(a1), math.sin(a1)
     rot[2 * LANES + l], rot[3 * LANES + l] = math.cos(a2), math.sin(a2)
-
-
-@compiled
-def _remove_rigid_rotation_lane(Y, PL, l):
-    """kernel._remove_rigid_rotation for lane l."""
-    weight1, weight2, inv_mass = PL[RIGID_W1 * LANES + l], PL[RIGID_W2 * LANES + l], PL[RIGID_INV_MASS * LANES + l]
-    inv_rb1, inv_rb2 = PL[INV_RB1 * LANES + l], PL[INV_RB2 * LANES + l]
-    for j1, j2 in ((TZ1, TZ2), (VTZ1, VTZ2)):
-        r = (weight1 * Y[j1 * LANES + l] - weight2 * Y[j2 * LANES + l]) * inv_mass
-        Y[j1 * LANES + l] -= r * inv_rb1
-        Y[j2 * LANES + l] += r * inv_rb2
 
 
 @compiled
@@ -772,7 +800,7 @@ def _flush_samples(Y, angle, counters, PL, teeth, TL, tn, out, work, flags):
     mesh = work[W_MESH * LANES:W_SINK * LANES]
     _sample_inputs(inputs, work[W_STEP * LANES:W_MESH * LANES], angle, PL)
     rhs_lanes(Y, inputs, work[W_ROT * LANES:W_ROT_END * LANES], PL, teeth, TL, tn,
-              work[W_TRIAL * LANES:W_LAST * LANES], mesh, flags, work[W_SCRATCH * LANES:WORK_ROWS * LANES])
+              work[W_TRIAL * LANES:W_LAST * LANES], mesh, flags, work[W_SCRATCH * LANES:W_BLOCK * LANES])
     _take_samples(mesh, counters, out)
 
 
@@ -785,16 +813,15 @@ def _step_inputs_lanes(angle, speed_knots, torque_knots, n_knots, dt, counters, 
     step = work[W_STEP * LANES:W_MESH * LANES]
     inputs = work[W_INPUTS * LANES:W_STEP * LANES]
     terms_at = work[W_TERMS_AT * LANES:W_TERMS * LANES]
-    terms = work[W_TERMS * LANES:WORK_ROWS * LANES]
+    terms = work[W_TERMS * LANES:W_SCRATCH * LANES]
+    block = work[W_BLOCK * LANES:W_WRAPPED * LANES]
     any_active = False
     for l in range(LANES):
         active = counters[C_ACTIVE, l] != 0
         mask[l] = active
         any_active = any_active or active
         nk = n_knots[l]
-        steps = counters[C_STEPS, l]
-        spacing = max(steps // (nk - 1) if nk > 1 else steps, 1)
-        inv_spacing = 1.0 / spacing
+        spacing, inv_spacing = counters[C_SPACING, l], block[l]
         segment, position = counters[C_SEGMENT, l], counters[C_POSITION, l]
         seg_b, pos_b = (segment, position + 1) if position + 1 < spacing else (segment + 1, 0)
         speed_a = _knot(speed_knots, nk, l, segment, position, inv_spacing)
@@ -803,7 +830,7 @@ def _step_inputs_lanes(angle, speed_knots, torque_knots, n_knots, dt, counters, 
         torque_b = _knot(torque_knots, nk, l, seg_b, pos_b, inv_spacing)
         if active:
             counters[C_SEGMENT, l], counters[C_POSITION, l] = seg_b, pos_b
-        accel = (speed_b - speed_a) * (1.0 / dt[l])
+        accel = (speed_b - speed_a) * block[LANES + l]
         step[ST_SPEED_A * LANES + l], step[ST_SPEED_B * LANES + l] = speed_a, speed_b
         step[ST_TORQUE_A * LANES + l], step[ST_TORQUE_B * LANES + l] = torque_a, torque_b
         step[ST_ACCEL * LANES + l] = accel
@@ -821,89 +848,58 @@ def _step_inputs_lanes(angle, speed_knots, torque_knots, n_knots, dt, counters, 
     return any_active
 
 
-@compiled
-def _split_at_events(dt, PL, work, mask):
+@vectorized
+def _split_at_events(dt, PL, work, mask, flags):
     """Each active lane's first part of the step: to its mesh event (kernel._mesh_event_split),
-    or the whole step. Returns whether any lane has an event."""
+    or the whole step; flags[l] = 1 where lane l has an event. Returns whether any lane has one."""
     step = work[W_STEP * LANES:W_MESH * LANES]
     mesh = work[W_MESH * LANES:W_SINK * LANES]
-    any_split = False
     for l in range(LANES):
         h = dt[l]
-        split = _event_split(mesh, l, step[ST_SPEED_A * LANES + l], step[ST_SPEED_B * LANES + l], h, PL) \
-            if PL[K_CONST * LANES + l] <= 0.0 else math.nan
-        step[ST_SPLIT * LANES + l] = split
-        if math.isnan(split) or not mask[l]:
-            step[ST_H * LANES + l] = h
-            step[ST_SPEED_E * LANES + l] = step[ST_SPEED_B * LANES + l]
-            step[ST_TORQUE_E * LANES + l] = step[ST_TORQUE_B * LANES + l]
-        else:
-            any_split = True
-            speed_a, speed_b = step[ST_SPEED_A * LANES + l], step[ST_SPEED_B * LANES + l]
-            torque_a, torque_b = step[ST_TORQUE_A * LANES + l], step[ST_TORQUE_B * LANES + l]
-            step[ST_H * LANES + l] = split
-            step[ST_SPEED_E * LANES + l] = speed_a + (speed_b - speed_a) * (split / h)
-            step[ST_TORQUE_E * LANES + l] = torque_a + (torque_b - torque_a) * (split / h)
-    return any_split
+        speed_a, speed_b = step[ST_SPEED_A * LANES + l], step[ST_SPEED_B * LANES + l]
+        torque_a, torque_b = step[ST_TORQUE_A * LANES + l], step[ST_TORQUE_B * LANES + l]
+        split = _event_split_lane(mesh, l, speed_a, speed_b, h, PL)
+        split = select(PL[K_CONST * LANES + l] <= 0.0, split, math.nan)
+        event = mask[l] & (not math.isnan(split))
+        step[ST_SPLIT * LANES + l] = select(event, split, math.nan)
+        step[ST_H * LANES + l] = select(event, split, h)
+        step[ST_SPEED_E * LANES + l] = select(event, speed_a + (speed_b - speed_a) * (split / h), speed_b)
+        step[ST_TORQUE_E * LANES + l] = select(event, torque_a + (torque_b - torque_a) * (split / h), torque_b)
+        flags[l] = event
+    events = 0
+    for l in range(LANES):
+        events += flags[l]
+    return events > 0
 
 
 @compiled
-def _rest_of_step_lane(l, Y, dt, PL, teeth, TL, tn, work):
-    """kernel._rest_of_step for lane l alone, whose step held a mesh event: from the event
+def _rest_of_step_lane(l, Y, dt, pairs, sizes, work):
+    """kernel.rest_of_step for lane l alone, whose step held a mesh event: from the event
     (state, angle and rotation after the first part, speed ST_SPEED_E, torque ST_TORQUE_E) to
-    the step's end. Scalar code (the lane loop's body with its exact branches, for this lane
-    only): 2-3 % of a lane's steps hold an event, but with 8 lanes 14-22 % of the lockstep
-    steps hold one, and a vector pass would step all 8 lanes for it."""
+    the step's end, by the single-pair kernel itself on the lane's own parameter vector and
+    table (``pairs[l]``: P, then the table; ``sizes[l]``: their lengths). 2-3 % of a lane's
+    steps hold an event, but with 8 lanes 14-22 % of the lockstep steps hold one: a vector
+    pass would step all 8 lanes for it, and the lane loop's body run for one lane costs
+    twice the kernel's right-hand side (it evaluates all four candidate pairs)."""
     step = work[W_STEP * LANES:W_MESH * LANES]
-    inputs = work[W_INPUTS * LANES:W_STEP * LANES]
     rot = work[W_ROT * LANES:W_ROT_END * LANES]
-    rot_end = work[W_ROT_END * LANES:W_INPUTS * LANES]
-    stage1 = work[W_STAGE1 * LANES:W_STAGE2 * LANES]
-    stage2 = work[W_STAGE2 * LANES:W_STAGE3 * LANES]
-    stage3 = work[W_STAGE3 * LANES:W_STAGE4 * LANES]
-    stage4 = work[W_STAGE4 * LANES:W_TRIAL * LANES]
-    trial = work[W_TRIAL * LANES:W_LAST * LANES]
-    sink = work[W_SINK * LANES:W_LOAD_B * LANES]
-    scratch = work[W_SCRATCH * LANES:WORK_ROWS * LANES]
-    h = dt[l] - step[ST_SPLIT * LANES + l]
-    speed_a, speed_b = step[ST_SPEED_E * LANES + l], step[ST_SPEED_B * LANES + l]
-    torque_a, torque_b = step[ST_TORQUE_E * LANES + l], step[ST_TORQUE_B * LANES + l]
-    accel = step[ST_ACCEL * LANES + l]
-    angle = step[ST_ANGLE * LANES + l]
-    load_a, damping_a = _torque_terms_lane(torque_a, accel, PL, l)
-    _set_inputs(inputs, l, angle, 0.0, speed_a, accel, torque_a, load_a, damping_a)
-    _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, stage1, sink, scratch)
-    # kernel._rk4_stages
-    speed_mid = 0.5 * (speed_a + speed_b)
-    torque_mid = 0.5 * (torque_a + torque_b)
-    advance_mid = 0.5 * h * speed_a + 0.125 * h * (speed_b - speed_a)
-    advance_end = 0.5 * h * (speed_a + speed_b)
-    _rotate_end(rot, rot_end, advance_end, PL[RATIO * LANES + l], l)
-    if torque_mid == torque_a:
-        load_mid, damping_mid = load_a, damping_a
-    else:
-        load_mid, damping_mid = _torque_terms_lane(torque_mid, accel, PL, l)
-    if torque_b == torque_mid:
-        load_b, damping_b = load_mid, damping_mid
-    else:
-        load_b, damping_b = _torque_terms_lane(torque_b, accel, PL, l)
-    _set_inputs(inputs, l, angle + advance_mid, advance_mid, speed_mid, accel, torque_mid, load_mid, damping_mid)
+    y = work[W_KERNEL * LANES:W_KERNEL * LANES + NSTATE]
+    rot_l = work[W_KERNEL * LANES + NSTATE:W_KERNEL * LANES + NSTATE + 4]
+    kernel_work = work[W_KERNEL * LANES + NSTATE + 4:W_KERNEL * LANES + NSTATE + 4 + WORK_SIZE]
+    n_params, n_table = sizes[l, 0], sizes[l, 1]
     for i in range(NSTATE):
-        trial[i * LANES + l] = Y[i * LANES + l] + 0.5 * h * stage1[i * LANES + l]
-    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage2, sink, scratch)
-    for i in range(NSTATE):
-        trial[i * LANES + l] = Y[i * LANES + l] + 0.5 * h * stage2[i * LANES + l]
-    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage3, sink, scratch)
-    _set_inputs(inputs, l, angle + advance_end, advance_end, speed_b, accel, torque_b, load_b, damping_b)
-    for i in range(NSTATE):
-        trial[i * LANES + l] = Y[i * LANES + l] + h * stage3[i * LANES + l]
-    _rhs_exact(l, trial, inputs, rot, PL, teeth, TL, tn, stage4, sink, scratch)
-    for i in range(NSTATE):
-        j = i * LANES + l
-        Y[j] += h / 6.0 * (stage1[j] + 2.0 * stage2[j] + 2.0 * stage3[j] + stage4[j])
+        y[i] = Y[i * LANES + l]
     for a in range(4):
-        rot[a * LANES + l] = rot_end[a * LANES + l]
-    step[ST_ANGLE * LANES + l] = angle + advance_end
+        rot_l[a] = rot[a * LANES + l]
+    angle = rest_of_step(y, step[ST_ANGLE * LANES + l], rot_l, step[ST_SPEED_E * LANES + l],
+                         step[ST_SPEED_B * LANES + l], step[ST_TORQUE_E * LANES + l], step[ST_TORQUE_B * LANES + l],
+                         step[ST_ACCEL * LANES + l], dt[l] - step[ST_SPLIT * LANES + l], pairs[l, :n_params],
+                         pairs[l, n_params:n_params + n_table], kernel_work)
+    for i in range(NSTATE):
+        Y[i * LANES + l] = y[i]
+    for a in range(4):
+        rot[a * LANES + l] = rot_l[a]
+    step[ST_ANGLE * LANES + l] = angle
 
 
 @compiled
@@ -918,35 +914,63 @@ def _set_inputs(inputs, l, angle, advance, speed, accel, torque, load, damping):
     inputs[IN_DAMPING * LANES + l] = damping
 
 
+@vectorized
+def _settle_lanes(Y, PL, work, mask, flags):
+    """After a step, in each lane with mask: kernel._remove_rigid_rotation, the blow-up check
+    (flags[l] = 1: kernel._blown_up) and the nominal angle wrapped (into W_WRAPPED); lanes
+    without mask keep their state. One lane loop of selects."""
+    step = work[W_STEP * LANES:W_MESH * LANES]
+    wrapped = work[W_WRAPPED * LANES:W_KERNEL * LANES]
+    inv_wrap = work[(W_BLOCK + 2) * LANES:W_WRAPPED * LANES]
+    for l in range(LANES):
+        active = mask[l]
+        weight1, weight2, inv_mass = PL[RIGID_W1 * LANES + l], PL[RIGID_W2 * LANES + l], PL[RIGID_INV_MASS * LANES + l]
+        inv_rb1, inv_rb2 = PL[INV_RB1 * LANES + l], PL[INV_RB2 * LANES + l]
+        for j1, j2 in ((TZ1, TZ2), (VTZ1, VTZ2)):
+            a, b = Y[j1 * LANES + l], Y[j2 * LANES + l]
+            r = (weight1 * a - weight2 * b) * inv_mass
+            Y[j1 * LANES + l] = select(active, a - r * inv_rb1, a)
+            Y[j2 * LANES + l] = select(active, b + r * inv_rb2, b)
+        bad = False
+        for i in range(NSTATE):
+            bad = bad | (not math.isfinite(Y[i * LANES + l]))
+        limit = PL[BLOWUP * LANES + l]
+        torsion = PL[RB1 * LANES + l] * Y[TZ1 * LANES + l] + PL[RB2 * LANES + l] * Y[TZ2 * LANES + l]
+        bad = bad | (abs(torsion) > limit) | (abs(Y[X1 * LANES + l]) > limit) | (abs(Y[Y1 * LANES + l]) > limit)
+        bad = bad | (abs(Y[X2 * LANES + l]) > limit) | (abs(Y[Y2 * LANES + l]) > limit)
+        flags[l] = active & bad
+        new_angle = step[ST_ANGLE * LANES + l]
+        wrap = PL[WRAP1 * LANES + l]
+        r = new_angle - wrap * math.floor(new_angle * inv_wrap[l])
+        wrapped[l] = select(r >= wrap, r - wrap, r)
+
+
 @compiled
-def _finish_steps(Y, angle, counters, PL, out, work, resync):
-    """After a step, in each active lane: the rigid rotation removed, the blow-up check (the
-    lane's last good state back, parked), the nominal angle wrapped and its rotation resynced,
-    the sample counter (a sample pending for the next first slope), the block's end (parked).
-    Returns whether a lane was parked."""
+def _finish_steps(Y, angle, counters, PL, out, work, resync, mask, flags):
+    """After a step, in each active lane: the rigid rotation removed and the blow-up check
+    (:func:`_settle_lanes`; a blown-up lane gets its last good state back and is parked), the
+    nominal angle wrapped and its rotation resynced, the sample counter (a sample pending
+    for the next first slope), the block's end (parked). Returns whether a lane was parked."""
     rot = work[W_ROT * LANES:W_ROT_END * LANES]
     last = work[W_LAST * LANES:W_ROT * LANES]
     step = work[W_STEP * LANES:W_MESH * LANES]
+    wrapped = work[W_WRAPPED * LANES:W_KERNEL * LANES]
+    _settle_lanes(Y, PL, work, mask, flags)
     finished = False
     for l in range(LANES):
         if counters[C_ACTIVE, l] == 0:
             continue
-        _remove_rigid_rotation_lane(Y, PL, l)
-        if _blown_up_lane(Y, PL, l):
+        if flags[l]:
             for i in range(NSTATE):
                 Y[i * LANES + l] = last[i * LANES + l]
             counters[C_STATUS, l] = STATUS_BLOWUP
             counters[C_ACTIVE, l] = 0
             finished = True
             continue
-        new_angle = step[ST_ANGLE * LANES + l]
-        wrap = PL[WRAP1 * LANES + l]
-        r = new_angle - wrap * math.floor(new_angle * (1.0 / wrap))
-        if r >= wrap:
-            r -= wrap
+        r = wrapped[l]
         angle[l] = r
         counters[C_RESYNC, l] -= 1
-        if counters[C_RESYNC, l] == 0 or r != new_angle:
+        if counters[C_RESYNC, l] == 0 or r != step[ST_ANGLE * LANES + l]:
             _nominal_rotation_lane(r, PL, l, rot)
         if counters[C_RESYNC, l] == 0:
             counters[C_RESYNC, l] = resync
@@ -965,8 +989,8 @@ def _finish_steps(Y, angle, counters, PL, out, work, resync):
 
 
 @compiled
-def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, teeth, TL, tn, out, work, flags,
-              mask, resync, max_steps):
+def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, teeth, TL, tn, pairs, sizes, out, work,
+              flags, mask, resync, max_steps):
     """Advance every active lane in lockstep, each by the steps left in its block, at most
     ``max_steps`` steps; returns after the step in which a lane finished its block (or blew
     up), or after ``max_steps``. Returns the number of lockstep steps taken.
@@ -978,7 +1002,8 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
     LANES) keeps where each lane is between calls (a lane with C_FRESH starts its block:
     rotation, knots, sample and resync counters). A lane that blows up gets C_STATUS =
     STATUS_BLOWUP, its last good state and angle, and is parked (C_ACTIVE 0), as is a lane
-    whose block is done. PL, teeth, TL, tn: see :func:`rhs_lanes`; work: WORK_ROWS * LANES
+    whose block is done. PL, teeth, TL, tn: see :func:`rhs_lanes`; pairs, sizes: each lane's
+    own P and table (:func:`_rest_of_step_lane`); work: WORK_ROWS * LANES
     float64; flags: (LANES,) int64; mask: (LANES,) bool.
 
     A sample is the mesh values of the state after its step at that step's end speed and
@@ -993,6 +1018,7 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
     mesh = work[W_MESH * LANES:W_SINK * LANES]
     stage1 = work[W_STAGE1 * LANES:W_STAGE2 * LANES]
     terms_at = work[W_TERMS_AT * LANES:W_TERMS * LANES]
+    block = work[W_BLOCK * LANES:W_WRAPPED * LANES]
     for l in range(LANES):
         if counters[C_ACTIVE, l] and counters[C_FRESH, l]:
             counters[C_FRESH, l] = 0
@@ -1006,6 +1032,11 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
             counters[C_PENDING, l] = 0
             terms_at[l] = math.nan
             _nominal_rotation_lane(angle[l], PL, l, rot)
+            nk, steps = n_knots[l], counters[C_STEPS, l]
+            counters[C_SPACING, l] = max(steps // (nk - 1) if nk > 1 else steps, 1)
+            block[l] = 1.0 / counters[C_SPACING, l]
+            block[LANES + l] = 1.0 / dt[l]
+            block[2 * LANES + l] = 1.0 / PL[WRAP1 * LANES + l]
     taken = 0
     finished = False
     while taken < max_steps and not finished:
@@ -1015,15 +1046,15 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
             last[i] = Y[i]
         # the first slope, whose mesh values say where the flanks in contact are, and are the
         # samples of the step before
-        rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, stage1, mesh, flags, work[W_SCRATCH * LANES:WORK_ROWS * LANES])
+        rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, stage1, mesh, flags, work[W_SCRATCH * LANES:W_BLOCK * LANES])
         _take_samples(mesh, counters, out)
-        any_split = _split_at_events(dt, PL, work, mask)
+        any_split = _split_at_events(dt, PL, work, mask, flags)
         _rk4_lanes(Y, work[W_STEP * LANES:W_MESH * LANES], rot, PL, teeth, TL, tn, work, flags, mask)
         if any_split:  # the part after the event, in the lanes with one
             for l in range(LANES):
-                if mask[l] and not math.isnan(work[(W_STEP + ST_SPLIT) * LANES + l]):
-                    _rest_of_step_lane(l, Y, dt, PL, teeth, TL, tn, work)
-        finished = _finish_steps(Y, angle, counters, PL, out, work, resync)
+                if not math.isnan(work[(W_STEP + ST_SPLIT) * LANES + l]):
+                    _rest_of_step_lane(l, Y, dt, pairs, sizes, work)
+        finished = _finish_steps(Y, angle, counters, PL, out, work, resync, mask, flags)
         taken += 1
     _flush_samples(Y, angle, counters, PL, teeth, TL, tn, out, work, flags)
     return taken

@@ -53,6 +53,10 @@ class LaneStepper:
         self.teeth = np.zeros((3, lanes))  # teeth, 1 / teeth, 1 with per-tooth data
         self.TL = np.zeros((table + 1, lanes))  # the table, then its last entry again
         self.tn = np.full(lanes, 2, dtype=np.int64)
+        # each lane's own P and table, contiguous, for the single-pair kernel's part of a step
+        # after a mesh event: P in pairs[l, :sizes[l, 0]], the table after it (sizes[l, 1])
+        self.pairs = np.zeros((lanes, max(p.params.size + p.table.values.size for p in pairs)))
+        self.sizes = np.zeros((lanes, 2), dtype=np.int64)
         self.Y = np.zeros((lay.NSTATE, lanes))
         self.angle = np.zeros(lanes)
         self.dt = np.ones(lanes)
@@ -85,6 +89,9 @@ class LaneStepper:
         self.TL[:table.size, lane] = table
         self.TL[-1, lane] = table[-1]
         self.tn[lane] = table.size
+        self.pairs[lane, :params.size] = params
+        self.pairs[lane, params.size:params.size + table.size] = table
+        self.sizes[lane] = params.size, table.size
         self.Y[:, lane] = state
         self.angle[lane] = angle
         self.dt[lane] = dt
@@ -96,6 +103,8 @@ class LaneStepper:
                     self.teeth[:, other] = self.teeth[:, lane]
                     self.TL[:, other] = self.TL[:, lane]
                     self.tn[other] = self.tn[lane]
+                    self.pairs[other] = self.pairs[lane]
+                    self.sizes[other] = self.sizes[lane]
                     self.Y[:, other] = state
                     self.dt[other] = dt
             self._loaded[lane] = True
@@ -142,7 +151,7 @@ class LaneStepper:
         # row-major (rows, LANES) arrays go in flat: row r of lane l at r * LANES + l
         return int(kl.run_lanes(self.Y.reshape(-1), self.angle, self.speed, self.torque, self.n_knots, self.dt,
                                 self.counters, self.PL.reshape(-1), self.teeth.reshape(-1), self.TL.reshape(-1), self.tn,
-                                self.out, self.work.reshape(-1), self.flags, self.mask, self.resync, max_steps))
+                                self.pairs, self.sizes, self.out, self.work.reshape(-1), self.flags, self.mask, self.resync, max_steps))
 
     def rows(self, lane: int, n: int) -> np.ndarray:
         """The first ``n`` output rows of ``lane``'s block (a copy)."""
