@@ -1,9 +1,12 @@
 """Speed and torque sweeps over relief designs: one steady-state simulation per point.
 
 Points run on a Dask cluster: a local one on all cores by default, or the scheduler at
-``--scheduler tcp://host:port``. Each finished point is cached as a small JSON file keyed by
-a hash of everything that determines it (configuration, relief, speed, torque, record
-length), so an interrupted sweep resumes where it stopped and a repeated one is free.
+``--scheduler tcp://host:port``. A task takes a batch of points and runs them on the
+lane-batched kernel (simulation.steady_state.simulate_many: LANES points in lockstep on one
+core), equal to one simulation per point to rounding. Each finished point is cached as a
+small JSON file keyed by a hash of everything that determines it (configuration, relief,
+speed, torque, record length), so an interrupted sweep resumes where it stopped and a
+repeated one is free.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 from dataclasses import asdict, dataclass
 from functools import lru_cache
@@ -61,11 +65,23 @@ def config_json(cfg) -> str:
 
 
 def run_point(config: str, point: Point) -> dict:
-    """Steady-state figures of one operating point (SI; forces in N). Runs in a worker."""
+    """Steady-state figures of one operating point (SI; forces in N), by the single-pair kernel."""
     from ..simulation.steady_state import simulate
 
-    pair = _pair(config, point.relief)
-    r = simulate(pair, point.speed_rpm * RPM, point.torque_nm)
+    return _row(point, simulate(_pair(config, point.relief), point.speed_rpm * RPM, point.torque_nm))
+
+
+def run_points(tasks: list[tuple[str, Point]]) -> list[dict]:
+    """:func:`run_point` of each (configuration JSON, point), by the lane-batched kernel
+    (LANES points at a time in lockstep; a pair it does not model runs alone). Runs in a worker."""
+    from ..simulation.steady_state import simulate_many
+
+    results = simulate_many([(_pair(config, p.relief), p.speed_rpm * RPM, p.torque_nm) for config, p in tasks])
+    return [_row(p, r) for (_, p), r in zip(tasks, results)]
+
+
+def _row(point: Point, r) -> dict:
+    """The sweep's row of the steady-state simulation ``r`` of ``point``."""
     row = {"relief": point.relief, "speed_rpm": point.speed_rpm, "torque_nm": point.torque_nm,
            "steady": bool(r.steady), "settle_time_s": r.settle_time, "status": r.status}
     if r.success:
@@ -107,11 +123,20 @@ class _Refused:
     error: Exception
 
 
-def _run_point_refusing(config: str, point: Point):
+def _run_points_refusing(tasks: list[tuple[str, Point]]):
     try:
-        return run_point(config, point)
+        return run_points(tasks)
     except UserError as exc:
         return _Refused(exc)
+
+
+def _batches(todo: list[int], workers: int) -> list[list[int]]:
+    """``todo`` in consecutive batches: enough to keep every worker busy, at most two lane
+    loads each (a killed run loses at most that much of each worker's work)."""
+    from ..simulation.lanes import LANES
+
+    size = max(1, min(2 * LANES, math.ceil(len(todo) / max(workers, 1))))
+    return [todo[k:k + size] for k in range(0, len(todo), size)]
 
 
 class PointRunner:
@@ -158,22 +183,29 @@ class PointRunner:
             bar.update(len(rows))
         if todo:
             client = self._connect()
-            futures = {client.submit(_run_point_refusing, *tasks[i], pure=False): i for i in todo}
+            workers = sum(client.nthreads().values())
+            futures = {client.submit(_run_points_refusing, [tasks[i] for i in batch], pure=False): batch
+                       for batch in _batches(todo, workers)}
             for fut in as_completed(futures):
-                i = futures[fut]
-                rows[i] = row = fut.result()
-                if isinstance(row, _Refused):  # raised here, in one line, not as a worker's "Compute Failed"
-                    raise row.error
-                if self.cache:
-                    # write then rename: a killed run leaves whole files only
-                    f = self.cache / f"{_key(*tasks[i])}.json"
-                    tmp = f.with_suffix(".tmp")
-                    tmp.write_text(json.dumps(row))
-                    os.replace(tmp, f)
-                self.computed += 1
+                batch = futures[fut]
+                result = fut.result()
+                if isinstance(result, _Refused):  # raised here, in one line, not as a worker's "Compute Failed"
+                    raise result.error
+                for i, row in zip(batch, result):
+                    rows[i] = row
+                    self._store(tasks[i], row)
+                self.computed += len(batch)
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(len(batch))
         return [rows[i] for i in range(len(tasks))]
+
+    def _store(self, task: tuple[str, Point], row: dict) -> None:
+        if self.cache:
+            # write then rename: a killed run leaves whole files only
+            f = self.cache / f"{_key(*task)}.json"
+            tmp = f.with_suffix(".tmp")
+            tmp.write_text(json.dumps(row))
+            os.replace(tmp, f)
 
     def close(self) -> None:
         self._connection.close()

@@ -187,7 +187,8 @@ class EnsembleTwin:
         results = [m.run(plans) for m in self.members]
         out = []
         for k, (block, summary) in enumerate(results[0]):
-            block.band = block_band([r[k][0] for r in results])
+            block.members = [r[k][0] for r in results]
+            block.band = block_band(block.members)
             if summary:
                 summary = {**summary, "band": summary_band([r[k][1] for r in results])}
             out.append((block, summary))
@@ -196,7 +197,8 @@ class EnsembleTwin:
     def advance_many(self, speeds, torques) -> list:
         per_member = [m.advance_many(speeds, torques) for m in self.members]
         for k, block in enumerate(per_member[0]):
-            block.band = block_band([blocks[k] for blocks in per_member])
+            block.members = [blocks[k] for blocks in per_member]
+            block.band = block_band(block.members)
         return per_member[0]
 
     def advance(self, speed: float, torque: float):

@@ -48,6 +48,7 @@ class Block:
     bearing_x2: np.ndarray = field(default_factory=lambda: np.empty(0))   # N, force on gear 2's bearing
     bearing_y2: np.ndarray = field(default_factory=lambda: np.empty(0))   # N
     band: object = None  # an ensemble twin's spread over this block (twin.ensemble.BlockBand), else None
+    members: list | None = None  # an ensemble twin's member blocks of this time (the nominal's first), else None
 
 
 class OnlineTwin:
