@@ -4,8 +4,10 @@ Run: ``tools/run python benchmarks/bench_ensemble.py [--members 8] [--seconds 2]
 :class:`~gear_vibration.twin.ensemble.EnsembleTwin` of N members (the default pair with 30 %
 damping and 20 % bearing-stiffness spreads, relief long) at 5000 r/min and 2500 N m in blocks
 of 25 ms, as the node does, after one block that loads the kernel, and prints the simulated
-seconds per wall second of the whole ensemble, with the nominal twin alone in the same run
-(alternating, best of three each, because this machine's speed drifts). Issue 23 asks for at
+seconds per wall second of the whole ensemble as the node builds it (the drawn members on the
+lane kernel, twin.twin.ensemble_twin), of the same members each on its own single-pair
+kernel, and of the nominal twin alone, in the same run (alternating, best of three each,
+because this machine's speed drifts). Issue 23 asks for at
 least 4 simulated s per wall s with 8 members.
 """
 
@@ -44,7 +46,7 @@ def simulated_per_wall(twin, seconds: float) -> float:
 def main() -> None:
     from gear_vibration.model.gear_pair import GearPair
     from gear_vibration.twin.ensemble import EnsembleTwin, member_pairs
-    from gear_vibration.twin.twin import OnlineTwin
+    from gear_vibration.twin.twin import OnlineTwin, ensemble_twin
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--members", type=int, default=8)
@@ -52,15 +54,18 @@ def main() -> None:
     args = ap.parse_args()
     pair = GearPair.from_config(_uncertain_config(), "long")
     pairs = member_pairs(pair, args.members, seed=1)
-    ensemble, alone = [], []
+    lanes, serial, alone = [], [], []
     for _ in range(3):
-        ensemble.append(simulated_per_wall(EnsembleTwin([OnlineTwin(p) for p in pairs]), args.seconds))
+        lanes.append(simulated_per_wall(ensemble_twin(pairs, {}), args.seconds))
+        serial.append(simulated_per_wall(EnsembleTwin([OnlineTwin(p) for p in pairs]), args.seconds))
         alone.append(simulated_per_wall(OnlineTwin(pair), args.seconds))
     print(f"5000 r/min, 2500 N m, relief long, dt = {pair.dt * 1e6:.3f} us, blocks of 25 ms, one core")
-    print(f"  ensemble of {args.members}: {max(ensemble):6.2f} simulated s per wall s (best of 3)")
-    print(f"  nominal twin alone: {max(alone):6.2f} simulated s per wall s")
-    print(f"  ensemble / (alone / {args.members}) = {max(ensemble) * args.members / max(alone):.3f}")
-
+    print(f"  ensemble of {args.members}, drawn members on the lane kernel: {max(lanes):6.2f} simulated s per wall s "
+          f"(best of 3)")
+    print(f"  ensemble of {args.members}, every member on its own kernel:   {max(serial):6.2f}")
+    print(f"  nominal twin alone:                                  {max(alone):6.2f}")
+    print(f"  lanes / own kernels = {max(lanes) / max(serial):.2f}; "
+          f"ensemble on lanes / (alone / {args.members}) = {max(lanes) * args.members / max(alone):.3f}")
 
 if __name__ == "__main__":
     main()

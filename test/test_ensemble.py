@@ -11,7 +11,8 @@ import pytest
 from gear_vibration.config import ConfigError, load_config, parse_config
 from gear_vibration.model.gear_pair import GearPair
 from gear_vibration.twin.ensemble import EnsembleTwin, draw_values, member_pairs
-from gear_vibration.twin.twin import OnlineTwin
+from gear_vibration.simulation.lanes import LaneMember
+from gear_vibration.twin.twin import OnlineTwin, ensemble_twin
 
 SPEED = 3000 * math.pi / 30  # rad/s
 TORQUE = 2500.0              # N m
@@ -100,7 +101,7 @@ def _run(twin, blocks: int):
 def test_member_0_is_the_nominal_twin_bit_for_bit():
     cfg, _ = _uncertain_config()
     pair = GearPair.from_config(cfg, "long")
-    ensemble = EnsembleTwin([OnlineTwin(p, summary_window=0.05) for p in member_pairs(pair, 3, seed=5)])
+    ensemble = ensemble_twin(member_pairs(pair, 3, seed=5), dict(summary_window=0.05))
     alone = OnlineTwin(pair, summary_window=0.05)
     for twin in (ensemble, alone):
         twin.start(SPEED, TORQUE)
@@ -115,6 +116,34 @@ def test_member_0_is_the_nominal_twin_bit_for_bit():
     assert s["band"]["p2p_force"][0] <= s["band"]["p2p_force"][1] <= s["band"]["p2p_force"][2]
 
 
+def test_drawn_members_on_the_lane_kernel_equal_their_own_twins():
+    """Members 1..N-1 step in lanes of one lockstep (simulation.lanes.LaneGroup); each equals a
+    twin of its pair alone to rounding (the lane kernel's fused multiply-adds fall elsewhere:
+    test_lanes' 1e-12 of a channel's range over 4000 steps; here 6 blocks, 1500 steps, under
+    a speed and torque ramp), and a member whose state is set apart (a new segment) is
+    stepped from that state."""
+    cfg, _ = _uncertain_config()
+    pairs = member_pairs(GearPair.from_config(cfg, "long"), 4, seed=5)
+    ensemble = ensemble_twin(pairs, dict(summary_window=0.05))
+    assert all(isinstance(m.stepper, LaneMember) for m in ensemble.members[1:])
+    alone = [OnlineTwin(p, summary_window=0.05) for p in pairs[1:]]
+    for twin in [ensemble] + alone:
+        twin.start(SPEED, TORQUE)
+    for k in range(6):
+        speed, torque = SPEED * (1.0 + 0.04 * k), TORQUE - 100.0 * k
+        block = ensemble.advance(speed, torque)
+        for member, twin in zip(block.members[1:], alone):
+            want = twin.advance(speed, torque)
+            scale = np.max(np.abs(want.force))
+            assert np.max(np.abs(member.force - want.force)) < 1e-12 * scale
+            assert np.max(np.abs(member.dte - want.dte)) < 1e-12 * np.max(np.abs(want.dte))
+    ensemble.members[2].start(SPEED, TORQUE)  # only member 2 joins afresh
+    alone[1].start(SPEED, TORQUE)
+    block = ensemble.advance(SPEED, TORQUE)
+    want = alone[1].advance(SPEED, TORQUE)
+    assert np.max(np.abs(block.members[2].force - want.force)) < 1e-12 * np.max(np.abs(want.force))
+
+
 @pytest.mark.slow
 def test_the_90_percent_band_holds_a_truth_drawn_alike_90_percent_of_the_time():
     """Truths drawn (by numpy directly, not by the ensemble's code) from the covariance the
@@ -123,7 +152,7 @@ def test_the_90_percent_band_holds_a_truth_drawn_alike_90_percent_of_the_time():
     +-2 % of 90 %; 100 trials add a binomial +-3 %: +-7 % is two standard deviations."""
     cfg, values = _uncertain_config()
     pair = GearPair.from_config(cfg, "none")
-    ensemble = EnsembleTwin([OnlineTwin(p, summary_window=0.05) for p in member_pairs(pair, 200, seed=11)])
+    ensemble = ensemble_twin(member_pairs(pair, 200, seed=11), dict(summary_window=0.05))
     band = _run(ensemble, 4)["band"]["p2p_force"]
     rng = np.random.default_rng(12345)
     truths = np.exp(rng.multivariate_normal(np.log(values), COV, size=100))

@@ -8,11 +8,14 @@ own computes. The steady-state driver on top of it is :func:`.steady_state.simul
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..core import layout as lay
 from ..core import lanes as kl
 from ..model.gear_pair import GearPair
+from .stepper import Stepper
 
 LANES = kl.LANES  # lanes per batch (a constant of the compiled kernel)
 
@@ -162,3 +165,84 @@ class LaneStepper:
 
     def steps_done(self, lane: int) -> int:
         return int(self.counters[kl.C_DONE, lane])
+
+
+
+class LaneGroup:
+    """Several pairs stepped under the same inputs, one lane each (an ensemble's members).
+
+    Each member is a :class:`LaneMember`, which stands where a :class:`.stepper.Stepper`
+    stands; the first member asked for a block runs every member's lane at once, from each
+    member's own state, and the others then take their lane's result (as long as they ask for
+    the same block from the same state: otherwise the lanes run again). ``resync``: as
+    Stepper.step's, fixed for the group."""
+
+    def __init__(self, pairs: list[GearPair], resync: int):
+        if not 0 < len(pairs) <= LANES:
+            raise ValueError(f"{len(pairs)} pairs: a lane group holds 1 to {LANES}")
+        self.pairs = list(pairs)
+        self.lanes = LaneStepper(self.pairs, resync=resync)
+        for lane, pair in enumerate(self.pairs):
+            self.lanes.load(lane, pair, pair.static_state(0.0), 0.0, pair.dt)
+        # load (or compile) the lane kernel now, not in the first block a node runs in real time
+        self.lanes.start_block(0, 1, 0.0, 0.0, 1, 1)
+        self.lanes.run()
+        self.members = [LaneMember(self, lane) for lane in range(len(self.pairs))]
+
+    def member(self, lane: int, torque: float = 0.0) -> "LaneMember":
+        """A fresh stepper for ``lane`` (its pair at static equilibrium under ``torque`` N m)."""
+        self.members[lane] = member = LaneMember(self, lane, torque)
+        return member
+
+    def run(self, key: tuple, speed: np.ndarray, torque: np.ndarray) -> None:
+        """Every member's block ``key`` = (steps, stride, resync) under the knots ``speed``
+        (rad/s) and ``torque`` (N m), from its current state; each result waits in its member."""
+        n_steps, stride, resync = key
+        lanes = self.lanes
+        if resync != lanes.resync:
+            raise ValueError(f"resync {resync}: this group steps with {lanes.resync}")
+        for lane, m in enumerate(self.members):
+            lanes.Y[:, lane] = m.state
+            lanes.angle[lane] = m.angle
+            lanes.start_block(lane, n_steps, speed, torque, stride, n_steps // stride)
+        while any(lanes.active(lane) for lane in range(len(self.members))):
+            lanes.run()
+        for lane, m in enumerate(self.members):
+            m.pending = _LaneResult((key, speed.tobytes(), torque.tobytes()), m.state.copy(), m.angle,
+                                    lanes.rows(lane, n_steps // stride), lanes.status(lane), lanes.steps_done(lane),
+                                    lanes.Y[:, lane].copy(), float(lanes.angle[lane]))
+
+
+@dataclass
+class _LaneResult:
+    """One member's block as its lane computed it, and the state it started from."""
+
+    key: tuple
+    start_state: np.ndarray
+    start_angle: float
+    rows: np.ndarray
+    status: int
+    done: int
+    state: np.ndarray
+    angle: float
+
+
+class LaneMember(Stepper):
+    """A :class:`.stepper.Stepper` whose blocks run in one lane of a :class:`LaneGroup`
+    (equal to its own Stepper's to rounding: test/test_lanes.py)."""
+
+    def __init__(self, group: LaneGroup, lane: int, torque: float = 0.0):
+        super().__init__(group.pairs[lane], torque)
+        self.group, self.lane = group, lane
+        self.pending: _LaneResult | None = None
+
+    def _kernel(self, n_steps, speed, torque, stride, resync):
+        key = ((n_steps, stride, resync), speed.tobytes(), torque.tobytes())
+        p = self.pending
+        if p is None or p.key != key or p.start_angle != self.angle \
+                or not np.array_equal(p.start_state, self.state, equal_nan=True):
+            self.group.run(key[0], speed, torque)
+            p = self.pending
+        self.pending = None
+        self.state[:] = p.state
+        return p.rows, p.status, p.done, p.angle

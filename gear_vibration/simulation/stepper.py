@@ -61,11 +61,7 @@ class Stepper:
         for knots in (speed, torque):
             if knots.size > 1 and n_steps % (knots.size - 1):
                 raise ValueError(f"{knots.size} knots do not divide {n_steps} steps evenly")
-        rows = np.full((n_steps // stride, lay.NOUT), np.nan)
-        status, done, written, angle = run_block(
-            self.state, self.angle, speed, torque, self.dt, n_steps, stride, self.pair.params,
-            self.pair.table.values, rows, self._work, resync,
-        )
+        rows, status, done, angle = self._kernel(n_steps, speed, torque, stride, resync)
         self.angle = angle
         self.time += n_steps * self.dt
         self._last_torque = float(torque[-1])
@@ -76,3 +72,10 @@ class Stepper:
             # The remainder of the block is skipped in time, not replayed.
             self.angle = (self.angle + float(np.mean(speed)) * (n_steps - done) * self.dt) % self.pair.params[lay.WRAP1]
         return BlockResult(rows=rows, sample_period=self.dt * stride, status=int(status), blown_up=blown)
+
+    def _kernel(self, n_steps: int, speed: np.ndarray, torque: np.ndarray, stride: int, resync: int):
+        """The kernel's block from the state (in place): (rows, status, steps done, end angle)."""
+        rows = np.full((n_steps // stride, lay.NOUT), np.nan)
+        status, done, _, angle = run_block(self.state, self.angle, speed, torque, self.dt, n_steps, stride,
+                                           self.pair.params, self.pair.table.values, rows, self._work, resync)
+        return rows, status, done, angle

@@ -7,6 +7,7 @@ around the two; everything here is plain Python over the kernel, tested without 
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import deque
@@ -18,6 +19,7 @@ from ..analysis.measures import RIG_CHANNELS, ate_angle, channel_orders
 from ..analysis.spectrum import mesh_order_amplitudes
 from ..core import layout as lay
 from ..model.gear_pair import GearPair
+from ..simulation.lanes import LANES, LaneGroup, lanes_can_run
 from ..simulation.stepper import Stepper
 from .ensemble import EnsembleTwin, member_pairs
 from .gate import InputGate
@@ -65,17 +67,22 @@ class OnlineTwin:
     output_rate : Hz, samples per second in the published arrays (kernel steps are decimated).
     summary_window : s of simulated time summarised.
     n_orders : mesh orders in the summary.
+    stepper_factory : makes a fresh stepper of the pair (default: its own
+        :class:`~..simulation.stepper.Stepper`; an ensemble member: a lane of a LaneGroup).
     """
 
     def __init__(self, pair: GearPair, block_duration: float = 0.025, output_rate: float = 10000.0,
-                 summary_window: float = 0.5, n_orders: int = 5, initial_torque: float = 0.0):
+                 summary_window: float = 0.5, n_orders: int = 5, initial_torque: float = 0.0, stepper_factory=None):
         self.pair = pair
         self.dt = pair.dt
         self.stride, self.steps = block_steps(pair.dt, block_duration, output_rate)
         self.block_duration = self.steps * self.dt
         self.sample_period = self.stride * self.dt
         self.initial_torque = initial_torque
-        self.stepper = Stepper(pair, initial_torque)
+        # a fresh stepper of the pair at static equilibrium under initial_torque: its own
+        # kernel (Stepper), or a lane of an ensemble's LaneGroup
+        self._new_stepper = stepper_factory or (lambda: Stepper(pair, initial_torque))
+        self.stepper = self._new_stepper()
         self.speed = 0.0
         self.torque = initial_torque
         self.time = 0.0             # s of simulated time in the current segment
@@ -104,7 +111,7 @@ class OnlineTwin:
         """
         if self.time > 0.0:
             self._earlier_blowups += self.stepper.blowups
-            self.stepper = Stepper(self.pair, self.initial_torque)
+            self.stepper = self._new_stepper()
             self.time = 0.0
             self._window.clear()
         self.stepper.state = self.pair.static_state(torque, self.stepper.angle)
@@ -144,7 +151,7 @@ class OnlineTwin:
         """
         if self.time > 0.0:
             self._earlier_blowups += self.stepper.blowups
-            self.stepper = Stepper(self.pair, self.initial_torque)
+            self.stepper = self._new_stepper()
         self._window.clear()
         self.speed, self.torque, self.time = coast.speed, coast.torque, coast.time
         self.stepper.angle, self.stepper.time = coast.angle, coast.time
@@ -160,7 +167,7 @@ class OnlineTwin:
         window starts afresh)."""
         if self.time > 0.0:
             self._earlier_blowups += self.stepper.blowups
-            self.stepper = Stepper(self.pair, self.initial_torque)
+            self.stepper = self._new_stepper()
         self._window.clear()
         self.stepper.state = handover.state.copy()
         self.stepper.angle, self.stepper.time = handover.angle, handover.stepper_time
@@ -341,11 +348,26 @@ def build_twin(pair: GearPair, settings: TwinSettings) -> tuple[OnlineTwin, Time
     options = dict(block_duration=1.0 / settings.block_rate, output_rate=settings.output_rate,
                    summary_window=settings.summary_window, n_orders=settings.mesh_orders)
     if settings.ensemble > 1:
-        twin = EnsembleTwin([OnlineTwin(p, **options) for p in member_pairs(pair, settings.ensemble,
-                                                                             settings.ensemble_seed)])
+        twin = ensemble_twin(member_pairs(pair, settings.ensemble, settings.ensemble_seed), options)
     else:
         twin = OnlineTwin(pair, **options)
     return twin, build_timeline(pair, settings)
+
+
+def ensemble_twin(pairs: list[GearPair], options: dict) -> EnsembleTwin:
+    """The ensemble of ``pairs`` (the nominal first): the nominal on its own kernel, exactly the
+    twin without an ensemble; the drawn members on the lane kernel, LANES to a core's lockstep
+    (where the lane kernel models them all: simulation.lanes.lanes_can_run)."""
+    nominal = OnlineTwin(pairs[0], **options)
+    drawn = pairs[1:]
+    if not all(lanes_can_run(p) for p in drawn):
+        return EnsembleTwin([nominal] + [OnlineTwin(p, **options) for p in drawn])
+    members = [nominal]
+    for start in range(0, len(drawn), LANES):
+        group = LaneGroup(drawn[start:start + LANES], resync=nominal.steps)
+        members += [OnlineTwin(p, **options, stepper_factory=functools.partial(group.member, lane, options.get("initial_torque", 0.0)))
+                    for lane, p in enumerate(group.pairs)]
+    return EnsembleTwin(members)
 
 
 def build_timeline(pair: GearPair, settings: TwinSettings) -> Timeline:
