@@ -96,7 +96,12 @@ def test_load_sharing_matches_closed_forms(designs, design, position, deflection
     pair = designs[design]
     u = _phase(pair, position)
     pairs = pairs_at(pair, u)
-    ks, ps = [k for k, _ in pairs], [p for _, p in pairs]
+    assert_load_sharing(pair, u, [k for k, _ in pairs], [p for _, p in pairs], deflections, case)
+
+
+def assert_load_sharing(pair, u, ks, ps, deflections, case):
+    """At mesh phase u, for each deflection (um): the kernel's contact case and its mesh
+    stiffness against the closed form of pairs of stiffness ks (N/m) and relief ps (m)."""
     for d_um in deflections:
         mesh = mesh_state(pair, u, d_um * 1e-6)
         F = mesh[lay.OUT_FORCE]

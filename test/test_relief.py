@@ -21,7 +21,7 @@ from gear_vibration.model.gear_pair import GearPair, with_changes
 from gear_vibration.simulation.stepper import Stepper
 from gear_vibration.study.optimize_relief import Design, StaticModel
 from gear_vibration.units import RPM
-from test_mesh import closed_form, mesh_state
+from test_mesh import assert_load_sharing
 
 from conftest import ROOT
 
@@ -89,14 +89,7 @@ def test_parabolic_and_per_gear_load_sharing_matches_closed_forms(relief_pairs, 
     pairs = independent_pairs(pair, u, DESIGNS[design][1])
     ks, ps = [k for k, _ in pairs], [p for _, p in pairs]
     assert sum(p > 0 for p in ps) == (2 if case == 5 else 1)
-    for d_um in deflections:
-        mesh = mesh_state(pair, u, d_um * 1e-6)
-        F = mesh[lay.OUT_FORCE]
-        if F == 0.0:
-            assert min(ps) >= d_um * 1e-6 and mesh[lay.OUT_CASE] == 0
-            continue
-        assert mesh[lay.OUT_CASE] == case
-        assert mesh[lay.OUT_STIFFNESS] == pytest.approx(closed_form(F, ks, ps), rel=1e-9)
+    assert_load_sharing(pair, u, ks, ps, deflections, case)
 
 
 def test_parabolic_relief_is_amount_at_the_tip_a_quarter_half_way_and_tangent_at_its_start(relief_pairs):

@@ -125,14 +125,14 @@ def _safe(read, proc):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("rrd", type=Path)
+    parser.add_argument("rrd", type=Path, help="the recording (.rrd)")
     parser.add_argument("--interval", type=float, default=2.0, help="s between samples")
     parser.add_argument("--timeout", type=float, default=1800.0, help="s at most")
     args = parser.parse_args(argv)
-    if not args.rrd.is_file():
-        print(f"error: recording {args.rrd} does not exist", file=sys.stderr)
-        return 2
-    return open_time(args.rrd, args.interval, args.timeout)
+    if args.rrd.is_file():
+        return open_time(args.rrd, args.interval, args.timeout)
+    print(f"rerun_open_time: recording {args.rrd} is not a file: allowed an .rrd file", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -56,7 +56,7 @@ def load_torque(torque1, accel1, P):
 
 
 @compiled
-def _rotate(c, s, d):
+def rotate(c, s, d):
     """(cos, sin) of (a + d) from those of a; a series for the small d of one RK4 stage.
 
     The series instead of math.cos and math.sin (sixteen calls a step) is worth 36 %: with
@@ -380,8 +380,8 @@ def _derivatives(y, angle1, rot, advance1, speed1, accel1, torque1, load2, const
     spin2 = -speed1 * ratio + y[VTZ2]
     # rot is at the nominal angle angle1 - advance1: one rotation by the advance and the
     # vibratory angle together (the RK4 stages within a step share the step start's rot)
-    c1, s1 = _rotate(rot[0], rot[1], advance1 + y[TZ1])
-    c2, s2 = _rotate(rot[2], rot[3], y[TZ2] - advance1 * ratio)
+    c1, s1 = rotate(rot[0], rot[1], advance1 + y[TZ1])
+    c2, s2 = rotate(rot[2], rot[3], y[TZ2] - advance1 * ratio)
 
     L, cg, sg, sin_a, delta, gamma, backlash, dbacklash, dL_tz1, dL_tz2 = _centre_geometry(
         y, c1, s1, c2, s2, spin1, spin2, P)
@@ -486,8 +486,8 @@ def _remove_rigid_rotation(y, P):
 @inlined
 def _advance_rotation(rot_a, d1, ratio, rot_out):
     """rot at the nominal angle advanced by d1 (rad) of gear 1 from rot_a."""
-    rot_out[0], rot_out[1] = _rotate(rot_a[0], rot_a[1], d1)
-    rot_out[2], rot_out[3] = _rotate(rot_a[2], rot_a[3], -d1 * ratio)
+    rot_out[0], rot_out[1] = rotate(rot_a[0], rot_a[1], d1)
+    rot_out[2], rot_out[3] = rotate(rot_a[2], rot_a[3], -d1 * ratio)
 
 
 # Scratch layout of run_block's ``work`` (float64): the start offset of each array.

@@ -40,8 +40,7 @@ from numba.core.cpu import CPUTargetOptions
 from numba.core.options import TargetOptions
 
 from .jit import _OPTIONS, compiled, inlined
-from .kernel import WORK_SIZE, nominal_rotation
-from .kernel import rest_of_step
+from .kernel import WORK_SIZE, nominal_rotation, rest_of_step, rotate
 from .layout import (
     ALPHA_T, BACKLASH, BACK_PHASE, BLOWUP, CB1, CB2, CD, COS_AT, CR1, CR2, DAMPING_FORM, DAMPING_STUDY,
     DAMPING_TABLE, ECC1, ECC2, GYRO, GYRO_STANDARD, GYRO_STUDY, INV_DAMPING_TORQUE_STEP, INV_IR1, INV_IR2, INV_IZ1,
@@ -122,7 +121,7 @@ def select(typingctx, cond, a, b):
 
 @inlined
 def _rotate_lane(c, s, d, exact):
-    """kernel._rotate: (cos, sin) of (a + d) from those of a, and whether the series does not hold."""
+    """kernel.rotate: (cos, sin) of (a + d) from those of a, and whether the series does not hold."""
     d2 = d * d
     cd1 = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0))
     sd1 = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0)))
@@ -202,6 +201,14 @@ N_SCRATCH = S_OFFSET + N_PAIRS
 
 
 @inlined
+def _pair_constants(PL, l):
+    """Lane l's gear ratio, eccentricities (m), load lever tau (m), base radii (m) and cos of
+    the operating pressure angle: what every stage of the right-hand side reads."""
+    return (PL[RATIO * LANES + l], PL[ECC1 * LANES + l], PL[ECC2 * LANES + l], PL[TAU * LANES + l],
+            PL[RB1 * LANES + l], PL[RB2 * LANES + l], PL[COS_AT * LANES + l])
+
+
+@inlined
 def _geometry_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, tn, S):
     """kernel._derivatives for lane l up to the stiffness table: centre line, backlash,
     transmission error, flank deflection, mesh position and each candidate pair's table
@@ -209,11 +216,7 @@ def _geometry_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, tn, S):
     angle1 = inputs[IN_ANGLE * LANES + l]
     advance1 = inputs[IN_ADVANCE * LANES + l]
     speed1 = inputs[IN_SPEED * LANES + l]
-    ratio = PL[RATIO * LANES + l]
-    e1, e2 = PL[ECC1 * LANES + l], PL[ECC2 * LANES + l]
-    tau = PL[TAU * LANES + l]
-    rb1, rb2 = PL[RB1 * LANES + l], PL[RB2 * LANES + l]
-    ca0 = PL[COS_AT * LANES + l]
+    ratio, e1, e2, tau, rb1, rb2, ca0 = _pair_constants(PL, l)
 
     spin1 = speed1 + Y[VTZ1 * LANES + l]
     spin2 = -speed1 * ratio + Y[VTZ2 * LANES + l]
@@ -370,11 +373,7 @@ def _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M):
     torque1 = inputs[IN_TORQUE * LANES + l]
     load2 = inputs[IN_LOAD * LANES + l]
     constant_damping = inputs[IN_DAMPING * LANES + l]
-    ratio = PL[RATIO * LANES + l]
-    e1, e2 = PL[ECC1 * LANES + l], PL[ECC2 * LANES + l]
-    tau = PL[TAU * LANES + l]
-    rb1, rb2 = PL[RB1 * LANES + l], PL[RB2 * LANES + l]
-    ca0 = PL[COS_AT * LANES + l]
+    ratio, e1, e2, tau, rb1, rb2, ca0 = _pair_constants(PL, l)
     side, f, df = S[S_SIDE * LANES + l], S[S_FLANK * LANES + l], S[S_DFLANK * LANES + l]
     c1, s1, c2, s2 = S[S_C1 * LANES + l], S[S_S1 * LANES + l], S[S_C2 * LANES + l], S[S_S2 * LANES + l]
     cg, sg, sin_a = S[S_CG * LANES + l], S[S_SG * LANES + l], S[S_SIN_A * LANES + l]
@@ -451,28 +450,6 @@ def _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M):
     M[MESH_DIRECTION * LANES + l] = select(back, -1.0, 1.0)
     M[MESH_ROLL_START * LANES + l] = S[S_ROLL_START * LANES + l]
 
-    # _mesh_loads
-    fs = force * side * sin_a
-    qx1 = -fs * cg
-    qx2 = fs * cg
-    qy1 = -force * ca0 - fs * sg
-    qy2 = force * ca0 + fs * sg
-    qtx1 = force * tau * ca0
-    qtx2 = -qtx1
-    qty1 = -fs * tau * cg
-    qty2 = -qty1
-    qtz1 = -force * (rb1 + e1 * c1 * ca0) + fs * S[S_DL_TZ1 * LANES + l]
-    qtz2 = -force * (rb2 - e2 * c2 * ca0) + fs * S[S_DL_TZ2 * LANES + l]
-    qtz1 += torque1
-    qtz2 += load2
-    qx1 -= sx1
-    qy1 -= sy1
-    qx2 -= sx2
-    qy2 -= sy2
-    qtx1 -= stx1
-    qty1 -= sty1
-    qtx2 -= stx2
-    qty2 -= sty2
     # _gyroscopic_moments
     gyro = PL[GYRO * LANES + l]
     iz1, iz2 = PL[IZ1 * LANES + l], PL[IZ2 * LANES + l]
@@ -483,10 +460,20 @@ def _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M):
     gy1 = select(standard, -iz1 * spin1 * vtx1, select(studied, iz1 * abs(spin1) * vty1, 0.0))
     gx2 = select(standard, iz2 * spin2 * vty2, select(studied, iz2 * abs(spin2) * vtx2, 0.0))
     gy2 = select(standard, -iz2 * spin2 * vtx2, select(studied, iz2 * abs(spin2) * vty2, 0.0))
-    qtx1 -= gx1
-    qty1 -= gy1
-    qtx2 -= gx2
-    qty2 -= gy2
+
+    # kernel._mesh_loads, then its input and load torques, supports and gyroscopic moments, in
+    # the kernel's order of operations
+    fs = force * side * sin_a
+    qx1 = -fs * cg - sx1
+    qx2 = fs * cg - sx2
+    qy1 = -force * ca0 - fs * sg - sy1
+    qy2 = force * ca0 + fs * sg - sy2
+    qtx1 = force * tau * ca0 - stx1 - gx1
+    qtx2 = -(force * tau * ca0) - stx2 - gx2
+    qty1 = -fs * tau * cg - sty1 - gy1
+    qty2 = -(-fs * tau * cg) - sty2 - gy2
+    qtz1 = -force * (rb1 + e1 * c1 * ca0) + fs * S[S_DL_TZ1 * LANES + l] + torque1
+    qtz2 = -force * (rb2 - e2 * c2 * ca0) + fs * S[S_DL_TZ2 * LANES + l] + load2
 
     ddphi1 = (qtz1 + e1 * (qx1 * s1 - qy1 * c1)) * PL[INV_IZ1 * LANES + l]
     ddphi2 = (qtz2 + e2 * (qx2 * s2 - qy2 * c2)) * PL[INV_IZ2 * LANES + l]
@@ -638,20 +625,9 @@ WORK_ROWS = W_KERNEL + (NSTATE + 4 + WORK_SIZE + LANES - 1) // LANES
 
 @compiled
 def _rotate_end(rot, rot_end, advance, ratio, l):
-    """kernel._advance_rotation for lane l (exact branches: once per step, not in a lane loop)."""
+    """kernel._advance_rotation for lane l (exact branches: rarely, not in a lane loop)."""
     for a, d in ((0, advance), (2, -advance * ratio)):
-        c, s = rot[a * LANES + l], rot[(a + 1) * LANES + l]
-        d2 = d * d
-        if d2 < 2.5e-5:
-            cd = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0))
-            sd = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0)))
-        elif d2 < 0.0025:
-            cd = 1.0 + d2 * (-0.5 + d2 * (1.0 / 24.0 + d2 * (-1.0 / 720.0 + d2 * (1.0 / 40320.0))))
-            sd = d * (1.0 + d2 * (-1.0 / 6.0 + d2 * (1.0 / 120.0 + d2 * (-1.0 / 5040.0 + d2 * (1.0 / 362880.0)))))
-        else:
-            cd, sd = math.cos(d), math.sin(d)
-        rot_end[a * LANES + l] = c * cd - s * sd
-        rot_end[(a + 1) * LANES + l] = s * cd + c * sd
+        rot_end[a * LANES + l], rot_end[(a + 1) * LANES + l] = rotate(rot[a * LANES + l], rot[(a + 1) * LANES + l], d)
 
 
 @vectorized
@@ -714,7 +690,7 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
     h = step[ST_H * LANES:(ST_H + 1) * LANES]
     _mid_inputs(step, rot, rot_end, inputs, PL, flags)
     for l in range(LANES):
-        if flags[l]:  # the rotation's series did not hold (a step over 0.05 rad): kernel._rotate's exact branch
+        if flags[l]:  # the rotation's series did not hold (a step over 0.05 rad): kernel.rotate's exact branch
             advance_end = 0.5 * h[l] * (step[ST_SPEED_A * LANES + l] + step[ST_SPEED_E * LANES + l])
             _rotate_end(rot, rot_end, advance_end, PL[RATIO * LANES + l], l)
         torque_a, torque_b = step[ST_TORQUE_A * LANES + l], step[ST_TORQUE_E * LANES + l]
@@ -989,6 +965,31 @@ def _finish_steps(Y, angle, counters, PL, out, work, resync, mask, flags):
 
 
 @compiled
+def _start_blocks(angle, n_knots, dt, counters, PL, work, resync):
+    """Start the block of every active lane with C_FRESH: its counters, the nominal rotation
+    at its angle, the cached torque terms forgotten, and the block's constants (1 / knot
+    spacing, 1 / dt, 1 / the angle's wrap), computed once a block, not once a step."""
+    rot = work[W_ROT * LANES:W_ROT_END * LANES]
+    terms_at = work[W_TERMS_AT * LANES:W_TERMS * LANES]
+    block = work[W_BLOCK * LANES:W_WRAPPED * LANES]
+    for l in range(LANES):
+        if not (counters[C_ACTIVE, l] and counters[C_FRESH, l]):
+            continue
+        for c in (C_FRESH, C_DONE, C_ROWS, C_SEGMENT, C_POSITION, C_PENDING):
+            counters[c, l] = 0
+        counters[C_RESYNC, l] = resync
+        counters[C_SAMPLE, l] = counters[C_STRIDE, l]
+        counters[C_STATUS, l] = STATUS_OK
+        terms_at[l] = math.nan
+        _nominal_rotation_lane(angle[l], PL, l, rot)
+        nk, steps = n_knots[l], counters[C_STEPS, l]
+        counters[C_SPACING, l] = max(steps // (nk - 1) if nk > 1 else steps, 1)
+        block[l] = 1.0 / counters[C_SPACING, l]
+        block[LANES + l] = 1.0 / dt[l]
+        block[2 * LANES + l] = 1.0 / PL[WRAP1 * LANES + l]
+
+
+@compiled
 def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, teeth, TL, tn, pairs, sizes, out, work,
               flags, mask, resync, max_steps):
     """Advance every active lane in lockstep, each by the steps left in its block, at most
@@ -1017,26 +1018,7 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
     inputs = work[W_INPUTS * LANES:W_STEP * LANES]
     mesh = work[W_MESH * LANES:W_SINK * LANES]
     stage1 = work[W_STAGE1 * LANES:W_STAGE2 * LANES]
-    terms_at = work[W_TERMS_AT * LANES:W_TERMS * LANES]
-    block = work[W_BLOCK * LANES:W_WRAPPED * LANES]
-    for l in range(LANES):
-        if counters[C_ACTIVE, l] and counters[C_FRESH, l]:
-            counters[C_FRESH, l] = 0
-            counters[C_DONE, l] = 0
-            counters[C_ROWS, l] = 0
-            counters[C_SEGMENT, l] = 0
-            counters[C_POSITION, l] = 0
-            counters[C_RESYNC, l] = resync
-            counters[C_SAMPLE, l] = counters[C_STRIDE, l]
-            counters[C_STATUS, l] = STATUS_OK
-            counters[C_PENDING, l] = 0
-            terms_at[l] = math.nan
-            _nominal_rotation_lane(angle[l], PL, l, rot)
-            nk, steps = n_knots[l], counters[C_STEPS, l]
-            counters[C_SPACING, l] = max(steps // (nk - 1) if nk > 1 else steps, 1)
-            block[l] = 1.0 / counters[C_SPACING, l]
-            block[LANES + l] = 1.0 / dt[l]
-            block[2 * LANES + l] = 1.0 / PL[WRAP1 * LANES + l]
+    _start_blocks(angle, n_knots, dt, counters, PL, work, resync)
     taken = 0
     finished = False
     while taken < max_steps and not finished:

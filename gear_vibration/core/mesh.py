@@ -52,6 +52,16 @@ def table_stiffness(roll, P, table):
 
 
 @inlined
+def _add_relief(relief, into, slope, shape):
+    """``relief`` (m) plus a relief zone's depth ``into`` (m) from its start: linear, slope x
+    into; parabolic, slope x into^2 (slope then amount / length^2; docs/relief.md). The linear
+    form is the one-gear linear relief's expression: the same fused multiply-add, the same bits."""
+    if shape == RELIEF_PARABOLIC:
+        return relief + slope * into * into
+    return relief + slope * into
+
+
+@inlined
 def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_newest=0.0, drive=True):
     """Fill stiffness, relief and relief zone of each tooth pair in contact; return their count.
 
@@ -104,25 +114,14 @@ def pairs_in_contact(roll_newest, roll_start, P, table, k, relief, zone, tooth_n
                     continue  # a broken tip: this pair does not touch here
         relief_n, zone_n = 0.0, ZONE_NONE
         if length1 > 0.0 or length2 > 0.0:
-            # Linear: coefficient x (amount / length); parabolic: coefficient x^2 (amount /
-            # length^2), x the distance into the zone from its start (docs/relief.md). The
-            # linear lines keep the form of the one-gear linear relief before them: the same
-            # fused multiply-adds, so the same results to the last bit.
+            # each gear's zone by its own shape (_add_relief), x the distance into it from its start
             from_tip1 = rb1 * (roll_end - roll)
             from_tip2 = rb1 * (roll - roll_start)
             if from_tip1 < length1:
-                if shape1 == RELIEF_PARABOLIC:
-                    into = length1 - from_tip1
-                    relief_n += slope1 * into * into
-                else:
-                    relief_n += slope1 * (length1 - from_tip1)
+                relief_n = _add_relief(relief_n, length1 - from_tip1, slope1, shape1)
                 zone_n |= ZONE_GEAR1
             if from_tip2 < length2:
-                if shape2 == RELIEF_PARABOLIC:
-                    into = length2 - from_tip2
-                    relief_n += slope2 * into * into
-                else:
-                    relief_n += slope2 * (length2 - from_tip2)
+                relief_n = _add_relief(relief_n, length2 - from_tip2, slope2, shape2)
                 zone_n |= ZONE_GEAR2
         if n_teeth > 0 and drive:
             relief_n += P[tooth_at + n_teeth]

@@ -6,6 +6,7 @@ equilibrium until the response has settled, then records a whole number of mesh 
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass, field
 
@@ -269,26 +270,27 @@ def simulate(
                    stepper.time)
 
 
-def simulate_many(
-    points: list[tuple[GearPair, float, float]],
-    *,
-    record_periods: int = 8,
-    settle_tolerance: float = 0.005,
-    min_settle: float = 0.02,
-    max_settle: float = 1.0,
-    unsettled_windows: int = 4,
-    dt: float | None = None,
-    stride: int = 1,
-) -> list[SimulationResult]:
+# simulate's keywords and their defaults, which simulate_many takes for all its points
+SIMULATE_OPTIONS = {name: p.default for name, p in inspect.signature(simulate).parameters.items()
+                    if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+
+def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> list[SimulationResult]:
     """:func:`simulate` of every (pair, speed (rad/s), torque (N m)) in ``points``, in their
-    order, by the lane-batched kernel: core.lanes.LANES points at a time in lockstep, a lane
-    whose point is done taking the next one. Each result is the one :func:`simulate` gives
-    (to rounding: the lane kernel's fused multiply-adds fall where LLVM puts them). A pair the
-    lane kernel does not model (simulation.lanes.lanes_can_run) runs through :func:`simulate`."""
+    order, with :func:`simulate`'s keyword ``options`` for all, by the lane-batched kernel:
+    core.lanes.LANES points at a time in lockstep, a lane whose point is done taking the next
+    one. Each result is the one :func:`simulate` gives (to rounding: the lane kernel's fused
+    multiply-adds fall where LLVM puts them). A pair the lane kernel does not model
+    (simulation.lanes.lanes_can_run) runs through :func:`simulate`."""
     from .lanes import LaneStepper, lanes_can_run
 
-    options = dict(record_periods=record_periods, settle_tolerance=settle_tolerance, min_settle=min_settle,
-                   max_settle=max_settle, unsettled_windows=unsettled_windows, dt=dt, stride=stride)
+    unknown = sorted(set(options) - set(SIMULATE_OPTIONS))
+    if unknown:
+        raise TypeError(f"simulate_many: unknown options {unknown}; allowed {sorted(SIMULATE_OPTIONS)}")
+    options = {**SIMULATE_OPTIONS, **options}
+    record_periods, stride, dt = options["record_periods"], options["stride"], options["dt"]
+    settle_tolerance, min_settle = options["settle_tolerance"], options["min_settle"]
+    max_settle, unsettled_windows = options["max_settle"], options["unsettled_windows"]
     results: list[SimulationResult | None] = [None] * len(points)
     for i, (pair, speed, torque) in enumerate(points):
         if not lanes_can_run(pair):
