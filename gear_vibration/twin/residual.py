@@ -39,6 +39,14 @@ is not:
 * **Alarm.** :class:`ResidualAlarm`: WARN above ``residual_warn``, ERROR above
   ``residual_error``, with hysteresis (raise after ``raise_after`` windows above, clear after
   ``clear_after`` windows below ``clear_ratio`` times the threshold).
+* **Band alarm** (``residual_alarm: band``, an ensemble twin): every member's prediction is
+  order-tracked as the nominal's, on the same angle; per order the members' 5th and 95th
+  percentile amplitudes (:data:`~.ensemble.PERCENTILES`) make the band, widened each side by
+  the measurement's uncertainty, ``sqrt(2 P)`` for the measured power ``P`` at the off orders
+  near the order (:func:`band_margin`). The **exceedance** is how far the measured amplitudes fall outside
+  it, relative to the nominal prediction as the residual is (:func:`band_exceedance`; 0
+  inside), and the alarm follows it with ``band_warn``, ``band_error`` and the same
+  hysteresis.
 
 **Timing of measured samples.** A block of samples whose message carries a header stamp is
 placed at the stamp (time of its first sample) plus ``i * sample_period``; without one, the
@@ -61,6 +69,7 @@ import numpy as np
 from ..analysis.indicators import RunIndicators
 from ..errors import UserError
 from ..units import unit_factor
+from .ensemble import PERCENTILES
 
 # Twin outputs a measured signal can stand for: name -> (Block attribute, SI unit). A new twin
 # output (angular transmission error, bearing forces) is one line here.
@@ -83,6 +92,7 @@ NYQUIST_MARGIN = 0.4     # orders above this fraction of a sample rate are left 
 MIN_COVERAGE = 0.98      # measured samples must cover this share of the analysed span
 OK, WARN, ERROR, STALE = 0, 1, 2, 3  # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
 NO_MEASURED_DATA = "no measured data in the window"  # Residual.reason of a silent sensor
+ALARMS = ("threshold", "band")  # what the alarm follows: the residual, or the exceedance of the ensemble's band
 
 
 def si_scale(output: str, unit: str, gain: float = 1.0) -> float:
@@ -266,9 +276,26 @@ class Residual:
     sideband_residual: float = 0.0
     coherence_mean: float = 0.0
     level: int = OK              # after the alarm's hysteresis
+    alarm: str = "threshold"     # what the level follows: threshold (residual) or band (exceedance)
+    # the ensemble's band of the predicted amplitudes (unit, per order; empty without members)
+    band_members: int = 0        # members in the band (nominal included; a blown-up one left out)
+    band_low: np.ndarray = field(default_factory=lambda: np.zeros(0))     # 5th percentile
+    band_median: np.ndarray = field(default_factory=lambda: np.zeros(0))  # 50th
+    band_high: np.ndarray = field(default_factory=lambda: np.zeros(0))    # 95th
+    band_margin: np.ndarray = field(default_factory=lambda: np.zeros(0))  # widening for the noise, each side
+    exceedance: float = 0.0      # relative: measured outside the widened band (0 inside), band_exceedance
+    orders_outside: int = 0      # orders whose measured amplitude is outside the widened band
     reason: str = ""             # why the window has no residual (valid False)
     # the measured signal's condition indicators over the window: gear -> analysis.indicators.Indicators
     indicators: dict = field(default_factory=dict)
+
+    @property
+    def alarm_value(self) -> float | None:
+        """The figure the alarm compares with its thresholds: the exceedance in band mode, else
+        the residual; None for a window without one (not valid, or no band)."""
+        if not self.valid or (self.alarm == "band" and self.band_members == 0):
+            return None
+        return self.exceedance if self.alarm == "band" else self.residual
 
     @property
     def ratio(self) -> np.ndarray:
@@ -301,13 +328,15 @@ def _knots(times, speeds):
 
 
 def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: int, mesh_orders: int,
-            sidebands: int, output: str, unit: str, measured_speed=None) -> Residual:
+            sidebands: int, output: str, unit: str, measured_speed=None, members=None) -> Residual:
     """Order-track both signals over the window ``[end - window, end]`` (clock s).
 
     ``speed_knots``: (clock times, gear 1 speeds rad/s) of the speed the twin ran at, linear
     between knots: the predicted signal's angle. ``measured_speed``: (sample times, speeds) of
     the measured speed, the measured signal's angle (a tachometer); None: the twin's knots.
-    ``predicted``, ``measured``: (times s, values SI, sample period s).
+    ``predicted``, ``measured``: (times s, values SI, sample period s). ``members``: an
+    ensemble's predictions (rows, SI) at the predicted times, the nominal's first: the
+    residual then carries their band and the measured amplitudes' exceedance of it.
     """
     t_k, w_k = _knots(*speed_knots)
     (t_p, x_p, sp_p), (t_m, x_m, sp_m) = predicted, measured
@@ -322,6 +351,7 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
     if sel_p.sum() < 2 or t_k.size < 2:
         return invalid("no prediction in the window")
     t_p, x_p, t_m, x_m = t_p[sel_p], x_p[sel_p], t_m[sel_m], x_m[sel_m]
+    members = None if members is None else np.asarray(members, dtype=np.float64)[:, sel_p]
     lo, hi = max(t_p[0], t_m[0]), min(t_p[-1], t_m[-1])
     if hi <= lo:
         return invalid("the measured and predicted samples do not overlap")
@@ -372,6 +402,11 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
         return invalid("nothing predicted at the orders compared")
     if n_meas * sp_m < MIN_COVERAGE * (t_hi - lo):
         return invalid("measured samples missing in the window (a lost message)")
+    # the band's margin: all the measured signal holds between the orders (noise, and what is
+    # not periodic in gear 1's angle, e.g. gear 2's orders), not only its excess over the twin's
+    band = {} if members is None else _band_fields(
+        [angle_spectrum(th_p, x, speed_p(t_p) * sp_p, th_lo, revolutions, q).amplitudes for x in members],
+        a_m, noise_power(spec_m_off.coefficients, np.zeros(off.size), off, q), norm)
     return Residual(
         end=end, output=output, unit=unit, valid=True, window=t_hi - lo, revolutions=revolutions,
         speed=2.0 * math.pi * revolutions / (t_hi - lo), measured_samples=n_meas,
@@ -380,8 +415,53 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
         residual=math.sqrt(float(diff2.sum())) / norm,
         mesh_residual=math.sqrt(float(diff2[~side].sum())) / norm,
         sideband_residual=math.sqrt(float(diff2[side].sum())) / norm,
-        coherence_mean=float(np.sum(coh * a_p**2) / np.sum(a_p**2)),
+        coherence_mean=float(np.sum(coh * a_p**2) / np.sum(a_p**2)), **band,
     )
+
+
+def band_margin(noise_power) -> np.ndarray:
+    """How far (signal units) the band is widened each side for the measurement's noise of
+    power ``noise_power`` per order (signal units^2): ``sqrt(2 N)``. :func:`compare` gives it
+    the measured power at the off orders near each order, whole (:func:`noise_power` against
+    zero): sensor noise and whatever else the measured signal holds that is not periodic in
+    gear 1's angle (gear 2's orders leak into gear 1's over a window that is not whole hunting
+    periods, in the measured and the predicted signal alike but not with the same phases).
+
+    Under a strong order, complex noise of power N moves the amplitude by its in-phase part,
+    standard deviation ``sqrt(N / 2)``: ``sqrt(2 N)`` is two of them (one side 97.7 %). Where
+    the order holds no signal, the noise-subtracted amplitude ``sqrt(|c|^2 - N)`` exceeds
+    ``sqrt(2 N)`` when ``|c|^2 > 3 N``, with probability ``exp(-3)`` = 5 % (|c|^2 is
+    exponential with mean N). Either way a measured amplitude within the band is taken out of
+    it by noise alone in 2 to 5 % of orders, and then by little."""
+    return np.sqrt(2.0 * np.maximum(np.asarray(noise_power, dtype=np.float64), 0.0))
+
+
+def band_exceedance(measured, low, high, margin, norm: float) -> tuple[float, np.ndarray]:
+    """Exceedance of the band (dimensionless) and the orders outside it.
+
+    Per order the distance ``d`` (signal units) of the ``measured`` amplitude outside ``[low -
+    margin, high + margin]`` (0 inside); the exceedance is ``sqrt(sum d^2) / norm``, ``norm``
+    the rms-sum of the nominal predicted amplitudes: the residual's denominator, so that an
+    exceedance reads as the part of the relative residual the ensemble's spread and the noise
+    do not explain."""
+    measured = np.asarray(measured, dtype=np.float64)
+    d = np.maximum(np.maximum(measured - (high + margin), (low - margin) - measured), 0.0)
+    return math.sqrt(float(np.sum(d * d))) / norm, d > 0.0
+
+
+def _band_fields(member_amplitudes, measured, noise, norm: float) -> dict:
+    """The band fields of a :class:`Residual`: the members' :data:`PERCENTILES` of each order's
+    amplitude (a member whose prediction is not finite, a blown-up block, left out), the
+    noise margin, the exceedance of the measured amplitudes."""
+    amplitudes = np.asarray(member_amplitudes, dtype=np.float64)
+    amplitudes = amplitudes[np.all(np.isfinite(amplitudes), axis=1)]
+    if amplitudes.shape[0] == 0:
+        return {}
+    low, median, high = np.percentile(amplitudes, PERCENTILES, axis=0)
+    margin = band_margin(noise)
+    exceedance, outside = band_exceedance(measured, low, high, margin, norm)
+    return dict(band_members=int(amplitudes.shape[0]), band_low=low, band_median=median, band_high=high,
+                band_margin=margin, exceedance=exceedance, orders_outside=int(outside.sum()))
 
 
 def _split(spec: OrderSpectrum, n: int) -> tuple[OrderSpectrum, OrderSpectrum]:
@@ -421,9 +501,9 @@ class ResidualAlarm:
     """
 
     def __init__(self, warn: float, error: float, clear_ratio: float = 0.8, raise_after: int = 2,
-                 clear_after: int = 2):
+                 clear_after: int = 2, what: str = "residual"):
         if not 0.0 < warn < error:
-            raise UserError(f"residual thresholds warn {warn!r}, error {error!r}: allowed 0 < warn < error")
+            raise UserError(f"{what} thresholds warn {warn!r}, error {error!r}: allowed 0 < warn < error")
         if not 0.0 < clear_ratio <= 1.0:
             raise UserError(f"residual clear ratio {clear_ratio!r}: allowed 0 < ratio <= 1")
         self.thresholds = (warn, error)
@@ -467,9 +547,12 @@ class ResidualTracker:
 
     def __init__(self, *, z1: int, output: str, unit: str, mesh_orders: int, sidebands: int,
                  alarm: ResidualAlarm, block_duration: float, window: float, measured_sample_period: float = 0.0,
-                 z2: int | None = None):
+                 z2: int | None = None, alarm_mode: str = "threshold"):
         if output not in OUTPUTS:
             raise UserError(f"measured output {output!r}: allowed {', '.join(OUTPUTS)}")
+        if alarm_mode not in ALARMS:
+            raise UserError(f"residual alarm {alarm_mode!r}: allowed {' or '.join(ALARMS)}")
+        self.alarm_mode = alarm_mode  # band: every block must carry its ensemble's members (block.members)
         self.z1, self.output, self.unit = z1, output, unit
         self.attribute = OUTPUTS[output][0]
         self.mesh_orders, self.sidebands = mesh_orders, sidebands
@@ -504,7 +587,7 @@ class ResidualTracker:
             n = len(block.force)
             times = plan.origin + block.start_time + np.arange(n) * block.sample_period
             self._predicted.append((times, np.asarray(getattr(block, self.attribute), dtype=np.float64),
-                                    block.sample_period))
+                                    block.sample_period, self._member_values(block)))
         self._measured.extend(plan.measured)
         self._speeds.extend(plan.speeds)
         self._trim(end)
@@ -513,7 +596,8 @@ class ResidualTracker:
         result = self.compare(end, summary["window"])
         if self.indicators is not None:
             result.indicators = self.indicators.add(*self.measured_window(end, summary["window"]))
-        result.level = self.alarm.update(result.residual if result.valid else None)
+        result.alarm = self.alarm_mode
+        result.level = self.alarm.update(result.alarm_value)
         self.last = result
         self.windows += 1
         self.silent = self.silent + 1 if result.reason == NO_MEASURED_DATA else 0
@@ -529,8 +613,27 @@ class ResidualTracker:
             return STALE, f"no measured data on {topic} in the last {self.silent} windows: nothing compared"
         if not r.valid:
             return level, f"no residual in the last window ({r.reason})"
+        if self.alarm_mode == "band":
+            return level, {OK: "measured within the ensemble's band",
+                           WARN: "measured outside the ensemble's band (band_warn)",
+                           ERROR: "measured far outside the ensemble's band (band_error)"}[level]
         return level, {OK: "measured matches the twin", WARN: "measured departs from the twin (residual_warn)",
                        ERROR: "measured departs far from the twin (residual_error)"}[level]
+
+    def _member_values(self, block) -> np.ndarray | None:
+        """In band mode, every member's samples of the compared output (rows, SI; the nominal's
+        first; NaN for a member whose block blew up: left out of the band); else None."""
+        if self.alarm_mode != "band":
+            return None
+        members = getattr(block, "members", None)
+        if not members:
+            raise UserError("residual_alarm band: the twin is no ensemble (its blocks carry no members); "
+                            "allowed: ensemble >= 2, or residual_alarm threshold")
+        rows = np.full((len(members), len(block.force)), np.nan)
+        for i, m in enumerate(members):
+            if not m.blown_up:
+                rows[i] = getattr(m, self.attribute)
+        return rows
 
     def compare(self, end: float, window: float) -> Residual:
         knots = np.asarray(self._knots, dtype=np.float64).reshape(-1, 2)
@@ -538,15 +641,17 @@ class ResidualTracker:
             t_p = np.concatenate([p[0] for p in self._predicted])
             x_p = np.concatenate([p[1] for p in self._predicted])
             sp_p = self._predicted[-1][2]
+            members = np.concatenate([p[3] for p in self._predicted], axis=1) if self.alarm_mode == "band" else None
         else:
             t_p = x_p = np.zeros(0)
             sp_p = self.block_duration
+            members = None
         t_m, x_m = self._measured_samples()
         sp_m = self.measured_sample_period or (float(np.median(np.diff(t_m))) if t_m.size > 1 else sp_p)
         speeds = np.asarray(self._speeds, dtype=np.float64).reshape(-1, 2)
         return compare(end, window, (knots[:, 0], knots[:, 1]), (t_p, x_p, sp_p), (t_m, x_m, sp_m), z1=self.z1,
                        mesh_orders=self.mesh_orders, sidebands=self.sidebands, output=self.output, unit=self.unit,
-                       measured_speed=(speeds[:, 0], speeds[:, 1]) if len(speeds) >= 2 else None)
+                       measured_speed=(speeds[:, 0], speeds[:, 1]) if len(speeds) >= 2 else None, members=members)
 
     def _measured_samples(self) -> tuple[np.ndarray, np.ndarray]:
         """The measured samples held, (times s, values SI), in time order."""
@@ -581,10 +686,13 @@ class ResidualTracker:
 def build_tracker(settings, twin, measured_sample_period: float = 0.0) -> ResidualTracker:
     """The residual tracker of ``twin`` as ``settings`` (:class:`~.settings.TwinSettings`) ask:
     the node, the replay and the tests build it here, so that they compare the same way."""
-    alarm = ResidualAlarm(settings.residual_warn, settings.residual_error, settings.residual_clear,
-                          settings.residual_raise_after, settings.residual_clear_after)
+    band = settings.residual_alarm == "band"
+    warn, error = (settings.band_warn, settings.band_error) if band else (settings.residual_warn, settings.residual_error)
+    alarm = ResidualAlarm(warn, error, settings.residual_clear, settings.residual_raise_after,
+                          settings.residual_clear_after, what="band" if band else "residual")
     return ResidualTracker(z1=twin.pair.geometry.z1, output=settings.measured_output,
                            unit=OUTPUTS[settings.measured_output][1], mesh_orders=twin.n_orders,
                            sidebands=settings.residual_sidebands, alarm=alarm, block_duration=twin.block_duration,
                            window=settings.summary_window,
-                           measured_sample_period=measured_sample_period, z2=twin.pair.geometry.z2)
+                           measured_sample_period=measured_sample_period, z2=twin.pair.geometry.z2,
+                           alarm_mode=settings.residual_alarm)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ..config import DEFAULT_NODE_PARAMS, ConfigError, load_yaml
 from ..units import SPEED_UNITS, si_factor
-from .residual import OUTPUTS
+from .residual import ALARMS, OUTPUTS
 
 NODE_NAME = "gear_vibration"
 
@@ -123,6 +123,14 @@ SETTINGS = _table(
             "order compared", low=0, high=20),
     Setting("residual_warn", float, "relative residual above which /diagnostics says WARN", low=0.001, high=100.0),
     Setting("residual_error", float, "relative residual above which /diagnostics says ERROR", low=0.001, high=100.0),
+    Setting("residual_alarm", str, "what the alarm follows: threshold (the relative residual against "
+            "residual_warn, residual_error) or band (an ensemble twin, ensemble >= 2: how far the measured order "
+            "amplitudes fall outside the members' 5-95 % band widened by the noise, against band_warn, band_error; "
+            "docs/residuals.md)", choices=ALARMS, replay_option=True),
+    Setting("band_warn", float, "band exceedance (relative to the predicted amplitudes, 0 inside the band) "
+            "above which /diagnostics says WARN (residual_alarm band)", low=0.001, high=100.0),
+    Setting("band_error", float, "band exceedance above which /diagnostics says ERROR (residual_alarm band)",
+            low=0.001, high=100.0),
     Setting("residual_clear", float, "a level clears below this fraction of its threshold (hysteresis)",
             low=0.05, high=1.0),
     Setting("residual_raise_after", int, "windows in a row above a threshold that raise its level", low=1, high=100),
@@ -216,11 +224,22 @@ class TwinSettings:
     residual_sidebands: int
     residual_warn: float        # relative
     residual_error: float       # relative
+    residual_alarm: str         # threshold | band (twin/residual.py)
+    band_warn: float            # band exceedance, relative
+    band_error: float           # band exceedance, relative
     residual_clear: float       # fraction of a threshold below which its level clears
     residual_raise_after: int   # windows
     residual_clear_after: int   # windows
     ensemble: int               # members (1: the nominal twin alone)
     ensemble_seed: int
+
+    def __post_init__(self):
+        # refused, not fallen back to the thresholds: an operator who asked for the band alarm
+        # would otherwise watch an alarm other than the one asked for, with other thresholds
+        if self.residual_alarm == "band" and self.ensemble < 2:
+            raise ConfigError(f"parameter residual_alarm = 'band' with ensemble = {self.ensemble}: the band is the "
+                              "ensemble members' spread; allowed: ensemble 2 .. 256 with a config's uncertainty: "
+                              "section, or residual_alarm threshold")
 
     @classmethod
     def from_parameters(cls, params: dict, **overrides) -> "TwinSettings":
