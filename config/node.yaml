@@ -44,8 +44,8 @@
     residual_warn: 0.045       # relative residual: WARN above (same pair: < 0.015, docs/residuals.md)
     residual_error: 0.36       # relative residual: ERROR above (a tooth 70 % softer; 40 % softer warns)
     residual_alarm: "threshold" # threshold: residual_warn/_error; band: outside the ensemble's band (ensemble >= 2)
-    band_warn: 0.02            # band exceedance: WARN above (PLACEHOLDER)
-    band_error: 0.2            # band exceedance: ERROR above
+    band_warn: 0.2             # band exceedance (rms over the orders, in band widths): WARN above; truths drawn alike < 0.15
+    band_error: 2.0            # band exceedance: ERROR above (root crack of gear 1: 25 % 0.7-1.0, 50 % 3, docs/residuals.md)
     residual_clear: 0.8        # a level clears below 0.8 x its threshold ...
     residual_raise_after: 2    # windows in a row above a threshold raise it
     residual_clear_after: 2    # ... for this many windows in a row

@@ -412,10 +412,14 @@ class TwinNode(Node):
         level, status.message = self.residual.status(self.p["measured_topic"])
         status.level = bytes([level])
         values = {"output": self.residual.output, "windows": str(self.residual.windows),
-                  "raised": str(alarm.raised), "windows_without_measured_data": str(self.residual.silent)}
+                  "raised": str(alarm.raised), "windows_without_measured_data": str(self.residual.silent),
+                  "residual_alarm": self.residual.alarm_mode}
         if r is not None:
             values.update(valid=str(r.valid), residual=f"{r.residual:.4f}", mesh_residual=f"{r.mesh_residual:.4f}",
                           sideband_residual=f"{r.sideband_residual:.4f}", coherence=f"{r.coherence_mean:.3f}")
+            if r.band_members:  # the band alarm's figures: VibrationResidual has no fields for them
+                values.update(band_exceedance=f"{r.exceedance:.4f}", band_orders_outside=str(r.orders_outside),
+                              band_orders=str(len(r.orders)), band_members=str(r.band_members))
         for gear, w in sorted(self.residual.indicators.last.items()):  # docs/monitoring.md
             values.update({f"gear{gear}_{k}": f"{v:.4g}" for k, v in w.as_dict().items()})
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]

@@ -43,10 +43,10 @@ is not:
   order-tracked as the nominal's, on the same angle; per order the members' 5th and 95th
   percentile amplitudes (:data:`~.ensemble.PERCENTILES`) make the band, widened each side by
   the measurement's uncertainty, ``sqrt(2 P)`` for the measured power ``P`` at the off orders
-  near the order (:func:`band_margin`). The **exceedance** is how far the measured amplitudes fall outside
-  it, relative to the nominal prediction as the residual is (:func:`band_exceedance`; 0
-  inside), and the alarm follows it with ``band_warn``, ``band_error`` and the same
-  hysteresis.
+  near the order (:func:`band_margin`). The **exceedance** is the rms over the orders of how
+  far each measured amplitude falls outside its widened band, in widths of that band
+  (:func:`band_exceedance`; 0 inside), and the alarm follows it with ``band_warn``,
+  ``band_error`` and the same hysteresis.
 
 **Timing of measured samples.** A block of samples whose message carries a header stamp is
 placed at the stamp (time of its first sample) plus ``i * sample_period``; without one, the
@@ -436,17 +436,26 @@ def band_margin(noise_power) -> np.ndarray:
     return np.sqrt(2.0 * np.maximum(np.asarray(noise_power, dtype=np.float64), 0.0))
 
 
+BAND_FLOOR = 1e-3  # a band width below this share of the prediction's rms-sum is taken as this wide
+
+
 def band_exceedance(measured, low, high, margin, norm: float) -> tuple[float, np.ndarray]:
     """Exceedance of the band (dimensionless) and the orders outside it.
 
-    Per order the distance ``d`` (signal units) of the ``measured`` amplitude outside ``[low -
-    margin, high + margin]`` (0 inside); the exceedance is ``sqrt(sum d^2) / norm``, ``norm``
-    the rms-sum of the nominal predicted amplitudes: the residual's denominator, so that an
-    exceedance reads as the part of the relative residual the ensemble's spread and the noise
-    do not explain."""
+    Per order the distance ``d`` (signal units) of the ``measured`` amplitude outside the
+    widened band ``[low - margin, high + margin]`` (0 inside), in units of that band's width
+    ``w = high - low + 2 margin``; the exceedance is the rms of ``d / w`` over the orders.
+    Counted in widths, an order the members agree on (a narrow band: a sideband of a healthy
+    pair) and one they spread over (a mesh order whose amplitude the uncertain stiffness
+    moves) weigh by how improbable the measured amplitude is under the band, not by their
+    size. ``w`` is at least :data:`BAND_FLOOR` times ``norm`` (the rms-sum of the nominal
+    predicted amplitudes): the order tracking's own resolution (the same signal sampled
+    otherwise compares to 2e-3, test_residual.py), so that a noise-free measurement and
+    members that agree do not make an infinite exceedance of a rounding."""
     measured = np.asarray(measured, dtype=np.float64)
     d = np.maximum(np.maximum(measured - (high + margin), (low - margin) - measured), 0.0)
-    return math.sqrt(float(np.sum(d * d))) / norm, d > 0.0
+    width = np.maximum(high - low + 2.0 * margin, BAND_FLOOR * norm)
+    return math.sqrt(float(np.mean((d / width) ** 2))) if d.size else 0.0, d > 0.0
 
 
 def _band_fields(member_amplitudes, measured, noise, norm: float) -> dict:
