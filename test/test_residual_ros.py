@@ -41,13 +41,16 @@ def _truth_file(tmp_path, config: Path) -> Path:
     return path
 
 
-def _run(tmp_path, rig_args, duration):
-    """Node and rig on a private domain; returns (residual messages, diagnostics, mcap path)."""
+def _run(tmp_path, rig_args, duration, node_args=(), config=None):
+    """Node and rig on a private domain; returns (residual messages, diagnostics, mcap path).
+    ``node_args``: more of the node's ``-p`` arguments; ``config``: the twin's pair (default
+    the coarse one, which the truth always uses)."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from gear_vibration_msgs.msg import VibrationResidual
 
-    config = _coarse_config(tmp_path)
+    truth_config = _coarse_config(tmp_path)
+    config = config or truth_config
     mcap = tmp_path / "twin.mcap"
     domain = new_domain()
     with listener(domain) as ls:
@@ -56,11 +59,11 @@ def _run(tmp_path, rig_args, duration):
                                     QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
         node = start(["node", "--ros-args", "-p", f"config_file:={config}", "-p", "measured_topic:=/rig/measured",
                       "-p", f"mcap_path:={mcap}", "-p", "max_lag:=30.0", "-p", "input_type:=joint_state",
-                      "-p", "speed_unit:=rad/s"], domain, tmp_path / "node.log")
+                      "-p", "speed_unit:=rad/s", *node_args], domain, tmp_path / "node.log")
         try:
             assert wait_for_log(tmp_path / "node.log", "twin of", 120), (tmp_path / "node.log").read_text()
             time.sleep(1.0)
-            rig = start(["rig", "--joint-state", "--measured", "--truth", str(_truth_file(tmp_path, config)), "--duration",
+            rig = start(["rig", "--joint-state", "--measured", "--truth", str(_truth_file(tmp_path, truth_config)), "--duration",
                          str(duration), *rig_args], domain, tmp_path / "rig.log")
             rig.wait(timeout=duration + 120)
             # the node may be late on a busy machine: let it work through what it received
@@ -126,6 +129,39 @@ def test_same_pair_with_2_percent_noise_stays_under_5_percent_over_a_run_up_and_
     fm4 = [m.fm4[list(m.gear).index(1)] for m in replay_ind.values() if 1 in m.gear]
     assert 2.0 < np.median(fm4) < 4.5, fm4
     assert rows["/indicators/gear1/fm4"] == len(fm4) + 1
+
+
+@pytest.mark.slow
+def test_the_band_alarm_of_an_ensemble_node_says_its_mode_and_figures_and_replays_exactly(tmp_path):
+    """The node with ensemble:=3 and residual_alarm:=band against the same pair: /diagnostics
+    names the mode and carries the band's figures (VibrationResidual has no fields for them),
+    the level is OK, and the replay with the same ensemble gives the same levels."""
+    from test_ensemble import UNCERTAIN_YAML
+
+    config = tmp_path / "uncertain.yaml"
+    config.write_text(_coarse_config(tmp_path).read_text() + UNCERTAIN_YAML)
+    residuals, diags, mcap = _run(tmp_path, ["--profile", "constant", "--speed", "1200", "--torque", "2500"], 4.0,
+                                  ["-p", "ensemble:=3", "-p", "residual_alarm:=band"], config)
+    valid = [r for r in residuals if r.valid]
+    assert len(valid) >= 4 and all(r.level == 0 for r in residuals)
+    figures = [dict((kv.key, kv.value) for kv in s.values) for s in diags]
+    assert figures and all(f["residual_alarm"] == "band" for f in figures)
+    with_band = [f for f in figures if "band_exceedance" in f]
+    assert with_band and all(f["band_members"] == "3" and f["band_orders"] == str(len(valid[-1].orders))
+                             for f in with_band)
+    settings = node_parameters()
+    assert all(float(f["band_exceedance"]) < settings["band_warn"] for f in with_band)
+    assert {s.message for s in diags if _level(s) == 0} <= {"measured within the ensemble's band", "no residual yet"}
+    out = tmp_path / "replay.mcap"
+    assert cli_main(["replay", str(mcap), "-o", str(out), "--config", str(config), "--ensemble", "3",
+                     "--residual-alarm", "band", "--speed", "/joint_states:velocity[0]",
+                     "--torque", "/joint_states:effort[0]", "--speed-unit", "rad/s", "--measured", "/rig/measured",
+                     "-q"]) == 0
+    node_msgs, replay_msgs = _read_residuals(mcap), _read_residuals(out)
+    assert sum(m.valid for m in replay_msgs.values()) >= len(valid) - 1
+    for stamp, r in replay_msgs.items():
+        assert (r.valid, r.level) == (node_msgs[stamp].valid, node_msgs[stamp].level)
+        assert r.residual == pytest.approx(node_msgs[stamp].residual, rel=1e-9, abs=0)
 
 
 def _read_indicators(path) -> dict:
