@@ -47,13 +47,15 @@ def test_the_exceedance_is_zero_inside_the_widened_band_and_the_rms_distance_out
     assert e == pytest.approx(0.01 / 4e-3, rel=1e-12)
 
 
-def _compare_with_members(member_parts, measured_parts, noise=0.0, seed=0):
-    """test_residual's run-up, with an ensemble whose members' predictions are ``member_parts``."""
+def _compare_with_members(member_parts, measured_parts, noise=0.0, seed=0, blown_up=()):
+    """test_residual's run-up, with an ensemble whose members' predictions are ``member_parts``
+    (those of ``blown_up`` NaN from 0.3 s on, as the tracker gives a member whose block blew up)."""
     t_k = np.arange(0.0, 0.525, 0.025)
     w_k, _ = _runup(t_k)
     t = np.arange(1e-4, 0.5, 1e-4)
     theta = _runup(t)[1]
     members = np.stack([_signal(theta, parts) for parts in member_parts])
+    members[list(blown_up), int(0.3 / 1e-4):] = np.nan
     x_m = _signal(theta, measured_parts) + noise * np.random.default_rng(seed).standard_normal(t.size)
     return compare(0.5, 0.5, (t_k, w_k), (t, members[0], 1e-4), (t, x_m, 1e-4), z1=Z1, mesh_orders=2,
                    sidebands=10, output="dte", unit="m", members=members)
@@ -80,6 +82,13 @@ def test_the_band_spans_the_members_and_holds_the_measured_amplitudes_through_no
         orders += int(free.sum())
     assert orders == 6 * 40
     assert outside / orders < 0.09  # 5 % expected: 12 of 240, binomial sd 3.4 orders; 0.09 is 21
+
+
+def test_a_member_that_blew_up_is_left_out_of_the_band():
+    members = [{Z1: (a, 0.3)} for a in (1.9, 2.0, 2.1, 9.0)]
+    r = _compare_with_members(members, {Z1: (2.0, 0.3)}, blown_up=[3])
+    mesh1 = list(np.round(r.orders, 9)).index(1.0)
+    assert r.band_members == 3 and r.band_high[mesh1] < 2.2 and r.exceedance == 0.0
 
 
 def test_an_order_no_member_predicts_is_outside_by_its_amplitude_less_the_margin():

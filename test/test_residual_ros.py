@@ -228,6 +228,7 @@ def test_replay_refuses_a_bag_without_the_measured_topic_with_its_listing(tmp_pa
     (["-p", "measured_unit:=um", "-p", "measured_output:=mesh_force"],
      ["measured unit 'um' is not a unit of mesh_force: allowed N, kN"]),
     (["-p", "residual_warn:=0.5", "-p", "residual_error:=0.2"], ["warn 0.5, error 0.2: allowed 0 < warn < error"]),
+    (["-p", "residual_alarm:=band"], ["residual_alarm = 'band' with ensemble = 1", "allowed: ensemble 2 .. 256"]),
 ])
 @pytest.mark.slow
 def test_bad_measured_parameters_refuse_to_start_with_one_line(tmp_path, args, words):
