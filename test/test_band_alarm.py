@@ -65,7 +65,7 @@ def test_the_band_spans_the_members_and_holds_the_measured_amplitudes_through_no
     """Members with mesh order 1 of amplitude 1.8 .. 2.2: the band's 5-95 % edges are those of
     the members' amplitudes; a measured 2.1 under noise is inside. The noise margin sqrt(2 N)
     keeps the 40 orders the signal does not hold inside the (zero-width) band in all but a
-    few: exp(-3) = 5 % each by the margin's closed form, here measured over 6 noise seeds."""
+    few: exp(-3) = 5 % each by the margin's closed form (15 of 240 measured over 6 noise seeds)."""
     amplitudes = np.linspace(1.8, 2.2, 21)
     members = [{Z1: (a, 0.3), 2 * Z1: (0.5, 2.0)} for a in amplitudes]
     outside, orders = 0, 0
