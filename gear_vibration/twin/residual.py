@@ -283,7 +283,7 @@ class Residual:
     band_median: np.ndarray = field(default_factory=lambda: np.zeros(0))  # 50th
     band_high: np.ndarray = field(default_factory=lambda: np.zeros(0))    # 95th
     band_margin: np.ndarray = field(default_factory=lambda: np.zeros(0))  # widening for the noise, each side
-    exceedance: float = 0.0      # relative: measured outside the widened band (0 inside), band_exceedance
+    exceedance: float = 0.0      # band widths, rms over the orders: measured outside the widened band (0 inside)
     orders_outside: int = 0      # orders whose measured amplitude is outside the widened band
     reason: str = ""             # why the window has no residual (valid False)
     # the measured signal's condition indicators over the window: gear -> analysis.indicators.Indicators

@@ -127,8 +127,9 @@ SETTINGS = _table(
             "residual_warn, residual_error) or band (an ensemble twin, ensemble >= 2: how far the measured order "
             "amplitudes fall outside the members' 5-95 % band widened by the noise, against band_warn, band_error; "
             "docs/residuals.md)", choices=ALARMS, replay_option=True),
-    Setting("band_warn", float, "band exceedance (relative to the predicted amplitudes, 0 inside the band) "
-            "above which /diagnostics says WARN (residual_alarm band)", low=0.001, high=100.0),
+    Setting("band_warn", float, "band exceedance (rms over the orders of how far the measured amplitude is "
+            "outside the widened band, in widths of that band; 0 inside) above which /diagnostics says WARN "
+            "(residual_alarm band)", low=0.001, high=100.0),
     Setting("band_error", float, "band exceedance above which /diagnostics says ERROR (residual_alarm band)",
             low=0.001, high=100.0),
     Setting("residual_clear", float, "a level clears below this fraction of its threshold (hysteresis)",
@@ -225,8 +226,8 @@ class TwinSettings:
     residual_warn: float        # relative
     residual_error: float       # relative
     residual_alarm: str         # threshold | band (twin/residual.py)
-    band_warn: float            # band exceedance, relative
-    band_error: float           # band exceedance, relative
+    band_warn: float            # band exceedance, in band widths
+    band_error: float           # band exceedance, in band widths
     residual_clear: float       # fraction of a threshold below which its level clears
     residual_raise_after: int   # windows
     residual_clear_after: int   # windows
