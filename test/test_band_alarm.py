@@ -36,12 +36,12 @@ def _uncertain_config():
 
 def test_the_exceedance_is_zero_inside_the_widened_band_and_the_rms_distance_outside_it():
     low, high, margin = np.array([1.0, 2.0, 0.0]), np.array([2.0, 3.0, 0.5]), np.array([0.1, 0.1, 0.2])
-    inside, outside = band_exceedance([0.95, 3.05, 0.7], low, high, margin, norm=4.0)
-    assert inside == 0.0 and not outside.any()
+    inside, widths = band_exceedance([0.95, 3.05, 0.7], low, high, margin, norm=4.0)
+    assert inside == 0.0 and not widths.any()
     # 0.4 below a band 1.2 wide, 0.3 above one 1.2 wide, inside the third: rms of widths over 3 orders
-    e, outside = band_exceedance([0.5, 3.4, 0.7], low, high, margin, norm=4.0)
+    e, widths = band_exceedance([0.5, 3.4, 0.7], low, high, margin, norm=4.0)
     assert e == pytest.approx(math.sqrt(((0.4 / 1.2) ** 2 + (0.3 / 1.2) ** 2) / 3), rel=1e-12)
-    assert outside.tolist() == [True, True, False]
+    assert widths == pytest.approx([0.4 / 1.2, 0.3 / 1.2, 0.0], rel=1e-12)
     # members that agree and no noise: the width is the floor, 1e-3 of the prediction (4e-3)
     e, _ = band_exceedance([1.01], np.array([1.0]), np.array([1.0]), np.array([0.0]), norm=4.0)
     assert e == pytest.approx(0.01 / 4e-3, rel=1e-12)
@@ -184,6 +184,12 @@ def test_loop_a_truth_beyond_the_spread_is_outside_the_band(changes, faults, lev
     assert all(1.2 * thresholds[level] < r.exceedance < thresholds[level + 1] / 1.2 for r in valid), \
         [round(r.exceedance, 3) for r in valid]
     assert valid[-1].level == level
+    for r in valid:
+        assert r.exceedance ** 2 == pytest.approx(r.mesh_exceedance ** 2 + r.sideband_exceedance ** 2, rel=1e-9)
+        if faults:  # a cracked tooth shows once a revolution: in the sidebands, which no member has
+            assert r.sideband_exceedance > 0.9 * r.exceedance
+        elif level > OK:  # a stiffer mesh moves the mesh orders
+            assert r.mesh_exceedance > 0.5 * r.exceedance
 
 
 # -- coverage: truths drawn from the ensemble's own uncertainty -----------------------------------

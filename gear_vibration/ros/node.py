@@ -418,7 +418,9 @@ class TwinNode(Node):
             values.update(valid=str(r.valid), residual=f"{r.residual:.4f}", mesh_residual=f"{r.mesh_residual:.4f}",
                           sideband_residual=f"{r.sideband_residual:.4f}", coherence=f"{r.coherence_mean:.3f}")
             if r.band_members:  # the band alarm's figures: VibrationResidual has no fields for them
-                values.update(band_exceedance=f"{r.exceedance:.4f}", band_orders_outside=str(r.orders_outside),
+                values.update(band_exceedance=f"{r.exceedance:.4f}", band_mesh_exceedance=f"{r.mesh_exceedance:.4f}",
+                              band_sideband_exceedance=f"{r.sideband_exceedance:.4f}",
+                              band_orders_outside=str(r.orders_outside),
                               band_orders=str(len(r.orders)), band_members=str(r.band_members))
         for gear, w in sorted(self.residual.indicators.last.items()):  # docs/monitoring.md
             values.update({f"gear{gear}_{k}": f"{v:.4g}" for k, v in w.as_dict().items()})

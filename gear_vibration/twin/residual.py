@@ -284,6 +284,8 @@ class Residual:
     band_high: np.ndarray = field(default_factory=lambda: np.zeros(0))    # 95th
     band_margin: np.ndarray = field(default_factory=lambda: np.zeros(0))  # widening for the noise, each side
     exceedance: float = 0.0      # band widths, rms over the orders: measured outside the widened band (0 inside)
+    mesh_exceedance: float = 0.0      # the same sum over the mesh orders only (same count of orders)
+    sideband_exceedance: float = 0.0  # ... over the sidebands; exceedance^2 = mesh^2 + sideband^2
     orders_outside: int = 0      # orders whose measured amplitude is outside the widened band
     reason: str = ""             # why the window has no residual (valid False)
     # the measured signal's condition indicators over the window: gear -> analysis.indicators.Indicators
@@ -406,7 +408,7 @@ def compare(end: float, window: float, speed_knots, predicted, measured, *, z1: 
     # not periodic in gear 1's angle, e.g. gear 2's orders), not only its excess over the twin's
     band = {} if members is None else _band_fields(
         [angle_spectrum(th_p, x, speed_p(t_p) * sp_p, th_lo, revolutions, q).amplitudes for x in members],
-        a_m, noise_power(spec_m_off.coefficients, np.zeros(off.size), off, q), norm)
+        a_m, noise_power(spec_m_off.coefficients, np.zeros(off.size), off, q), norm, side)
     return Residual(
         end=end, output=output, unit=unit, valid=True, window=t_hi - lo, revolutions=revolutions,
         speed=2.0 * math.pi * revolutions / (t_hi - lo), measured_samples=n_meas,
@@ -440,7 +442,7 @@ BAND_FLOOR = 1e-3  # a band width below this share of the prediction's rms-sum i
 
 
 def band_exceedance(measured, low, high, margin, norm: float) -> tuple[float, np.ndarray]:
-    """Exceedance of the band (dimensionless) and the orders outside it.
+    """Exceedance of the band (dimensionless) and each order's distance outside it (band widths).
 
     Per order the distance ``d`` (signal units) of the ``measured`` amplitude outside the
     widened band ``[low - margin, high + margin]`` (0 inside), in units of that band's width
@@ -455,22 +457,26 @@ def band_exceedance(measured, low, high, margin, norm: float) -> tuple[float, np
     measured = np.asarray(measured, dtype=np.float64)
     d = np.maximum(np.maximum(measured - (high + margin), (low - margin) - measured), 0.0)
     width = np.maximum(high - low + 2.0 * margin, BAND_FLOOR * norm)
-    return math.sqrt(float(np.mean((d / width) ** 2))) if d.size else 0.0, d > 0.0
+    widths = d / width
+    return math.sqrt(float(np.mean(widths**2))) if d.size else 0.0, widths
 
 
-def _band_fields(member_amplitudes, measured, noise, norm: float) -> dict:
+def _band_fields(member_amplitudes, measured, noise, norm: float, side) -> dict:
     """The band fields of a :class:`Residual`: the members' :data:`PERCENTILES` of each order's
     amplitude (a member whose prediction is not finite, a blown-up block, left out), the
-    noise margin, the exceedance of the measured amplitudes."""
+    noise margin, the exceedance of the measured amplitudes, split into the mesh orders and
+    the sidebands (``side``) over the same count of orders: exceedance^2 = mesh^2 + sideband^2."""
     amplitudes = np.asarray(member_amplitudes, dtype=np.float64)
     amplitudes = amplitudes[np.all(np.isfinite(amplitudes), axis=1)]
     if amplitudes.shape[0] == 0:
         return {}
     low, median, high = np.percentile(amplitudes, PERCENTILES, axis=0)
     margin = band_margin(noise)
-    exceedance, outside = band_exceedance(measured, low, high, margin, norm)
+    exceedance, widths = band_exceedance(measured, low, high, margin, norm)
+    part = lambda sel: math.sqrt(float(np.sum(widths[sel] ** 2)) / widths.size)  # noqa: E731
     return dict(band_members=int(amplitudes.shape[0]), band_low=low, band_median=median, band_high=high,
-                band_margin=margin, exceedance=exceedance, orders_outside=int(outside.sum()))
+                band_margin=margin, exceedance=exceedance, mesh_exceedance=part(~side),
+                sideband_exceedance=part(side), orders_outside=int(np.sum(widths > 0.0)))
 
 
 def _split(spec: OrderSpectrum, n: int) -> tuple[OrderSpectrum, OrderSpectrum]:
