@@ -473,10 +473,10 @@ def _band_fields(member_amplitudes, measured, noise, norm: float, side) -> dict:
     low, median, high = np.percentile(amplitudes, PERCENTILES, axis=0)
     margin = band_margin(noise)
     exceedance, widths = band_exceedance(measured, low, high, margin, norm)
-    part = lambda sel: math.sqrt(float(np.sum(widths[sel] ** 2)) / widths.size)  # noqa: E731
+    mesh, sideband = (math.sqrt(float(np.sum(widths[sel] ** 2)) / widths.size) for sel in (~side, side))
     return dict(band_members=int(amplitudes.shape[0]), band_low=low, band_median=median, band_high=high,
-                band_margin=margin, exceedance=exceedance, mesh_exceedance=part(~side),
-                sideband_exceedance=part(side), orders_outside=int(np.sum(widths > 0.0)))
+                band_margin=margin, exceedance=exceedance, mesh_exceedance=mesh, sideband_exceedance=sideband,
+                orders_outside=int(np.sum(widths > 0.0)))
 
 
 def _split(spec: OrderSpectrum, n: int) -> tuple[OrderSpectrum, OrderSpectrum]:
