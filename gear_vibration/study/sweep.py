@@ -130,13 +130,17 @@ def _run_points_refusing(tasks: list[tuple[str, Point]]):
         return _Refused(exc)
 
 
-def _batches(todo: list[int], workers: int) -> list[list[int]]:
-    """``todo`` in consecutive batches: enough to keep every worker busy, at most two lane
-    loads each (a killed run loses at most that much of each worker's work)."""
+def _batches(tasks: list[tuple[str, Point]], todo: list[int], workers: int) -> list[list[int]]:
+    """The points ``todo`` (indices into ``tasks``) in batches of like cost, the costliest first:
+    a batch's lanes run in lockstep and a batch lasts as long as its longest point, so points
+    of one speed (a window is a fixed number of mesh periods: its steps go as 1 / speed) go
+    together, slowest first, standstill last. Enough batches to keep every worker busy, at most
+    two lane loads each (a killed run loses at most that much of each worker's work)."""
     from ..simulation.lanes import LANES
 
-    size = max(1, min(2 * LANES, math.ceil(len(todo) / max(workers, 1))))
-    return [todo[k:k + size] for k in range(0, len(todo), size)]
+    order = sorted(todo, key=lambda i: (tasks[i][1].speed_rpm <= 0.0, tasks[i][1].speed_rpm))
+    size = max(1, min(2 * LANES, math.ceil(len(order) / max(workers, 1))))
+    return [order[k:k + size] for k in range(0, len(order), size)]
 
 
 class PointRunner:
@@ -185,7 +189,7 @@ class PointRunner:
             client = self._connect()
             workers = sum(client.nthreads().values())
             futures = {client.submit(_run_points_refusing, [tasks[i] for i in batch], pure=False): batch
-                       for batch in _batches(todo, workers)}
+                       for batch in _batches(tasks, todo, workers)}
             for fut in as_completed(futures):
                 batch = futures[fut]
                 result = fut.result()
