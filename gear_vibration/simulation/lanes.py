@@ -135,10 +135,11 @@ class LaneStepper:
         self.torque[lane, :k] = torque
         self.n_knots[lane] = k
         if rows > self.out.shape[1]:  # longer rows for all lanes, keeping the others' blocks
-            out = np.full((self.lanes, rows, lay.NOUT), np.nan)
+            # (np.empty: the pages of the lanes that never use them are not touched)
+            out = np.empty((self.lanes, rows, lay.NOUT))
             out[:, :self.out.shape[1]] = self.out
             self.out = out
-        self.out[lane, :, :] = np.nan
+        self.out[lane, :rows] = np.nan
         c = self.counters[:, lane]
         c[kl.C_ACTIVE] = 1
         c[kl.C_FRESH] = 1
@@ -164,7 +165,8 @@ class LaneStepper:
         return int(self.counters[kl.C_STATUS, lane])
 
     def steps_done(self, lane: int) -> int:
-        return int(self.counters[kl.C_DONE, lane])
+        """Steps of ``lane``'s block done (0 for a block given but not yet started)."""
+        return 0 if self.counters[kl.C_FRESH, lane] else int(self.counters[kl.C_DONE, lane])
 
 
 
