@@ -29,7 +29,7 @@ from .arguments import Parser, number
 from .config import load_config
 from .errors import UserError
 from .io.paths import check_writable
-from .twin.settings import node_parameters
+from .twin.settings import SETTINGS, node_parameters
 from .units import RPM
 
 # s the node may lag with --measured (two real-time kernels on one host) before it skips ahead;
@@ -91,6 +91,9 @@ def build_parser() -> Parser:
     p.add_argument("--overwrite", action="store_true",
                    help="replace the twin.mcap and twin.rrd of an earlier demo in --out (default: refused)")
     p.add_argument("--config", type=Path, default=None, help="gear pair YAML of the twin and the truth")
+    p.add_argument("--ensemble", type=number(1, SETTINGS["ensemble"].high, integer=True), default=1,
+                   help="members of the node's ensemble twin (1: the nominal alone); more need an uncertainty: "
+                        "section in --config (docs/ensemble.md)")
     m = p.add_argument_group("measured signal")
     m.add_argument("--measured", action="store_true", help="the rig publishes a truth sensor; the node compares")
     m.add_argument("--fault-tooth", action="append", default=[], metavar="TOOTH:FACTOR", help="e.g. 0:0.6")
@@ -107,7 +110,12 @@ def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     # Everything the node or the rig would refuse is refused here, before two processes are started.
-    load_config(args.config).relief(args.relief)  # the twin's and the truth's configuration
+    cfg = load_config(args.config)
+    cfg.relief(args.relief)  # the twin's and the truth's configuration
+    if args.ensemble > 1 and cfg.uncertainty is None:
+        raise UserError(f"--ensemble {args.ensemble}: {args.config or 'the default configuration'} has no "
+                        "uncertainty: section to draw members from; allowed --ensemble 1, or a --config with one "
+                        "(docs/ensemble.md)")
     _refuse_measured_options_without_measured(args)
     if args.ramp + args.hold <= 0.0:  # the rig would refuse a run of no duration, after the node started
         raise UserError(f"--ramp {args.ramp:g} --hold {args.hold:g}: the rig runs --ramp + --hold s; allowed a total "
@@ -130,6 +138,8 @@ def main(argv=None) -> int:
     rig_extra = []
     if args.config:
         node_args += ["-p", f"config_file:={args.config.resolve()}"]
+    if args.ensemble > 1:
+        node_args += ["-p", f"ensemble:={args.ensemble}"]
     if args.measured:
         node_args += ["-p", "measured_topic:=/rig/measured", "-p", "input_type:=joint_state", "-p", "speed_unit:=rad/s",
                       "-p", f"max_lag:={LATE_NODE_LAG}"]

@@ -155,6 +155,8 @@ BAD = [
     (["demo", "--ramp", "-5"], ["--ramp", "-5", ">= 0"]),
     (["demo", "--speed", "0"], ["--speed", "0", "> 0"]),
     (["demo", "--out", "{d}/rig.mcap"], ["--out", "rig.mcap", "a folder"]),
+    (["demo", "--ensemble", "8"], ["--ensemble 8", "no uncertainty: section", "--ensemble 1"]),
+    (["demo", "--ensemble", "1.5"], ["--ensemble", "1.5", "an integer"]),
     (["rig", "--rate", "0"], ["--rate", "0", ">= 0.1"]),
     (["rig", "--duration", "inf"], ["--duration", "inf"]),
     (["rig", "--profile", "zigzag"], ["--profile", "zigzag", "runup"]),
