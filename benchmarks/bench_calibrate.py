@@ -3,7 +3,8 @@ or (``--issue23``) four parameters on eighteen points over the three relief desi
 
 Run: ``tools/run python benchmarks/bench_calibrate.py [--workers N] [--issue23]`` — measurements
 of the default pair with face width x 1.4, bearing stiffness x 3 and mesh damping ratio x 0.6
-(and with ``--issue23`` mesh stiffness scale x 0.9) at twelve operating points (a speed line
+(and with ``--issue23`` support damping ratio x 1.5; not the mesh stiffness scale, which
+these points cannot tell from the face width: a slow roll does) at twelve operating points (a speed line
 at 2500 N m, a torque line at 2500 r/min, relief none; with ``--issue23`` six points, four
 speeds at 2500 N m and two torques at 2500 r/min, for each of the three reliefs; p2p force,
 DTE rms and mesh orders 1-3; 2 % noise, seeded), calibrated from the defaults with the
@@ -38,7 +39,7 @@ FITS = ["gear_pair.face_width=18:40", "supports.bearing_stiffness=3e8:1e10", "me
 POINTS_18 = [(r, s, t) for r in ("none", "short", "long")
              for s, t in ((1000.0, 2500.0), (2000.0, 2500.0), (3000.0, 2500.0), (4000.0, 2500.0),
                           (2500.0, 1000.0), (2500.0, 4000.0))]
-FITS_4 = FITS + ["mesh.stiffness_scale=0.7:1.3"]
+FITS_4 = FITS + ["supports.damping_ratio=0.005:0.08"]
 
 
 def main() -> None:
@@ -56,8 +57,8 @@ def main() -> None:
     truths = [cfg.gear_pair.face_width * 1.4, cfg.supports.bearing_stiffness[0] * 3, cfg.mesh.zeta_m * 0.6]
     points, fits = [("none", s, t) for s, t in POINTS], FITS
     if args.issue23:
-        changes["mesh.stiffness_scale"] = cfg.mesh.stiffness_scale * 0.9
-        truths.append(cfg.mesh.stiffness_scale * 0.9)
+        changes["supports.damping_ratio"] = cfg.supports.damping_ratio * 1.5
+        truths.append(cfg.supports.damping_ratio * 1.5)
         points, fits = POINTS_18, FITS_4
     truth = with_changes(cfg, changes)
     cache = Path(tempfile.mkdtemp(prefix="bench_calibrate_"))
