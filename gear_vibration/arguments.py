@@ -90,5 +90,6 @@ def setting_option(parser: argparse.ArgumentParser, name: str, default) -> None:
     if setting.kind is not str:
         kwargs["type"] = number(setting.low, setting.high, integer=setting.kind is int, unit=setting.unit)
     unit = f", {setting.unit}" if setting.unit else ""
-    parser.add_argument("--" + name.replace("_", "-"), default=default, **kwargs,
-                        help=f"{setting.description}{unit} (default, from config/node.yaml: {default!r})")
+    # argparse %-formats a help string: a description's "5-95 % band" would break --help
+    help = f"{setting.description}{unit} (default, from config/node.yaml: {default!r})".replace("%", "%%")
+    parser.add_argument("--" + name.replace("_", "-"), default=default, **kwargs, help=help)
