@@ -276,6 +276,9 @@ def _measured_options(args) -> None:
         option = "--" + given[0].replace("_", "-")
         raise UserError(f"{option} {getattr(args, given[0])}: an option of the measured signal; allowed only with "
                         "--measured TOPIC[:FIELD]")
+    if args.residual_alarm == "band" and not args.measured:  # else no alarm at all, and nothing said
+        raise UserError("--residual-alarm band: compares a measured signal's order amplitudes with the ensemble's "
+                        "band; allowed only with --measured TOPIC[:FIELD]")
     defaults = node_parameters()
     for name in REPLAY_SETTINGS:
         if getattr(args, name) is None:

@@ -13,3 +13,34 @@ def test_help_of_a_command_with_the_node_settings_prints(command, capsys):
     assert main(command + ["--help"]) == 0
     out, err = capsys.readouterr()
     assert "usage: gear-vibration" in out and "Traceback" not in err
+
+
+UNCERTAIN_YAML = ("\nuncertainty:\n  parameters:\n"
+                  "    - {name: mesh.zeta_m, estimate: 0.07, lower: 0.01, upper: 0.3}\n"
+                  "  spread: [0.2]\n")
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    from gear_vibration.config import DEFAULT_CONFIG
+    from support.telemetry import write_rig_bag
+
+    d = tmp_path_factory.mktemp("hostile_ensemble")
+    write_rig_bag(d / "rig.mcap", lambda t: 1200.0, lambda t: 1000.0, 0.5)
+    (d / "uncertain.yaml").write_text(DEFAULT_CONFIG.read_text() + UNCERTAIN_YAML)
+    return d
+
+
+def _refused(argv, words, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert all(w in err for w in words), err
+
+
+def test_the_band_alarm_without_a_measured_signal_is_refused(inputs, tmp_path, capsys):
+    # accepted before: a replay with no alarm at all, where the band alarm was asked for
+    _refused(["replay", str(inputs / "rig.mcap"), "-o", str(tmp_path / "out.mcap"), "--config",
+              str(inputs / "uncertain.yaml"), "--ensemble", "4", "--residual-alarm", "band", "-q"],
+             ["--residual-alarm band", "--measured"], capsys)
+    assert not (tmp_path / "out.mcap").exists()
