@@ -44,3 +44,18 @@ def test_the_band_alarm_without_a_measured_signal_is_refused(inputs, tmp_path, c
               str(inputs / "uncertain.yaml"), "--ensemble", "4", "--residual-alarm", "band", "-q"],
              ["--residual-alarm band", "--measured"], capsys)
     assert not (tmp_path / "out.mcap").exists()
+
+
+@pytest.mark.parametrize("name, words", [
+    ("mesh.zeta_mm", ["'mesh.zeta_mm' is no configuration field", "allowed a field path"]),
+    ("mesh", ["'mesh' is not a single number", "allowed"]),
+])
+def test_an_uncertain_parameter_that_is_no_field_is_said_as_such(name, words, inputs, tmp_path, capsys):
+    # said before as "mesh.zeta_mm lower 0.01 is not a valid configuration ... allowed bounds within
+    # the field's range": the bounds were blamed for the name
+    from gear_vibration.config import DEFAULT_CONFIG
+
+    config = tmp_path / "typo.yaml"
+    config.write_text(DEFAULT_CONFIG.read_text() + UNCERTAIN_YAML.replace("mesh.zeta_m,", f"{name},"))
+    _refused(["replay", str(inputs / "rig.mcap"), "-o", str(tmp_path / "out.mcap"), "--config", str(config),
+              "--ensemble", "4", "-q"], words, capsys)

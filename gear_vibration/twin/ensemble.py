@@ -78,7 +78,8 @@ def _set_field(data: dict, name: str, value: float) -> None:
             node = node[key]
         old = node[leaf]
     except (KeyError, TypeError):
-        raise ConfigError(f"uncertainty.parameters: {name!r} is no configuration field") from None
+        raise ConfigError(f"uncertainty.parameters: {name!r} is no configuration field; allowed a field path of "
+                          "the gear pair configuration, as calibrate --fit takes it (e.g. mesh.zeta_m)") from None
     if isinstance(old, (list, tuple)):
         pair = list(old)
         if m.group(2) is not None:
@@ -87,7 +88,8 @@ def _set_field(data: dict, name: str, value: float) -> None:
             pair = [value, value * (old[1] / old[0] if old[0] else 1.0)]
         node[leaf] = tuple(pair)
     elif m.group(2) is not None or isinstance(old, bool) or not isinstance(old, (int, float)):
-        raise ConfigError(f"uncertainty.parameters: {name!r} is not a single number of the configuration")
+        raise ConfigError(f"uncertainty.parameters: {name!r} is not a single number of the configuration; allowed "
+                          "a number's path (e.g. mesh.zeta_m) or a pair's (supports.bearing_stiffness, [0], [1])")
     else:
         node[leaf] = value
 
@@ -116,7 +118,11 @@ def _with_values(cfg: StudyConfig, values) -> StudyConfig:
 
 def _check_bounds(cfg: StudyConfig) -> None:
     """Every parameter's bounds, each alone, make a valid configuration (as calibrate's --fit
-    bounds must): a draw clipped to them is then one too, whatever the seed."""
+    bounds must): a draw clipped to them is then one too, whatever the seed. A name that is no
+    field is said as such first, not as bounds that make no valid configuration."""
+    data = cfg.model_dump()
+    for p in cfg.uncertainty.parameters:
+        _set_field(data, p.name, p.estimate)
     for p in cfg.uncertainty.parameters:
         for end, value in (("lower", p.lower), ("upper", p.upper)):
             try:
