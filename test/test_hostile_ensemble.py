@@ -59,3 +59,11 @@ def test_an_uncertain_parameter_that_is_no_field_is_said_as_such(name, words, in
     config.write_text(DEFAULT_CONFIG.read_text() + UNCERTAIN_YAML.replace("mesh.zeta_m,", f"{name},"))
     _refused(["replay", str(inputs / "rig.mcap"), "-o", str(tmp_path / "out.mcap"), "--config", str(config),
               "--ensemble", "4", "-q"], words, capsys)
+
+
+def test_node_help_prints_the_parameters_and_starts_no_node(capsys):
+    # rclpy ignored --help before: the node started and ran until killed
+    assert main(["node", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: gear-vibration node")
+    assert "ensemble = 1: members of an ensemble twin" in out and "band_warn = 0.2" in out

@@ -473,8 +473,26 @@ def _with_default_params(args: list[str]) -> list[str]:
     return args + ["--ros-args", "--params-file", str(DEFAULT_PARAMS)]
 
 
+def _print_usage() -> None:
+    """``--help``: the node's parameters with their defaults (config/node.yaml), not a node start."""
+    from ..twin.settings import SETTINGS, node_parameters
+
+    defaults = node_parameters()
+    print("usage: gear-vibration node [--ros-args -p NAME:=VALUE ... | --params-file FILE]\n\n"
+          "The ROS 2 digital twin node (docs/node.md). Parameters (docs/parameters.md), with their defaults "
+          "from config/node.yaml:")
+    for name, setting in SETTINGS.items():
+        unit = f" {setting.unit}" if setting.unit else ""
+        print(f"  {name} = {defaults[name]!r}{unit}: {setting.description}")
+
+
 def main(argv=None) -> int:
-    args = _with_default_params(list(sys.argv if argv is None else argv))
+    argv = list(sys.argv if argv is None else argv)
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    if "-h" in own or "--help" in own:  # else rclpy ignores it and the node starts, for good
+        _print_usage()
+        return 0
+    args = _with_default_params(argv)
     # The twin's thread runs the kernel with the GIL released; let it take the GIL back
     # quickly from the executor's callbacks instead of waiting out the 5 ms default.
     sys.setswitchinterval(2e-4)
