@@ -154,8 +154,10 @@ def cmd_sweep(args) -> int:
 
     cfg = _with_fault_options(_checked_config(args.config), args)
     reliefs = args.reliefs or list(cfg.reliefs)
-    for r in reliefs:
-        cfg.relief(r)  # a clear error for an unknown design
+    for r in reliefs:  # the option named, beside the designs the config defines
+        if r not in cfg.reliefs:
+            raise UserError(f"--reliefs {r}: no relief design of that name in the config; allowed: "
+                            f"{', '.join(cfg.reliefs)}")
     if cfg.faults:  # a fault no gear can have is refused here, in one line, not in every worker
         from .model.gear_pair import GearPair
 

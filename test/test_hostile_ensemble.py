@@ -67,3 +67,10 @@ def test_node_help_prints_the_parameters_and_starts_no_node(capsys):
     out = capsys.readouterr().out
     assert out.startswith("usage: gear-vibration node")
     assert "ensemble = 1: members of an ensemble twin" in out and "band_warn = 0.2" in out
+
+
+def test_a_sweep_over_an_unknown_relief_names_the_option(tmp_path, capsys):
+    _refused(["sweep", "speed", "--start", "1000", "--stop", "1100", "--reliefs", "none", "bogus",
+              "--cache", str(tmp_path / "cache"), "-o", str(tmp_path / "s.csv")],
+             ["--reliefs bogus", "allowed: none, short, long"], capsys)
+    assert not (tmp_path / "s.csv").exists()
