@@ -156,7 +156,7 @@ def cmd_sweep(args) -> int:
     reliefs = args.reliefs or list(cfg.reliefs)
     for r in reliefs:  # the option named, beside the designs the config defines
         if r not in cfg.reliefs:
-            raise UserError(f"--reliefs {r}: no relief design of that name in the config; allowed: "
+            raise UserError(f"--reliefs {r}: relief design {r!r} is not defined in the config; allowed: "
                             f"{', '.join(cfg.reliefs)}")
     if cfg.faults:  # a fault no gear can have is refused here, in one line, not in every worker
         from .model.gear_pair import GearPair
