@@ -74,3 +74,32 @@ def test_a_sweep_over_an_unknown_relief_names_the_option(tmp_path, capsys):
               "--cache", str(tmp_path / "cache"), "-o", str(tmp_path / "s.csv")],
              ["--reliefs bogus", "allowed: none, short, long"], capsys)
     assert not (tmp_path / "s.csv").exists()
+
+
+@pytest.mark.parametrize("fault, kernel", [(False, "on the lane-batched kernel"), (True, "on single-pair kernels")])
+def test_an_ensemble_replay_says_its_members_and_their_kernel(fault, kernel, inputs, tmp_path, capsys):
+    # a seeded fault: the lane kernel refuses fault tables, so the drawn members fall back to
+    # single-pair kernels; said, and the band still spans the nominal crack's response
+    import numpy as np
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+
+    from gear_vibration_msgs.msg import VibrationSummary, VibrationSummaryBand
+
+    config = tmp_path / "c.yaml"
+    crack = "faults:\n  - {type: crack, gear: 1, tooth: 0, level: 0.25}\n" if fault else ""
+    config.write_text((inputs / "uncertain.yaml").read_text() + crack)
+    out = tmp_path / "e.mcap"
+    assert main(["replay", str(inputs / "rig.mcap"), "-o", str(out), "--config", str(config), "--ensemble", "3",
+                 "-q"]) == 0
+    assert f"ensemble: 3 members, the nominal and 2 drawn {kernel}" in capsys.readouterr().out
+    got = {}
+    with open(out, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            got.setdefault(channel.topic, []).append(message.data)
+    band = deserialize_message(got["/gear_vibration/summary_band"][-1], VibrationSummaryBand)
+    nominal = deserialize_message(got["/gear_vibration/summary"][-1], VibrationSummary)
+    p05, p50, p95 = band.mesh_force_peak_to_peak
+    assert band.members == 3 and p05 <= p50 <= p95
+    # 20 % spread of the mesh damping: the members' p2p lie within 20 % of the nominal's
+    assert np.all(np.abs(np.array([p05, p95]) / nominal.mesh_force_peak_to_peak - 1.0) < 0.2)

@@ -267,5 +267,7 @@ def predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outpu
             report.summaries = outputs.recorder.counts["summary"]
             report.residuals = outputs.recorder.counts.get("residual", 0)
     report.blowups = twin.blowups
+    if hasattr(twin, "describe"):  # an ensemble: say what was asked for was run, and on which kernel
+        report.ensemble = twin.describe()
     if interrupted:
         raise KeyboardInterrupt(f"replay interrupted after {report.blocks} blocks; {output_path} is finalized")

@@ -37,6 +37,7 @@ class ReplayReport:
     # a segment's first blocks written: block end (s) -> (mean, peak-to-peak) mesh force (N)
     first_blocks: dict = field(default_factory=dict)
     indicators: object = None     # analysis.indicators.RunIndicators of the measured signal, if any
+    ensemble: str = ""            # an ensemble twin's members and kernel (EnsembleTwin.describe); "": none
 
     def add_block(self, block, end: float) -> None:
         n = self.blocks  # this block already counted
@@ -63,7 +64,8 @@ class ReplayReport:
             f"recording: {self.out_of_order} out of order, {self.duplicates} duplicates, {self.gaps} gaps "
             f"({self.restarts} restarts, {self.hold_limits} after max_hold), {self.missing_field} messages without the field",
             f"predictions: {self.blocks} blocks, {self.summaries} summaries, {self.blowups} blow-ups -> {self.output}",
-        ] + ([f"measured: {self.inputs['measured']} messages, {self.residuals} residual windows"]
+        ] + ([self.ensemble + ", bands on /gear_vibration/prediction_band and summary_band"] if self.ensemble else [])
+            + ([f"measured: {self.inputs['measured']} messages, {self.residuals} residual windows"]
              if "measured" in self.inputs else [])
             + (self.indicators.format() if self.indicators is not None else []))
 

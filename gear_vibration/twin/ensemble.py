@@ -188,6 +188,16 @@ class EnsembleTwin:
     def size(self) -> int:
         return len(self.members)
 
+    def describe(self) -> str:
+        """One line for a user: the members and the kernel the drawn ones step on (the lane
+        kernel, or single-pair kernels where it does not model the pair: a seeded fault)."""
+        from ..simulation.lanes import LaneMember
+
+        lanes = all(isinstance(m.stepper, LaneMember) for m in self.members[1:])
+        kernel = "the lane-batched kernel" if lanes else \
+            "single-pair kernels (the lane kernel does not model this pair, e.g. a seeded fault)"
+        return f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn on {kernel}"
+
     def run(self, plans):
         """:meth:`OnlineTwin.run` of every member; the nominal's results, with their bands."""
         results = [m.run(plans) for m in self.members]
