@@ -103,3 +103,21 @@ def test_an_ensemble_replay_says_its_members_and_their_kernel(fault, kernel, inp
     assert band.members == 3 and p05 <= p50 <= p95
     # 20 % spread of the mesh damping: the members' p2p lie within 20 % of the nominal's
     assert np.all(np.abs(np.array([p05, p95]) / nominal.mesh_force_peak_to_peak - 1.0) < 0.2)
+
+
+@pytest.mark.slow
+def test_a_node_with_the_band_alarm_and_no_measured_topic_refuses_to_start(inputs, tmp_path):
+    # it started before and ran with no alarm at all
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+    from rosgraph import graph_env, new_domain
+
+    run = subprocess.run([sys.executable, "-m", "gear_vibration", "node", "--ros-args", "-p", "ensemble:=3",
+                          "-p", f"config_file:={inputs / 'uncertain.yaml'}", "-p", "residual_alarm:=band",
+                          "-p", f"mcap_path:={tmp_path / 'twin.mcap'}"], cwd=ROOT, env=graph_env(new_domain()),
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, run.stderr[-2000:]
+    assert "residual_alarm = 'band' with measured_topic = ''" in run.stderr and "Traceback" not in run.stderr
+    assert list(tmp_path.iterdir()) == []

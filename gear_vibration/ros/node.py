@@ -161,6 +161,10 @@ class TwinNode(Node):
             self.set_descriptor(name, parameter_descriptor(setting))
         refuse_shared_topics(self.p)
         settings = TwinSettings.from_parameters(self.p)
+        if settings.residual_alarm == "band" and not self.p["measured_topic"]:  # else no alarm at all, unsaid
+            raise UserError("parameter residual_alarm = 'band' with measured_topic = '': the band alarm compares a "
+                            "measured signal with the ensemble's band; allowed: a measured_topic, or residual_alarm "
+                            "threshold")
         cfg = load_config(self.p["config_file"] or None)
         self.pair = GearPair.from_config(cfg, settings.relief)
         self.twin, self.timeline = build_twin(self.pair, settings)
