@@ -121,3 +121,17 @@ def test_a_node_with_the_band_alarm_and_no_measured_topic_refuses_to_start(input
     assert run.returncode == 2, run.stderr[-2000:]
     assert "residual_alarm = 'band' with measured_topic = ''" in run.stderr and "Traceback" not in run.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_estimate_that_is_not_the_configurations_value_is_refused(inputs, tmp_path, capsys):
+    # accepted before: the members drawn about 30 mm, the nominal twin at the config's 24 mm, and
+    # the 5-95 % band of p2p force (5666 .. 6849 N at 1200 r/min) lay wholly below the nominal's 7170 N
+    from gear_vibration.config import DEFAULT_CONFIG
+
+    config = tmp_path / "apart.yaml"
+    config.write_text(DEFAULT_CONFIG.read_text() + "\nuncertainty:\n  parameters:\n"
+                      "    - {name: gear_pair.face_width, estimate: 0.03, lower: 0.02, upper: 0.04}\n"
+                      "  spread: [0.1]\n")
+    _refused(["replay", str(inputs / "rig.mcap"), "-o", str(tmp_path / "out.mcap"), "--config", str(config),
+              "--ensemble", "4", "-q"], ["gear_pair.face_width estimate 0.03", "value 0.024", "within 1 %"], capsys)
+    assert not (tmp_path / "out.mcap").exists()

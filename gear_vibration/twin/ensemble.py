@@ -41,6 +41,9 @@ class BlockBand:
     dte: np.ndarray     # m, shape (3, samples)
 
 
+ESTIMATE_TOLERANCE = 0.01  # relative: an uncertain parameter's estimate against the configuration's value
+
+
 # -- drawing the members ------------------------------------------------------------------
 def _scaled(p: UncertainParameter, value):
     return np.log(value) if p.scaling == "log" else (np.asarray(value) - p.lower) / (p.upper - p.lower)
@@ -66,8 +69,20 @@ def draw_values(cfg: StudyConfig, count: int, seed: int = 0) -> np.ndarray:
     return values
 
 
-def _set_field(data: dict, name: str, value: float) -> None:
-    """Set the config field ``name`` ("a.b", "a.b[0]"; a pair named whole keeps its ratio) in a model_dump."""
+def _field_value(data: dict, name: str) -> float:
+    """The config field ``name``'s value in a model_dump (a pair named whole: its first; SI)."""
+    probe = {"value": None}
+
+    def record(node, leaf, index, old):
+        probe["value"] = old[index or 0] if isinstance(old, (list, tuple)) else old
+
+    _set_field(data, name, 0.0, visit=record)
+    return float(probe["value"])
+
+
+def _set_field(data: dict, name: str, value: float, visit=None) -> None:
+    """Set the config field ``name`` ("a.b", "a.b[0]"; a pair named whole keeps its ratio) in a
+    model_dump; with ``visit(node, leaf, index, old)``, call it instead of setting."""
     m = re.fullmatch(r"([A-Za-z_][\w.]*?)(?:\[([01])\])?", name)
     if not m:
         raise ConfigError(f"uncertainty.parameters: {name!r} is not a configuration path (PATH, PATH[0], PATH[1])")
@@ -80,6 +95,10 @@ def _set_field(data: dict, name: str, value: float) -> None:
     except (KeyError, TypeError):
         raise ConfigError(f"uncertainty.parameters: {name!r} is no configuration field; allowed a field path of "
                           "the gear pair configuration, as calibrate --fit takes it (e.g. mesh.zeta_m)") from None
+    if visit is not None and (isinstance(old, (list, tuple)) or isinstance(old, (int, float))
+                              and not isinstance(old, bool) and m.group(2) is None):
+        visit(node, leaf, None if m.group(2) is None else int(m.group(2)), old)
+        return
     if isinstance(old, (list, tuple)):
         pair = list(old)
         if m.group(2) is not None:
@@ -122,7 +141,13 @@ def _check_bounds(cfg: StudyConfig) -> None:
     field is said as such first, not as bounds that make no valid configuration."""
     data = cfg.model_dump()
     for p in cfg.uncertainty.parameters:
-        _set_field(data, p.name, p.estimate)
+        # the draws centre on the estimate, member 0 is the configuration as written: apart,
+        # the band would lie beside the nominal twin. 1 %: a calibrated file's rounding passes
+        value = _field_value(data, p.name)
+        if not math.isclose(p.estimate, value, rel_tol=ESTIMATE_TOLERANCE):
+            raise ConfigError(f"uncertainty.parameters: {p.name} estimate {p.estimate:.6g} is not the configuration's "
+                              f"value {value:.6g} (SI); allowed an estimate within 1 % of it (the nominal member is "
+                              "the configuration as written, the draws centre on the estimate)")
     for p in cfg.uncertainty.parameters:
         for end, value in (("lower", p.lower), ("upper", p.upper)):
             try:
