@@ -154,8 +154,10 @@ def cmd_sweep(args) -> int:
 
     cfg = _with_fault_options(_checked_config(args.config), args)
     reliefs = args.reliefs or list(cfg.reliefs)
-    for r in reliefs:
-        cfg.relief(r)  # a clear error for an unknown design
+    for r in reliefs:  # the option named, beside the designs the config defines
+        if r not in cfg.reliefs:
+            raise UserError(f"--reliefs {r}: relief design {r!r} is not defined in the config; allowed: "
+                            f"{', '.join(cfg.reliefs)}")
     if cfg.faults:  # a fault no gear can have is refused here, in one line, not in every worker
         from .model.gear_pair import GearPair
 
@@ -276,6 +278,9 @@ def _measured_options(args) -> None:
         option = "--" + given[0].replace("_", "-")
         raise UserError(f"{option} {getattr(args, given[0])}: an option of the measured signal; allowed only with "
                         "--measured TOPIC[:FIELD]")
+    if args.residual_alarm == "band" and not args.measured:  # else no alarm at all, and nothing said
+        raise UserError("--residual-alarm band: compares a measured signal's order amplitudes with the ensemble's "
+                        "band; allowed only with --measured TOPIC[:FIELD]")
     defaults = node_parameters()
     for name in REPLAY_SETTINGS:
         if getattr(args, name) is None:
