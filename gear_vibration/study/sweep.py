@@ -48,7 +48,7 @@ class Point:
     torque_nm: float
 
 
-@lru_cache(maxsize=8)
+@lru_cache(maxsize=64)  # a batch holds points of many configurations (a calibration's Jacobian, its screening)
 def _pair(config_json: str, relief: str):
     from ..config import parse_config
     from ..model.gear_pair import GearPair
