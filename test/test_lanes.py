@@ -179,28 +179,3 @@ def test_a_parabolic_or_per_gear_relief_runs_on_the_single_pair_kernel(config):
     want = simulate(para, 2000.0 * RPM, 1500.0)
     assert np.array_equal(got.force, want.force) and got.steady == want.steady
 
-
-def test_the_last_points_finish_alone_where_they_stood(pairs, monkeypatch):
-    """Fewer points left than simulation.steady_state.TAIL_LANES, none queued: they leave their lanes
-    mid-window and finish on the single-pair kernel from the lane's state. Points of unlike
-    window lengths (2000-4500 r/min) so that the short ones finish first and the long ones are
-    handed over part way; each result still equals simulate's, window count and settle time
-    included."""
-    from gear_vibration.simulation import steady_state
-    from gear_vibration.simulation.steady_state import TAIL_LANES
-
-    handed = []  # (steps of its window done, window steps) of each point handed over
-    hand_over = steady_state._hand_over
-    monkeypatch.setattr(steady_state, "_hand_over", lambda lanes, lane, point, job, plan, stride: (
-        handed.append((lanes.steps_done(lane), plan.window_steps)), hand_over(lanes, lane, point, job, plan, stride))[1])
-    points = [(pairs[r], speed * RPM, 2500.0) for r, speed in
-              (("long", 2000), ("short", 4500), ("none", 3000), ("long", 4000), ("short", 2500))]
-    assert len(points) > TAIL_LANES
-    for (pair, speed, torque), got in zip(points, simulate_many(points, min_settle=0.05)):
-        want = simulate(pair, speed, torque, min_settle=0.05)
-        assert (got.steady, got.status, got.force.shape) == (want.steady, want.status, want.force.shape)
-        assert got.settle_time == pytest.approx(want.settle_time, rel=1e-12)  # sums of window lengths
-        scale = np.max(np.abs(want.force))
-        assert np.max(np.abs(got.force - want.force)) < TOLERANCE * scale, (speed / RPM, pair.relief_name)
-        assert np.max(np.abs(got.dte - want.dte)) < TOLERANCE * np.max(np.abs(want.dte))
-    assert len(handed) == TAIL_LANES and any(0 < done < window for done, window in handed), handed

@@ -277,28 +277,6 @@ def _settle_alone(stepper: Stepper, point: tuple, plan: _Plan, settling: _Settli
     return _result(pair, speed, torque, plan, settling, rows, blown_up, plan.dt * stride, stepper.time)
 
 
-# Points left in lanes, none queued, at or below which simulate_many runs them on alone, each on
-# the single-pair kernel: a lockstep step of 8 lanes costs about as much as 3 single-pair
-# steps (docs/performance.md), and the slowest points of a sweep (a window of lcm(z1, z2) mesh
-# periods at 50 r/min is 2 million steps) would otherwise finish 3 to 4 times later.
-TAIL_LANES = 3
-
-
-def _hand_over(lanes, lane: int, point: dict, job: tuple, plan: _Plan, stride: int) -> SimulationResult:
-    """The point in ``lane`` (``job``: pair, speed, torque) finished alone by the single-pair
-    kernel, from the lane's state in the middle of its window on (equal to its lane to rounding)."""
-    pair, speed, torque = job
-    done = lanes.steps_done(lane)
-    stepper = Stepper(pair, torque, plan.dt)
-    stepper.state = lanes.Y[:, lane].copy()
-    stepper.angle = float(lanes.angle[lane])
-    stepper.time = point["time"] + done * plan.dt
-    first = lanes.rows(lane, done // stride)
-    rest = stepper.step(plan.window_steps - done, speed, torque, stride)
-    rows = np.concatenate([first, rest.rows])
-    return _settle_alone(stepper, job, plan, point["settling"], stride, rows, rest.blown_up)
-
-
 # simulate's keywords and their defaults, which simulate_many takes for all its points
 SIMULATE_OPTIONS = {name: p.default for name, p in inspect.signature(simulate).parameters.items()
                     if p.kind is inspect.Parameter.KEYWORD_ONLY}
@@ -308,11 +286,10 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
     """:func:`simulate` of every (pair, speed (rad/s), torque (N m)) in ``points``, in their
     order, with :func:`simulate`'s keyword ``options`` for all, by the lane-batched kernel:
     core.lanes.LANES points at a time in lockstep, a lane whose point is done taking the next
-    one; the last TAIL_LANES points, when no other waits, finish alone on the single-pair
-    kernel. Each result is the one :func:`simulate` gives (to rounding: the lane kernel's
-    fused multiply-adds fall where LLVM puts them; which steps of a point ran in a lane depends
-    on the points beside it, the results of a given list do not vary). A pair the lane kernel
-    does not model (simulation.lanes.lanes_can_run) runs through :func:`simulate`."""
+    one. Each result is the one :func:`simulate` gives (to rounding: the lane kernel's fused
+    multiply-adds fall where LLVM puts them) and does not depend on the points beside it (a
+    resumed sweep or calibration computes the same bits). A pair the lane kernel does not
+    model (simulation.lanes.lanes_can_run) runs through :func:`simulate`."""
     from .lanes import LaneStepper, lanes_can_run
 
     unknown = sorted(set(options) - set(SIMULATE_OPTIONS))
@@ -350,11 +327,6 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
     for lane in range(lanes.lanes):
         start(lane)
     while running:
-        if stride == 1 and not queue and len(running) <= TAIL_LANES:  # (a stride would misalign the samples)
-            for lane, point in running.items():
-                i = point["index"]
-                results[i] = _hand_over(lanes, lane, point, points[i], plans[i], stride)
-            break
         lanes.run()
         for lane in list(running):
             if lanes.active(lane):
