@@ -29,6 +29,7 @@ from .arguments import Parser, number
 from .config import load_config
 from .errors import UserError
 from .io.paths import check_writable
+from .twin.ensemble import member_configs
 from .twin.settings import SETTINGS, node_parameters
 from .units import RPM
 
@@ -116,6 +117,8 @@ def main(argv=None) -> int:
         raise UserError(f"--ensemble {args.ensemble}: {args.config or 'the default configuration'} has no "
                         "uncertainty: section to draw members from; allowed --ensemble 1, or a --config with one "
                         "(docs/ensemble.md)")
+    if args.ensemble > 1:  # what the node would refuse of the section, refused before it starts
+        member_configs(cfg, 2)
     _refuse_measured_options_without_measured(args)
     if args.ramp + args.hold <= 0.0:  # the rig would refuse a run of no duration, after the node started
         raise UserError(f"--ramp {args.ramp:g} --hold {args.hold:g}: the rig runs --ramp + --hold s; allowed a total "

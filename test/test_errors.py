@@ -317,3 +317,17 @@ def test_the_python_api_checks_the_node_parameters_ranges():
         TwinSettings.defaults(block_rate=-40.0)
     with pytest.raises(ConfigError, match="parameter max_speed = 60000.0"):
         TwinSettings.defaults(max_speed=60000.0 * 3.141592653589793 / 30)
+
+
+@pytest.mark.slow
+def test_demo_refuses_an_ensemble_the_node_would_refuse_before_starting_it(tmp_path):
+    """An uncertainty: section whose estimate is not the configuration's value: one line from
+    the demo, and no output folder, no node started (before: the node refused after it started,
+    with ROS's warnings on the terminal)."""
+    config = tmp_path / "uncertain.yaml"
+    config.write_text((ROOT / "config" / "gear_pair.yaml").read_text() + "\nuncertainty:\n  parameters:\n"
+                      "    - {name: mesh.zeta_m, estimate: 0.05, lower: 0.01, upper: 0.2}\n  spread: [0.2]\n")
+    run = _cli(["demo", "--ensemble", "4", "--config", str(config), "--out", str(tmp_path / "demo")])
+    assert run.returncode == 2 and "estimate 0.05" in run.stderr and "within 1 %" in run.stderr, run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1 and "Traceback" not in run.stderr, run.stderr
+    assert not (tmp_path / "demo").exists()
