@@ -365,7 +365,8 @@ def ensemble_twin(pairs: list[GearPair], options: dict) -> EnsembleTwin:
     members = [nominal]
     for start in range(0, len(drawn), LANES):
         group = LaneGroup(drawn[start:start + LANES], resync=nominal.steps)
-        members += [OnlineTwin(p, **options, stepper_factory=functools.partial(group.member, lane, options.get("initial_torque", 0.0)))
+        torque = options.get("initial_torque", 0.0)
+        members += [OnlineTwin(p, **options, stepper_factory=functools.partial(group.member, lane, torque))
                     for lane, p in enumerate(group.pairs)]
     return EnsembleTwin(members)
 
