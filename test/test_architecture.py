@@ -23,7 +23,8 @@ ROS_MODULES = {"rclpy", "std_msgs", "sensor_msgs", "diagnostic_msgs", "rosgraph_
 # one above. The order is the one the imports show (lazy imports inside functions count: they
 # are dependencies too):
 #   gear_vibration             the package's __init__ (it imports nothing)
-#   errors, units, resources   leaf modules every room may use
+#   errors, units, resources,  leaf modules every room may use
+#   numba_inline
 #   core                       the kernel (numba and math only)
 #   config < model             YAML -> validated settings -> GearPair (model reads config)
 #   analysis < simulation      spectra and measures; the drivers of the kernel use them
@@ -35,7 +36,7 @@ ROS_MODULES = {"rclpy", "std_msgs", "sensor_msgs", "diagnostic_msgs", "rosgraph_
 #   replay                     the offline replay, its segments and fleets (ros for the messages)
 #   demo                       the launcher of node and rig processes
 #   cli, __main__              the commands
-ROOMS = ["gear_vibration", "errors", "units", "resources", "core", "config", "model", "analysis", "simulation", "twin", "arguments",
+ROOMS = ["gear_vibration", "errors", "units", "resources", "numba_inline", "core", "config", "model", "analysis", "simulation", "twin", "arguments",
          "cluster", "io", "study", "ros", "replay", "demo", "cli", "__main__"]
 
 def _imports(path: Path) -> set[str]:

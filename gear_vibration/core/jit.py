@@ -18,10 +18,13 @@ costs more than the work. The rest of a step split at a mesh event stays a call
 (``kernel.rest_of_step``): it runs twice a mesh period, and a second inlined copy of the
 RK4 stages took the first compile from 40 s to 140 s of CPU. Numba inlines by copying the callee's IR at each call site, so
 inlining everything (nested) made the first compile take two minutes; this split takes
-about 20 s, for the same machine code in the step loop.
+about 20 s, for the same machine code in the step loop (and numba copies an inlined
+function in one pass: ``numba_inline``).
 """
 
 from numba import njit
+
+from .. import numba_inline  # noqa: F401 (imported for its effect: shorter first compiles)
 
 _OPTIONS = dict(cache=True, nogil=True, error_model="numpy", _nrt=False, fastmath={"contract"})
 

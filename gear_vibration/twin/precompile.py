@@ -1,11 +1,11 @@
 """Fill numba's cache with the twin's compiled kernel: ``python -m gear_vibration.twin.precompile``.
 
 ``tools/setup.sh`` runs this once after installing, so that the first start of a node loads
-the kernel in seconds instead of compiling it (about 20 s on a quiet machine, minutes on a
+the kernel in seconds instead of compiling it (about 40 s on a quiet machine, minutes on a
 busy one). The node announces that it takes inputs only once its kernel is loaded either
 way (``/gear_vibration/ready``); this only shortens the wait. Building the twin is what
 compiles: it runs one block of the kernel and the static equilibrium it starts from. The
-lane-batched kernel of sweeps and studies (core.lanes, about 20 s of CPU to compile) is
+lane-batched kernel of sweeps and studies (core.lanes, about 50 s of CPU to compile) is
 compiled here too, by a block of a few steps.
 """
 
