@@ -30,13 +30,23 @@ def graph_env(domain: int) -> dict:
     return env
 
 
+def _own_domains() -> range:
+    """The DDS domains this test process may use: 1..200, shared out among pytest-xdist's
+    workers (PYTEST_XDIST_WORKER gw0, gw1, ...), so that graphs of two tests that run at
+    the same time never meet in one domain."""
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:])
+    width = 200 // count
+    return range(1 + worker * width, 1 + (worker + 1) * width)
+
+
 def new_domain() -> int:
-    return random.randint(1, 200)
+    return random.choice(_own_domains())
 
 
 def new_domains(count: int) -> list[int]:
     """``count`` different domains, for graphs that run side by side."""
-    return random.sample(range(1, 201), count)
+    return random.sample(_own_domains(), count)
 
 
 def start(args: list[str], domain: int, log_path, env: dict | None = None) -> subprocess.Popen:
