@@ -41,6 +41,20 @@ def linear_config(config):
     })
 
 
+# The test files that take longest (minutes of a worker: colcon builds, cold compiles, ROS
+# graphs, calibrations), handed out first under pytest-xdist's --dist loadfile (pytest.ini):
+# one of them left to the end would keep one worker busy while the other has nothing to do.
+LONGEST_FIRST = ("test_packaging.py", "test_first_run.py", "test_calibrate.py", "test_hostile.py",
+                 "test_residual_ros.py", "test_band_alarm.py", "test_node.py", "test_identify.py",
+                 "test_study.py", "test_outputs.py", "test_ensemble.py")
+
+
+def pytest_collection_modifyitems(items):
+    """The files of LONGEST_FIRST first, in that order; the others and each file's tests as collected."""
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 class StartsSomething(RuntimeError):
     """A test outside the slow tier started a process, a DDS graph or a cluster."""
 
