@@ -69,20 +69,9 @@ def draw_values(cfg: StudyConfig, count: int, seed: int = 0) -> np.ndarray:
     return values
 
 
-def _field_value(data: dict, name: str) -> float:
-    """The config field ``name``'s value in a model_dump (a pair named whole: its first; SI)."""
-    probe = {"value": None}
-
-    def record(node, leaf, index, old):
-        probe["value"] = old[index or 0] if isinstance(old, (list, tuple)) else old
-
-    _set_field(data, name, 0.0, visit=record)
-    return float(probe["value"])
-
-
-def _set_field(data: dict, name: str, value: float, visit=None) -> None:
-    """Set the config field ``name`` ("a.b", "a.b[0]"; a pair named whole keeps its ratio) in a
-    model_dump; with ``visit(node, leaf, index, old)``, call it instead of setting."""
+def _locate(data: dict, name: str) -> tuple:
+    """Where the config field ``name`` ("a.b", "a.b[0]"; SI) is in a model_dump: (the dict
+    holding it, its key, the index [0]/[1] or None, its value, a number or a pair)."""
     m = re.fullmatch(r"([A-Za-z_][\w.]*?)(?:\[([01])\])?", name)
     if not m:
         raise ConfigError(f"uncertainty.parameters: {name!r} is not a configuration path (PATH, PATH[0], PATH[1])")
@@ -95,20 +84,30 @@ def _set_field(data: dict, name: str, value: float, visit=None) -> None:
     except (KeyError, TypeError):
         raise ConfigError(f"uncertainty.parameters: {name!r} is no configuration field; allowed a field path of "
                           "the gear pair configuration, as calibrate --fit takes it (e.g. mesh.zeta_m)") from None
-    if visit is not None and (isinstance(old, (list, tuple)) or isinstance(old, (int, float))
-                              and not isinstance(old, bool) and m.group(2) is None):
-        visit(node, leaf, None if m.group(2) is None else int(m.group(2)), old)
-        return
+    index = None if m.group(2) is None else int(m.group(2))
+    if not isinstance(old, (list, tuple)) and (index is not None or isinstance(old, bool)
+                                               or not isinstance(old, (int, float))):
+        raise ConfigError(f"uncertainty.parameters: {name!r} is not a single number of the configuration; allowed "
+                          "a number's path (e.g. mesh.zeta_m) or a pair's (supports.bearing_stiffness, [0], [1])")
+    return node, leaf, index, old
+
+
+def _field_value(data: dict, name: str) -> float:
+    """The config field ``name``'s value in a model_dump (a pair named whole: its first; SI)."""
+    _, _, index, old = _locate(data, name)
+    return float(old[index or 0] if isinstance(old, (list, tuple)) else old)
+
+
+def _set_field(data: dict, name: str, value: float) -> None:
+    """Set the config field ``name`` in a model_dump (a pair named whole keeps its ratio)."""
+    node, leaf, index, old = _locate(data, name)
     if isinstance(old, (list, tuple)):
         pair = list(old)
-        if m.group(2) is not None:
-            pair[int(m.group(2))] = value
+        if index is not None:
+            pair[index] = value
         else:
             pair = [value, value * (old[1] / old[0] if old[0] else 1.0)]
         node[leaf] = tuple(pair)
-    elif m.group(2) is not None or isinstance(old, bool) or not isinstance(old, (int, float)):
-        raise ConfigError(f"uncertainty.parameters: {name!r} is not a single number of the configuration; allowed "
-                          "a number's path (e.g. mesh.zeta_m) or a pair's (supports.bearing_stiffness, [0], [1])")
     else:
         node[leaf] = value
 
