@@ -10,16 +10,22 @@
   Nothing that assumes finite numbers or reorders sums: the blow-up check relies on nan
   and inf, and the results stay at rounding level of the plain evaluation.
 
-Small functions are ``compiled``: LLVM inlines them into their callers by itself. The few
-it would leave as calls (the right-hand side, the RK4 stages, the mesh position and the
-pairs in contact, the centre geometry, the event split) are ``inlined`` by numba into
-each caller, because a call passes every array as a descriptor of several words, which
-costs more than the work. The rest of a step split at a mesh event stays a call
-(``kernel.rest_of_step``): it runs twice a mesh period, and a second inlined copy of the
-RK4 stages took the first compile from 40 s to 140 s of CPU. Numba inlines by copying the callee's IR at each call site, so
-inlining everything (nested) made the first compile take two minutes; this split takes
-about 20 s, for the same machine code in the step loop (and numba copies an inlined
-function in one pass: ``numba_inline``).
+Small functions are ``compiled``: LLVM inlines them into their callers by itself. The ones
+it would leave as calls in the step loop are ``inlined`` by numba into each caller: the
+right-hand side, the RK4 stages, the mesh position and the pairs in contact, the centre
+geometry and the backlash series, the force law and its load sharing, the event split and
+the blow-up check. A call there costs more than its work: it passes every array as a
+descriptor of several words, and every floating-point register is the caller's to save
+across it (all of them are live in the middle of a stage). The machine code is the check:
+``call`` instructions in ``run_block``'s step loop go to libm's exact branches only, which a
+running pair does not take. Letting LLVM leave the backlash series, the force law, the load
+sharing, the event split and the blow-up check as calls made a step 1.12 times as long
+(persistent processes taking turns, 500 rounds; docs/performance.md).
+The rest of a step split at a mesh event stays a call (``kernel.rest_of_step``): it runs
+twice a mesh period, and a second inlined copy of the RK4 stages took the first compile
+from 40 s to 140 s of CPU. Numba inlines by copying the callee's IR at each call site, so
+inlining everything (nested) made the first compile take minutes; this split takes about
+40 s on a quiet machine (numba copies an inlined function in one pass: ``numba_inline``).
 """
 
 from numba import njit

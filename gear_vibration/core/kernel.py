@@ -100,7 +100,7 @@ def _sin_less_angle(x):
     return -x * x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0 * (1.0 - x2 / 110.0))))
 
 
-@compiled
+@inlined
 def backlash_geometry(stretch, P):
     """Dynamic pressure angle and backlash at the centre distance L = L_t + ``stretch`` (m),
     L_t = (rb1 + rb2) / cos(alpha_t) the distance at which the pressure angle is alpha_t
@@ -133,6 +133,14 @@ def backlash_geometry(stretch, P):
             opening = opening * stretch + P[STRETCH_SERIES + N_STRETCH_TERMS + k]
             line = line * stretch + P[STRETCH_SERIES + 2 * N_STRETCH_TERMS + k]
         return delta, opening, line
+    return _backlash_exact(stretch, P)
+
+
+@compiled
+def _backlash_exact(stretch, P):
+    """:func:`backlash_geometry` beyond its series' reach, in the well-conditioned exact form
+    of its docstring: a call (a running pair never takes it), so that the inlined series does
+    not carry a square root, two divisions and two libm calls into every stage."""
     rbsum = P[RB1] + P[RB2]
     cos_t, sin_t = P[COS_AT], P[SIN_AT]
     standard = rbsum / cos_t
@@ -272,7 +280,7 @@ def _flank_deflection(dte, ddte, backlash, dbacklash):
     return 0.0, 0.0, 0.0
 
 
-@compiled
+@inlined
 def _mesh_force(side, f, df, constant_damping, P, k_pairs, relief, zone, n_pairs, record):
     """Force law with load sharing (docs/model.md §4), flanks that only push (§7.1).
 
@@ -585,7 +593,7 @@ def _time_to_angle(delta, speed_a, speed_b, h):
     return 2.0 * delta / (speed_a + root)  # the stable form of (-speed_a + root) / accel
 
 
-@compiled
+@inlined
 def event_split(phase, direction, entry_event, leave_event, pitch, inv_pitch, speed_a, speed_b, dt):
     """Time (s) into a step of ``dt`` at which a tooth pair enters or leaves contact, or NaN.
 
@@ -616,7 +624,7 @@ def _mesh_event_split(mesh, speed_a, speed_b, dt, P):
                        P[ROLL_END] - P[ROLL_REF] - pitch, pitch, P[INV_PITCH1], speed_a, speed_b, dt)
 
 
-@compiled
+@inlined
 def _blown_up(y, P):
     """True when the state is non-finite, or its torsional DTE or a bearing displacement
     exceeds P[BLOWUP] (m)."""

@@ -161,7 +161,7 @@ def fault_factor(roll, tooth, z1, P, faults_at):
     return factor
 
 
-@compiled
+@inlined
 def load_sharing(deflection, k, relief, n):
     """Mesh force (N) at elastic deflection ``deflection`` (m, >= 0) of the mesh.
 
