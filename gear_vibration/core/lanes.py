@@ -8,7 +8,9 @@ right-hand side of one stage is three loops over the lanes whose bodies are stra
 code: the geometry up to each candidate pair's place in the stiffness table, the loads at
 those places (the table, the tooth data), and the forces (:func:`rhs_lanes`; why three: the
 comment at ``S_ROLL_NEWEST``). The kernel's branches become selects there (:func:`select`):
-the four candidate pairs j = -1..2 are always evaluated, with a mask for those in contact;
+the candidate pairs j = 0 and 1 of kernel.pairs_in_contact are always evaluated, with a
+mask for those in contact (j = -1, a pair entering early while the centres are closer than
+nominal, and j = 2, at a contact ratio of 2 or more, flag the lane for the pass over all four);
 relief zones, the flank in contact (backlash), the damping and gyroscopic forms and the
 stiffness table's ends are selects. The machine code of the geometry and force loops is AVX2
 (4 doubles a ymm register, fused multiply-adds); benchmarks/bench_lanes.py --asm counts it.
@@ -209,10 +211,11 @@ def _pair_constants(PL, l):
 
 
 @inlined
-def _geometry_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, tn, S):
+def _geometry_lane(l, exact, per_tooth, first, last, Y, inputs, rot, PL, teeth, tn, S):
     """kernel._derivatives for lane l up to the stiffness table: centre line, backlash,
-    transmission error, flank deflection, mesh position and each candidate pair's table
-    interval and tooth, into S. Returns whether a series of the lane loop did not hold."""
+    transmission error, flank deflection, mesh position and the table interval and tooth of
+    the candidate pairs first..last - 1 (of N_PAIRS), into S. Returns whether a series of the
+    lane loop did not hold or a candidate left out is in contact."""
     angle1 = inputs[IN_ANGLE * LANES + l]
     advance1 = inputs[IN_ADVANCE * LANES + l]
     speed1 = inputs[IN_SPEED * LANES + l]
@@ -267,7 +270,13 @@ def _geometry_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, tn, S):
         place0 = tooth_newest - nt * math.floor(tooth_newest * teeth[LANES + l])
         place0 = select(place0 >= nt, place0 - nt, select(place0 < 0.0, place0 + nt, place0))
     top = tn[l] - 1.0
-    for p in range(N_PAIRS):
+    roll_start = (L * sin_a - PL[TIP2_REACH * LANES + l]) * PL[INV_RB1 * LANES + l]
+    roll_end = PL[ROLL_END * LANES + l]
+    # kernel.pairs_in_contact's j = -1 touches only while the centres are closer than nominal
+    # (it enters early), j = 2 only at a contact ratio of 2 or more: a lane loop that leaves
+    # them out flags a lane where either is in contact, for the pass over all four
+    left_out = (first > 0) & (roll_newest - pitch >= roll_start) | (last < N_PAIRS) & (roll_newest + 2.0 * pitch <= roll_end)
+    for p in range(first, last):
         j = p - 1
         # table_stiffness: an interval valid for the loads whatever u is (NaN too)
         ut = (roll_newest + j * pitch - PL[TABLE_ROLL0 * LANES + l]) * PL[INV_TABLE_DROLL * LANES + l]
@@ -282,7 +291,7 @@ def _geometry_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, tn, S):
         S[(S_TOOTH + p) * LANES + l] = select((place >= 0.0) & (place < nt), place, 0.0)
 
     S[S_ROLL_NEWEST * LANES + l] = roll_newest
-    S[S_ROLL_START * LANES + l] = (L * sin_a - PL[TIP2_REACH * LANES + l]) * PL[INV_RB1 * LANES + l]
+    S[S_ROLL_START * LANES + l] = roll_start
     S[S_BACK * LANES + l] = select(back, 1.0, 0.0)
     S[S_SIDE * LANES + l] = side
     S[S_FLANK * LANES + l] = select(drive_side, dte - backlash, select(back_side, dte + backlash, 0.0))
@@ -303,14 +312,15 @@ def _geometry_lane(l, exact, per_tooth, Y, inputs, rot, PL, teeth, tn, S):
     S[S_DTE * LANES + l] = dte
     S[S_DL_TZ1 * LANES + l] = e1 * (cg * s1 - sg * c1)
     S[S_DL_TZ2 * LANES + l] = e2 * (sg * c2 - cg * s2)
-    return far1 | far2 | far3 | far4
+    return far1 | far2 | far3 | far4 | left_out
 
 
 @inlined
-def _table_loads_lane(l, per_tooth, PL, teeth, TL, S):
-    """The loads at the indices :func:`_geometry_lane` computed: each candidate pair's table
-    interval ends and, with per-tooth data, its tooth's factor and offset, into S."""
-    for p in range(N_PAIRS):
+def _table_loads_lane(l, per_tooth, first, last, PL, teeth, TL, S):
+    """The loads at the indices :func:`_geometry_lane` computed: the table interval ends of
+    candidate pairs first..last - 1 and, with per-tooth data, their tooth's factor and offset,
+    into S."""
+    for p in range(first, last):
         i = int(S[(S_INDEX + p) * LANES + l])
         S[(S_K_LO + p) * LANES + l] = TL[i * LANES + l]
         S[(S_K_HI + p) * LANES + l] = TL[(i + 1) * LANES + l]
@@ -321,7 +331,7 @@ def _table_loads_lane(l, per_tooth, PL, teeth, TL, S):
 
 
 @inlined
-def _pair_lane(p, drive, kconst, per_tooth, PL, l, TL, tn, S):
+def _pair_lane(p, first, drive, kconst, per_tooth, PL, l, TL, tn, S):
     """Candidate pair j = p - 1 of kernel's pairs_in_contact for lane l: (in contact, stiffness
     (N/m), relief (m), in gear 1's relief zone, in gear 2's), as selects."""
     j = p - 1
@@ -354,7 +364,7 @@ def _pair_lane(p, drive, kconst, per_tooth, PL, l, TL, tn, S):
     if per_tooth:
         relief += select(drive, S[(S_OFFSET + p) * LANES + l], 0.0)
     # K_CONST > 0: one pair of constant stiffness, no relief (the modal analysis' linear system)
-    inside = (kconst & (j == -1)) | ((not kconst) & inside)
+    inside = (kconst & (p == first)) | ((not kconst) & inside)
     k = select(kconst, PL[K_CONST * LANES + l], k)
     relief = select(kconst, 0.0, relief)
     zone1 = zone1 & (not kconst)
@@ -363,7 +373,7 @@ def _pair_lane(p, drive, kconst, per_tooth, PL, l, TL, tn, S):
 
 
 @inlined
-def _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M):
+def _forces_lane(l, per_tooth, first, last, Y, inputs, PL, TL, tn, S, dY, M):
     """kernel._derivatives for lane l from the stiffness table on, with what S holds: load
     sharing, mesh force, bearing and gyroscopic loads, dY[i * LANES + l] and the mesh outputs
     M[j * LANES + l] (always: a condition would put control flow into the lane loop; the inner
@@ -382,22 +392,19 @@ def _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M):
 
     kconst = PL[K_CONST * LANES + l] > 0.0
     drive = not back
-    a0, k0, r0, g10, g20 = _pair_lane(0, drive, kconst, per_tooth, PL, l, TL, tn, S)
-    a1, k1, r1, g11, g21 = _pair_lane(1, drive, kconst, per_tooth, PL, l, TL, tn, S)
-    a2, k2, r2, g12, g22 = _pair_lane(2, drive, kconst, per_tooth, PL, l, TL, tn, S)
-    a3, k3, r3, g13, g23 = _pair_lane(3, drive, kconst, per_tooth, PL, l, TL, tn, S)
     # _mesh_force, load sharing over the pairs in contact in the kernel's order (a pair not
     # in contact adds k 0 times its gap: the kernel's fused multiply-add, rounded alike)
     deflection = side * f
-    g0 = deflection - r0
-    g1 = deflection - r1
-    g2 = deflection - r2
-    g3 = deflection - r3
-    shared = 0.0
-    shared += select(a0 & (g0 > 0.0), k0, 0.0) * g0
-    shared += select(a1 & (g1 > 0.0), k1, 0.0) * g1
-    shared += select(a2 & (g2 > 0.0), k2, 0.0) * g2
-    shared += select(a3 & (g3 > 0.0), k3, 0.0) * g3
+    shared, free, n_pairs = 0.0, 0.0, 0.0
+    z1, z2 = False, False
+    for p in range(first, last):
+        a, k, r, zone1, zone2 = _pair_lane(p, first, drive, kconst, per_tooth, PL, l, TL, tn, S)
+        gap = deflection - r
+        shared += select(a & (gap > 0.0), k, 0.0) * gap
+        free += select(a & (r <= 0.0), k, 0.0)
+        n_pairs += select(a, 1.0, 0.0)
+        z1 = z1 | (a & zone1)
+        z2 = z2 | (a & zone2)
     elastic = select(side != 0.0, side * shared, 0.0)
     touching = elastic != 0.0
     study = PL[DAMPING_FORM * LANES + l] == DAMPING_STUDY
@@ -410,16 +417,8 @@ def _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M):
     contact = touching & pushes
     force = select(contact, pushed, 0.0)
     # contact_case
-    n_pairs = select(a0, 1.0, 0.0) + select(a1, 1.0, 0.0) + select(a2, 1.0, 0.0) + select(a3, 1.0, 0.0)
-    z1 = (a0 & g10) | (a1 & g11) | (a2 & g12) | (a3 & g13)
-    z2 = (a0 & g20) | (a1 & g21) | (a2 & g22) | (a3 & g23)
     number = select(n_pairs <= 1.0, 1.0, select(z1 & z2, 5.0, select(z1, 3.0, select(z2, 4.0, 2.0))))
     case = select(contact, side * number, 0.0)
-    free = 0.0
-    free += select(a0 & (r0 <= 0.0), k0, 0.0)
-    free += select(a1 & (r1 <= 0.0), k1, 0.0)
-    free += select(a2 & (r2 <= 0.0), k2, 0.0)
-    free += select(a3 & (r3 <= 0.0), k3, 0.0)
     stiffness = select(touching, loaded, free)
 
     # _support_loads
@@ -495,20 +494,22 @@ def _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M):
 @compiled
 def _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, dY, M, S):
     """One lane of :func:`rhs_lanes` with the exact (libm) branches: calls, rarely taken."""
-    _geometry_lane(l, True, True, Y, inputs, rot, PL, teeth, tn, S)
-    _table_loads_lane(l, True, PL, teeth, TL, S)
-    _forces_lane(l, True, Y, inputs, PL, TL, tn, S, dY, M)
+    _geometry_lane(l, True, True, 0, N_PAIRS, Y, inputs, rot, PL, teeth, tn, S)
+    _table_loads_lane(l, True, 0, N_PAIRS, PL, teeth, TL, S)
+    _forces_lane(l, True, 0, N_PAIRS, Y, inputs, PL, TL, tn, S, dY, M)
 
 
 @inlined
 def _rhs_stages(per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
-    """The three lane loops of :func:`rhs_lanes` (series only; a lane whose series do not hold is flagged)."""
+    """The three lane loops of :func:`rhs_lanes`: the series only, and the candidate pairs j = 0
+    and 1 only, those in contact in a running pair of contact ratio below 2 (a lane where a
+    series does not hold or j = -1 or 2 touches is flagged)."""
     for l in range(LANES):
-        flags[l] = _geometry_lane(l, False, per_tooth, Y, inputs, rot, PL, teeth, tn, S)
+        flags[l] = _geometry_lane(l, False, per_tooth, 1, 3, Y, inputs, rot, PL, teeth, tn, S)
     for l in range(LANES):
-        _table_loads_lane(l, per_tooth, PL, teeth, TL, S)
+        _table_loads_lane(l, per_tooth, 1, 3, PL, teeth, TL, S)
     for l in range(LANES):
-        _forces_lane(l, per_tooth, Y, inputs, PL, TL, tn, S, dY, M)
+        _forces_lane(l, per_tooth, 1, 3, Y, inputs, PL, TL, tn, S, dY, M)
 
 
 @vectorized
