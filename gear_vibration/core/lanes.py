@@ -857,7 +857,7 @@ def _rest_of_step_lane(l, Y, dt, pairs, sizes, work):
     table (``pairs[l]``: P, then the table; ``sizes[l]``: their lengths). 2-3 % of a lane's
     steps hold an event, but with 8 lanes 14-22 % of the lockstep steps hold one: a vector
     pass would step all 8 lanes for it, and the lane loop's body run for one lane costs
-    twice the kernel's right-hand side (it evaluates all four candidate pairs)."""
+    twice the kernel's right-hand side (it evaluates both arms of every select)."""
     step = work[W_STEP * LANES:W_MESH * LANES]
     rot = work[W_ROT * LANES:W_ROT_END * LANES]
     y = work[W_KERNEL * LANES:W_KERNEL * LANES + NSTATE]
