@@ -16,9 +16,10 @@ right-hand side, the RK4 stages, the mesh position and the pairs in contact, the
 geometry and the backlash series, the force law and its load sharing, the event split and
 the blow-up check. A call there costs more than its work: it passes every array as a
 descriptor of several words, and every floating-point register is the caller's to save
-across it (all of them are live in the middle of a stage). The machine code is the check:
-``call`` instructions in ``run_block``'s step loop go to libm's exact branches only, which a
-running pair does not take. Letting LLVM leave the backlash series, the force law, the load
+across it (all of them are live in the middle of a stage). The machine code is the check
+(``benchmarks/bench_kernel.py --calls``): the calls left in ``run_block`` are libm's exact
+branches, the fault table, the part of a step after a mesh event and the sample, all behind
+branches that a running healthy pair takes rarely or never. Letting LLVM leave the backlash series, the force law, the load
 sharing, the event split and the blow-up check as calls made a step 1.12 times as long
 (persistent processes taking turns, 500 rounds; docs/performance.md).
 The rest of a step split at a mesh event stays a call (``kernel.rest_of_step``): it runs

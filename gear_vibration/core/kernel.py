@@ -139,8 +139,9 @@ def backlash_geometry(stretch, P):
 @compiled
 def _backlash_exact(stretch, P):
     """:func:`backlash_geometry` beyond its series' reach, in the well-conditioned exact form
-    of its docstring: a call (a running pair never takes it), so that the inlined series does
-    not carry a square root, two divisions and two libm calls into every stage."""
+    of its docstring. Compiled on its own, not copied by numba into each of the stages that
+    inline the series (a running pair never takes it; LLVM may still inline it behind the
+    branch)."""
     rbsum = P[RB1] + P[RB2]
     cos_t, sin_t = P[COS_AT], P[SIN_AT]
     standard = rbsum / cos_t
