@@ -30,6 +30,8 @@ COMMANDS = {
     # a few points first, so that each tree's kernels are compiled into its numba cache untimed
     "warm-up": lambda out: ["sweep", "speed", "--start", "1000", "--stop", "1100", "--cache", str(out / "cache"),
                             "-o", str(out / "sweep.csv")],
+    # and one operating point on the single-pair kernel, which the report's operating-point runs use
+    "warm-up-point": lambda out: ["simulate", "--speed", "3000", "--torque", "2500"],
     "sweep": lambda out: ["sweep", "speed", "--cache", str(out / "cache"), "-o", str(out / "sweep.csv")],
     "report": lambda out: ["report", "--speed-step", "50", "--torque-step", "100", "-o", str(out / "report")],
 }
@@ -69,6 +71,7 @@ def main() -> None:
         baseline = export(args.baseline, Path(tmp))
         for tree in (baseline, ROOT):
             timed_run(tree, "warm-up")
+            timed_run(tree, "warm-up-point")
         print(f"{args.baseline} against this checkout, {args.rounds} alternating rounds, {os.cpu_count()} cores, "
               f"load average {os.getloadavg()[0]:.1f} at the start")
         for study in studies:
