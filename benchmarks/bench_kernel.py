@@ -32,6 +32,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from revision import at_least_one, checked_revision, export
+
 import numpy as np
 
 SPEED_RPM = 5000.0
@@ -128,14 +130,6 @@ class _Turns:
         self.process.wait()
 
 
-def export(rev: str, into: Path) -> Path:
-    """The package files of revision ``rev`` in the folder ``into``."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "gear_vibration", "config", "package.xml",
-                              "setup.py"], capture_output=True, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
-    return into
-
-
 def compare_with(rev: str, rounds: int, n_steps: int) -> None:
     with tempfile.TemporaryDirectory(prefix="bench-baseline-") as tmp:
         tree = export(rev, Path(tmp))
@@ -211,6 +205,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100_000, help="steps per turn (per timing without --baseline)")
     ap.add_argument("--calls", action="store_true", help="list the functions the compiled run_block calls")
     args = ap.parse_args()
+    at_least_one("--rounds", args.rounds)
+    at_least_one("--steps", args.steps)
+    if args.baseline:
+        checked_revision(args.baseline)
     if args.calls:
         kernel_calls()
         return

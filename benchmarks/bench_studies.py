@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from revision import at_least_one, checked_revision, export
+
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,14 +37,6 @@ COMMANDS = {
     "sweep": lambda out: ["sweep", "speed", "--cache", str(out / "cache"), "-o", str(out / "sweep.csv")],
     "report": lambda out: ["report", "--speed-step", "50", "--torque-step", "100", "-o", str(out / "report")],
 }
-
-
-def export(rev: str, into: Path) -> Path:
-    """The package files of revision ``rev`` in the folder ``into``."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "gear_vibration", "config", "package.xml",
-                              "setup.py"], capture_output=True, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
-    return into
 
 
 def timed_run(tree: Path, study: str) -> float:
@@ -66,6 +60,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--only", choices=["sweep", "report"], default=None)
     args = ap.parse_args()
+    checked_revision(args.baseline)
+    at_least_one("--rounds", args.rounds)
     studies = [args.only] if args.only else ["sweep", "report"]
     with tempfile.TemporaryDirectory(prefix="bench-studies-baseline-") as tmp:
         baseline = export(args.baseline, Path(tmp))
