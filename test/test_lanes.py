@@ -124,7 +124,7 @@ def test_a_lane_refilled_with_the_next_point_equals_simulate(pairs):
 
 def test_a_lane_that_blows_up_is_parked_with_its_last_good_state(pairs):
     """The blow-up of run_block, per lane: status, steps done, last good state; the other
-    lanes go on."""
+    lanes go on, and the parked lane keeps that state while they step."""
     pair = pairs["long"]
     limit = pair.params.copy()
     limit[lay.BLOWUP] = 1e-9  # far below the static deflection: the first step exceeds it
@@ -146,6 +146,7 @@ def test_a_lane_that_blows_up_is_parked_with_its_last_good_state(pairs):
     while lanes.active(0):
         lanes.run()
     assert lanes.status(0) == lay.STATUS_OK and lanes.steps_done(0) == 50
+    assert np.array_equal(lanes.Y[:, 1], y)
 
 
 def test_a_lane_refuses_a_pair_with_more_than_per_tooth_data(pairs):

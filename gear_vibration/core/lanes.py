@@ -631,22 +631,33 @@ def _rotate_end(rot, rot_end, advance, ratio, l):
         rot_end[a * LANES + l], rot_end[(a + 1) * LANES + l] = rotate(rot[a * LANES + l], rot[(a + 1) * LANES + l], d)
 
 
+# The lane loop outside, the rows inside (unrolled): LLVM then vectorizes across the lanes, a
+# row a register op. With the rows outside it unrolled the lanes instead and put four rows in a
+# register, loading every element on its own; and a select on a lane's mask (the same for all
+# its rows) it turned into a branch a lane, so the update writes every lane and the caller puts
+# the parked lanes' state back (the RK4 update: 7.6 -> 3.4 % of a lockstep step, perf).
 @vectorized
 def _trial_state(trial, Y, h, stage, scale):
     """trial = Y + scale h stage for every lane: the state at which an RK4 stage is evaluated."""
-    for i in range(NSTATE):
-        for l in range(LANES):
-            trial[i * LANES + l] = Y[i * LANES + l] + scale * h[l] * stage[i * LANES + l]
+    for l in range(LANES):
+        step = scale * h[l]
+        for i in range(NSTATE):
+            trial[i * LANES + l] = Y[i * LANES + l] + step * stage[i * LANES + l]
 
 
 @vectorized
-def _rk4_update(Y, h, stage1, stage2, stage3, stage4, mask):
-    """Y += h/6 (k1 + 2 k2 + 2 k3 + k4) in the lanes with mask (the others keep their state)."""
-    for i in range(NSTATE):
-        for l in range(LANES):
+def _rk4_update(Y, h, stage1, stage2, stage3, stage4):
+    """Y += h/6 (k1 + 2 k2 + 2 k3 + k4) in every lane, in the kernel's order of operations
+    (k1 + 2 k2 + 2 k3 first, into stage2); the caller restores the lanes without a step."""
+    for l in range(LANES):
+        for i in range(NSTATE):
             j = i * LANES + l
-            new = Y[j] + h[l] / 6.0 * (stage1[j] + 2.0 * stage2[j] + 2.0 * stage3[j] + stage4[j])
-            Y[j] = select(mask[l], new, Y[j])
+            stage2[j] = stage1[j] + 2.0 * stage2[j] + 2.0 * stage3[j]
+    for l in range(LANES):
+        sixth = h[l] / 6.0
+        for i in range(NSTATE):
+            j = i * LANES + l
+            Y[j] = Y[j] + sixth * (stage2[j] + stage4[j])
 
 
 @vectorized
@@ -682,6 +693,7 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
     stage3 = work[W_STAGE3 * LANES:W_STAGE4 * LANES]
     stage4 = work[W_STAGE4 * LANES:W_TRIAL * LANES]
     trial = work[W_TRIAL * LANES:W_LAST * LANES]
+    last = work[W_LAST * LANES:W_ROT * LANES]
     rot_end = work[W_ROT_END * LANES:W_INPUTS * LANES]
     inputs = work[W_INPUTS * LANES:W_STEP * LANES]
     sink = work[W_SINK * LANES:W_LOAD_B * LANES]
@@ -719,14 +731,24 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
         inputs[IN_DAMPING * LANES + l] = damping_b[l]
     _trial_state(trial, Y, h, stage3, 1.0)  # 1.0 h is h exactly: the kernel's y + h k3
     rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage4, sink, flags, scratch)
-    _rk4_update(Y, h, stage1, stage2, stage3, stage4, mask)
+    _rk4_update(Y, h, stage1, stage2, stage3, stage4)
     for l in range(LANES):
-        if mask[l]:
-            hl = h[l]
-            step[ST_ANGLE * LANES + l] = (step[ST_ANGLE * LANES + l]
-                                          + 0.5 * hl * (step[ST_SPEED_A * LANES + l] + step[ST_SPEED_E * LANES + l]))
-            for a in range(4):
-                rot[a * LANES + l] = rot_end[a * LANES + l]
+        if not mask[l]:  # a parked lane keeps its state (see above _trial_state)
+            for i in range(NSTATE):
+                Y[i * LANES + l] = last[i * LANES + l]
+    _advance_angles(step, rot, rot_end, mask)
+
+
+@vectorized
+def _advance_angles(step, rot, rot_end, mask):
+    """The nominal angle ST_ANGLE and its rotation ``rot`` at the step's end, in the lanes with mask."""
+    for l in range(LANES):
+        active = mask[l]
+        angle = step[ST_ANGLE * LANES + l]
+        end = angle + 0.5 * step[ST_H * LANES + l] * (step[ST_SPEED_A * LANES + l] + step[ST_SPEED_E * LANES + l])
+        step[ST_ANGLE * LANES + l] = select(active, end, angle)
+        for a in range(4):
+            rot[a * LANES + l] = select(active, rot_end[a * LANES + l], rot[a * LANES + l])
 
 
 @compiled
