@@ -1,20 +1,23 @@
-"""Ensemble benchmark: simulated seconds per wall second of an ensemble twin on one core.
+"""Ensemble benchmark: simulated seconds per wall second of an ensemble twin.
 
 Run: ``tools/run python benchmarks/bench_ensemble.py [--members 8] [--seconds 2]``. Steps an
 :class:`~gear_vibration.twin.ensemble.EnsembleTwin` of N members (the default pair with 30 %
 damping and 20 % bearing-stiffness spreads, relief long) at 5000 r/min and 2500 N m in blocks
 of 25 ms, as the node does, after one block that loads the kernel, and prints the simulated
 seconds per wall second of the whole ensemble as the node builds it (the drawn members on the
-lane kernel, twin.twin.ensemble_twin), of the same members each on its own single-pair
-kernel, and of the nominal twin alone, in the same run (alternating, best of three each,
-because this machine's speed drifts). Issue 23 asks for at
-least 4 simulated s per wall s with 8 members.
+lane kernel, twin.twin.ensemble_twin, on a thread of their own beside the nominal's), of the
+same with the process held to one core (os.sched_setaffinity: what issue 23's "4 simulated s
+per wall s on one core" counts), of the same members each on its own single-pair kernel (one
+core), and of the nominal twin alone, in the same run (alternating, best of three each,
+because this machine's speed drifts).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
 import time
 
 SPEED = 5000 * math.pi / 30  # rad/s
@@ -43,6 +46,17 @@ def simulated_per_wall(twin, seconds: float) -> float:
     return blocks * twin.block_duration / (time.perf_counter() - t0)
 
 
+@contextlib.contextmanager
+def one_core():
+    """The process (all its threads) on one of the cores it may use."""
+    cores = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cores)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, cores)
+
+
 def main() -> None:
     from gear_vibration.model.gear_pair import GearPair
     from gear_vibration.twin.ensemble import EnsembleTwin, member_pairs
@@ -54,18 +68,24 @@ def main() -> None:
     args = ap.parse_args()
     pair = GearPair.from_config(_uncertain_config(), "long")
     pairs = member_pairs(pair, args.members, seed=1)
-    lanes, serial, alone = [], [], []
+    lanes, pinned, serial, alone = [], [], [], []
     for _ in range(3):
         lanes.append(simulated_per_wall(ensemble_twin(pairs, {}), args.seconds))
-        serial.append(simulated_per_wall(EnsembleTwin([OnlineTwin(p) for p in pairs]), args.seconds))
+        with one_core():
+            pinned.append(simulated_per_wall(ensemble_twin(pairs, {}), args.seconds))
+            serial.append(simulated_per_wall(EnsembleTwin([OnlineTwin(p) for p in pairs], threaded=False),
+                                             args.seconds))
         alone.append(simulated_per_wall(OnlineTwin(pair), args.seconds))
-    print(f"5000 r/min, 2500 N m, relief long, dt = {pair.dt * 1e6:.3f} us, blocks of 25 ms, one core")
-    print(f"  ensemble of {args.members}, drawn members on the lane kernel: {max(lanes):6.2f} simulated s per wall s "
-          f"(best of 3)")
-    print(f"  ensemble of {args.members}, every member on its own kernel:   {max(serial):6.2f}")
-    print(f"  nominal twin alone:                                  {max(alone):6.2f}")
-    print(f"  lanes / own kernels = {max(lanes) / max(serial):.2f}; "
-          f"ensemble on lanes / (alone / {args.members}) = {max(lanes) * args.members / max(alone):.3f}")
+    cores = len(os.sched_getaffinity(0))
+    print(f"5000 r/min, 2500 N m, relief long, dt = {pair.dt * 1e6:.3f} us, blocks of 25 ms")
+    print(f"  ensemble of {args.members}, drawn members on the lane kernel, their own thread ({cores} cores): "
+          f"{max(lanes):6.2f} simulated s per wall s (best of 3)")
+    print(f"  the same on one core:                                               {max(pinned):6.2f}")
+    print(f"  ensemble of {args.members}, every member on its own kernel, one core:             {max(serial):6.2f}")
+    print(f"  nominal twin alone:                                                 {max(alone):6.2f}")
+    print(f"  one core: lanes / own kernels = {max(pinned) / max(serial):.2f}; "
+          f"ensemble on lanes / (alone / {args.members}) = {max(pinned) * args.members / max(alone):.3f}")
+
 
 if __name__ == "__main__":
     main()

@@ -144,6 +144,30 @@ def test_drawn_members_on_the_lane_kernel_equal_their_own_twins():
     assert np.max(np.abs(block.members[2].force - want.force)) < 1e-12 * np.max(np.abs(want.force))
 
 
+def test_the_drawn_members_thread_computes_the_same_bits_and_passes_on_its_failure():
+    """The drawn members compute on the ensemble's thread beside the nominal (threaded, the
+    node's and the replay's) or in the caller's (a Dask task): every member's arithmetic is
+    its own, so the blocks and bands agree bit for bit; a drawn member that fails raises in
+    the caller, after the nominal's block."""
+    cfg, _ = _uncertain_config()
+    pairs = member_pairs(GearPair.from_config(cfg, "long"), 4, seed=5)
+    threaded, serial = (ensemble_twin(pairs, dict(summary_window=0.05), threaded=t) for t in (True, False))
+    for twin in (threaded, serial):
+        twin.start(SPEED, TORQUE)
+    for k in range(4):
+        speeds, torques = [SPEED * (1.0 + 0.03 * k)] * 2, [TORQUE - 50.0 * k] * 2
+        for a, b in zip(threaded.advance_many(speeds, torques), serial.advance_many(speeds, torques)):
+            for ma, mb in zip(a.members, b.members):
+                assert np.array_equal(ma.force, mb.force) and np.array_equal(ma.dte, mb.dte)
+            assert np.array_equal(a.band.force, b.band.force)
+    assert threaded.summary()["band"]["p2p_force"].tolist() == serial.summary()["band"]["p2p_force"].tolist()
+    simulated = threaded.nominal.simulated
+    threaded.members[2].stepper = None  # a broken drawn member
+    with pytest.raises(AttributeError):
+        threaded.advance(SPEED, TORQUE)
+    assert threaded.nominal.simulated > simulated  # the nominal's block was computed
+
+
 @pytest.mark.slow
 def test_the_90_percent_band_holds_a_truth_drawn_alike_90_percent_of_the_time():
     """Truths drawn (by numpy directly, not by the ensemble's code) from the covariance the

@@ -60,7 +60,8 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     the node does (residuals on /gear_vibration/residual); ``measured_*`` default, like the
     settings, from ``config/node.yaml``.
 
-    ``writer_thread``: write on a thread of its own (False in a Dask task: see :func:`.predict.predict`).
+    ``writer_thread``: write on a thread of its own, and an ensemble's drawn members compute on one
+    (False in a Dask task: see :func:`.predict.predict`).
     ``stop_requested``: called between chunks; True stops the replay as a Ctrl-C does (what was
     written is finalized, then KeyboardInterrupt): how a Dask task hears of the user's Ctrl-C.
 
@@ -88,7 +89,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     check_outputs(input_path, config_path, output_path, rrd_path)
     recording = read_recording(input_path, speed, torque, speed_unit, torque_unit, measured, measured_reader, report)
     pair = gear_pair(config_path, settings.relief)
-    twin, timeline = build_twin(pair, settings)
+    twin, timeline = build_twin(pair, settings, threaded=writer_thread)
     chunk = max(1, int(round(1.0 / twin.block_duration)))  # about 1 s of simulated time per kernel call
     # after the last input, the node's hold up to where the recording ends (recording_end)
     hold_until = recording_end(input_path, look_back=settings.max_hold + 1.0)

@@ -207,7 +207,7 @@ def replay_segment(segment: SegmentPlan, output_path, *, rrd_path=None, progress
     report = ReplayReport(output=str(output_path))
     check_outputs(segment.source, segment.config_path, output_path, rrd_path)
     pair = gear_pair(segment.config_path, segment.settings.relief)
-    twin, _ = build_twin(pair, segment.settings)
+    twin, _ = build_twin(pair, segment.settings, threaded=writer_thread)
     plans = segment.plans
     if start is not None:
         plans = [p for p in plans if p.end > segment.window[0]]

@@ -14,12 +14,20 @@ and a band is taken sample by sample: the 5th, 50th and 95th percentiles (:data:
 of mesh force and DTE at each output sample of a block, and of the summary's statistics
 (peak-to-peak force, DTE rms, mean force, each mesh-order amplitude) at each summary. A member
 whose block blew up is left out of that block's band (``members`` says how many are in it).
+
+The drawn members compute their blocks in a thread of the ensemble's own while the caller's
+thread computes the nominal's: the kernels release the GIL, so on a machine with a core to
+spare the drawn members' lockstep (the lane kernel) runs beside the nominal's kernel and the
+node's Python, and an ensemble block costs about the drawn members' time, not the sum. Each
+member's arithmetic is its own, so the results are the same bits either way.
 """
 
 from __future__ import annotations
 
 import math
 import re
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -199,9 +207,29 @@ class EnsembleTwin:
     NOMINAL_READS = frozenset({"pair", "dt", "stride", "steps", "block_duration", "sample_period", "time",
                                "simulated", "speed", "torque", "n_orders", "initial_torque", "stepper"})
 
-    def __init__(self, members: list):
+    def __init__(self, members: list, threaded: bool = True):
         self.members = list(members)
         self.nominal = self.members[0]
+        self.compute_time = 0.0  # s of wall time computing blocks, every member's (they overlap)
+        # threaded=False: every member in the caller's thread (a Dask task, which has one core)
+        self._drawn_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gear_vibration_ensemble") \
+            if threaded else None
+
+    def _each(self, compute) -> list:
+        """``compute(member)`` for every member, the nominal's first: the drawn members' in the
+        ensemble's thread, the nominal's in this one, both at once (see the module docstring)."""
+        t0 = time.perf_counter()
+        if self._drawn_thread is None:
+            results = [compute(m) for m in self.members]
+        else:
+            drawn = self._drawn_thread.submit(lambda: [compute(m) for m in self.members[1:]])
+            try:
+                nominal = compute(self.nominal)
+            finally:  # the drawn members are done (or failed) before anything else touches them
+                rest = drawn.result()
+            results = [nominal] + rest
+        self.compute_time += time.perf_counter() - t0
+        return results
 
     def __getattr__(self, name):
         if name in EnsembleTwin.NOMINAL_READS:
@@ -224,7 +252,7 @@ class EnsembleTwin:
 
     def run(self, plans):
         """:meth:`OnlineTwin.run` of every member; the nominal's results, with their bands."""
-        results = [m.run(plans) for m in self.members]
+        results = self._each(lambda m: m.run(plans))
         out = []
         for k, (block, summary) in enumerate(results[0]):
             block.members = [r[k][0] for r in results]
@@ -235,7 +263,7 @@ class EnsembleTwin:
         return out
 
     def advance_many(self, speeds, torques) -> list:
-        per_member = [m.advance_many(speeds, torques) for m in self.members]
+        per_member = self._each(lambda m: m.advance_many(speeds, torques))
         for k, block in enumerate(per_member[0]):
             block.members = [blocks[k] for blocks in per_member]
             block.band = block_band(block.members)
@@ -272,16 +300,13 @@ class EnsembleTwin:
             m.take_over(h)
 
     @property
-    def compute_time(self) -> float:
-        return sum(m.compute_time for m in self.members)
-
-    @property
     def compute_cpu(self) -> float:
+        """s of CPU time in the members' kernels, summed over the members (and so over both threads)."""
         return sum(m.compute_cpu for m in self.members)
 
     @property
     def real_time_factor(self) -> float:
-        """Simulated seconds per second of kernel computation, all members together."""
+        """Simulated seconds per second of wall time computing the blocks, all members together."""
         total = self.compute_time
         return self.nominal.simulated / total if total > 0 else math.inf
 

@@ -342,33 +342,35 @@ def ramp_angles(angle: float, knots, block_duration: float, wrap: float) -> np.n
     return (angle + np.cumsum(knots[:-1] + knots[1:]) * 0.5 * block_duration) % wrap
 
 
-def build_twin(pair: GearPair, settings: TwinSettings) -> tuple[OnlineTwin, Timeline]:
+def build_twin(pair: GearPair, settings: TwinSettings, *, threaded: bool = True) -> tuple[OnlineTwin, Timeline]:
     """The twin of ``pair`` and its timeline, as ``settings`` (the node's parameters) ask:
-    with ``ensemble`` > 1 an :class:`~.ensemble.EnsembleTwin` of that many members."""
+    with ``ensemble`` > 1 an :class:`~.ensemble.EnsembleTwin` of that many members, whose drawn
+    members compute in a thread of their own unless ``threaded`` is False (a Dask task)."""
     options = dict(block_duration=1.0 / settings.block_rate, output_rate=settings.output_rate,
                    summary_window=settings.summary_window, n_orders=settings.mesh_orders)
     if settings.ensemble > 1:
-        twin = ensemble_twin(member_pairs(pair, settings.ensemble, settings.ensemble_seed), options)
+        twin = ensemble_twin(member_pairs(pair, settings.ensemble, settings.ensemble_seed), options, threaded)
     else:
         twin = OnlineTwin(pair, **options)
     return twin, build_timeline(pair, settings)
 
 
-def ensemble_twin(pairs: list[GearPair], options: dict) -> EnsembleTwin:
+def ensemble_twin(pairs: list[GearPair], options: dict, threaded: bool = True) -> EnsembleTwin:
     """The ensemble of ``pairs`` (the nominal first): the nominal on its own kernel, exactly the
     twin without an ensemble; the drawn members on the lane kernel, LANES to a core's lockstep
-    (where the lane kernel models them all: simulation.lanes.lanes_can_run)."""
+    (where the lane kernel models them all: simulation.lanes.lanes_can_run), in a thread of
+    their own beside the nominal's (``threaded``: EnsembleTwin)."""
     nominal = OnlineTwin(pairs[0], **options)
     drawn = pairs[1:]
     if not all(lanes_can_run(p) for p in drawn):
-        return EnsembleTwin([nominal] + [OnlineTwin(p, **options) for p in drawn])
+        return EnsembleTwin([nominal] + [OnlineTwin(p, **options) for p in drawn], threaded)
     members = [nominal]
     for start in range(0, len(drawn), LANES):
         group = LaneGroup(drawn[start:start + LANES], resync=nominal.steps)
         torque = options.get("initial_torque", 0.0)
         members += [OnlineTwin(p, **options, stepper_factory=functools.partial(group.member, lane, torque))
                     for lane, p in enumerate(group.pairs)]
-    return EnsembleTwin(members)
+    return EnsembleTwin(members, threaded)
 
 
 def build_timeline(pair: GearPair, settings: TwinSettings) -> Timeline:
