@@ -64,6 +64,8 @@ if not hasattr(CPUTargetOptions, "noalias"):
     CPUTargetOptions.noalias = TargetOptions.Mapping("noalias")
 vectorized = njit(**_OPTIONS, noalias=True)
 
+LARGEST = 1.7976931348623157e308  # the largest finite double
+
 # Lanes per batch, a compile-time constant: every per-lane array is flat, row r of lane l at
 # r * LANES + l, so LLVM knows that two rows never overlap (with the row length a run-time
 # value it wanted hundreds of overlap checks and did not vectorize). Four doubles fill one
@@ -117,6 +119,20 @@ def select(typingctx, cond, a, b):
         x = context.cast(builder, x, signature.args[1], types.float64)
         y = context.cast(builder, y, signature.args[2], types.float64)
         return builder.select(c, x, y)
+
+    return sig, codegen
+
+
+@intrinsic
+def floor(typingctx, x):
+    """math.floor(x) as a double (LLVM's floor, one vroundpd for four lanes). Numba's math.floor
+    returns an int64, and AVX2 has no packed conversion of int64 back to double: each use made
+    LLVM take the lane loop apart into scalar code."""
+    sig = types.float64(types.float64)
+
+    def codegen(context, builder, signature, args):
+        double = context.get_value_type(types.float64)
+        return builder.call(builder.module.declare_intrinsic("llvm.floor", [double]), args)
 
     return sig, codegen
 
@@ -258,7 +274,7 @@ def _geometry_lane(l, exact, per_tooth, first, last, Y, inputs, rot, PL, teeth, 
     back = (side < 0.0) | ((side == 0.0) & (dte < 0.0))
     phase = select(back, PL[BACK_PHASE * LANES + l] - angle1 + delta + gamma, angle1 + (delta - gamma))
     pitch = PL[PITCH1 * LANES + l]
-    wrapped = phase - pitch * math.floor(phase * PL[INV_PITCH1 * LANES + l])
+    wrapped = phase - pitch * floor(phase * PL[INV_PITCH1 * LANES + l])
     wrapped = select(wrapped >= pitch, wrapped - pitch, wrapped)
     roll_newest = PL[ROLL_REF * LANES + l] + wrapped
     # kernel: tooth (newest - j) mod z1 by a division per pair; here the newest's once, by the
@@ -266,8 +282,8 @@ def _geometry_lane(l, exact, per_tooth, first, last, Y, inputs, rot, PL, teeth, 
     place0 = 0.0
     nt = teeth[l]
     if per_tooth:
-        tooth_newest = math.floor(phase * PL[INV_PITCH1 * LANES + l])
-        place0 = tooth_newest - nt * math.floor(tooth_newest * teeth[LANES + l])
+        tooth_newest = floor(phase * PL[INV_PITCH1 * LANES + l])
+        place0 = tooth_newest - nt * floor(tooth_newest * teeth[LANES + l])
         place0 = select(place0 >= nt, place0 - nt, select(place0 < 0.0, place0 + nt, place0))
     top = tn[l] - 1.0
     roll_start = (L * sin_a - PL[TIP2_REACH * LANES + l]) * PL[INV_RB1 * LANES + l]
@@ -283,7 +299,7 @@ def _geometry_lane(l, exact, per_tooth, first, last, Y, inputs, rot, PL, teeth, 
         uc = select(ut > 0.0, ut, 0.0)
         uc = select(uc < top - 1.0, uc, top - 1.0)
         S[(S_U + p) * LANES + l] = ut
-        S[(S_INDEX + p) * LANES + l] = float(int(uc))
+        S[(S_INDEX + p) * LANES + l] = floor(uc)  # uc >= 0: int(uc)
         # the tooth of gear 1 in this pair, (newest - j) mod teeth; a non-finite phase (a lane
         # about to be reported blown up) reads tooth 0, not past the end
         place = place0 - j
@@ -556,7 +572,7 @@ def _next_event_lane(phase_a, phase_b, event, pitch, inv_pitch):
     forward = phase_b >= phase_a
     lo = select(forward, phase_a, phase_b)
     hi = select(forward, phase_b, phase_a)
-    first = event + pitch * math.ceil((lo - event) * inv_pitch)
+    first = event - pitch * floor((event - lo) * inv_pitch)  # event + pitch ceil((lo - event) / pitch)
     first = select(first == lo, first + pitch, first)
     return select((first <= hi) & (first > lo), first, math.nan)
 
@@ -848,11 +864,11 @@ def _step_inputs_lanes(angle, speed_knots, torque_knots, n_knots, dt, counters, 
 
 
 @vectorized
-def _split_at_events(dt, PL, work, mask, flags):
-    """Each active lane's first part of the step: to its mesh event (kernel._mesh_event_split),
-    or the whole step; flags[l] = 1 where lane l has an event. Returns whether any lane has one."""
-    step = work[W_STEP * LANES:W_MESH * LANES]
-    mesh = work[W_MESH * LANES:W_SINK * LANES]
+def _split_at_events(dt, PL, step, mesh, mask, flags):
+    """Each active lane's first part of the step: to its mesh event (kernel._mesh_event_split,
+    from the mesh values ``mesh`` of the step start), or the whole step, into ``step``; flags[l]
+    = 1 where lane l has an event. Returns whether any lane has one. (``step`` and ``mesh`` are
+    arguments of their own: see :func:`_settle_lanes`.)"""
     for l in range(LANES):
         h = dt[l]
         speed_a, speed_b = step[ST_SPEED_A * LANES + l], step[ST_SPEED_B * LANES + l]
@@ -914,25 +930,30 @@ def _set_inputs(inputs, l, angle, advance, speed, accel, torque, load, damping):
 
 
 @vectorized
-def _settle_lanes(Y, PL, work, mask, flags):
+def _settle_lanes(Y, PL, step, inv_wrap, wrapped, mask, flags):
     """After a step, in each lane with mask: kernel._remove_rigid_rotation, the blow-up check
-    (flags[l] = 1: kernel._blown_up) and the nominal angle wrapped (into W_WRAPPED); lanes
-    without mask keep their state. One lane loop of selects."""
-    step = work[W_STEP * LANES:W_MESH * LANES]
-    wrapped = work[W_WRAPPED * LANES:W_KERNEL * LANES]
-    inv_wrap = work[(W_BLOCK + 2) * LANES:W_WRAPPED * LANES]
+    (flags[l] = 1: kernel._blown_up) and the nominal angle ST_ANGLE of ``step`` wrapped (by
+    ``inv_wrap`` = 1 / the wrap) into ``wrapped``; lanes without mask keep their state. One
+    lane loop of selects. (Three arguments, not three slices of one work array: a store into
+    a slice of an argument that the loop also reads kept LLVM from vectorizing it.)"""
     for l in range(LANES):
         active = mask[l]
         weight1, weight2, inv_mass = PL[RIGID_W1 * LANES + l], PL[RIGID_W2 * LANES + l], PL[RIGID_INV_MASS * LANES + l]
         inv_rb1, inv_rb2 = PL[INV_RB1 * LANES + l], PL[INV_RB2 * LANES + l]
-        for j1, j2 in ((TZ1, TZ2), (VTZ1, VTZ2)):
-            a, b = Y[j1 * LANES + l], Y[j2 * LANES + l]
-            r = (weight1 * a - weight2 * b) * inv_mass
-            Y[j1 * LANES + l] = select(active, a - r * inv_rb1, a)
-            Y[j2 * LANES + l] = select(active, b + r * inv_rb2, b)
+        # written out, not a loop over the two pairs of rows: that loop kept the lane loop scalar
+        a, b = Y[TZ1 * LANES + l], Y[TZ2 * LANES + l]
+        r = (weight1 * a - weight2 * b) * inv_mass
+        Y[TZ1 * LANES + l] = select(active, a - r * inv_rb1, a)
+        Y[TZ2 * LANES + l] = select(active, b + r * inv_rb2, b)
+        a, b = Y[VTZ1 * LANES + l], Y[VTZ2 * LANES + l]
+        r = (weight1 * a - weight2 * b) * inv_mass
+        Y[VTZ1 * LANES + l] = select(active, a - r * inv_rb1, a)
+        Y[VTZ2 * LANES + l] = select(active, b + r * inv_rb2, b)
+        # not finite: |y| <= the largest double fails for inf and NaN alike (a compare, where
+        # math.isfinite is two and a branch-free flag a lane that LLVM did not vectorize)
         bad = False
         for i in range(NSTATE):
-            bad = bad | (not math.isfinite(Y[i * LANES + l]))
+            bad = bad | (not (abs(Y[i * LANES + l]) <= LARGEST))
         limit = PL[BLOWUP * LANES + l]
         torsion = PL[RB1 * LANES + l] * Y[TZ1 * LANES + l] + PL[RB2 * LANES + l] * Y[TZ2 * LANES + l]
         bad = bad | (abs(torsion) > limit) | (abs(Y[X1 * LANES + l]) > limit) | (abs(Y[Y1 * LANES + l]) > limit)
@@ -940,7 +961,7 @@ def _settle_lanes(Y, PL, work, mask, flags):
         flags[l] = active & bad
         new_angle = step[ST_ANGLE * LANES + l]
         wrap = PL[WRAP1 * LANES + l]
-        r = new_angle - wrap * math.floor(new_angle * inv_wrap[l])
+        r = new_angle - wrap * floor(new_angle * inv_wrap[l])
         wrapped[l] = select(r >= wrap, r - wrap, r)
 
 
@@ -954,7 +975,7 @@ def _finish_steps(Y, angle, counters, PL, out, work, resync, mask, flags):
     last = work[W_LAST * LANES:W_ROT * LANES]
     step = work[W_STEP * LANES:W_MESH * LANES]
     wrapped = work[W_WRAPPED * LANES:W_KERNEL * LANES]
-    _settle_lanes(Y, PL, work, mask, flags)
+    _settle_lanes(Y, PL, step, work[(W_BLOCK + 2) * LANES:W_WRAPPED * LANES], wrapped, mask, flags)
     finished = False
     for l in range(LANES):
         if counters[C_ACTIVE, l] == 0:
@@ -1053,7 +1074,7 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
         # samples of the step before
         rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, stage1, mesh, flags, work[W_SCRATCH * LANES:W_BLOCK * LANES])
         _take_samples(mesh, counters, out)
-        any_split = _split_at_events(dt, PL, work, mask, flags)
+        any_split = _split_at_events(dt, PL, work[W_STEP * LANES:W_MESH * LANES], mesh, mask, flags)
         _rk4_lanes(Y, work[W_STEP * LANES:W_MESH * LANES], rot, PL, teeth, TL, tn, work, flags, mask)
         if any_split:  # the part after the event, in the lanes with one
             for l in range(LANES):
