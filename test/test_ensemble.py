@@ -144,6 +144,34 @@ def test_drawn_members_on_the_lane_kernel_equal_their_own_twins():
     assert np.max(np.abs(block.members[2].force - want.force)) < 1e-12 * np.max(np.abs(want.force))
 
 
+def test_a_block_that_joins_the_machine_runs_the_lockstep_once_and_each_member_as_alone(monkeypatch):
+    """The node's first block joins the machine (BlockPlan.join): every member starts at the
+    join's speed and torque, each equal to its own twin run alone to rounding, and the drawn
+    members' lockstep runs once for the block, not once a member."""
+    from gear_vibration.simulation.lanes import LaneGroup
+    from gear_vibration.twin.timeline import BlockPlan
+
+    cfg, _ = _uncertain_config()
+    pairs = member_pairs(GearPair.from_config(cfg, "long"), 4, seed=5)
+    ensemble = ensemble_twin(pairs, dict(summary_window=0.05))
+    alone = [OnlineTwin(p, summary_window=0.05) for p in pairs]
+    runs = []
+    lockstep = LaneGroup.run
+    monkeypatch.setattr(LaneGroup, "run", lambda group, *args: (runs.append(1), lockstep(group, *args)))
+    d = ensemble.block_duration
+    plans = [BlockPlan(end=(k + 1) * d, origin=0.0, speed=SPEED * (1 + 0.02 * k), torque=TORQUE,
+                       join=(SPEED, TORQUE) if k in (0, 2) else None, inject_blowup=False, summary=k == 1,
+                       rejected=0) for k in range(3)]
+    got = ensemble.run(plans[:1])
+    assert len(runs) == 1
+    got += ensemble.run(plans[1:])  # a join inside a batch (a replay's restart) alike
+    assert len(runs) == 3
+    for member, twin in enumerate(alone):
+        for (block, _), (want, _) in zip(got, twin.run(plans)):
+            scale = np.max(np.abs(want.force))
+            assert np.max(np.abs(block.members[member].force - want.force)) < 1e-12 * scale
+
+
 def test_the_drawn_members_thread_computes_the_same_bits_and_passes_on_its_failure():
     """The drawn members compute on the ensemble's thread beside the nominal (threaded, the
     node's and the replay's) or in the caller's (a Dask task): every member's arithmetic is

@@ -251,7 +251,22 @@ class EnsembleTwin:
         return f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn on {kernel}"
 
     def run(self, plans):
-        """:meth:`OnlineTwin.run` of every member; the nominal's results, with their bands."""
+        """:meth:`OnlineTwin.run` of every member; the nominal's results, with their bands.
+
+        At a block that joins the machine every member starts before any computes: the drawn
+        members' lockstep then runs once for them all, where each member starting in its own
+        turn made it run once a member (a join block cost seven blocks' time: a node's first
+        block came 0.1 s late). A start is the same for a member started already."""
+        out = []
+        starts = [i for i, plan in enumerate(plans) if i == 0 or plan.join is not None] + [len(plans)]
+        for a, b in zip(starts, starts[1:]):
+            if plans[a].join is not None:
+                for m in self.members:
+                    m.start(*plans[a].join)
+            out += self._run_part(plans[a:b])
+        return out
+
+    def _run_part(self, plans):
         results = self._each(lambda m: m.run(plans))
         out = []
         for k, (block, summary) in enumerate(results[0]):
