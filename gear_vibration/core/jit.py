@@ -19,9 +19,9 @@ descriptor of several words, and every floating-point register is the caller's t
 across it (all of them are live in the middle of a stage). The machine code is the check
 (``benchmarks/bench_kernel.py --calls``): the calls left in ``run_block`` are libm's exact
 branches, the fault table, the part of a step after a mesh event and the sample, all behind
-branches that a running healthy pair takes rarely or never. Letting LLVM leave the backlash series, the force law, the load
-sharing, the event split and the blow-up check as calls made a step 1.12 times as long
-(persistent processes taking turns, 500 rounds; docs/performance.md).
+branches that a running healthy pair takes rarely or never. Letting LLVM leave the backlash
+series, the force law, the load sharing, the event split and the blow-up check as calls made
+a step 1.12 times as long (persistent processes taking turns, 500 rounds; docs/performance.md).
 The rest of a step split at a mesh event stays a call (``kernel.rest_of_step``): it runs
 twice a mesh period, and a second inlined copy of the RK4 stages took the first compile
 from 40 s to 140 s of CPU. Numba inlines by copying the callee's IR at each call site, so

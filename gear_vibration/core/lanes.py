@@ -64,8 +64,6 @@ if not hasattr(CPUTargetOptions, "noalias"):
     CPUTargetOptions.noalias = TargetOptions.Mapping("noalias")
 vectorized = njit(**_OPTIONS, noalias=True)
 
-LARGEST = 1.7976931348623157e308  # the largest finite double
-
 # Lanes per batch, a compile-time constant: every per-lane array is flat, row r of lane l at
 # r * LANES + l, so LLVM knows that two rows never overlap (with the row length a run-time
 # value it wanted hundreds of overlap checks and did not vectorize). Four doubles fill one
@@ -291,7 +289,8 @@ def _geometry_lane(l, exact, per_tooth, first, last, Y, inputs, rot, PL, teeth, 
     # kernel.pairs_in_contact's j = -1 touches only while the centres are closer than nominal
     # (it enters early), j = 2 only at a contact ratio of 2 or more: a lane loop that leaves
     # them out flags a lane where either is in contact, for the pass over all four
-    left_out = (first > 0) & (roll_newest - pitch >= roll_start) | (last < N_PAIRS) & (roll_newest + 2.0 * pitch <= roll_end)
+    left_out = ((first > 0) & (roll_newest - pitch >= roll_start)
+                | (last < N_PAIRS) & (roll_newest + 2.0 * pitch <= roll_end))
     for p in range(first, last):
         j = p - 1
         # table_stiffness: an interval valid for the loads whatever u is (NaN too)
@@ -940,20 +939,14 @@ def _settle_lanes(Y, PL, step, inv_wrap, wrapped, mask, flags):
         active = mask[l]
         weight1, weight2, inv_mass = PL[RIGID_W1 * LANES + l], PL[RIGID_W2 * LANES + l], PL[RIGID_INV_MASS * LANES + l]
         inv_rb1, inv_rb2 = PL[INV_RB1 * LANES + l], PL[INV_RB2 * LANES + l]
-        # written out, not a loop over the two pairs of rows: that loop kept the lane loop scalar
-        a, b = Y[TZ1 * LANES + l], Y[TZ2 * LANES + l]
-        r = (weight1 * a - weight2 * b) * inv_mass
-        Y[TZ1 * LANES + l] = select(active, a - r * inv_rb1, a)
-        Y[TZ2 * LANES + l] = select(active, b + r * inv_rb2, b)
-        a, b = Y[VTZ1 * LANES + l], Y[VTZ2 * LANES + l]
-        r = (weight1 * a - weight2 * b) * inv_mass
-        Y[VTZ1 * LANES + l] = select(active, a - r * inv_rb1, a)
-        Y[VTZ2 * LANES + l] = select(active, b + r * inv_rb2, b)
-        # not finite: |y| <= the largest double fails for inf and NaN alike (a compare, where
-        # math.isfinite is two and a branch-free flag a lane that LLVM did not vectorize)
+        for j1, j2 in ((TZ1, TZ2), (VTZ1, VTZ2)):
+            a, b = Y[j1 * LANES + l], Y[j2 * LANES + l]
+            r = (weight1 * a - weight2 * b) * inv_mass
+            Y[j1 * LANES + l] = select(active, a - r * inv_rb1, a)
+            Y[j2 * LANES + l] = select(active, b + r * inv_rb2, b)
         bad = False
         for i in range(NSTATE):
-            bad = bad | (not (abs(Y[i * LANES + l]) <= LARGEST))
+            bad = bad | (not math.isfinite(Y[i * LANES + l]))
         limit = PL[BLOWUP * LANES + l]
         torsion = PL[RB1 * LANES + l] * Y[TZ1 * LANES + l] + PL[RB2 * LANES + l] * Y[TZ2 * LANES + l]
         bad = bad | (abs(torsion) > limit) | (abs(Y[X1 * LANES + l]) > limit) | (abs(Y[Y1 * LANES + l]) > limit)
