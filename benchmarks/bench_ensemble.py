@@ -48,7 +48,8 @@ def simulated_per_wall(twin, seconds: float) -> float:
 
 @contextlib.contextmanager
 def one_core():
-    """The process (all its threads) on one of the cores it may use."""
+    """This thread, and the threads it starts meanwhile (an ensemble's starts at its first
+    block), on one of the cores it may use (Linux sets the affinity a thread at a time)."""
     cores = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {min(cores)})
     try:
