@@ -105,7 +105,7 @@ def right_hand_sides(repeats: int = 200_000) -> None:
     @njit
     def lane_loop(n, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
         for _ in range(n):
-            kl.rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S)
+            kl.rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S, True)  # with every mesh output
 
     @njit
     def single_loop(n, y, rot, P, table, k, r, z, dydt, mesh):
@@ -135,7 +135,7 @@ def machine_code() -> None:
     code = ("import numpy as np, json; from gear_vibration.core import lanes as kl; from gear_vibration.core import layout as lay; "
             "w = kl.LANES; z = lambda n: np.zeros(n * w); "
             "kl.rhs_lanes(z(lay.NSTATE), z(kl.N_INPUTS), z(4), z(lay.NPARAM + 8), np.tile([4.0, 0.25, 0.0], (w, 1)).T.reshape(-1), z(11), "
-            "np.full(w, 10), z(lay.NSTATE), z(lay.NMESH), np.zeros(w, dtype=np.int64), z(kl.N_SCRATCH)); "
+            "np.full(w, 10), z(lay.NSTATE), z(lay.NMESH), np.zeros(w, dtype=np.int64), z(kl.N_SCRATCH), True); "
             "print(kl.rhs_lanes.inspect_asm(kl.rhs_lanes.signatures[0]))")
     with tempfile.TemporaryDirectory(prefix="bench-lanes-asm-") as cache:
         run = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, NUMBA_CACHE_DIR=cache),

@@ -63,6 +63,16 @@ from .layout import (
 if not hasattr(CPUTargetOptions, "noalias"):
     CPUTargetOptions.noalias = TargetOptions.Mapping("noalias")
 vectorized = njit(**_OPTIONS, noalias=True)
+# The step's small lane loops, called once or a few times a lockstep step, are inlined by LLVM
+# (its alwaysinline: numba's forceinline option), not by numba: numba's ``inline`` copies the
+# callee's IR into the caller, where its arrays are slices of the caller's and the noalias of
+# its arguments is lost; LLVM's inliner keeps it, as scopes. A call passes every array as a
+# descriptor of seven words, pushed on the stack: the calls of the step's bookkeeping took
+# about a tenth of a lockstep step (a step 1.04-1.12 times as fast inlined, persistent
+# processes taking turns). rhs_lanes stays a call: five copies of it did not fit the
+# instruction cache (a step 0.98 times as fast).
+vectorized_inline = njit(**_OPTIONS, noalias=True, forceinline=True)
+compiled_inline = njit(**_OPTIONS, forceinline=True)
 
 # Lanes per batch, a compile-time constant: every per-lane array is flat, row r of lane l at
 # r * LANES + l, so LLVM knows that two rows never overlap (with the row length a run-time
@@ -388,11 +398,47 @@ def _pair_lane(p, first, drive, kconst, per_tooth, PL, l, TL, tn, S):
 
 
 @inlined
+def _support_loads_lane(Y, PL, l):
+    """kernel._support_loads for lane l: bearing forces x1, y1 (N), tilting moments x1, y1
+    (N m), then those of gear 2."""
+    sx1 = PL[KB1 * LANES + l] * Y[X1 * LANES + l] + PL[CB1 * LANES + l] * Y[VX1 * LANES + l]
+    sy1 = PL[KB1 * LANES + l] * Y[Y1 * LANES + l] + PL[CB1 * LANES + l] * Y[VY1 * LANES + l]
+    stx1 = PL[KR1 * LANES + l] * Y[TX1 * LANES + l] + PL[CR1 * LANES + l] * Y[VTX1 * LANES + l]
+    sty1 = PL[KR1 * LANES + l] * Y[TY1 * LANES + l] + PL[CR1 * LANES + l] * Y[VTY1 * LANES + l]
+    sx2 = PL[KB2 * LANES + l] * Y[X2 * LANES + l] + PL[CB2 * LANES + l] * Y[VX2 * LANES + l]
+    sy2 = PL[KB2 * LANES + l] * Y[Y2 * LANES + l] + PL[CB2 * LANES + l] * Y[VY2 * LANES + l]
+    stx2 = PL[KR2 * LANES + l] * Y[TX2 * LANES + l] + PL[CR2 * LANES + l] * Y[VTX2 * LANES + l]
+    sty2 = PL[KR2 * LANES + l] * Y[TY2 * LANES + l] + PL[CR2 * LANES + l] * Y[VTY2 * LANES + l]
+    return sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2
+
+
+@inlined
+def _mesh_outputs_lane(l, Y, PL, S, M):
+    """The mesh outputs of lane l but force, stiffness and contact case (kernel's ``record``,
+    from what S holds): a loop of their own that only an evaluation whose outputs are read
+    runs (the inner stages' made a lockstep step 1.04-1.07 times as long)."""
+    sx1, sy1, _, _, sx2, sy2, _, _ = _support_loads_lane(Y, PL, l)
+    M[OUT_DTE * LANES + l] = S[S_DTE * LANES + l]
+    M[OUT_BACKLASH * LANES + l] = S[S_BACKLASH * LANES + l]
+    M[OUT_PRESSURE * LANES + l] = PL[ALPHA_T * LANES + l] + S[S_DELTA * LANES + l]
+    M[OUT_CENTER * LANES + l] = S[S_CENTER * LANES + l]
+    M[OUT_DEFLECTION * LANES + l] = S[S_FLANK * LANES + l]
+    M[OUT_ATE * LANES + l] = PL[RB1 * LANES + l] * Y[TZ1 * LANES + l] + PL[RB2 * LANES + l] * Y[TZ2 * LANES + l]
+    M[OUT_BEARING_X1 * LANES + l] = sx1
+    M[OUT_BEARING_Y1 * LANES + l] = sy1
+    M[OUT_BEARING_X2 * LANES + l] = sx2
+    M[OUT_BEARING_Y2 * LANES + l] = sy2
+    M[MESH_PHASE * LANES + l] = S[S_PHASE * LANES + l]
+    M[MESH_DIRECTION * LANES + l] = select(S[S_BACK * LANES + l] != 0.0, -1.0, 1.0)
+    M[MESH_ROLL_START * LANES + l] = S[S_ROLL_START * LANES + l]
+
+
+@inlined
 def _forces_lane(l, per_tooth, first, last, Y, inputs, PL, TL, tn, S, dY, M):
     """kernel._derivatives for lane l from the stiffness table on, with what S holds: load
-    sharing, mesh force, bearing and gyroscopic loads, dY[i * LANES + l] and the mesh outputs
-    M[j * LANES + l] (always: a condition would put control flow into the lane loop; the inner
-    stages pass scratch)."""
+    sharing, mesh force, bearing and gyroscopic loads, dY[i * LANES + l] and the mesh force,
+    stiffness and contact case M[j * LANES + l] (always: a condition would put control flow
+    into the lane loop; the inner stages pass scratch)."""
     speed1 = inputs[IN_SPEED * LANES + l]
     accel1 = inputs[IN_ACCEL * LANES + l]
     torque1 = inputs[IN_TORQUE * LANES + l]
@@ -436,33 +482,12 @@ def _forces_lane(l, per_tooth, first, last, Y, inputs, PL, TL, tn, S, dY, M):
     case = select(contact, side * number, 0.0)
     stiffness = select(touching, loaded, free)
 
-    # _support_loads
-    sx1 = PL[KB1 * LANES + l] * Y[X1 * LANES + l] + PL[CB1 * LANES + l] * Y[VX1 * LANES + l]
-    sy1 = PL[KB1 * LANES + l] * Y[Y1 * LANES + l] + PL[CB1 * LANES + l] * Y[VY1 * LANES + l]
-    stx1 = PL[KR1 * LANES + l] * Y[TX1 * LANES + l] + PL[CR1 * LANES + l] * Y[VTX1 * LANES + l]
-    sty1 = PL[KR1 * LANES + l] * Y[TY1 * LANES + l] + PL[CR1 * LANES + l] * Y[VTY1 * LANES + l]
-    sx2 = PL[KB2 * LANES + l] * Y[X2 * LANES + l] + PL[CB2 * LANES + l] * Y[VX2 * LANES + l]
-    sy2 = PL[KB2 * LANES + l] * Y[Y2 * LANES + l] + PL[CB2 * LANES + l] * Y[VY2 * LANES + l]
-    stx2 = PL[KR2 * LANES + l] * Y[TX2 * LANES + l] + PL[CR2 * LANES + l] * Y[VTX2 * LANES + l]
-    sty2 = PL[KR2 * LANES + l] * Y[TY2 * LANES + l] + PL[CR2 * LANES + l] * Y[VTY2 * LANES + l]
+    sx1, sy1, stx1, sty1, sx2, sy2, stx2, sty2 = _support_loads_lane(Y, PL, l)
 
-    # the mesh outputs: kernel's ``record``, here always (see the docstring)
+    # the mesh outputs that only this loop knows (the others: _mesh_outputs_lane)
     M[OUT_FORCE * LANES + l] = force
-    M[OUT_DTE * LANES + l] = S[S_DTE * LANES + l]
     M[OUT_STIFFNESS * LANES + l] = stiffness
-    M[OUT_BACKLASH * LANES + l] = S[S_BACKLASH * LANES + l]
-    M[OUT_PRESSURE * LANES + l] = PL[ALPHA_T * LANES + l] + S[S_DELTA * LANES + l]
-    M[OUT_CENTER * LANES + l] = S[S_CENTER * LANES + l]
     M[OUT_CASE * LANES + l] = case
-    M[OUT_DEFLECTION * LANES + l] = f
-    M[OUT_ATE * LANES + l] = rb1 * Y[TZ1 * LANES + l] + rb2 * Y[TZ2 * LANES + l]
-    M[OUT_BEARING_X1 * LANES + l] = sx1
-    M[OUT_BEARING_Y1 * LANES + l] = sy1
-    M[OUT_BEARING_X2 * LANES + l] = sx2
-    M[OUT_BEARING_Y2 * LANES + l] = sy2
-    M[MESH_PHASE * LANES + l] = S[S_PHASE * LANES + l]
-    M[MESH_DIRECTION * LANES + l] = select(back, -1.0, 1.0)
-    M[MESH_ROLL_START * LANES + l] = S[S_ROLL_START * LANES + l]
 
     # _gyroscopic_moments
     gyro = PL[GYRO * LANES + l]
@@ -512,11 +537,12 @@ def _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, dY, M, S):
     _geometry_lane(l, True, True, 0, N_PAIRS, Y, inputs, rot, PL, teeth, tn, S)
     _table_loads_lane(l, True, 0, N_PAIRS, PL, teeth, TL, S)
     _forces_lane(l, True, 0, N_PAIRS, Y, inputs, PL, TL, tn, S, dY, M)
+    _mesh_outputs_lane(l, Y, PL, S, M)
 
 
 @inlined
-def _rhs_stages(per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
-    """The three lane loops of :func:`rhs_lanes`: the series only, and the candidate pairs j = 0
+def _rhs_stages(per_tooth, record, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
+    """The lane loops of :func:`rhs_lanes`: the series only, and the candidate pairs j = 0
     and 1 only, those in contact in a running pair of contact ratio below 2 (a lane where a
     series does not hold or j = -1 or 2 touches is flagged)."""
     for l in range(LANES):
@@ -525,11 +551,15 @@ def _rhs_stages(per_tooth, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
         _table_loads_lane(l, per_tooth, 1, 3, PL, teeth, TL, S)
     for l in range(LANES):
         _forces_lane(l, per_tooth, 1, 3, Y, inputs, PL, TL, tn, S, dY, M)
+    if record:
+        for l in range(LANES):
+            _mesh_outputs_lane(l, Y, PL, S, M)
 
 
 @vectorized
-def rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
-    """dY = f(Y) of every lane, the mesh outputs into M (NMESH rows). Every array is flat,
+def rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S, record):
+    """dY = f(Y) of every lane, the mesh outputs into M (NMESH rows; with ``record`` False
+    only force, stiffness and contact case, the inner RK4 stages'). Every array is flat,
     row r of lane l at r * LANES + l: Y, dY (NSTATE rows); ``inputs`` (N_INPUTS rows: each
     lane's IN_* values); ``rot`` (4 rows: cos/sin of the nominal angles at IN_ANGLE -
     IN_ADVANCE, kernel.nominal_rotation); PL (TOOTH_FACTORS + 2 z rows): the parameters by
@@ -542,9 +572,9 @@ def rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S):
     for l in range(LANES):
         per_tooth = per_tooth or teeth[2 * LANES + l] > 0.0
     if per_tooth:
-        _rhs_stages(True, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S)
+        _rhs_stages(True, record, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S)
     else:  # no lane has per-tooth data: factors 1 and offsets 0 would change no bit
-        _rhs_stages(False, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S)
+        _rhs_stages(False, record, Y, inputs, rot, PL, teeth, TL, tn, dY, M, flags, S)
     for l in range(LANES):
         if flags[l]:
             _rhs_exact(l, Y, inputs, rot, PL, teeth, TL, tn, dY, M, S)
@@ -651,7 +681,7 @@ def _rotate_end(rot, rot_end, advance, ratio, l):
 # register, loading every element on its own; and a select on a lane's mask (the same for all
 # its rows) it turned into a branch a lane, so the update writes every lane and the caller puts
 # the parked lanes' state back (the RK4 update: 7.6 -> 3.4 % of a lockstep step, perf).
-@vectorized
+@vectorized_inline
 def _trial_state(trial, Y, h, stage, scale):
     """trial = Y + scale h stage for every lane: the state at which an RK4 stage is evaluated."""
     for l in range(LANES):
@@ -660,7 +690,7 @@ def _trial_state(trial, Y, h, stage, scale):
             trial[i * LANES + l] = Y[i * LANES + l] + step * stage[i * LANES + l]
 
 
-@vectorized
+@vectorized_inline
 def _rk4_update(Y, h, stage1, stage2, stage3, stage4):
     """Y += h/6 (k1 + 2 k2 + 2 k3 + k4) in every lane, in the kernel's order of operations
     (k1 + 2 k2 + 2 k3 first, into stage2); the caller restores the lanes without a step."""
@@ -675,7 +705,7 @@ def _rk4_update(Y, h, stage1, stage2, stage3, stage4):
             Y[j] = Y[j] + sixth * (stage2[j] + stage4[j])
 
 
-@vectorized
+@vectorized_inline
 def _mid_inputs(step, rot, rot_end, inputs, PL, flags):
     """The inner stages' inputs of every lane (kernel._rk4_stages: the nominal angle, advance,
     speed and torque at mid-step) and the rotation at the step's end by its series; flags[l]
@@ -731,9 +761,9 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
         else:
             load_b[l], damping_b[l] = _torque_terms_lane(torque_b, accel, PL, l)
     _trial_state(trial, Y, h, stage1, 0.5)
-    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage2, sink, flags, scratch)
+    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage2, sink, flags, scratch, False)
     _trial_state(trial, Y, h, stage2, 0.5)
-    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage3, sink, flags, scratch)
+    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage3, sink, flags, scratch, False)
     for l in range(LANES):
         hl = h[l]
         speed_a, speed_b = step[ST_SPEED_A * LANES + l], step[ST_SPEED_E * LANES + l]
@@ -745,7 +775,7 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
         inputs[IN_LOAD * LANES + l] = load_b[l]
         inputs[IN_DAMPING * LANES + l] = damping_b[l]
     _trial_state(trial, Y, h, stage3, 1.0)  # 1.0 h is h exactly: the kernel's y + h k3
-    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage4, sink, flags, scratch)
+    rhs_lanes(trial, inputs, rot, PL, teeth, TL, tn, stage4, sink, flags, scratch, False)
     _rk4_update(Y, h, stage1, stage2, stage3, stage4)
     for l in range(LANES):
         if not mask[l]:  # a parked lane keeps its state (see above _trial_state)
@@ -754,7 +784,7 @@ def _rk4_lanes(Y, step, rot, PL, teeth, TL, tn, work, flags, mask):
     _advance_angles(step, rot, rot_end, mask)
 
 
-@vectorized
+@vectorized_inline
 def _advance_angles(step, rot, rot_end, mask):
     """The nominal angle ST_ANGLE and its rotation ``rot`` at the step's end, in the lanes with mask."""
     for l in range(LANES):
@@ -791,7 +821,7 @@ def _sample_inputs(inputs, step, angle, PL):
         inputs[IN_DAMPING * LANES + l] = damping
 
 
-@compiled
+@compiled_inline
 def _take_samples(mesh, counters, out):
     """The pending samples (C_PENDING: row + 1) from the mesh values ``mesh`` of their state."""
     for l in range(LANES):
@@ -814,11 +844,11 @@ def _flush_samples(Y, angle, counters, PL, teeth, TL, tn, out, work, flags):
     mesh = work[W_MESH * LANES:W_SINK * LANES]
     _sample_inputs(inputs, work[W_STEP * LANES:W_MESH * LANES], angle, PL)
     rhs_lanes(Y, inputs, work[W_ROT * LANES:W_ROT_END * LANES], PL, teeth, TL, tn,
-              work[W_TRIAL * LANES:W_LAST * LANES], mesh, flags, work[W_SCRATCH * LANES:W_BLOCK * LANES])
+              work[W_TRIAL * LANES:W_LAST * LANES], mesh, flags, work[W_SCRATCH * LANES:W_BLOCK * LANES], True)
     _take_samples(mesh, counters, out)
 
 
-@compiled
+@compiled_inline
 def _step_inputs_lanes(angle, speed_knots, torque_knots, n_knots, dt, counters, PL, work, mask):
     """Each lane's speeds, torques and acceleration of the step ahead (kernel._step_inputs),
     the first slope's inputs, the torque terms (computed again only when the torque or the
@@ -862,7 +892,7 @@ def _step_inputs_lanes(angle, speed_knots, torque_knots, n_knots, dt, counters, 
     return any_active
 
 
-@vectorized
+@vectorized_inline
 def _split_at_events(dt, PL, step, mesh, mask, flags):
     """Each active lane's first part of the step: to its mesh event (kernel._mesh_event_split,
     from the mesh values ``mesh`` of the step start), or the whole step, into ``step``; flags[l]
@@ -928,7 +958,7 @@ def _set_inputs(inputs, l, angle, advance, speed, accel, torque, load, damping):
     inputs[IN_DAMPING * LANES + l] = damping
 
 
-@vectorized
+@vectorized_inline
 def _settle_lanes(Y, PL, step, inv_wrap, wrapped, mask, flags):
     """After a step, in each lane with mask: kernel._remove_rigid_rotation, the blow-up check
     (flags[l] = 1: kernel._blown_up) and the nominal angle ST_ANGLE of ``step`` wrapped (by
@@ -958,7 +988,7 @@ def _settle_lanes(Y, PL, step, inv_wrap, wrapped, mask, flags):
         wrapped[l] = select(r >= wrap, r - wrap, r)
 
 
-@compiled
+@compiled_inline
 def _finish_steps(Y, angle, counters, PL, out, work, resync, mask, flags):
     """After a step, in each active lane: the rigid rotation removed and the blow-up check
     (:func:`_settle_lanes`; a blown-up lane gets its last good state back and is parked), the
@@ -1065,7 +1095,7 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
             last[i] = Y[i]
         # the first slope, whose mesh values say where the flanks in contact are, and are the
         # samples of the step before
-        rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, stage1, mesh, flags, work[W_SCRATCH * LANES:W_BLOCK * LANES])
+        rhs_lanes(Y, inputs, rot, PL, teeth, TL, tn, stage1, mesh, flags, work[W_SCRATCH * LANES:W_BLOCK * LANES], True)
         _take_samples(mesh, counters, out)
         any_split = _split_at_events(dt, PL, work[W_STEP * LANES:W_MESH * LANES], mesh, mask, flags)
         _rk4_lanes(Y, work[W_STEP * LANES:W_MESH * LANES], rot, PL, teeth, TL, tn, work, flags, mask)
