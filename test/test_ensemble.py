@@ -196,6 +196,35 @@ def test_the_drawn_members_thread_computes_the_same_bits_and_passes_on_its_failu
     assert threaded.nominal.simulated > simulated  # the nominal's block was computed
 
 
+def test_meanwhile_runs_once_while_the_drawn_members_compute_and_changes_no_bit(monkeypatch):
+    """The node records the block before while the drawn members compute the next
+    (EnsembleTwin.run's ``meanwhile``): it runs once, in the caller's thread, at the same time
+    as the drawn members' lockstep (which here waits for it: run one after the other, it
+    would wait in vain), and the blocks are those of a run without it."""
+    import threading
+
+    from gear_vibration.simulation.lanes import LaneGroup
+    from gear_vibration.twin.timeline import BlockPlan
+
+    cfg, _ = _uncertain_config()
+    pairs = member_pairs(GearPair.from_config(cfg, "long"), 3, seed=5)
+    plain, overlapped = (ensemble_twin(pairs, dict(summary_window=0.05)) for _ in range(2))
+    d = plain.block_duration
+    plans = [BlockPlan(end=(k + 1) * d, origin=0.0, speed=SPEED, torque=TORQUE, join=(SPEED, TORQUE) if k == 0 else None,
+                       inject_blowup=False, summary=False, rejected=0) for k in range(2)]
+    want = plain.run(plans)
+    recorded, waited = threading.Event(), []
+    lockstep = LaneGroup.run
+    monkeypatch.setattr(LaneGroup, "run", lambda group, *args: (waited.append(recorded.wait(timeout=30)),
+                                                                 lockstep(group, *args)))
+    calls = []
+    got = overlapped.run(plans, meanwhile=lambda: (calls.append(threading.current_thread()), recorded.set()))
+    assert calls == [threading.current_thread()] and waited == [True]
+    for (a, _), (b, _) in zip(got, want):
+        for ma, mb in zip(a.members, b.members):
+            assert np.array_equal(ma.force, mb.force) and np.array_equal(ma.dte, mb.dte)
+
+
 @pytest.mark.slow
 def test_the_90_percent_band_holds_a_truth_drawn_alike_90_percent_of_the_time():
     """Truths drawn (by numpy directly, not by the ensemble's code) from the covariance the

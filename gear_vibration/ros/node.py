@@ -110,17 +110,16 @@ def refuse_shared_topics(p: dict) -> None:
 
 class ThreadTimes:
     """Where the twin's thread spends its time, summed over blocks (s of wall time): computing
-    a block (the kernel call and the Python around it) and recording it (messages, their
-    publication, MCAP and Rerun). With the kernel's own wall and CPU time (OnlineTwin) the
+    a block (the kernel call and the Python around it) and recording it (the residual, the
+    messages, their publication, MCAP and Rerun). With the kernel's own wall and CPU time (OnlineTwin) the
     diagnostics give the figures per block, so a slow node can be told from a slow kernel."""
 
     def __init__(self):
         self.blocks, self.block, self.record = 0, 0.0, 0.0
 
-    def add(self, block: float, record: float) -> None:
+    def add_block(self, block: float) -> None:
         self.blocks += 1
         self.block += block
-        self.record += record
 
     def per_block_ms(self, twin) -> dict:
         """Per block (ms): the kernel's wall and CPU time, the rest of computing it, recording it."""
@@ -349,12 +348,20 @@ class TwinNode(Node):
     # -- the twin's thread ------------------------------------------------------------------
     def _run(self) -> None:
         skips = 0
+        # the last block computed and not yet recorded: it is recorded as soon as no block is
+        # due, or, when the next one is due already (the twin behind the clock), while that
+        # one's drawn ensemble members compute (EnsembleTwin.run's meanwhile)
+        unrecorded = None
         while self.running and rclpy.ok():
             with self.lock:
                 now = self.get_clock().now().nanoseconds * 1e-9
                 plan = self.timeline.next_block(now)
                 wait = None if plan else self.timeline.seconds_until_due(now)
             if plan is None:
+                if unrecorded is not None:
+                    self._record(*unrecorded)
+                    unrecorded = None
+                    continue
                 time.sleep(min(max(wait, 0.0), 0.005) if wait is not None else 0.005)
                 continue
             t0 = time.perf_counter()
@@ -362,14 +369,24 @@ class TwinNode(Node):
                 skips = self.timeline.counters.skips
                 self.get_logger().warn(f"twin too far behind the clock: skipping ahead "
                                        f"({self.timeline.counters.skipped:.3f} s skipped in all)")
-            [(block, summary)] = self.twin.run([plan])
+            earlier, unrecorded = unrecorded, None
+            meanwhile = None if earlier is None else (lambda: self._record(*earlier))
+            recorded = self.thread_times.record
+            [(block, summary)] = self.twin.run([plan], meanwhile=meanwhile)
             if block.blown_up:
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
-            residual = self.residual.add(plan, block, summary) if self.residual is not None else None
-            t1 = time.perf_counter()
-            self.recorder.record(plan, block, summary, residual, real_time_factor=self.twin.real_time_factor,
-                                 overruns=self.timeline.counters.overruns, blowups=self.twin.blowups)
-            self.thread_times.add(block=t1 - t0, record=time.perf_counter() - t1)
+            self.thread_times.add_block(time.perf_counter() - t0 - (self.thread_times.record - recorded))
+            unrecorded = (plan, block, summary)
+        if unrecorded is not None and rclpy.ok():
+            self._record(*unrecorded)
+
+    def _record(self, plan, block, summary) -> None:
+        """A computed block's residual, and its messages to the topics, the bag and Rerun."""
+        t0 = time.perf_counter()
+        residual = self.residual.add(plan, block, summary) if self.residual is not None else None
+        self.recorder.record(plan, block, summary, residual, real_time_factor=self.twin.real_time_factor,
+                             overruns=self.timeline.counters.overruns, blowups=self.twin.blowups)
+        self.thread_times.record += time.perf_counter() - t0
 
     def _publish(self, publisher, topic: str, msg) -> None:
         data = serialize_message(msg)  # once, for the publisher and the recording

@@ -18,8 +18,11 @@ whose block blew up is left out of that block's band (``members`` says how many 
 The drawn members compute their blocks in a thread of the ensemble's own while the caller's
 thread computes the nominal's: the kernels release the GIL, so on a machine with a core to
 spare the drawn members' lockstep (the lane kernel) runs beside the nominal's kernel and the
-node's Python, and an ensemble block costs about the drawn members' time, not the sum. Each
-member's arithmetic is its own, so the results are the same bits either way.
+node's Python, and an ensemble block costs about the drawn members' time, not the sum. A node
+behind the clock records the block before in that time too (``run``'s ``meanwhile``: with 8
+members the recording had come after the drawn members' 15-17 ms, now beside them; the demo's
+overruns 308-854 -> 0-22 in three alternating runs). Each member's arithmetic is its own, so
+the results are the same bits either way.
 """
 
 from __future__ import annotations
@@ -215,21 +218,34 @@ class EnsembleTwin:
         self._drawn_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gear_vibration_ensemble") \
             if threaded else None
 
-    def _each(self, compute) -> list:
+    def _each(self, compute, meanwhile=None) -> list:
         """``compute(member)`` for every member, the nominal's first: the drawn members' in the
-        ensemble's thread, the nominal's in this one, both at once (see the module docstring)."""
-        t0 = time.perf_counter()
+        ensemble's thread, the nominal's in this one, both at once (see the module docstring).
+        ``meanwhile()``, if given, runs in this thread first, while the drawn members compute;
+        its time is not the ensemble's (``compute_time``)."""
         if self._drawn_thread is None:
+            if meanwhile is not None:
+                meanwhile()
+            t0 = time.perf_counter()
             results = [compute(m) for m in self.members]
-        else:
-            drawn = self._drawn_thread.submit(lambda: [compute(m) for m in self.members[1:]])
-            try:
-                nominal = compute(self.nominal)
-            finally:  # the drawn members are done (or failed) before anything else touches them
-                rest = drawn.result()
-            results = [nominal] + rest
-        self.compute_time += time.perf_counter() - t0
-        return results
+            self.compute_time += time.perf_counter() - t0
+            return results
+
+        def drawn_members():
+            t0 = time.perf_counter()
+            return [compute(m) for m in self.members[1:]], time.perf_counter() - t0
+
+        drawn = self._drawn_thread.submit(drawn_members)
+        try:
+            if meanwhile is not None:
+                meanwhile()
+            t0 = time.perf_counter()
+            nominal = compute(self.nominal)
+            nominal_time = time.perf_counter() - t0
+        finally:  # the drawn members are done (or failed) before anything else touches them
+            rest, drawn_time = drawn.result()
+        self.compute_time += max(nominal_time, drawn_time)
+        return [nominal] + rest
 
     def __getattr__(self, name):
         if name in EnsembleTwin.NOMINAL_READS:
@@ -250,8 +266,10 @@ class EnsembleTwin:
             "single-pair kernels (the lane kernel does not model this pair, e.g. a seeded fault)"
         return f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn on {kernel}"
 
-    def run(self, plans):
+    def run(self, plans, meanwhile=None):
         """:meth:`OnlineTwin.run` of every member; the nominal's results, with their bands.
+        ``meanwhile()``, if given, runs in this thread while the drawn members compute the
+        first plans (the node records the block before while they compute this one).
 
         At a block that joins the machine every member starts before any computes: the drawn
         members' lockstep then runs once for them all, where each member starting in its own
@@ -263,11 +281,12 @@ class EnsembleTwin:
             if plans[a].join is not None:
                 for m in self.members:
                     m.start(*plans[a].join)
-            out += self._run_part(plans[a:b])
+            out += self._run_part(plans[a:b], meanwhile)
+            meanwhile = None
         return out
 
-    def _run_part(self, plans):
-        results = self._each(lambda m: m.run(plans))
+    def _run_part(self, plans, meanwhile):
+        results = self._each(lambda m: m.run(plans), meanwhile)
         out = []
         for k, (block, summary) in enumerate(results[0]):
             block.members = [r[k][0] for r in results]

@@ -117,13 +117,16 @@ class OnlineTwin:
         self.stepper.state = self.pair.static_state(torque, self.stepper.angle)
         self.speed, self.torque = float(speed), float(torque)
 
-    def run(self, plans: list[BlockPlan]) -> list[tuple[Block, dict | None]]:
+    def run(self, plans: list[BlockPlan], meanwhile=None) -> list[tuple[Block, dict | None]]:
         """Compute the blocks the timeline planned, with the summary after each where one is due.
 
         Consecutive blocks go to the kernel in one call; a block that joins the machine or
         injects a fault starts a new call. The node runs one plan at a time, the replay many:
-        the numbers are the same.
+        the numbers are the same. ``meanwhile()``, if given, is called first (an ensemble
+        calls it while its drawn members compute: :meth:`.ensemble.EnsembleTwin.run`).
         """
+        if meanwhile is not None:
+            meanwhile()
         out = []
         i = 0
         while i < len(plans):
