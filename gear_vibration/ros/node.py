@@ -111,8 +111,9 @@ def refuse_shared_topics(p: dict) -> None:
 class ThreadTimes:
     """Where the twin's thread spends its time, summed over blocks (s of wall time): computing
     a block (the kernel call and the Python around it) and recording it (the residual, the
-    messages, their publication, MCAP and Rerun). With the kernel's own wall and CPU time (OnlineTwin) the
-    diagnostics give the figures per block, so a slow node can be told from a slow kernel."""
+    messages, their publication, MCAP and Rerun). With the kernel's own wall and CPU time
+    (OnlineTwin) the diagnostics give the figures per block, so a slow node can be told from a
+    slow kernel."""
 
     def __init__(self):
         self.blocks, self.block, self.record = 0, 0.0, 0.0
