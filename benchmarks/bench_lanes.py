@@ -1,6 +1,6 @@
 """Lane-batched kernel benchmark: steady-state points per core-second, lanes against single pairs.
 
-Run: ``tools/run python benchmarks/bench_lanes.py [--rounds 3] [--points 16] [--asm]``.
+Run: ``tools/run python benchmarks/bench_lanes.py [--rounds 9] [--points 16] [--asm]``.
 
 The same operating points (three reliefs, 3000-5000 r/min, 2500 N m) run to steady state by
 ``simulation.steady_state.simulate`` one after the other (the single-pair kernel,
@@ -150,7 +150,8 @@ def machine_code() -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds")
+    # a round takes about 1.5 s: with 3, the median did not resolve 5 % in this machine's noisy minutes
+    ap.add_argument("--rounds", type=int, default=9, help="alternating rounds")
     ap.add_argument("--points", type=int, default=16, help="operating points per round")
     ap.add_argument("--asm", action="store_true", help="also count packed instructions in the machine code")
     args = ap.parse_args()
