@@ -68,8 +68,8 @@ vectorized = njit(**_OPTIONS, noalias=True)
 # callee's IR into the caller, where its arrays are slices of the caller's and the noalias of
 # its arguments is lost; LLVM's inliner keeps it, as scopes. A call passes every array as a
 # descriptor of seven words, pushed on the stack: the calls of the step's bookkeeping took
-# about a tenth of a lockstep step (a step 1.04-1.12 times as fast inlined, persistent
-# processes taking turns). rhs_lanes stays a call: five copies of it did not fit the
+# about a tenth of a lockstep step (a step 1.03-1.12 times as fast inlined, six runs of
+# persistent processes taking turns). rhs_lanes stays a call: five copies of it did not fit the
 # instruction cache (a step 0.98 times as fast).
 vectorized_inline = njit(**_OPTIONS, noalias=True, forceinline=True)
 compiled_inline = njit(**_OPTIONS, forceinline=True)
@@ -416,7 +416,7 @@ def _support_loads_lane(Y, PL, l):
 def _mesh_outputs_lane(l, Y, PL, S, M):
     """The mesh outputs of lane l but force, stiffness and contact case (kernel's ``record``,
     from what S holds): a loop of their own that only an evaluation whose outputs are read
-    runs (the inner stages' made a lockstep step 1.04-1.07 times as long)."""
+    runs (an inner RK4 stage's right-hand side is 1.04 times as fast without it)."""
     sx1, sy1, _, _, sx2, sy2, _, _ = _support_loads_lane(Y, PL, l)
     M[OUT_DTE * LANES + l] = S[S_DTE * LANES + l]
     M[OUT_BACKLASH * LANES + l] = S[S_BACKLASH * LANES + l]

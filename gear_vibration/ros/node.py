@@ -376,6 +376,7 @@ class TwinNode(Node):
             [(block, summary)] = self.twin.run([plan], meanwhile=meanwhile)
             if block.blown_up:
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
+            # the block before, recorded meanwhile, counts as recording, not as this block
             self.thread_times.add_block(time.perf_counter() - t0 - (self.thread_times.record - recorded))
             unrecorded = (plan, block, summary)
         if unrecorded is not None and rclpy.ok():
