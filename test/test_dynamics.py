@@ -199,6 +199,24 @@ def test_step_halving_changes_peak_to_peak_force_by_under_one_percent(config, re
         assert change < 0.01, (relief, speed, change)
 
 
+@pytest.mark.parametrize("relief", ["none", "long"])
+def test_the_warm_up_brings_a_point_to_its_long_run_figures(no_ecc, relief):
+    """A point's figures against those after half a second (11-13 times its slowest mode's
+    decay to 1e-3: the free vibration of the start is gone to rounding). With the default
+    warm-up, the peak-to-peak force within 0.1 % (a fifth of the settling tolerance; measured
+    at most 0.043 %) and the mean force within 1e-5. Without it the first window still holds
+    the start's free vibration, the settling test passes on a decaying response, and the
+    peak-to-peak force is off by more than 0.2 % (measured 0.26-0.61 %)."""
+    pair = GearPair.from_config(no_ecc, relief)
+    for speed in (2500.0, 4000.0):
+        long_run = simulate(pair, speed * RPM, TORQUE, warmup=0.5).summary
+        warmed = simulate(pair, speed * RPM, TORQUE).summary
+        cold = simulate(pair, speed * RPM, TORQUE, warmup=0.0).summary
+        assert warmed["p2p_force"] == pytest.approx(long_run["p2p_force"], rel=1e-3), (relief, speed)
+        assert warmed["mean_force"] == pytest.approx(long_run["mean_force"], rel=1e-5), (relief, speed)
+        assert abs(cold["p2p_force"] / long_run["p2p_force"] - 1) > 2e-3, (relief, speed)
+
+
 # -- blow-up -------------------------------------------------------------------------------
 def test_blowup_is_detected_reported_and_recovered(pair):
     unstable = pair.params.copy()

@@ -104,12 +104,15 @@ def test_the_cases_exercise_what_they_name(lanes_and_singles):
 
 
 def test_a_lane_refilled_with_the_next_point_equals_simulate(pairs):
-    """More points than lanes: a lane whose point is done takes the next one. One window per
-    point (max_settle 0, min_settle beyond it: done after its first window), in their order."""
+    """More points than lanes: a lane whose point is done takes the next one. A warm-up then one
+    window per point (max_settle 0, min_settle beyond it: done after its first window), in
+    their order. The warm-up is 5 ms, not the default 39-46 ms: in the separating points the
+    lanes' and the single kernel's rounding differences grow with the time run, and 1e-12 is
+    the equivalence asked of a lane over a window, not over longer runs."""
     points = [(pairs[r], speed * RPM, torque) for r in ("short", "long")
               for speed, torque in ((5000, 2500.0), (4500, 3000.0), (5000, 1800.0), (4000, 2200.0), (4800, 2800.0))]
     assert len(points) > LANES
-    options = dict(min_settle=1.0, max_settle=0.0, unsettled_windows=1)
+    options = dict(min_settle=1.0, max_settle=0.0, unsettled_windows=1, warmup=0.005)
     many = simulate_many(points, **options)
     for (pair, speed, torque), got in zip(points, many):
         want = simulate(pair, speed, torque, **options)

@@ -107,20 +107,22 @@ def test_mode_names_follow_energy_shares(config):
 def test_study_damping_form_reproduces_the_first_implementations_figures(config):
     """With the study's damping and the first implementation's cantilever (no root segment),
     the figures of before the corrections come back: at this point no flank pulls and no
-    back flank touches, and the theta_y term's move into b~ is the same on the drive flank."""
+    back flank touches, and the theta_y term's move into b~ is the same on the drive flank.
+    Settled as then, from the static equilibrium without a warm-up (a warm-up moves the
+    peak-to-peak force by 0.3 %: test_the_warm_up_brings_a_point_to_its_long_run_figures)."""
     cfg = with_changes(config, {"mesh.zeta_m": None, "mesh.xi": 0.07, "gear_pair.eccentricity": (0.0, 0.0)})
     pair = GearPair.from_config(cfg, "long")
     old_table = tabulate_pair_stiffness(pair.geometry, cfg.gear_pair, cfg.solver.stiffness_table_points,
                                         root_segment=False)
     old = dataclasses.replace(pair, table=old_table)
-    r = simulate(old, 2500 * RPM, TORQUE)
+    r = simulate(old, 2500 * RPM, TORQUE, warmup=0.0)
     assert r.steady
     assert r.summary["mean_force"] == pytest.approx(BEFORE_NO_ECC["mean_force"], rel=1e-4)
     assert r.summary["p2p_force"] == pytest.approx(BEFORE_NO_ECC["p2p_force"], rel=2e-3)
     assert r.summary["dte_rms"] == pytest.approx(BEFORE_NO_ECC["dte_rms"], rel=2e-3)
     # and the default (constant) form does change them: it is not the same model
     new = simulate(GearPair.from_config(with_changes(cfg, {"mesh.xi": None, "mesh.zeta_m": 0.07}), "long"),
-                   2500 * RPM, TORQUE)
+                   2500 * RPM, TORQUE, warmup=0.0)
     assert abs(new.summary["p2p_force"] / BEFORE_NO_ECC["p2p_force"] - 1) > 0.02
 
 

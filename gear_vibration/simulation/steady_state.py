@@ -150,19 +150,24 @@ def _check_memory(pair: GearPair, speed: float, window_steps: int, stride: int, 
 
 @dataclass
 class _Plan:
-    """How one operating point is run: RK4 step dt (s), steps per settling window, mesh frequency (Hz)."""
+    """How one operating point is run: RK4 step dt (s), steps of the warm-up and of a settling
+    window, mesh frequency (Hz)."""
 
     dt: float
+    warmup_steps: int
     window_steps: int
     mesh_frequency: float
 
 
 def _plan(pair: GearPair, speed: float, dt: float | None, record_periods: int, stride: int,
-          unsettled_windows: int) -> _Plan:
+          unsettled_windows: int, warmup: float | None) -> _Plan:
     """Whole mesh periods per window, and a whole number of steps per mesh period; with
     eccentricity the response repeats only after the hunting period (lcm(z1, z2) mesh
-    periods), so a window spans that. Refuses a point whose record would not fit in memory."""
+    periods), so a window spans that. The warm-up (``warmup`` s, None for
+    :func:`warmup_time`) is whole mesh periods too. Refuses a point whose record would not
+    fit in memory."""
     step = float(dt or pair.dt)
+    warmup = warmup_time(pair) if warmup is None else warmup
     f_mesh = pair.mesh_frequency(speed)
     if f_mesh > 0:
         periods = pair.hunting_mesh_periods if pair.is_eccentric or pair.has_tooth_data else record_periods
@@ -170,10 +175,28 @@ def _plan(pair: GearPair, speed: float, dt: float | None, record_periods: int, s
         steps_per_period = max(int(math.ceil(1.0 / (f_mesh * step))), 4)
         step = 1.0 / (f_mesh * steps_per_period)
         window_steps = periods * steps_per_period
+        warmup_steps = math.ceil(warmup * f_mesh - 1e-9) * steps_per_period
     else:
         window_steps = max(int(0.002 / step), 16)
+        warmup_steps = math.ceil(warmup / step - 1e-9)
     _check_memory(pair, speed, window_steps, stride, step, unsettled_windows)
-    return _Plan(step, window_steps, f_mesh)
+    return _Plan(step, warmup_steps, window_steps, f_mesh)
+
+
+def warmup_time(pair: GearPair) -> float:
+    """Default warm-up (s) of an operating point: the time its slowest linearized mode takes to
+    decay to 1e-3 of its start (:func:`..model.modal.decay_time`; 39-46 ms for the study pair).
+
+    A point starts from the static equilibrium, and its first window would hold that start's
+    free vibration: two windows then differ by more than the settling tolerance, and a third
+    is needed. After the warm-up the free vibration is below 1e-3 of the start, well under the
+    tolerance, and a point whose forced response repeats settles in two windows: in the README
+    sweep the points of 600-3000 r/min took three windows without it, two with it, and the
+    same peak-to-peak force to 0.1 N.
+    """
+    from ..model.modal import decay_time
+
+    return decay_time(pair, 1e-3)
 
 
 class _Settling:
@@ -245,11 +268,14 @@ def simulate(
     unsettled_windows: int = 4,
     dt: float | None = None,
     stride: int = 1,
+    warmup: float | None = None,
 ) -> SimulationResult:
     """Run one operating point, gear 1 speed ``speed`` (rad/s) and input torque ``torque``
     (N m), to steady state and record ``record_periods`` mesh periods.
 
-    Settling: from the static equilibrium, the response is advanced in windows of
+    Settling: from the static equilibrium and a warm-up of ``warmup`` seconds (None:
+    :func:`warmup_time`, the slowest linearized mode's decay to 1e-3; whole mesh periods; not
+    recorded), the response is advanced in windows of
     ``record_periods`` mesh periods (the hunting period, lcm(z1, z2) mesh periods, for an
     eccentric pair; at least 2 ms); it has settled when, after
     ``min_settle`` seconds, the peak-to-peak and the mean mesh force of two consecutive
@@ -260,10 +286,12 @@ def simulate(
     envelope of a long record, which converges, not that of one window, which does not.
     """
     stepper = Stepper(pair, torque, dt)
-    plan = _plan(pair, speed, stepper.dt, record_periods, stride, unsettled_windows)
+    plan = _plan(pair, speed, stepper.dt, record_periods, stride, unsettled_windows, warmup)
     stepper.dt = plan.dt
     settling = _Settling(pair, torque, settle_tolerance, min_settle, max_settle, unsettled_windows)
-    block = stepper.step(plan.window_steps, speed, torque, stride)
+    block = stepper.step(plan.warmup_steps, speed, torque, plan.warmup_steps) if plan.warmup_steps else None
+    if block is None or not block.blown_up:
+        block = stepper.step(plan.window_steps, speed, torque, stride)
     return _settle_alone(stepper, (pair, speed, torque), plan, settling, stride, block.rows, block.blown_up)
 
 
@@ -299,6 +327,10 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
     record_periods, stride, dt = options["record_periods"], options["stride"], options["dt"]
     settle_tolerance, min_settle = options["settle_tolerance"], options["min_settle"]
     max_settle, unsettled_windows = options["max_settle"], options["unsettled_windows"]
+    warmups = {}  # id(pair) -> its warm-up (s)
+    for pair, _, _ in points:
+        if id(pair) not in warmups:
+            warmups[id(pair)] = warmup_time(pair) if options["warmup"] is None else options["warmup"]
     results: list[SimulationResult | None] = [None] * len(points)
     for i, (pair, speed, torque) in enumerate(points):
         if not lanes_can_run(pair):
@@ -306,7 +338,8 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
     todo = [i for i in range(len(points)) if results[i] is None]
     if not todo:
         return results
-    plans = {i: _plan(points[i][0], points[i][1], dt, record_periods, stride, unsettled_windows) for i in todo}
+    plans = {i: _plan(points[i][0], points[i][1], dt, record_periods, stride, unsettled_windows,
+                      warmups[id(points[i][0])]) for i in todo}
     lanes = LaneStepper([points[i][0] for i in todo])
     running: dict[int, dict] = {}  # lane -> the point it holds and where it is
     # longest windows first: the lanes that run out of points at the end (and idle, the
@@ -322,7 +355,11 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
         lanes.load(lane, pair, pair.static_state(torque, 0.0), 0.0, plan.dt)
         running[lane] = dict(index=i, time=0.0, settling=_Settling(pair, torque, settle_tolerance, min_settle,
                                                                    max_settle, unsettled_windows))
-        lanes.start_block(lane, plan.window_steps, speed, torque, stride, plan.window_steps // stride)
+        if plan.warmup_steps:  # its one row is not read: the next block writes over it
+            running[lane]["warming"] = True
+            lanes.start_block(lane, plan.warmup_steps, speed, torque, plan.warmup_steps, 1)
+        else:
+            lanes.start_block(lane, plan.window_steps, speed, torque, stride, plan.window_steps // stride)
 
     for lane in range(lanes.lanes):
         start(lane)
@@ -335,9 +372,16 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
             i = point["index"]
             pair, speed, torque = points[i]
             plan = plans[i]
-            rows = lanes.rows(lane, plan.window_steps // stride)
-            point["time"] += plan.window_steps * plan.dt
             blown_up = lanes.status(lane) == lay.STATUS_BLOWUP
+            if point.pop("warming", False):
+                point["time"] += plan.warmup_steps * plan.dt
+                if not blown_up:
+                    lanes.start_block(lane, plan.window_steps, speed, torque, stride, plan.window_steps // stride)
+                    continue
+                rows = lanes.rows(lane, 1)
+            else:
+                point["time"] += plan.window_steps * plan.dt
+                rows = lanes.rows(lane, plan.window_steps // stride)
             if blown_up or point["settling"].add(rows, point["time"]):
                 results[i] = _result(pair, speed, torque, plan, point["settling"], rows, blown_up,
                                      plan.dt * stride, point["time"])

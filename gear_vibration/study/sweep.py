@@ -100,7 +100,7 @@ def _row(point: Point, r) -> dict:
 
 
 def _key(config: str, point: Point) -> str:
-    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v2").encode())
+    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v3").encode())  # v3: the warm-up
     return h.hexdigest()[:24]
 
 
