@@ -828,7 +828,7 @@ def _take_samples(mesh, counters, out):
         row = counters[C_PENDING, l] - 1
         if row >= 0:
             for c in range(NOUT):
-                out[l, row, c] = mesh[c * LANES + l]
+                out[l, c, row] = mesh[c * LANES + l]
             counters[C_PENDING, l] = 0
 
 
@@ -1022,7 +1022,7 @@ def _finish_steps(Y, angle, counters, PL, out, work, resync, mask, flags):
         if counters[C_SAMPLE, l] == 0:
             counters[C_SAMPLE, l] = counters[C_STRIDE, l]
             row = counters[C_ROWS, l]
-            if row < out.shape[1]:
+            if row < out.shape[2]:
                 counters[C_PENDING, l] = row + 1
                 counters[C_ROWS, l] = row + 1
         if counters[C_DONE, l] == counters[C_STEPS, l]:
@@ -1066,7 +1066,8 @@ def run_lanes(Y, angle, speed_knots, torque_knots, n_knots, dt, counters, PL, te
     Each lane's block is what one kernel.run_block call computes: C_STEPS steps of dt[l] (s)
     from state Y[i * LANES + l] (i < NSTATE) at nominal angle angle[l] (rad), with
     speed_knots[l, :n_knots[l]] (rad/s) and torque_knots[l, :n_knots[l]] (N m) as run_block's
-    knots, a sample every C_STRIDE steps into out[l, row, :NOUT]; ``counters`` (N_COUNTERS,
+    knots, a sample every C_STRIDE steps into out[l, :NOUT, row] (channel-major: a lane's
+    channel is contiguous, what the summaries read); ``counters`` (N_COUNTERS,
     LANES) keeps where each lane is between calls (a lane with C_FRESH starts its block:
     rotation, knots, sample and resync counters). A lane that blows up gets C_STATUS =
     STATUS_BLOWUP, its last good state and angle, and is parked (C_ACTIVE 0), as is a lane

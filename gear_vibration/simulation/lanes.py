@@ -70,7 +70,7 @@ class LaneStepper:
         self.speed = np.zeros((lanes, 1))
         self.torque = np.zeros((lanes, 1))
         self.n_knots = np.ones(lanes, dtype=np.int64)
-        self.out = np.zeros((lanes, 1, lay.NOUT))
+        self.out = np.zeros((lanes, lay.NOUT, 1))  # (lane, channel, row): run_lanes writes channel-major
         self._loaded = [False] * lanes
 
     def load(self, lane: int, pair: GearPair, state: np.ndarray, angle: float, dt: float) -> None:
@@ -134,12 +134,11 @@ class LaneStepper:
         self.speed[lane, :k] = speed
         self.torque[lane, :k] = torque
         self.n_knots[lane] = k
-        if rows > self.out.shape[1]:  # longer rows for all lanes, keeping the others' blocks
+        if rows > self.out.shape[2]:  # longer rows for all lanes, keeping the others' blocks
             # (np.empty: the pages of the lanes that never use them are not touched)
-            out = np.empty((self.lanes, rows, lay.NOUT))
-            out[:, :self.out.shape[1]] = self.out
+            out = np.empty((self.lanes, lay.NOUT, rows))
+            out[:, :, :self.out.shape[2]] = self.out
             self.out = out
-        self.out[lane, :rows] = np.nan
         c = self.counters[:, lane]
         c[kl.C_ACTIVE] = 1
         c[kl.C_FRESH] = 1
@@ -158,8 +157,13 @@ class LaneStepper:
                                 self.pairs, self.sizes, self.out, self.work.reshape(-1), self.flags, self.mask, self.resync, max_steps))
 
     def rows(self, lane: int, n: int) -> np.ndarray:
-        """The first ``n`` output rows of ``lane``'s block (a copy)."""
-        return self.out[lane, :n].copy()
+        """The first ``n`` output rows (n, NOUT) of ``lane``'s block, a copy whose columns are
+        contiguous; after a blow-up, NaN from the first row not written."""
+        channels = self.out[lane, :, :n].copy()
+        if self.status(lane) == lay.STATUS_BLOWUP:
+            written = self.counters[kl.C_ROWS, lane] - (self.counters[kl.C_PENDING, lane] > 0)
+            channels[:, written:] = np.nan
+        return channels.T
 
     def status(self, lane: int) -> int:
         return int(self.counters[kl.C_STATUS, lane])
