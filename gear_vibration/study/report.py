@@ -14,10 +14,10 @@ from ..analysis.curves import crossings, optimum, peaks, resonance_speeds
 from ..analysis.spectrum import mesh_order_amplitudes
 from ..model.modal import modal_analysis
 from ..model.gear_pair import GearPair
-from ..simulation.steady_state import simulate
+from ..simulation.steady_state import simulate_many
 from ..units import RPM
-from .sensitivity import frequencies_against_bearing_stiffness, run_sensitivity
-from .sweep import run_sweep, speed_points, torque_points
+from .sensitivity import frequencies_against_bearing_stiffness, sensitivity_of, sensitivity_tasks
+from .sweep import run_tasks, speed_points, torque_points
 
 SWEEP_TORQUE = 2500.0   # N m, speed sweep
 SWEEP_SPEED = 2500.0    # r/min, torque sweep
@@ -83,13 +83,15 @@ def analyse(cfg, speed_table, torque_table) -> dict:
 
 
 def _operating_points(cfg, out: Path) -> dict:
-    """Time histories and spectra at the study's chosen points, every design."""
+    """Time histories and spectra at the study's chosen points, every design (in the lanes, all at once)."""
     from . import plots
 
     figures = {}
     points = [(n, SWEEP_TORQUE) for n in SPEEDS] + [(SWEEP_SPEED, t) for t in TORQUES]
+    pairs = {r: GearPair.from_config(cfg, r) for r in cfg.reliefs}
+    runs = iter(simulate_many([(pairs[r], speed * RPM, torque) for speed, torque in points for r in pairs]))
     for speed, torque in points:
-        results = {r: simulate(GearPair.from_config(cfg, r), speed * RPM, torque) for r in cfg.reliefs}
+        results = {r: next(runs) for r in pairs}
         tag = f"{speed:.0f}rpm_{torque:.0f}Nm"
         figures[f"time_{tag}"] = plots.plot_time_histories(results, out / f"time_{tag}.png")
         spectra = {r: mesh_order_amplitudes(res.force, res.time[1] - res.time[0], res.mesh_frequency, 10)
@@ -101,6 +103,19 @@ def _operating_points(cfg, out: Path) -> dict:
             for k in range(10):
                 f.write(f"{k + 1}," + ",".join(f"{spectra[r][k]:.3f}" for r in spectra) + "\n")
     return figures
+
+
+def _run_points(parts: list[list], **where) -> list:
+    """The tables of the study's parts (lists of (configuration, point) tasks), run together on
+    one cluster (:func:`.sweep.run_tasks`): one start-up instead of one a part, and the cheap
+    points of one part fill the workers while the slowest points of another run."""
+    tasks = [task for part in parts for task in part]
+    table = run_tasks(tasks, desc="study", **where)
+    tables, at = [], 0
+    for part in parts:
+        tables.append(table.iloc[at:at + len(part)].reset_index(drop=True))
+        at += len(part)
+    return tables
 
 
 def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float = 100.0, scheduler=None,
@@ -116,10 +131,12 @@ def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float =
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     reliefs = list(cfg.reliefs)
-    speed_table = run_sweep(cfg, speed_points(reliefs, 0.0, 5000.0, speed_step, SWEEP_TORQUE), scheduler=scheduler,
-                            cache_dir=out / "cache", workers=workers, progress=progress, cluster=cluster)
-    torque_table = run_sweep(cfg, torque_points(reliefs, 0.0, 5000.0, torque_step, SWEEP_SPEED), scheduler=scheduler,
-                             cache_dir=out / "cache", workers=workers, progress=progress, cluster=cluster)
+    design = SENSITIVITY_DESIGN if SENSITIVITY_DESIGN in cfg.reliefs else reliefs[-1]
+    speed_table, torque_table, sensitivity_table = _run_points(
+        [[(cfg, p) for p in speed_points(reliefs, 0.0, 5000.0, speed_step, SWEEP_TORQUE)],
+         [(cfg, p) for p in torque_points(reliefs, 0.0, 5000.0, torque_step, SWEEP_SPEED)],
+         sensitivity_tasks(cfg, sensitivity_points, design)],
+        scheduler=scheduler, cache_dir=out / "cache", workers=workers, progress=progress, cluster=cluster)
     speed_table.to_csv(out / "speed_sweep.csv", index=False)
     torque_table.to_csv(out / "torque_sweep.csv", index=False)
     findings = analyse(cfg, speed_table, torque_table)
@@ -138,9 +155,7 @@ def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float =
         "stiffness": plots.plot_stiffness(GearPair.from_config(cfg, reliefs[0]), out / "stiffness.png"),
     }
     figures.update(_operating_points(cfg, out))
-    design = SENSITIVITY_DESIGN if SENSITIVITY_DESIGN in cfg.reliefs else reliefs[-1]
-    sens = run_sensitivity(cfg, sensitivity_points, design, scheduler=scheduler, cache_dir=out / "cache",
-                           workers=workers, progress=progress, cluster=cluster)
+    sens = sensitivity_of(cfg, sensitivity_points, design, sensitivity_table)
     freq = frequencies_against_bearing_stiffness(cfg, design, SWEEP_TORQUE, BEARING_RANGE)
     figures["sensitivity_tornado"] = plots.plot_tornado(sens, out / "sensitivity_tornado.png")
     figures["frequencies_vs_bearing_stiffness"] = plots.plot_frequencies_vs_bearing_stiffness(

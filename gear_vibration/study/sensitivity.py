@@ -52,30 +52,44 @@ def unknowns(cfg, design: str) -> list[Unknown]:
 def run_sensitivity(cfg, operating_points, design: str = "long", *, scheduler=None, cache_dir=None, workers=None,
                     progress: bool = True, cluster=None) -> dict:
     """Peak-to-peak mesh force (N) of ``design`` at each (speed r/min, torque N m) operating
-    point for every value of every unknown. Returns {"design", "points", "baseline": {point:
-    p2p}, "unknowns": [{"name", "unit", "values", "labels", "p2p": [[per value] per point],
-    "swing": [per point: (max - min) / baseline], "default"}], "most_influential"}."""
+    point for every value of every unknown: :func:`sensitivity_tasks` run on Dask
+    (:func:`.sweep.run_tasks`), read by :func:`sensitivity_of`."""
+    tasks = sensitivity_tasks(cfg, operating_points, design)
+    table = run_tasks(tasks, scheduler=scheduler, cache_dir=cache_dir, workers=workers, progress=progress,
+                      desc="sensitivity", cluster=cluster)
+    return sensitivity_of(cfg, operating_points, design, table)
+
+
+def sensitivity_tasks(cfg, operating_points, design: str) -> list:
+    """The (configuration, point) tasks of the study: ``design`` at each (speed r/min, torque
+    N m) operating point with ``cfg``, then with every value of every unknown (in the order of
+    :func:`unknowns`, its values, the points)."""
     points = [Point(design, float(n), float(t)) for n, t in operating_points]
-    tasks, index = [(cfg, p) for p in points], []
+    tasks = [(cfg, p) for p in points]
     for u in unknowns(cfg, design):
         for v in u.values:
             changed = with_changes(cfg, u.changes(v))
-            for j, p in enumerate(points):
-                index.append((u.name, v, j))
-                tasks.append((changed, p))
-    table = run_tasks(tasks, scheduler=scheduler, cache_dir=cache_dir, workers=workers, progress=progress,
-                      desc="sensitivity", cluster=cluster)
+            tasks += [(changed, p) for p in points]
+    return tasks
+
+
+def sensitivity_of(cfg, operating_points, design: str, table) -> dict:
+    """The study from ``table``, the rows (:data:`.sweep.COLUMNS`) of :func:`sensitivity_tasks`
+    in their order. Returns {"design", "points", "baseline_p2p_n": [per point], "unknowns":
+    [{"name", "unit", "values", "labels", "default", "p2p_n": [[per value] per point], "swing":
+    [per point: (max - min) / baseline]}], "most_influential"}, the unknowns by their swing."""
+    n = len(operating_points)
     p2p = table["p2p_force_n"].to_numpy()
-    baseline = p2p[:len(points)]
-    by = {(name, v, j): p2p[len(points) + i] for i, (name, v, j) in enumerate(index)}
     out = {"design": design, "points": [list(op) for op in operating_points],
-           "baseline_p2p_n": [float(b) for b in baseline], "unknowns": []}
+           "baseline_p2p_n": [float(b) for b in p2p[:n]], "unknowns": []}
+    at = n
     for u in unknowns(cfg, design):
-        grid = [[float(by[(u.name, v, j)]) for v in u.values] for j in range(len(points))]
-        swing = [float((max(g) - min(g)) / b) for g, b in zip(grid, baseline)]
-        default = _default(cfg, u)
+        by_value = p2p[at:at + n * len(u.values)].reshape(len(u.values), n)
+        at += n * len(u.values)
+        grid = [[float(by_value[k, j]) for k in range(len(u.values))] for j in range(n)]
+        swing = [float((max(g) - min(g)) / b) for g, b in zip(grid, out["baseline_p2p_n"])]
         out["unknowns"].append({"name": u.name, "unit": u.unit, "values": list(u.values),
-                                "labels": [u.label(v) for v in u.values], "default": u.label(default),
+                                "labels": [u.label(v) for v in u.values], "default": u.label(_default(cfg, u)),
                                 "p2p_n": grid, "swing": swing})
     out["unknowns"].sort(key=lambda e: -max(e["swing"]))
     out["most_influential"] = out["unknowns"][0]["name"]
