@@ -129,10 +129,8 @@ def test_a_lane_that_blows_up_is_parked_with_its_last_good_state(pairs):
     """The blow-up of run_block, per lane: status, steps done, last good state; the other
     lanes go on, and the parked lane keeps that state while they step."""
     pair = pairs["long"]
-    limit = pair.params.copy()
-    limit[lay.BLOWUP] = 1e-9  # far below the static deflection: the first step exceeds it
-    limit.flags.writeable = False
-    tight = type(pair)(pair.config, pair.relief_name, pair.geometry, pair.table, limit, pair.dt)
+    tight = _blowing_up(pair)
+    limit = tight.params
     lanes = LaneStepper([pair, tight])
     state = pair.static_state(2500.0)
     lanes.load(0, pair, state, 0.0, pair.dt)
@@ -150,6 +148,39 @@ def test_a_lane_that_blows_up_is_parked_with_its_last_good_state(pairs):
         lanes.run()
     assert lanes.status(0) == lay.STATUS_OK and lanes.steps_done(0) == 50
     assert np.array_equal(lanes.Y[:, 1], y)
+
+
+def _blowing_up(pair):
+    """``pair`` with a blow-up limit far below its static deflection: the first step exceeds it."""
+    limit = pair.params.copy()
+    limit[lay.BLOWUP] = 1e-9
+    limit.flags.writeable = False
+    return type(pair)(pair.config, pair.relief_name, pair.geometry, pair.table, limit, pair.dt)
+
+
+def test_a_blown_up_lanes_rows_are_nan_where_run_block_leaves_nan(pairs):
+    """After a blow-up, a lane's rows are NaN where run_block writes none, not what the lane's
+    block before left in its rows (the lanes do not clear their rows at each block)."""
+    pair = pairs["long"]
+    tight = _blowing_up(pair)
+    lanes = LaneStepper([pair, tight])
+    state = pair.static_state(2500.0)
+    lanes.load(0, pair, state, 0.0, pair.dt)
+    lanes.start_block(0, 50, 3000 * RPM, 2500.0, 1, 50)
+    while lanes.active(0):
+        lanes.run()
+    assert np.all(np.isfinite(lanes.rows(0, 50)))
+    lanes.load(0, tight, state, 0.0, pair.dt)
+    lanes.start_block(0, 50, 3000 * RPM, 2500.0, 1, 50)
+    while lanes.active(0):
+        lanes.run()
+    assert lanes.status(0) == lay.STATUS_BLOWUP
+    want = np.full((50, lay.NOUT), np.nan)
+    run_block(state.copy(), 0.0, np.array([3000 * RPM]), np.array([2500.0]), pair.dt, 50, 1, tight.params,
+              pair.table.values, want, np.empty(WORK_SIZE), 512)
+    got = lanes.rows(0, 50)
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    assert np.isnan(got).any()
 
 
 def test_a_lane_refuses_a_pair_with_more_than_per_tooth_data(pairs):
