@@ -190,9 +190,9 @@ def warmup_time(pair: GearPair) -> float:
     A point starts from the static equilibrium, and its first window would hold that start's
     free vibration: two windows then differ by more than the settling tolerance, and a third
     is needed. After the warm-up the free vibration is below 1e-3 of the start, well under the
-    tolerance, and a point whose forced response repeats settles in two windows: in the README
-    sweep the points of 600-3000 r/min took three windows without it, two with it, and the
-    same peak-to-peak force to 0.1 N.
+    tolerance, and a point whose forced response repeats settles in two windows: of the README
+    sweep's points, those at 600, 1000, 2000 and 3000 r/min (three reliefs) took three windows
+    without it, two with it, and the same peak-to-peak force to 0.1 N.
     """
     from ..model.modal import decay_time
 
