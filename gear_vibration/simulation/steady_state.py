@@ -168,6 +168,8 @@ def _plan(pair: GearPair, speed: float, dt: float | None, record_periods: int, s
     fit in memory."""
     step = float(dt or pair.dt)
     warmup = warmup_time(pair) if warmup is None else warmup
+    if not warmup >= 0.0:
+        raise ValueError(f"warmup {warmup} s: allowed 0 s or more (None: the pair's own, warmup_time)")
     f_mesh = pair.mesh_frequency(speed)
     if f_mesh > 0:
         periods = pair.hunting_mesh_periods if pair.is_eccentric or pair.has_tooth_data else record_periods
