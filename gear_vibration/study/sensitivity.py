@@ -2,9 +2,11 @@
 
 For each unknown (face width, bearing stiffness, mesh damping ratio, relief amount, rocking
 stiffness) the peak-to-peak mesh force of one relief design is computed at three operating
-points over a range of the unknown, the others at their defaults; the points run on Dask
-with the sweeps' cache (:func:`.sweep.run_tasks`). The natural frequencies against the
-bearing stiffness come from the modal analysis at the loaded mean mesh stiffness.
+points over a range of the unknown, the others at their defaults: :func:`sensitivity_tasks`
+gives the points, the report runs them on Dask with its sweeps and the sweeps' cache
+(:func:`.sweep.run_tasks`), and :func:`sensitivity_of` reads the study from their rows. The
+natural frequencies against the bearing stiffness come from the modal analysis at the loaded
+mean mesh stiffness.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 
 from ..model.gear_pair import GearPair, with_changes
 from ..model.modal import modal_analysis
-from .sweep import Point, run_tasks
+from .sweep import Point
 
 
 @dataclass(frozen=True)
@@ -47,17 +49,6 @@ def unknowns(cfg, design: str) -> list[Unknown]:
         Unknown("rocking stiffness", ("supports.rocking_stiffness",), (3e6, 1e7, 3e7, 1e8), "MN m/rad", 1e-6,
                 pair=True),
     ]
-
-
-def run_sensitivity(cfg, operating_points, design: str = "long", *, scheduler=None, cache_dir=None, workers=None,
-                    progress: bool = True, cluster=None) -> dict:
-    """Peak-to-peak mesh force (N) of ``design`` at each (speed r/min, torque N m) operating
-    point for every value of every unknown: :func:`sensitivity_tasks` run on Dask
-    (:func:`.sweep.run_tasks`), read by :func:`sensitivity_of`."""
-    tasks = sensitivity_tasks(cfg, operating_points, design)
-    table = run_tasks(tasks, scheduler=scheduler, cache_dir=cache_dir, workers=workers, progress=progress,
-                      desc="sensitivity", cluster=cluster)
-    return sensitivity_of(cfg, operating_points, design, table)
 
 
 def sensitivity_tasks(cfg, operating_points, design: str) -> list:
