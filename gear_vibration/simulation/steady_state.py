@@ -17,6 +17,7 @@ from ..analysis.measures import RIG_CHANNELS, ate_angle, rig_statistics
 from ..core import layout as lay
 from ..errors import UserError
 from ..model.gear_pair import GearPair
+from ..model.modal import decay_time
 from ..units import RPM
 from .stepper import Stepper
 
@@ -163,13 +164,20 @@ def _plan(pair: GearPair, speed: float, dt: float | None, record_periods: int, s
           unsettled_windows: int, warmup: float | None) -> _Plan:
     """Whole mesh periods per window, and a whole number of steps per mesh period; with
     eccentricity the response repeats only after the hunting period (lcm(z1, z2) mesh
-    periods), so a window spans that. The warm-up (``warmup`` s, None for
-    :func:`warmup_time`) is whole mesh periods too. Refuses a point whose record would not
-    fit in memory."""
+    periods), so a window spans that. The warm-up (``warmup`` s, None for the pair's
+    slowest linearized mode's decay to 1e-3, :func:`..model.modal.decay_time`) is whole mesh
+    periods too. Refuses a point whose record would not fit in memory.
+
+    Why a warm-up: a point starts from the static equilibrium, and its first window would hold
+    that start's free vibration; two windows then differ by more than the settling tolerance
+    and a third is needed, or, in a short window, a decaying response passes the test. After
+    the warm-up (39-46 ms for the study pair) the free vibration is under 1e-3 of the start: of
+    the README sweep's points, those at 600, 1000, 2000 and 3000 r/min (three reliefs) took
+    three windows without it, two with it, and the same peak-to-peak force to 0.1 N."""
     step = float(dt or pair.dt)
-    warmup = warmup_time(pair) if warmup is None else warmup
+    warmup = decay_time(pair) if warmup is None else warmup
     if not warmup >= 0.0:
-        raise ValueError(f"warmup {warmup} s: allowed 0 s or more (None: the pair's own, warmup_time)")
+        raise ValueError(f"warmup {warmup} s: allowed 0 s or more (None: the pair's own decay time)")
     f_mesh = pair.mesh_frequency(speed)
     if f_mesh > 0:
         periods = pair.hunting_mesh_periods if pair.is_eccentric or pair.has_tooth_data else record_periods
@@ -183,22 +191,6 @@ def _plan(pair: GearPair, speed: float, dt: float | None, record_periods: int, s
         warmup_steps = math.ceil(warmup / step - 1e-9)
     _check_memory(pair, speed, window_steps, stride, step, unsettled_windows)
     return _Plan(step, warmup_steps, window_steps, f_mesh)
-
-
-def warmup_time(pair: GearPair) -> float:
-    """Default warm-up (s) of an operating point: the time its slowest linearized mode takes to
-    decay to 1e-3 of its start (:func:`..model.modal.decay_time`; 39-46 ms for the study pair).
-
-    A point starts from the static equilibrium, and its first window would hold that start's
-    free vibration: two windows then differ by more than the settling tolerance, and a third
-    is needed. After the warm-up the free vibration is below 1e-3 of the start, well under the
-    tolerance, and a point whose forced response repeats settles in two windows: of the README
-    sweep's points, those at 600, 1000, 2000 and 3000 r/min (three reliefs) took three windows
-    without it, two with it, and the same peak-to-peak force to 0.1 N.
-    """
-    from ..model.modal import decay_time
-
-    return decay_time(pair, 1e-3)
 
 
 class _Settling:
@@ -275,9 +267,9 @@ def simulate(
     """Run one operating point, gear 1 speed ``speed`` (rad/s) and input torque ``torque``
     (N m), to steady state and record ``record_periods`` mesh periods.
 
-    Settling: from the static equilibrium and a warm-up of ``warmup`` seconds (None:
-    :func:`warmup_time`, the slowest linearized mode's decay to 1e-3; whole mesh periods; not
-    recorded), the response is advanced in windows of
+    Settling: from the static equilibrium and a warm-up of ``warmup`` seconds (None: the
+    slowest linearized mode's decay to 1e-3, :func:`..model.modal.decay_time`; whole mesh
+    periods; not recorded), the response is advanced in windows of
     ``record_periods`` mesh periods (the hunting period, lcm(z1, z2) mesh periods, for an
     eccentric pair; at least 2 ms); it has settled when, after
     ``min_settle`` seconds, the peak-to-peak and the mean mesh force of two consecutive
@@ -332,7 +324,7 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
     warmups = {}  # id(pair) -> its warm-up (s)
     for pair, _, _ in points:
         if id(pair) not in warmups:
-            warmups[id(pair)] = warmup_time(pair) if options["warmup"] is None else options["warmup"]
+            warmups[id(pair)] = decay_time(pair) if options["warmup"] is None else options["warmup"]
     results: list[SimulationResult | None] = [None] * len(points)
     for i, (pair, speed, torque) in enumerate(points):
         if not lanes_can_run(pair):
