@@ -272,3 +272,52 @@ def test_a_fleet_replay_whose_disk_fills_says_so_in_one_line(long_bag, small_dis
     assert run.stderr.strip().splitlines() == [
         f"gear-vibration replay: error: cannot write -o {out / 'long.mcap'}: No space left on device"], run.stderr
     assert not out.exists()  # no partial file, no fleet.csv: the folder it made is gone again
+
+
+_HALF_WRITTEN_REPORT = """
+import sys, time
+from gear_vibration.io.paths import staged_files
+with staged_files(sys.argv[1]) as stage:
+    with open(stage / "speed_sweep.csv", "w") as f:
+        f.write("relief,speed_rpm\\nnone,")  # a table half written
+        f.flush()
+    print("writing", flush=True)
+    time.sleep(60)
+"""
+
+
+@pytest.mark.slow
+def test_a_report_folder_killed_while_writing_keeps_its_old_files_whole(tmp_path):
+    """staged_files (the report's pages and tables): SIGKILL in the middle of writing leaves the
+    old table as it was, no half-written file under a final name; the next run clears the
+    dead run's hidden folder and moves its own files in."""
+    from gear_vibration.io.paths import STAGE_PREFIX, staged_files
+
+    old = "relief,speed_rpm\nnone,1000\n"
+    (tmp_path / "speed_sweep.csv").write_text(old)
+    child = subprocess.Popen([sys.executable, "-c", _HALF_WRITTEN_REPORT, str(tmp_path)], stdout=subprocess.PIPE,
+                             text=True, cwd=ROOT)
+    try:
+        assert child.stdout.readline().strip() == "writing"
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    assert (tmp_path / "speed_sweep.csv").read_text() == old
+    assert [p.name for p in tmp_path.glob(STAGE_PREFIX + "*")] == [f"{STAGE_PREFIX}{child.pid}"]
+
+    with staged_files(tmp_path) as stage:
+        (stage / "speed_sweep.csv").write_text("relief,speed_rpm\nnone,2000\n")
+        (stage / "index.html").write_text("<html></html>")
+    assert (tmp_path / "speed_sweep.csv").read_text().endswith("2000\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["index.html", "speed_sweep.csv"]
+
+
+def test_a_report_that_fails_while_writing_leaves_the_folder_as_it_was(tmp_path):
+    from gear_vibration.io.paths import staged_files
+
+    (tmp_path / "index.html").write_text("old")
+    with pytest.raises(RuntimeError), staged_files(tmp_path) as stage:
+        (stage / "index.html").write_text("new, but the run fails before the end")
+        raise RuntimeError("a figure failed")
+    assert [p.name for p in tmp_path.iterdir()] == ["index.html"]
+    assert (tmp_path / "index.html").read_text() == "old"

@@ -106,6 +106,7 @@ def test_report_writes_every_figure_and_table(config, tmp_path):
         assert (tmp_path / table).exists() and table in index
     speed = pd.read_csv(tmp_path / "speed_sweep.csv")
     assert len(speed) == 3 * 5 and set(speed["relief"]) == {"none", "short", "long"}
+    assert not list(tmp_path.glob(".*"))  # the files written aside were all moved in
     assert set(findings) >= {"speed_crossings", "torque_crossings", "optimal_torque", "resonances", "peaks"}
     # the sensitivity study ranks the five unknowns and names the one that moves the force most
     sens = findings["sensitivity"]

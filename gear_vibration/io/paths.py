@@ -11,6 +11,8 @@
 * :func:`output_files` puts them together for a command's files: checked before any work,
   written under temporary names, renamed over the targets only when the whole run
   succeeded (a failed or interrupted run leaves an old output as it was).
+* :func:`staged_files` does the same for the files of a folder that stays where it is (a
+  report beside its resumable cache): written into a hidden folder inside it, moved in whole.
 """
 
 from __future__ import annotations
@@ -207,6 +209,44 @@ def output_files(outputs: dict, inputs: dict | None = None, folders=(), stream_s
             target.discard()
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+STAGE_PREFIX = ".staged-"
+
+
+@contextlib.contextmanager
+def staged_files(folder):
+    """A hidden folder inside ``folder`` to write files into, for the whole run: when the
+    block ends without an exception each file in it is renamed into ``folder`` (over an old
+    one of the same name) and the hidden folder removed; an exception removes it and leaves
+    ``folder``'s files as they were. A run killed outright (SIGKILL) leaves its hidden folder,
+    never a half-written file under a final name; the next run removes the ones whose process
+    is gone. Yields the hidden folder's path."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob(STAGE_PREFIX + "*"):
+        pid = old.name[len(STAGE_PREFIX):]
+        if old.is_dir() and pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    stage = folder / f"{STAGE_PREFIX}{os.getpid()}"
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir()
+    try:
+        yield stage
+        for path in sorted(stage.iterdir()):
+            os.replace(path, folder / path.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _failed_output(exc: OSError, staged: dict) -> str:

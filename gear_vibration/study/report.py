@@ -12,6 +12,7 @@ import numpy as np
 
 from ..analysis.curves import crossings, optimum, peaks, resonance_speeds
 from ..analysis.spectrum import mesh_order_amplitudes
+from ..io.paths import staged_files
 from ..model.modal import modal_analysis
 from ..model.gear_pair import GearPair
 from ..simulation.steady_state import simulate_many
@@ -125,18 +126,28 @@ def run_report(cfg, out: Path, *, speed_step: float = 50.0, torque_step: float =
     ``sensitivity_points``: the (r/min, N m) operating points of the sensitivity study.
     ``cluster``: where (gear_vibration.cluster); default: local workers (``scheduler``, ``workers``).
     """
-    from . import plots
-
     t0 = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
     reliefs = list(cfg.reliefs)
     design = SENSITIVITY_DESIGN if SENSITIVITY_DESIGN in cfg.reliefs else reliefs[-1]
     speed_table, torque_table, sensitivity_table = _run_points(
         [[(cfg, p) for p in speed_points(reliefs, 0.0, 5000.0, speed_step, SWEEP_TORQUE)],
          [(cfg, p) for p in torque_points(reliefs, 0.0, 5000.0, torque_step, SWEEP_SPEED)],
          sensitivity_tasks(cfg, sensitivity_points, design)],
-        scheduler=scheduler, cache_dir=out / "cache", workers=workers, progress=progress, cluster=cluster)
+        scheduler=scheduler, cache_dir=folder / "cache", workers=workers, progress=progress, cluster=cluster)
+    # the pages and tables are moved in whole when all are written: a report stopped half-way
+    # leaves the last one's files as they were, not some of them half written
+    with staged_files(folder) as out:
+        return _write_report(cfg, out, t0, speed_table, torque_table, sensitivity_table, sensitivity_points, design)
+
+
+def _write_report(cfg, out: Path, t0: float, speed_table, torque_table, sensitivity_table, sensitivity_points,
+                  design: str) -> dict:
+    """The report's files into ``out`` from its tables; returns the findings."""
+    from . import plots
+
+    reliefs = list(cfg.reliefs)
     speed_table.to_csv(out / "speed_sweep.csv", index=False)
     torque_table.to_csv(out / "torque_sweep.csv", index=False)
     findings = analyse(cfg, speed_table, torque_table)
