@@ -63,3 +63,17 @@ def test_slow_roll_and_run_up_identify_the_truth_within_their_intervals(tmp_path
     identified = load_config(output)
     assert identified.mesh.stiffness_scale == pytest.approx(estimates["mesh.stiffness_scale"]["estimate"])
     assert identified.supports.bearing_stiffness[1] == pytest.approx(estimates["supports.bearing_stiffness"]["estimate"])
+
+
+@pytest.mark.parametrize("output", ["-o", "MEASUREMENTS"])
+def test_an_identification_output_on_its_recording_is_refused_and_the_recording_kept(output, tmp_path, capsys):
+    """-o (the identified YAML) or the tables' folder on the slow roll's own file: refused in
+    one line before anything is read or written (it once wrote the YAML over the recording)."""
+    bag = tmp_path / "slow_roll.mcap"
+    bag.write_bytes(b"a recording nobody may overwrite")
+    folder, yaml_out = (tmp_path / "identified", bag) if output == "-o" else (bag, tmp_path / "identified.yaml")
+    assert main(["calibrate", str(folder), "--static-bag", str(bag), "--relief", "long", "-o", str(yaml_out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{output} {bag} is the same file as --static-bag" in err[0]
+    assert bag.read_bytes() == b"a recording nobody may overwrite"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["slow_roll.mcap"]

@@ -1119,7 +1119,7 @@ def cmd_calibrate(args) -> int:
     if args.static_bag or args.runup_bag:  # from a slow roll and a run-up: study/identify.py
         from .identify import run_identification
 
-        return run_identification(args, cfg, raw)
+        return run_identification(args, cfg, raw, config_path)
     if not args.fit and not args.extract_only:
         raise CalibrationError("calibrate: give at least one --fit PATH=LO:HI")
     params = parse_fits(args.fit, cfg, raw) if args.fit else []

@@ -503,21 +503,30 @@ def identify(cfg: StudyConfig, relief: str, static: RigRecord | None = None, run
 
 
 # -- command line ------------------------------------------------------------------------------
-def run_identification(args, cfg: StudyConfig, raw: dict) -> int:
-    """``calibrate FOLDER --static-bag ... --runup-bag ...``: identify, write the tables and the config."""
+def run_identification(args, cfg: StudyConfig, raw: dict, config_path) -> int:
+    """``calibrate FOLDER --static-bag ... --runup-bag ...``: identify, write the tables and the config.
+
+    The tables' folder and the identified YAML are checked against the inputs (``config_path``
+    and the bags) before any work, and written whole or not at all (io.paths.output_files)."""
+    from ..io.paths import output_files
+
     if args.rounds < 1:
         raise IdentificationError(f"--rounds {args.rounds}: allowed an integer >= 1")
     if not (math.isfinite(args.measured_gain) and args.measured_gain != 0.0):
         raise IdentificationError(f"--measured-gain {args.measured_gain}: allowed a finite, non-zero number")
     cfg.relief(args.relief)
-    records = [read_rig_record(bag, measured=args.measured_topic, speed=args.speed.partition(":")[0],
-                               torque=args.torque.partition(":")[0], speed_unit=args.speed_unit,
-                               gain=args.measured_gain) if bag is not None else None
-               for bag in (args.static_bag, args.runup_bag)]
-    result = identify(cfg, args.relief, *records, rounds=args.rounds)
-    for path in result.write(args.measurements):
-        print(f"wrote {path}")
-    write_identified_config(result, raw, args.output)
+    outputs = {"MEASUREMENTS": args.measurements, "-o": args.output}
+    inputs = {"--config": config_path, "--static-bag": args.static_bag, "--runup-bag": args.runup_bag}
+    with output_files(outputs, inputs=inputs, folders=("MEASUREMENTS",)) as files:
+        records = [read_rig_record(bag, measured=args.measured_topic, speed=args.speed.partition(":")[0],
+                                   torque=args.torque.partition(":")[0], speed_unit=args.speed_unit,
+                                   gain=args.measured_gain) if bag is not None else None
+                   for bag in (args.static_bag, args.runup_bag)]
+        result = identify(cfg, args.relief, *records, rounds=args.rounds)
+        written = result.write(files["MEASUREMENTS"])
+        write_identified_config(result, raw, files["-o"])
+    for path in written:
+        print(f"wrote {args.measurements / path.name}")
     for e in result.estimates:
         print(f"  {e.field} = {e.value:.5g}  95 % [{e.low:.4g}, {e.high:.4g}] (SI; from {e.initial:.4g})")
     print(f"identified config: {args.output}")
