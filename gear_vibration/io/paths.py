@@ -11,7 +11,7 @@
 * :func:`output_files` puts them together for a command's files: checked before any work,
   written under temporary names, renamed over the targets only when the whole run
   succeeded (a failed or interrupted run leaves an old output as it was).
-* :func:`staged_files` does the same for the files of a folder that stays where it is (a
+* :func:`write_whole` writes one file that way, :func:`staged_files` does the same for the files of a folder that stays where it is (a
   report beside its resumable cache): written into a hidden folder inside it, moved in whole.
 """
 
@@ -209,6 +209,17 @@ def output_files(outputs: dict, inputs: dict | None = None, folders=(), stream_s
             target.discard()
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def write_whole(path, write) -> Path:
+    """``write(temporary path)``, then the file renamed to ``path``: a file under its final
+    name is always whole (a killed or failed writer leaves the old one, or none)."""
+    target = AtomicOutput(path)
+    try:
+        write(target.path)
+        return target.commit()
+    finally:
+        target.discard()
 
 
 STAGE_PREFIX = ".staged-"

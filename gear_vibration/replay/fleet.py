@@ -35,6 +35,7 @@ import pandas as pd
 from ..cluster import ClusterOptions, dask_client
 from ..errors import OutputError, UserError
 from ..io.bag import BagError, is_bag_folder, recorded_time_range, recorded_time_range_ns
+from ..io.paths import write_whole
 from ..twin.settings import TwinSettings
 
 # Segments must equal the serial replay within this, on every block's mean and peak-to-peak
@@ -246,7 +247,7 @@ def _replay_many(paths, out_dir: Path, cluster, progress: bool, replay_kwargs: d
         for fut in tqdm(as_completed(futures), total=len(futures), desc="replay", unit="bag", disable=not progress):
             rows.append(_result(fut))
     table = pd.DataFrame(rows).sort_values("input").reset_index(drop=True)
-    table.to_csv(out_dir / "fleet.csv", index=False)
+    write_whole(out_dir / "fleet.csv", lambda path: table.to_csv(path, index=False))
     return table
 
 
@@ -340,5 +341,5 @@ def _replay_segments(path: Path, out_dir: Path, segments: int, warmup: float | N
             t0, t1 = planned[k][2]
             rows.append({"segment": k, "from_s": t0, "to_s": t1, **row})
     table = pd.DataFrame(rows).sort_values("segment").reset_index(drop=True)
-    table.to_csv(out_dir / "segments.csv", index=False)
+    write_whole(out_dir / "segments.csv", lambda path: table.to_csv(path, index=False))
     return table

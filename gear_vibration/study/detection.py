@@ -33,6 +33,7 @@ import pandas as pd
 
 from ..analysis.indicators import NAMES, RunIndicators
 from ..cluster import ClusterOptions, dask_client
+from ..io.paths import write_whole
 from ..units import RPM
 
 WARMUP = 0.3  # s of steady running before the first window (the start's transient)
@@ -355,11 +356,7 @@ def write_report(folder, windows: pd.DataFrame, table: pd.DataFrame, settings: S
     written = []
 
     def put(name, write):
-        path = folder / name
-        tmp = folder / f".{name}.part"
-        write(tmp)
-        tmp.replace(path)
-        written.append(path)
+        written.append(write_whole(folder / name, write))
 
     put("windows.csv", lambda p: windows.to_csv(p, index=False))
     put("scores.csv", lambda p: table.to_csv(p, index=False))
