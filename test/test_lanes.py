@@ -125,6 +125,33 @@ def test_a_lane_refilled_with_the_next_point_equals_simulate(pairs):
             assert got.summary[key] == pytest.approx(value, rel=TOLERANCE, abs=TOLERANCE * scale), key
 
 
+def test_finish_sees_each_point_as_it_is_done_and_the_batch_keeps_only_what_it_returns(pairs):
+    """simulate_many(finish=...): each result is handed over when its point is done, and once
+    finish has taken what it keeps, nothing holds the samples: at every call, no earlier result
+    is alive, so a batch holds the samples of its running lanes only. The list holds what
+    finish returned, in the points' order, equal to simulate's figures."""
+    import gc
+    import weakref
+
+    points = [(pairs[r], speed * RPM, 2500.0) for r in ("none", "long") for speed in (3000, 3500, 4000, 4500, 5000)]
+    assert len(points) > LANES
+    options = dict(min_settle=1.0, max_settle=0.0, unsettled_windows=1, warmup=0.0)
+    earlier, alive_at_calls = [], []
+
+    def finish(index, result):
+        gc.collect()
+        alive_at_calls.append(sum(ref() is not None for ref in earlier))
+        earlier.append(weakref.ref(result))
+        return index, result.summary["p2p_force"]
+
+    kept = simulate_many(points, finish=finish, **options)
+    assert sorted(alive_at_calls) == [0] * len(points)
+    assert [i for i, _ in kept] == list(range(len(points)))
+    for (pair, speed, torque), (_, p2p) in zip(points, kept):
+        want = simulate(pair, speed, torque, **options).summary["p2p_force"]
+        assert p2p == pytest.approx(want, rel=TOLERANCE), (pair.relief_name, speed / RPM)
+
+
 def test_a_lane_that_blows_up_is_parked_with_its_last_good_state(pairs):
     """The blow-up of run_block, per lane: status, steps done, last good state; the other
     lanes go on, and the parked lane keeps that state while they step."""

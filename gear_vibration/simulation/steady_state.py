@@ -304,15 +304,22 @@ SIMULATE_OPTIONS = {name: p.default for name, p in inspect.signature(simulate).p
                     if p.kind is inspect.Parameter.KEYWORD_ONLY}
 
 
-def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> list[SimulationResult]:
+def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **options) -> list:
     """:func:`simulate` of every (pair, speed (rad/s), torque (N m)) in ``points``, in their
     order, with :func:`simulate`'s keyword ``options`` for all, by the lane-batched kernel:
     core.lanes.LANES points at a time in lockstep, a lane whose point is done taking the next
     one. Each result is the one :func:`simulate` gives (to rounding: the lane kernel's fused
     multiply-adds fall where LLVM puts them) and does not depend on the points beside it (a
     resumed sweep or calibration computes the same bits). A pair the lane kernel does not
-    model (simulation.lanes.lanes_can_run) runs through :func:`simulate`."""
+    model (simulation.lanes.lanes_can_run) runs through :func:`simulate`.
+
+    ``finish(index, result)``, if given, is called as each point is done, and the list holds
+    what it returns instead of the SimulationResult: a caller that keeps a summary holds the
+    samples of the points running, not those of the whole batch (at 50 r/min a window of the
+    eccentric pair is 1.2 M samples of 13 channels, 130 MB a point)."""
     from .lanes import LaneStepper, lanes_can_run
+
+    finish = finish or (lambda index, result: result)
 
     unknown = sorted(set(options) - set(SIMULATE_OPTIONS))
     if unknown:
@@ -325,11 +332,13 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
     for pair, _, _ in points:
         if id(pair) not in warmups:
             warmups[id(pair)] = decay_time(pair) if options["warmup"] is None else options["warmup"]
-    results: list[SimulationResult | None] = [None] * len(points)
+    results: list = [None] * len(points)
+    todo = []
     for i, (pair, speed, torque) in enumerate(points):
-        if not lanes_can_run(pair):
-            results[i] = simulate(pair, speed, torque, **options)
-    todo = [i for i in range(len(points)) if results[i] is None]
+        if lanes_can_run(pair):
+            todo.append(i)
+        else:
+            results[i] = finish(i, simulate(pair, speed, torque, **options))
     if not todo:
         return results
     plans = {i: _plan(points[i][0], points[i][1], dt, record_periods, stride, unsettled_windows,
@@ -377,8 +386,8 @@ def simulate_many(points: list[tuple[GearPair, float, float]], **options) -> lis
                 point["time"] += plan.window_steps * plan.dt
                 rows = lanes.rows(lane, plan.window_steps // stride)
             if blown_up or point["settling"].add(rows, point["time"]):
-                results[i] = _result(pair, speed, torque, plan, point["settling"], rows, blown_up,
-                                     plan.dt * stride, point["time"])
+                results[i] = finish(i, _result(pair, speed, torque, plan, point["settling"], rows, blown_up,
+                                               plan.dt * stride, point["time"]))
                 del running[lane]
                 start(lane)
             else:

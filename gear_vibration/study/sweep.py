@@ -76,8 +76,8 @@ def run_points(tasks: list[tuple[str, Point]]) -> list[dict]:
     (LANES points at a time in lockstep; a pair it does not model runs alone). Runs in a worker."""
     from ..simulation.steady_state import simulate_many
 
-    results = simulate_many([(_pair(config, p.relief), p.speed_rpm * RPM, p.torque_nm) for config, p in tasks])
-    return [_row(p, r) for (_, p), r in zip(tasks, results)]
+    return simulate_many([(_pair(config, p.relief), p.speed_rpm * RPM, p.torque_nm) for config, p in tasks],
+                         finish=lambda i, result: _row(tasks[i][1], result))
 
 
 def _row(point: Point, r) -> dict:
