@@ -217,6 +217,59 @@ def test_the_warm_up_brings_a_point_to_its_long_run_figures(no_ecc, relief):
         assert abs(cold["p2p_force"] / long_run["p2p_force"] - 1) > 2e-3, (relief, speed)
 
 
+@pytest.mark.parametrize("relief", ["none", "long"])
+def test_a_window_s_return_bounds_its_start_s_distance_from_the_steady_response(no_ecc, relief):
+    """SteadyStateDistance: the steady state y* after half a second, perturbed by e (random
+    lateral and rocking positions and velocities, 1e-3 of the static mesh deflection in the energy norm), run one
+    window: the estimate from where y* + e returns is at least |e| (the bound it claims, from
+    the free vibration's contraction over a window) and at most 3 |e| (still informative); y*
+    itself returns to within 1e-6."""
+    from gear_vibration.model.modal import SteadyStateDistance
+    from gear_vibration.simulation.steady_state import _plan
+
+    pair = GearPair.from_config(no_ecc, relief)
+    speed = 2500.0 * RPM
+    plan = _plan(pair, speed, None, 8, 1, 4, None)
+    gauge = SteadyStateDistance(pair, TORQUE, plan.window_steps * plan.dt)
+    norm = lambda d: gauge(np.zeros(lay.NSTATE), d) * (1.0 - gauge.contraction)  # noqa: E731  |d| alone
+    stepper = Stepper(pair, TORQUE, plan.dt)
+    stepper.step(int(round(0.5 / plan.dt / plan.window_steps)) * plan.window_steps, speed, TORQUE, plan.window_steps)
+    steady, angle = stepper.state.copy(), stepper.angle
+
+    def one_window(start):
+        stepper.state[:], stepper.angle = start, angle
+        stepper.step(plan.window_steps, speed, TORQUE, plan.window_steps)
+        return stepper.state.copy()
+
+    assert gauge(steady, one_window(steady)) < 1e-6
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        e = rng.standard_normal(lay.NSTATE)
+        # not the torsion: a part of it along the rigid-body rotation would be removed by the kernel
+        e[lay.TZ1] = e[lay.VTZ1] = e[lay.TZ2] = e[lay.VTZ2] = 0.0
+        e *= 1e-3 / norm(e)
+        estimate = gauge(steady + e, one_window(steady + e))
+        assert 1e-3 <= estimate <= 3e-3, (relief, estimate)
+
+
+def test_a_point_whose_state_returns_after_a_window_is_done_after_that_window(config):
+    """The study pair (eccentric: a window is the hunting period) at points that do not
+    separate: one window after the warm-up, its figures within a quarter of the settling
+    tolerance of those after half a second (peak-to-peak measured within 0.035 %, what the
+    second window the test of two windows needs would add)."""
+    from gear_vibration.model.modal import decay_time
+
+    pair = GearPair.from_config(config, "long")
+    for speed in (1500.0, 3550.0):
+        result = simulate(pair, speed * RPM, TORQUE)
+        warmup = result.settle_time
+        assert warmup == pytest.approx(decay_time(pair), abs=1.0 / result.mesh_frequency), speed  # one window
+        long_run = simulate(pair, speed * RPM, TORQUE, warmup=0.5).summary
+        scale = TORQUE / pair.geometry.rb1
+        assert abs(result.summary["p2p_force"] - long_run["p2p_force"]) < 0.25 * 0.005 * scale, speed
+        assert abs(result.summary["mean_force"] - long_run["mean_force"]) < 0.25 * 0.005 * scale, speed
+
+
 # -- blow-up -------------------------------------------------------------------------------
 def test_blowup_is_detected_reported_and_recovered(pair):
     unstable = pair.params.copy()

@@ -137,16 +137,54 @@ def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None
     )
 
 
+def slowest_decay_rate(pair) -> float:
+    """sigma_min (1/s): the smallest -Re(lambda) of the damped eigenvalues of ``pair`` at rest
+    (the unloaded mean mesh stiffness), the torsional rigid-body pair left out; the slowest
+    linearized mode's free vibration decays as exp(-sigma_min t)."""
+    sigma = -modal_analysis(pair).eigenvalues.real
+    return float(sigma[sigma > 1e-6 * sigma.max()].min())
+
+
 def decay_time(pair, tolerance: float = 1e-3) -> float:
     """Time (s) for every linearized mode of ``pair`` to decay to ``tolerance`` of its start:
-    ln(1/tolerance)/sigma_min, sigma = -Re(lambda) of each damped eigenvalue (at rest, the
-    unloaded mean mesh stiffness), the torsional rigid-body pair left out.
+    ln(1/tolerance)/sigma_min (:func:`slowest_decay_rate`).
 
     A replay segment starts from static equilibrium instead of the serial run's state; the
     difference is a free vibration that decays as exp(-sigma t) in each mode, so this is
     its warm-up. For the study pair with the short relief the slowest mode decays at
     sigma = 156 /s: 44 ms at 1e-3 (6.9 time constants).
     """
-    sigma = -modal_analysis(pair).eigenvalues.real
-    sigma = sigma[sigma > 1e-6 * sigma.max()]  # without the torsional rigid-body pair
-    return float(math.log(1.0 / tolerance) / sigma.min())
+    return float(math.log(1.0 / tolerance) / slowest_decay_rate(pair))
+
+
+class SteadyStateDistance:
+    """How far a state is from the steady response of ``pair`` under input torque ``torque``
+    (N m) and a forcing that repeats every ``period`` seconds, judged from where the state is
+    one period later.
+
+    The steady response is periodic: its state returns to itself after a period. A state
+    y0 off it by e returns to y1 = y* + Phi e, Phi the linearized map over a period, which
+    contracts the free vibration by rho = exp(-sigma_min period) at least (sigma_min:
+    :func:`slowest_decay_rate`). So |y0 - y*| <= |y1 - y0| / (1 - rho). The norm is the
+    energy of the difference, 1/2 dq^T K dq + 1/2 dv^T M dv (the linearized matrices at the
+    mean loaded mesh stiffness k_m), as a deflection: divided by the mesh's static strain
+    energy 1/2 F^2 / k_m (F = |T1| / rb1, at least 1 N) and square-rooted, it is the distance
+    as a fraction of the static mesh deflection, hence of the mean mesh force: a window whose
+    start is that far off has force samples off by about that fraction of the mean force.
+    """
+
+    def __init__(self, pair, torque: float, period: float, decay_rate: float | None = None):
+        k_m = pair.mean_loaded_stiffness(torque)
+        self.M, _, _, self.K = pair.linear_matrices(0.0, k_m)
+        force = max(abs(torque / pair.geometry.rb1), 1.0)
+        self.reference = 0.5 * force * force / k_m
+        rate = slowest_decay_rate(pair) if decay_rate is None else decay_rate  # given: computed once a pair
+        self.contraction = math.exp(-rate * period)
+
+    def __call__(self, start: np.ndarray, end: np.ndarray) -> float:
+        """Distance of state ``start`` (layout.NSTATE) from the steady response, ``end`` being
+        where it is one period later (fraction of the static mesh deflection)."""
+        d = np.asarray(end, dtype=float) - np.asarray(start, dtype=float)
+        q, v = d[:lay.NQ], d[lay.NQ:]
+        energy = 0.5 * (q @ self.K @ q + v @ self.M @ v)
+        return math.sqrt(max(energy, 0.0) / self.reference) / (1.0 - self.contraction)

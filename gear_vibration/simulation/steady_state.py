@@ -17,7 +17,7 @@ from ..analysis.measures import RIG_CHANNELS, ate_angle, rig_statistics
 from ..core import layout as lay
 from ..errors import UserError
 from ..model.gear_pair import GearPair
-from ..model.modal import decay_time
+from ..model.modal import SteadyStateDistance, decay_time, slowest_decay_rate
 from ..units import RPM
 from .stepper import Stepper
 
@@ -194,26 +194,34 @@ def _plan(pair: GearPair, speed: float, dt: float | None, record_periods: int, s
 
 
 class _Settling:
-    """simulate's settling criterion over the windows of one point (see :func:`simulate`)."""
+    """simulate's settling criterion over the windows of one point (see :func:`simulate`);
+    ``distance``: the point's :class:`..model.modal.SteadyStateDistance` over a window."""
 
     def __init__(self, pair: GearPair, torque: float, settle_tolerance: float, min_settle: float,
-                 max_settle: float, unsettled_windows: int):
+                 max_settle: float, unsettled_windows: int, distance: SteadyStateDistance):
         self.scale = max(abs(torque / pair.geometry.rb1), 1.0)
         self.tolerance, self.min_settle, self.max_settle = settle_tolerance, min_settle, max_settle
         self.unsettled_windows = unsettled_windows
+        self.distance = distance
         self.previous = None
         self.windows = 0
         self.steady = False
         self.recent = []  # the last windows: an aperiodic response is summarised over all of them
 
-    def add(self, rows: np.ndarray, time: float) -> bool:
-        """A window's rows, ``time`` (s) at its end; True when the point is done."""
+    def add(self, rows: np.ndarray, time: float, start: np.ndarray, end: np.ndarray) -> bool:
+        """A window's rows, ``time`` (s) at its end, the state at its ``start`` and ``end``
+        (layout.NSTATE); True when the point is done."""
         self.recent = (self.recent + [rows])[-self.unsettled_windows:]
         force = rows[:, lay.OUT_FORCE]
         now = (float(np.ptp(force)), float(np.mean(force)))
-        if self.previous is not None and time >= self.min_settle:
-            if abs(now[0] - self.previous[0]) < self.tolerance * self.scale and \
-                    abs(now[1] - self.previous[1]) < self.tolerance * self.scale:
+        if time >= self.min_settle:
+            # the window's start on the periodic response to within half the tolerance: its
+            # samples are those of the steady response to within it, and the next window
+            # would repeat them (the same test as two windows agreeing, one window sooner)
+            returned = self.distance(start, end) < 0.5 * self.tolerance
+            agreed = self.previous is not None and abs(now[0] - self.previous[0]) < self.tolerance * self.scale \
+                and abs(now[1] - self.previous[1]) < self.tolerance * self.scale
+            if returned or agreed:
                 self.steady = True
                 return True
         self.windows += 1
@@ -271,9 +279,13 @@ def simulate(
     slowest linearized mode's decay to 1e-3, :func:`..model.modal.decay_time`; whole mesh
     periods; not recorded), the response is advanced in windows of
     ``record_periods`` mesh periods (the hunting period, lcm(z1, z2) mesh periods, for an
-    eccentric pair; at least 2 ms); it has settled when, after
-    ``min_settle`` seconds, the peak-to-peak and the mean mesh force of two consecutive
-    windows differ by less than ``settle_tolerance`` of the mean force. A point that has not
+    eccentric pair; at least 2 ms); it has settled when, after ``min_settle`` seconds, a
+    window's end state says its start was on the periodic steady response to within half of
+    ``settle_tolerance`` of the static mesh deflection (:class:`..model.modal.SteadyStateDistance`:
+    the state returns to itself after a period of the forcing), or when the peak-to-peak and
+    the mean mesh force of two consecutive windows differ by less than ``settle_tolerance`` of
+    the mean force (a response that does not return, such as one with tooth separation,
+    can still settle in those figures). A point that has not
     settled after ``max_settle`` seconds (and ``unsettled_windows`` windows) is reported
     with ``steady=False``, and summarised over its last ``unsettled_windows`` windows: for
     an aperiodic response (tooth separation, impacts) the peak-to-peak force is the
@@ -282,21 +294,15 @@ def simulate(
     stepper = Stepper(pair, torque, dt)
     plan = _plan(pair, speed, stepper.dt, record_periods, stride, unsettled_windows, warmup)
     stepper.dt = plan.dt
-    settling = _Settling(pair, torque, settle_tolerance, min_settle, max_settle, unsettled_windows)
+    settling = _Settling(pair, torque, settle_tolerance, min_settle, max_settle, unsettled_windows,
+                         SteadyStateDistance(pair, torque, plan.window_steps * plan.dt))
     block = stepper.step(plan.warmup_steps, speed, torque, plan.warmup_steps) if plan.warmup_steps else None
-    if block is None or not block.blown_up:
+    while block is None or not block.blown_up:
+        start = stepper.state.copy()
         block = stepper.step(plan.window_steps, speed, torque, stride)
-    return _settle_alone(stepper, (pair, speed, torque), plan, settling, stride, block.rows, block.blown_up)
-
-
-def _settle_alone(stepper: Stepper, point: tuple, plan: _Plan, settling: _Settling, stride: int, rows: np.ndarray,
-                  blown_up: bool) -> SimulationResult:
-    """simulate's windows from one window's ``rows`` on, until ``point`` (pair, speed, torque) settles."""
-    pair, speed, torque = point
-    while not (blown_up or settling.add(rows, stepper.time)):
-        block = stepper.step(plan.window_steps, speed, torque, stride)
-        rows, blown_up = block.rows, block.blown_up
-    return _result(pair, speed, torque, plan, settling, rows, blown_up, plan.dt * stride, stepper.time)
+        if block.blown_up or settling.add(block.rows, stepper.time, start, stepper.state):
+            break
+    return _result(pair, speed, torque, plan, settling, block.rows, block.blown_up, plan.dt * stride, stepper.time)
 
 
 # simulate's keywords and their defaults, which simulate_many takes for all its points
@@ -328,10 +334,11 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
     record_periods, stride, dt = options["record_periods"], options["stride"], options["dt"]
     settle_tolerance, min_settle = options["settle_tolerance"], options["min_settle"]
     max_settle, unsettled_windows = options["max_settle"], options["unsettled_windows"]
-    warmups = {}  # id(pair) -> its warm-up (s)
+    warmups, rates = {}, {}  # id(pair) -> its warm-up (s), its slowest decay rate (1/s)
     for pair, _, _ in points:
         if id(pair) not in warmups:
             warmups[id(pair)] = decay_time(pair) if options["warmup"] is None else options["warmup"]
+            rates[id(pair)] = slowest_decay_rate(pair)
     results: list = [None] * len(points)
     todo = []
     for i, (pair, speed, torque) in enumerate(points):
@@ -349,6 +356,13 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
     # vector loop evaluates all LANES) then wait for short points, not long ones
     queue = deque(sorted(todo, key=lambda i: -plans[i].window_steps))
 
+    def window(lane: int) -> None:
+        """The next window of the point in ``lane``, from the state it is in now."""
+        i = running[lane]["index"]
+        _, speed, torque = points[i]
+        running[lane]["start"] = lanes.Y[:, lane].copy()
+        lanes.start_block(lane, plans[i].window_steps, speed, torque, stride, plans[i].window_steps // stride)
+
     def start(lane: int) -> None:
         if not queue:
             return
@@ -356,13 +370,14 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
         pair, speed, torque = points[i]
         plan = plans[i]
         lanes.load(lane, pair, pair.static_state(torque, 0.0), 0.0, plan.dt)
+        distance = SteadyStateDistance(pair, torque, plan.window_steps * plan.dt, rates[id(pair)])
         running[lane] = dict(index=i, time=0.0, settling=_Settling(pair, torque, settle_tolerance, min_settle,
-                                                                   max_settle, unsettled_windows))
+                                                                   max_settle, unsettled_windows, distance))
         if plan.warmup_steps:  # its one row is not read: the next block writes over it
             running[lane]["warming"] = True
             lanes.start_block(lane, plan.warmup_steps, speed, torque, plan.warmup_steps, 1)
         else:
-            lanes.start_block(lane, plan.window_steps, speed, torque, stride, plan.window_steps // stride)
+            window(lane)
 
     for lane in range(lanes.lanes):
         start(lane)
@@ -379,17 +394,17 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
             if point.pop("warming", False):
                 point["time"] += plan.warmup_steps * plan.dt
                 if not blown_up:
-                    lanes.start_block(lane, plan.window_steps, speed, torque, stride, plan.window_steps // stride)
+                    window(lane)
                     continue
                 rows = lanes.rows(lane, 1)
             else:
                 point["time"] += plan.window_steps * plan.dt
                 rows = lanes.rows(lane, plan.window_steps // stride)
-            if blown_up or point["settling"].add(rows, point["time"]):
+            if blown_up or point["settling"].add(rows, point["time"], point["start"], lanes.Y[:, lane]):
                 results[i] = finish(i, _result(pair, speed, torque, plan, point["settling"], rows, blown_up,
                                                plan.dt * stride, point["time"]))
                 del running[lane]
                 start(lane)
             else:
-                lanes.start_block(lane, plan.window_steps, speed, torque, stride, plan.window_steps // stride)
+                window(lane)
     return results

@@ -100,7 +100,7 @@ def _row(point: Point, r) -> dict:
 
 
 def _key(config: str, point: Point) -> str:
-    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v3").encode())  # v3: the warm-up
+    h = hashlib.sha256((config + json.dumps(asdict(point), sort_keys=True) + "v4").encode())  # v4: settled by the state's return
     return h.hexdigest()[:24]
 
 
