@@ -145,16 +145,16 @@ def slowest_decay_rate(pair) -> float:
     return float(sigma[sigma > 1e-6 * sigma.max()].min())
 
 
-def decay_time(pair, tolerance: float = 1e-3) -> float:
+def decay_time(pair, tolerance: float = 1e-3, rate: float | None = None) -> float:
     """Time (s) for every linearized mode of ``pair`` to decay to ``tolerance`` of its start:
-    ln(1/tolerance)/sigma_min (:func:`slowest_decay_rate`).
+    ln(1/tolerance)/sigma_min (:func:`slowest_decay_rate`; ``rate``: sigma_min (1/s) if known).
 
     A replay segment starts from static equilibrium instead of the serial run's state; the
     difference is a free vibration that decays as exp(-sigma t) in each mode, so this is
     its warm-up. For the study pair with the short relief the slowest mode decays at
     sigma = 156 /s: 44 ms at 1e-3 (6.9 time constants).
     """
-    return float(math.log(1.0 / tolerance) / slowest_decay_rate(pair))
+    return float(math.log(1.0 / tolerance) / (slowest_decay_rate(pair) if rate is None else rate))
 
 
 class SteadyStateDistance:

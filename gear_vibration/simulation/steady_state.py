@@ -194,14 +194,14 @@ def _plan(pair: GearPair, speed: float, dt: float | None, record_periods: int, s
 
 
 class _Settling:
-    """simulate's settling criterion over the windows of one point (see :func:`simulate`);
+    """simulate's settling criterion over the windows of one point (see :func:`simulate`):
+    ``options`` holds simulate's settle_tolerance, min_settle, max_settle and unsettled_windows;
     ``distance``: the point's :class:`..model.modal.SteadyStateDistance` over a window."""
 
-    def __init__(self, pair: GearPair, torque: float, settle_tolerance: float, min_settle: float,
-                 max_settle: float, unsettled_windows: int, distance: SteadyStateDistance):
+    def __init__(self, pair: GearPair, torque: float, options: dict, distance: SteadyStateDistance):
         self.scale = max(abs(torque / pair.geometry.rb1), 1.0)
-        self.tolerance, self.min_settle, self.max_settle = settle_tolerance, min_settle, max_settle
-        self.unsettled_windows = unsettled_windows
+        self.tolerance, self.min_settle = options["settle_tolerance"], options["min_settle"]
+        self.max_settle, self.unsettled_windows = options["max_settle"], options["unsettled_windows"]
         self.distance = distance
         self.previous = None
         self.windows = 0
@@ -294,8 +294,9 @@ def simulate(
     stepper = Stepper(pair, torque, dt)
     plan = _plan(pair, speed, stepper.dt, record_periods, stride, unsettled_windows, warmup)
     stepper.dt = plan.dt
-    settling = _Settling(pair, torque, settle_tolerance, min_settle, max_settle, unsettled_windows,
-                         SteadyStateDistance(pair, torque, plan.window_steps * plan.dt))
+    options = dict(settle_tolerance=settle_tolerance, min_settle=min_settle, max_settle=max_settle,
+                   unsettled_windows=unsettled_windows)
+    settling = _Settling(pair, torque, options, SteadyStateDistance(pair, torque, plan.window_steps * plan.dt))
     block = stepper.step(plan.warmup_steps, speed, torque, plan.warmup_steps) if plan.warmup_steps else None
     while block is None or not block.blown_up:
         start = stepper.state.copy()
@@ -331,14 +332,8 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
     if unknown:
         raise TypeError(f"simulate_many: unknown options {unknown}; allowed {sorted(SIMULATE_OPTIONS)}")
     options = {**SIMULATE_OPTIONS, **options}
-    record_periods, stride, dt = options["record_periods"], options["stride"], options["dt"]
-    settle_tolerance, min_settle = options["settle_tolerance"], options["min_settle"]
-    max_settle, unsettled_windows = options["max_settle"], options["unsettled_windows"]
-    warmups, rates = {}, {}  # id(pair) -> its warm-up (s), its slowest decay rate (1/s)
-    for pair, _, _ in points:
-        if id(pair) not in warmups:
-            warmups[id(pair)] = decay_time(pair) if options["warmup"] is None else options["warmup"]
-            rates[id(pair)] = slowest_decay_rate(pair)
+    stride = options["stride"]
+    rates = {id(pair): slowest_decay_rate(pair) for pair, _, _ in points}  # 1/s, once a pair
     results: list = [None] * len(points)
     todo = []
     for i, (pair, speed, torque) in enumerate(points):
@@ -348,8 +343,11 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
             results[i] = finish(i, simulate(pair, speed, torque, **options))
     if not todo:
         return results
-    plans = {i: _plan(points[i][0], points[i][1], dt, record_periods, stride, unsettled_windows,
-                      warmups[id(points[i][0])]) for i in todo}
+    warmup = options["warmup"]
+    plans = {i: _plan(points[i][0], points[i][1], options["dt"], options["record_periods"], stride,
+                      options["unsettled_windows"],
+                      decay_time(points[i][0], rate=rates[id(points[i][0])]) if warmup is None else warmup)
+             for i in todo}
     lanes = LaneStepper([points[i][0] for i in todo])
     running: dict[int, dict] = {}  # lane -> the point it holds and where it is
     # longest windows first: the lanes that run out of points at the end (and idle, the
@@ -371,8 +369,7 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
         plan = plans[i]
         lanes.load(lane, pair, pair.static_state(torque, 0.0), 0.0, plan.dt)
         distance = SteadyStateDistance(pair, torque, plan.window_steps * plan.dt, rates[id(pair)])
-        running[lane] = dict(index=i, time=0.0, settling=_Settling(pair, torque, settle_tolerance, min_settle,
-                                                                   max_settle, unsettled_windows, distance))
+        running[lane] = dict(index=i, time=0.0, settling=_Settling(pair, torque, options, distance))
         if plan.warmup_steps:  # its one row is not read: the next block writes over it
             running[lane]["warming"] = True
             lanes.start_block(lane, plan.warmup_steps, speed, torque, plan.warmup_steps, 1)
