@@ -321,3 +321,25 @@ def test_a_report_that_fails_while_writing_leaves_the_folder_as_it_was(tmp_path)
         raise RuntimeError("a figure failed")
     assert [p.name for p in tmp_path.iterdir()] == ["index.html"]
     assert (tmp_path / "index.html").read_text() == "old"
+
+
+def test_a_report_folder_that_exists_is_replaced_whole_or_kept_whole(tmp_path):
+    """output_files with a folder output (calibrate's and optimize-relief's --report, the
+    identification's tables) that an earlier run left: the run writes a new folder beside it and
+    swaps it in, so the folder holds the new files only; a run that fails keeps the old one."""
+    from gear_vibration.io.paths import output_files
+
+    report = tmp_path / "cal_report"
+    report.mkdir()
+    (report / "old.png").write_bytes(b"old figure")
+    with pytest.raises(RuntimeError), output_files({"--report": report}, folders=("--report",)) as files:
+        files["--report"].mkdir()
+        (files["--report"] / "index.html").write_text("new, but the fit fails")
+        raise RuntimeError("the fit failed")
+    assert [p.name for p in report.iterdir()] == ["old.png"]
+    with output_files({"--report": report, "-o": tmp_path / "cal.yaml"}, folders=("--report",)) as files:
+        files["--report"].mkdir()
+        (files["--report"] / "index.html").write_text("new")
+        files["-o"].write_text("mesh: {}\n")
+    assert [p.name for p in report.iterdir()] == ["index.html"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.yaml", "cal_report"]

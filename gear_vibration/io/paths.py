@@ -102,11 +102,13 @@ def check_writable(path, what: str, bag: bool = False, folder: bool = False) -> 
 
 
 def is_regular_target(path: Path) -> bool:
-    """A path that is (or will be) a regular file; False for devices, FIFOs and sockets."""
+    """A path that is (or will be) a regular file or a folder, which a temporary one beside it
+    can replace; False for devices, FIFOs and sockets, which are written in place."""
     try:
-        return stat.S_ISREG(os.stat(path).st_mode)
+        mode = os.stat(path).st_mode
     except FileNotFoundError:
         return True
+    return stat.S_ISREG(mode) or stat.S_ISDIR(mode)
 
 
 def refuse_existing_recording(path, what: str, overwrite: str) -> None:
@@ -332,7 +334,7 @@ class PathLock:
 
     def hold_inode(self) -> None:
         """``flock`` the file at ``path`` itself, if it exists (not a device: /dev/full is no one's)."""
-        if self._inode_fd is not None or not self.path.exists() or not is_regular_target(self.path):
+        if self._inode_fd is not None or not self.path.is_file():
             return
         fd = os.open(self.path, os.O_RDONLY)
         try:
