@@ -65,6 +65,22 @@ def scheduler_address(text: str) -> str:
     return text
 
 
+FIGURE_FORMATS = ("png", "pdf", "svg")
+
+
+def figure_path(text: str):
+    """argparse type of a figure's path: its suffix names the format (.png, .pdf or .svg; none,
+    as /dev/stdout: PNG), checked before any work, not by matplotlib after it."""
+    from pathlib import Path
+
+    path = Path(text)
+    suffix = path.suffix.lower().lstrip(".")
+    if suffix and suffix not in FIGURE_FORMATS:
+        raise argparse.ArgumentTypeError(f"{text!r}: a figure's format is its suffix; allowed "
+                                         f"{', '.join('.' + f for f in FIGURE_FORMATS)} (none: PNG)")
+    return path
+
+
 def unit_of(to: str, of: str):
     """An argparse ``type``: a unit string convertible to ``to`` (``of``: the quantity's name
     in the error), read by the package's one unit parser (:func:`~gear_vibration.units.unit_factor`)."""

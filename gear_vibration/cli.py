@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from .arguments import Parser, number, setting_option, unit_of
+from .arguments import Parser, figure_path, number, setting_option, unit_of
 from .cluster import add_cluster_options, cluster_options
 from .config import load_config
 from .errors import (EXIT_BROKEN_PIPE, EXIT_INTERRUPTED, EXIT_NOTHING, EXIT_OUTPUT, EXIT_USER, NothingProduced,
@@ -428,7 +428,7 @@ def _add_sweep(sub) -> None:
     add_cluster_options(p)
     p.add_argument("--cache", type=Path, default=Path("results/cache"), help="per-point cache folder (resume)")
     p.add_argument("-o", "--output", type=Path, default=None, help="table, .csv or .parquet")
-    p.add_argument("--plot", type=Path, default=None, help="PNG of peak-to-peak force")
+    p.add_argument("--plot", type=figure_path, default=None, help="figure of peak-to-peak force (.png, .pdf, .svg)")
     p.set_defaults(func=cmd_sweep)
 
 
@@ -553,7 +553,7 @@ def _add_modes_and_stiffness(sub, defaults: dict) -> None:
     p.add_argument("--load", type=number(0.0, 1e8, unit="N", low_open=True), default=None,
                    help="mesh force for the load sharing with relief, N")
     p.add_argument("--samples", type=number(16, 1_000_000, integer=True), default=2000)
-    p.add_argument("--plot", type=Path, default=None, help="PNG file")
+    p.add_argument("--plot", type=figure_path, default=None, help="figure file (.png, .pdf, .svg)")
     p.set_defaults(func=cmd_stiffness)
 
 

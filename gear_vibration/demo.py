@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .arguments import Parser, number
+from .arguments import Parser, figure_path, number
 from .config import load_config
 from .errors import UserError
-from .io.paths import check_writable
+from .io.paths import check_distinct, check_writable, write_whole
 from .twin.ensemble import member_configs
 from .twin.settings import SETTINGS, node_parameters
 from .units import RPM
@@ -103,7 +103,8 @@ def build_parser() -> Parser:
     # the truth sensor's range (twin/truth.py): the rig would refuse anything else, in its log only
     m.add_argument("--measured-noise", type=number(0.0, 1.0), default=None,
                    help="relative sensor noise, 0 .. 1 (default 0.02)")
-    m.add_argument("--figure", type=Path, default=None, help="PNG of measured vs predicted order amplitudes")
+    m.add_argument("--figure", type=figure_path, default=None,
+                   help="figure of measured vs predicted order amplitudes (.png, .pdf, .svg)")
     return p
 
 
@@ -127,6 +128,10 @@ def main(argv=None) -> int:
     out = (args.out or Path("results") / f"demo-{datetime.now():%Y%m%d-%H%M%S}").resolve()
     check_writable(out, "--out", folder=True)  # a file, a read-only folder: one line, before any process
     mcap, rrd = out / "twin.mcap", out / "twin.rrd"
+    if args.figure:
+        check_distinct({"--config": args.config}, {"--figure": args.figure, "the demo's MCAP": mcap,
+                                                   "the demo's Rerun recording": rrd})
+        check_writable(args.figure, "--figure")
     for earlier in (mcap, rrd):
         if earlier.exists() and not args.overwrite:
             raise UserError(f"--out {out}: holds {earlier.name} of an earlier demo; allowed a new folder, or "
@@ -227,8 +232,8 @@ def _plot_residuals(windows: list[dict], args) -> None:
     marks = [healthy[-1]] + ([faulty[len(faulty) // 2]] if faulty and args.fault_tooth else [])
     shown = [windows[i] for i in valid]
     index = {i: k for k, i in enumerate(valid)}
-    plot_residual_orders(shown, args.figure, params["residual_warn"], params["residual_error"],
-                         marks=[index[i] for i in marks])
+    write_whole(args.figure, lambda path: plot_residual_orders(shown, path, params["residual_warn"],
+                                                               params["residual_error"], marks=[index[i] for i in marks]))
     print(f"figure: {args.figure}")
 
 

@@ -41,6 +41,7 @@ def files(tmp_path_factory):
         "units.yaml": config.replace("module: 6 mm", "module: 6 kg"),
         "list.yaml": "- just\n- a list\n",
         "plain.yaml": config,
+        "config.png": config,  # a configuration under a figure's name: --plot on it is the same-file case
     }
     for name, text in edits.items():
         (d / name).write_text(text)
@@ -138,7 +139,7 @@ BAD = [
     (["simulate", "--speed", "1000", "--torque", "100", "--config", "{d}/plain.yaml", "-o", "{d}/plain.yaml"],
      ["-o", "plain.yaml", "same file as --config"]),
     (["replay", "{d}/rig.mcap", "-o", "{d}/plain.yaml", "--config", "{d}/plain.yaml"], ["-o", "same file as --config"]),
-    (["stiffness", "--config", "{d}/plain.yaml", "--plot", "{d}/plain.yaml"], ["--plot", "same file as --config"]),
+    (["stiffness", "--config", "{d}/config.png", "--plot", "{d}/config.png"], ["--plot", "same file as --config"]),
     (["report", "--torque-step", "-1"], ["--torque-step", "-1"]),
     # config files and edits
     (["modes", "--config", "{d}/nope.yaml"], ["nope.yaml", "does not exist"]),
@@ -161,6 +162,12 @@ BAD = [
     (["rig", "--duration", "inf"], ["--duration", "inf"]),
     (["rig", "--profile", "zigzag"], ["--profile", "zigzag", "runup"]),
     (["frobnicate"], ["frobnicate", "choose from"]),
+    # a figure's format is its suffix: refused before any work, not by matplotlib after it
+    (["stiffness", "--plot", "{t}/st.txt"], ["--plot", "st.txt", "allowed .png, .pdf, .svg"]),
+    (["sweep", "speed", "--plot", "{t}/p.xyz"], ["--plot", "p.xyz", "allowed .png, .pdf, .svg"]),
+    (["demo", "--measured", "--figure", "{t}/f.yaml"], ["--figure", "f.yaml", "allowed .png"]),
+    (["demo", "--measured", "--config", "{d}/config.png", "--figure", "{d}/config.png", "--out", "{t}/demo"],
+     ["--figure", "config.png", "same file as --config"]),
 ]
 
 

@@ -134,9 +134,11 @@ class AtomicOutput:
     def __init__(self, target):
         self.target = Path(target)
         if is_regular_target(self.target):
-            # the same suffix: a writer that picks its form by the name (.mcap: a file, none:
-            # a bag folder) picks the target's
-            self.path = self.target.with_name(f".{self.target.stem}.{os.getpid()}.partial{self.target.suffix}")
+            # the same suffix, or none: a writer that picks its form by the name (.mcap: a
+            # file, none: a bag folder; a figure's format) picks the target's
+            stem, suffix = self.target.stem, self.target.suffix
+            name = f".{stem}.{os.getpid()}.partial{suffix}" if suffix else f".{stem}-{os.getpid()}-partial"
+            self.path = self.target.with_name(name)
         else:
             self.path = self.target  # /dev/full, a FIFO: written in place
         self.done = False
