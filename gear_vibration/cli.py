@@ -688,9 +688,10 @@ def _command_parser(parser: argparse.ArgumentParser, args) -> argparse.ArgumentP
 
 @contextlib.contextmanager
 def _terminated_as_interrupted():
-    """SIGTERM (a service manager, ``kill``, a parent stopping us) raised as a Ctrl-C is: the
-    run finalizes or removes its files and stops its children, then exits 130. Only in the
-    main thread (where Python delivers signals); the ROS node installs its own handlers."""
+    """SIGTERM (a service manager, ``kill``, a parent stopping us) and SIGHUP (the terminal
+    closed) raised as a Ctrl-C is: the run finalizes or removes its files and stops its
+    children, then exits 130. Only in the main thread (where Python delivers signals); the ROS
+    node installs its own handlers."""
     import signal
     import threading
 
@@ -699,13 +700,14 @@ def _terminated_as_interrupted():
         return
 
     def terminated(signum, frame):
-        raise KeyboardInterrupt("terminated (SIGTERM)")
+        raise KeyboardInterrupt(f"terminated ({signal.Signals(signum).name})")
 
-    previous = signal.signal(signal.SIGTERM, terminated)
+    previous = {sig: signal.signal(sig, terminated) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def main(argv=None) -> int:

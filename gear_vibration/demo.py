@@ -39,8 +39,22 @@ LATE_NODE_LAG = 10.0
 
 
 def _spawn(args, env, log):
-    return subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], env=env,
-                            stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
+    """A node or rig process in a session of its own (a Ctrl-C in the terminal reaches the demo,
+    which stops it in order), stopped like a Ctrl-C when the demo dies, even by SIGKILL."""
+    return subprocess.Popen([sys.executable, "-m", "gear_vibration", *args], env=env, stdout=open(log, "w"),
+                            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent(os.getpid()))
+
+
+def _die_with_parent(parent: int):
+    """The child's side of :func:`_spawn`: Linux's parent-death signal, SIGINT, so that a node
+    whose demo is killed finalizes its files and stops instead of recording on for ever."""
+    def arm() -> None:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGINT)  # 1: PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the demo died before the signal was armed
+            os.kill(os.getpid(), signal.SIGINT)
+    return arm
 
 
 def wait_for_log(path: Path, text: str, timeout: float, process=None) -> bool:

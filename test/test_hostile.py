@@ -594,10 +594,13 @@ def test_a_node_refuses_an_existing_recording_unless_told_to_overwrite_it(tmp_pa
 
 
 @pytest.mark.slow
-def test_sigterm_to_demo_stops_its_node_and_rig(tmp_path):
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_sigterm_to_demo_stops_its_node_and_rig(sig, tmp_path):
     """Case 5: SIGTERM to ``demo`` left its node and rig recording (80 s later). Now it stops
     both as on Ctrl-C: when it has exited, neither child runs, the node's files are whole and
-    nothing temporary is left."""
+    nothing temporary is left. SIGKILL, which the demo cannot handle, left the node recording
+    too: now its children get SIGINT when it dies (Linux's parent-death signal), and stop as
+    on Ctrl-C within a minute."""
     import signal
     import sys
     import time
@@ -620,10 +623,15 @@ def test_sigterm_to_demo_stops_its_node_and_rig(tmp_path):
         time.sleep(0.2)
     assert len(children) == 2, demo.communicate(timeout=30)
     time.sleep(1.0)  # the rig publishing, the node recording
-    demo.send_signal(signal.SIGTERM)
+    demo.send_signal(getattr(signal, sig))
     _, err = demo.communicate(timeout=120)
-    assert demo.returncode == 130, err
-    assert "interrupted" in err and "Traceback" not in err, err
+    if sig == "SIGKILL":
+        assert demo.returncode == -signal.SIGKILL
+        gone, alive = psutil.wait_procs(children, timeout=60)
+        assert not alive, [(c.pid, c.cmdline()[-4:]) for c in alive]
+    else:
+        assert demo.returncode == 130, err
+        assert "interrupted" in err and "Traceback" not in err, err
     running = [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
     assert not running, (running, err)
     assert not [p.name for p in out.iterdir() if "partial" in p.name or p.name.endswith(".lock")], list(out.iterdir())
@@ -715,3 +723,19 @@ def test_cluster_commands_say_their_refusal_and_warnings_in_their_own_lines(mult
     for _, err in runs:
         assert "Traceback" not in err and "Compute Failed" not in err and "ZstdError" not in err, err[-3000:]
         assert "8787" not in err, err[-3000:]
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_sigterm_or_sighup_is_a_ctrl_c_to_a_command(sig):
+    """A command's SIGTERM (kill, a service manager) or SIGHUP (its terminal closed) is raised
+    as the KeyboardInterrupt a Ctrl-C is, so it finalizes its files and exits 130; SIGHUP's
+    default was to die at once, leaving a demo's node recording."""
+    import os
+    import signal
+    import time
+
+    from gear_vibration.cli import _terminated_as_interrupted
+
+    with pytest.raises(KeyboardInterrupt, match=sig), _terminated_as_interrupted():
+        os.kill(os.getpid(), getattr(signal, sig))
+        time.sleep(5.0)  # the handler raises long before
