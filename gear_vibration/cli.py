@@ -78,12 +78,14 @@ def _outputs(args, **outputs):
                         inputs={"--config": getattr(args, "config", None)})
 
 
-def _output_folder(path: Path, what: str, create: bool = True) -> Path:
-    """``path`` as an output folder: refused if it is a file or cannot be written; created
-    unless ``create`` is False (a fleet replay creates it, and removes it again if it fails
-    before writing)."""
-    from .io.paths import check_writable
+def _output_folder(path: Path, what: str, create: bool = True, config: Path | None = None) -> Path:
+    """``path`` as an output folder: refused if it is a file, cannot be written or holds the
+    ``config`` file (--config: the command's files would go over it); created unless
+    ``create`` is False (a fleet replay creates it, and removes it again if it fails before
+    writing)."""
+    from .io.paths import check_distinct, check_writable
 
+    check_distinct({"--config": config}, {what: path})
     check_writable(path, what, folder=True)
     if not create:
         return path
@@ -204,7 +206,7 @@ def cmd_report(args) -> int:
     from .study.report import run_report
 
     cfg = _checked_config(args.config)
-    _output_folder(args.output, "-o")
+    _output_folder(args.output, "-o", config=args.config)
     findings = run_report(cfg, args.output, speed_step=args.speed_step, torque_step=args.torque_step,
                           cluster=cluster_options(args))
     print(f"report: {args.output / 'index.html'} ({findings['elapsed_s']} s)")
@@ -445,7 +447,7 @@ def cmd_detection_study(args) -> int:
                              output=args.output_channel, sample_rate=args.sample_rate)
     grid = {k: v for k, v in FAULT_GRID.items() if not args.faults or k in args.faults}
     todo = cases(args.speeds, args.torques, args.seeds, grid, healthy_runs=args.healthy_runs)
-    folder = _output_folder(args.output, "-o/--output")
+    folder = _output_folder(args.output, "-o/--output", config=args.config)
     print(f"{len(todo)} runs on Dask ({len(args.speeds)} speeds x {len(args.torques)} torques)")
     windows = run_study(cfg, settings, todo, cluster=cluster_options(args),
                         progress=lambda i, n: print(f"\r{i}/{n} runs", end="", file=sys.stderr, flush=True))

@@ -162,6 +162,9 @@ BAD = [
     (["rig", "--duration", "inf"], ["--duration", "inf"]),
     (["rig", "--profile", "zigzag"], ["--profile", "zigzag", "runup"]),
     (["frobnicate"], ["frobnicate", "choose from"]),
+    # a report's folder holding its own configuration (findings.json, report.md: written over it)
+    (["report", "--config", "{d}/plain.yaml", "-o", "{d}"], ["-o", "is a folder holding --config", "plain.yaml"]),
+    (["detection-study", "--config", "{d}/plain.yaml", "-o", "{d}"], ["-o/--output", "is a folder holding --config"]),
     # a figure's format is its suffix: refused before any work, not by matplotlib after it
     (["stiffness", "--plot", "{t}/st.txt"], ["--plot", "st.txt", "allowed .png, .pdf, .svg"]),
     (["sweep", "speed", "--plot", "{t}/p.xyz"], ["--plot", "p.xyz", "allowed .png, .pdf, .svg"]),
