@@ -177,6 +177,10 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
         "--validate: 1 is out of range: allowed 0 (none) or an integer >= 2": [good, "--fit", fit, "--validate", 1],
         "fold 1 leaves 1 measured values for 1 parameters": [good, "--fit", fit, "--validate", 2],
         "the log residual needs measured values > 0": [tmp_path / "zero.csv", "--fit", fit],
+        # the cache folder on a file of the run's own (it filled the -o path with its points)
+        "is -o": [good, "--fit", fit, "--cache", tmp_path / "c.yaml"],
+        "is MEASUREMENTS": [good, "--fit", fit, "--cache", good],
+        "is a file: allowed a folder": [good, "--fit", fit, "--cache", tmp_path / "short.csv"],
     }
     (tmp_path / "bad.parquet").write_bytes(b"PAR1 this is not parquet")
     pd.DataFrame({"speed_rpm": [1.0], "p2p_force_n": [1.0]}).to_csv(tmp_path / "short.csv", index=False)

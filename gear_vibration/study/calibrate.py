@@ -1092,8 +1092,9 @@ def _report_folder(args) -> Path:
 def _calibration_outputs(args, config_path):
     """The files ``calibrate`` writes, checked before any work (io.paths.output_files): the
     table extracted from --bag (MEASUREMENTS), the calibrated YAML (-o) and the report folder;
-    none of them an input. Yields {name: the path to write}."""
-    from ..io.paths import output_files
+    none of them an input; and the --cache folder, written as points finish (a resumed fit
+    reads it), none of those files. Yields {name: the path to write}."""
+    from ..io.paths import check_writable, output_files, same_file
 
     inputs = {"--config": config_path, "--bag": args.bag}
     outputs = {} if args.extract_only else {"-o": args.output, "--report": _report_folder(args)}
@@ -1101,6 +1102,11 @@ def _calibration_outputs(args, config_path):
         outputs = {"MEASUREMENTS": args.measurements, **outputs}
     else:
         inputs["MEASUREMENTS"] = args.measurements
+    if not args.extract_only:
+        for name, path in {**inputs, **outputs}.items():
+            if path is not None and same_file(args.cache, path):
+                raise CalibrationError(f"--cache {args.cache} is {name} {path}: allowed a folder of its own")
+        check_writable(args.cache, "--cache", folder=True)
     return output_files(outputs, inputs=inputs, folders=("--report",))
 
 
