@@ -3,6 +3,7 @@ readable files. Real processes, real DDS, real files read back by ``mcap``'s def
 (``make_reader(f).iter_messages()``, log time order) and by ``rosbags``.
 """
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -343,3 +344,21 @@ def test_a_report_folder_that_exists_is_replaced_whole_or_kept_whole(tmp_path):
         files["-o"].write_text("mesh: {}\n")
     assert [p.name for p in report.iterdir()] == ["index.html"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.yaml", "cal_report"]
+
+
+@pytest.mark.slow
+def test_a_sweep_whose_cache_disk_is_full_names_the_cache_and_leaves_no_partial_file(small_disk, tmp_path, capsys):
+    """The cache on a full disk (a tmpfs filled to the last block): one line naming --cache, not
+    -o (whose disk has room) or a traceback; no temporary file in the cache, no table."""
+    cache, table = small_disk / "cache", tmp_path / "sweep.csv"
+    cache.mkdir()
+    with contextlib.suppress(OSError), open(small_disk / "filler", "wb") as f:
+        while True:
+            f.write(b"\0" * 4096)
+            f.flush()
+    code = main(["sweep", "speed", "--start", "3000", "--stop", "3000", "--step", "1000", "--reliefs", "none",
+                 "--workers", "1", "--cache", str(cache), "-o", str(table)])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and "Traceback" not in err, err
+    assert err.splitlines()[-1].endswith(f"cannot write the cache --cache {cache}: No space left on device"), err
+    assert not list(cache.iterdir()) and not table.exists()

@@ -33,6 +33,7 @@ import pandas as pd
 
 from ..analysis.indicators import NAMES, RunIndicators
 from ..cluster import ClusterOptions, dask_client
+from ..errors import OutputError
 from ..io.paths import write_whole
 from ..units import RPM
 
@@ -356,7 +357,10 @@ def write_report(folder, windows: pd.DataFrame, table: pd.DataFrame, settings: S
     written = []
 
     def put(name, write):
-        written.append(write_whole(folder / name, write))
+        try:
+            written.append(write_whole(folder / name, write))
+        except OSError as exc:
+            raise OutputError(f"cannot write {folder / name}: {exc.strerror or exc}") from None
 
     put("windows.csv", lambda p: windows.to_csv(p, index=False))
     put("scores.csv", lambda p: table.to_csv(p, index=False))

@@ -15,7 +15,6 @@ import contextlib
 import hashlib
 import json
 import math
-import os
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -25,7 +24,8 @@ import pandas as pd
 
 from ..analysis.measures import RIG_CHANNELS, channel_orders
 from ..cluster import ClusterOptions, dask_client
-from ..errors import UserError
+from ..errors import OutputError, UserError
+from ..io.paths import write_whole
 from ..units import RPM
 
 N_ORDERS = 5
@@ -204,12 +204,11 @@ class PointRunner:
         return [rows[i] for i in range(len(tasks))]
 
     def _store(self, task: tuple[str, Point], row: dict) -> None:
-        if self.cache:
-            # write then rename: a killed run leaves whole files only
-            f = self.cache / f"{_key(*task)}.json"
-            tmp = f.with_suffix(".tmp")
-            tmp.write_text(json.dumps(row))
-            os.replace(tmp, f)
+        if self.cache:  # whole files only, even if killed; a full disk named as the cache's
+            try:
+                write_whole(self.cache / f"{_key(*task)}.json", lambda path: path.write_text(json.dumps(row)))
+            except OSError as exc:
+                raise OutputError(f"cannot write the cache --cache {self.cache}: {exc.strerror or exc}") from None
 
     def close(self) -> None:
         self._connection.close()
