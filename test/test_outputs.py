@@ -75,13 +75,20 @@ def test_replay_to_a_full_disk_stops_at_the_first_failed_write(long_bag, tmp_pat
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
-def test_ctrl_c_or_sigterm_during_a_replay_leaves_a_file_the_default_reader_reads_whole(sig, long_bag, tmp_path):
+@pytest.mark.parametrize("sig, earlier", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)],
+                         ids=["ctrl-c", "sigterm", "ctrl-c with --overwrite"])
+def test_ctrl_c_or_sigterm_during_a_replay_leaves_a_file_the_default_reader_reads_whole(sig, earlier, long_bag,
+                                                                                        tmp_path):
     """SIGTERM (a service manager, kill) does what Ctrl-C does (issue 22, case 5: it used to
-    leave the hidden .partial file and the lock)."""
+    leave the hidden .partial file and the lock). With --overwrite over an earlier recording,
+    an interrupted replay keeps the earlier one as it was (it put its part over it)."""
     out = tmp_path / "interrupted.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "gear_vibration", "replay", str(long_bag), "-o", str(out), "-q"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    old = b"an earlier recording (its bytes stand for one)"
+    if earlier:
+        out.write_bytes(old)
+    proc = subprocess.Popen([sys.executable, "-m", "gear_vibration", "replay", str(long_bag), "-o", str(out), "-q"]
+                            + ["--overwrite"] * earlier, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     deadline = time.time() + 60
     partial = []
     while time.time() < deadline and not partial:  # the replay is writing (beside the target)
@@ -93,6 +100,9 @@ def test_ctrl_c_or_sigterm_during_a_replay_leaves_a_file_the_default_reader_read
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err, err
     assert not list(tmp_path.glob(".*partial")) and not (tmp_path / "interrupted.mcap.lock").exists()
+    if earlier:
+        assert out.read_bytes() == old and "the earlier" in err and "is kept" in err, err
+        return
     whole = _default_read(out)
     assert whole and sorted(whole, key=lambda m: m[1]) == sorted(_stream_read(out), key=lambda m: m[1])
     assert sum(t == "/gear_vibration/prediction" for t, _, _ in whole) > 10

@@ -44,6 +44,8 @@ class _Outputs:
                 if p and is_regular_target(Path(p)):
                     self.locks.append(PathLock(p, name))
             self.targets = [AtomicOutput(output_path)] + ([AtomicOutput(rrd_path)] if rrd_path else [])
+            # an earlier recording under a target's name (--overwrite): replaced only by a whole run
+            self.replaces = any(t.path != t.target and t.target.exists() for t in self.targets)
             try:
                 bag = Rosbag2McapWriter(self.targets[0].path, name=Path(output_path).name)
             except OSError as exc:
@@ -251,7 +253,7 @@ def predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outpu
                 interrupted = True  # finalize what was written, then re-raise
             with _second_ctrl_c_ignored():
                 writer.finish()
-                if report.blocks or keep_empty:
+                if (report.blocks or keep_empty) and not (interrupted and outputs.replaces):
                     outputs.commit()
                 else:
                     outputs.discard()
@@ -269,5 +271,8 @@ def predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outpu
     report.blowups = twin.blowups
     if hasattr(twin, "describe"):  # an ensemble: say what was asked for was run, and on which kernel
         report.ensemble = twin.describe()
+    if interrupted and outputs.replaces:
+        raise KeyboardInterrupt(f"replay interrupted after {report.blocks} blocks; the earlier {output_path} is kept "
+                                "(a replay replaces it only when it runs to the end)")
     if interrupted:
         raise KeyboardInterrupt(f"replay interrupted after {report.blocks} blocks; {output_path} is finalized")
