@@ -116,10 +116,12 @@ def refuse_existing_recording(path, what: str, overwrite: str) -> None:
     not replaced unless the user says so with ``overwrite`` (the option that does: a device
     such as /dev/null, an empty file or folder hold nothing to lose)."""
     p = Path(path)
+    # not the hidden temporary files a killed run leaves beside its outputs (.NAME.PID.partial.mcap)
+    recordings = [f for f in p.rglob("*.mcap") if not f.name.startswith(".")] if p.is_dir() else []
     if p.is_file() and p.stat().st_size > 0:  # a device or a FIFO is neither a file nor a folder
         held = f"{p.stat().st_size} bytes"
-    elif p.is_dir() and any(p.rglob("*.mcap")):
-        n = sum(1 for _ in p.rglob("*.mcap"))
+    elif recordings:
+        n = len(recordings)
         held = f"a folder of {n} MCAP file{'s' if n != 1 else ''}"
     else:
         return
