@@ -3,8 +3,12 @@
 Every command that spreads work (``sweep``, ``report``, ``calibrate``, ``replay`` of many bags)
 takes the same options (:func:`add_cluster_options`) and connects through :func:`dask_client`:
 
-* no scheduler: a local cluster of single-threaded worker processes, one per core (the
-  kernel is serial, so a process per core is what scales);
+* no scheduler: a local cluster, one worker per core (the kernel is serial, so a worker per
+  core is what scales): single-threaded worker processes, or, for the steady-state points
+  of sweeps, reports and calibrations (``threads=True``), threads of one worker in this
+  process: their time is in the compiled kernel, which releases the GIL, and threads save
+  each process's start, imports and kernel loading (a README sweep 1.16-1.27 times as fast,
+  the same table);
 * ``tcp://host:8786``: a scheduler on a trusted network;
 * ``tls://host:8786``: a scheduler that demands TLS with client certificates. The
   certificates come from :class:`ClusterOptions` (``--tls-ca-file``, ``--tls-cert``,
@@ -35,7 +39,7 @@ class ClusterError(UserError):
 @dataclass(frozen=True)
 class ClusterOptions:
     scheduler: str | None = None   # address (tcp:// or tls://); None: a local cluster
-    workers: int | None = None     # local worker processes (default: one per core)
+    workers: int | None = None     # local workers (default: one per core)
     tls_ca_file: Path | None = None
     tls_cert: Path | None = None
     tls_key: Path | None = None
@@ -78,9 +82,9 @@ def _quiet_dask() -> None:
 def add_cluster_options(parser) -> None:
     """Where the work runs, as options of a command: local cores, or a tcp:// / tls:// scheduler."""
     parser.add_argument("--scheduler", type=scheduler_address, default=None,
-                        help="Dask scheduler, tcp://host:8786 or tls://host:8786 (default: local worker processes)")
+                        help="Dask scheduler, tcp://host:8786 or tls://host:8786 (default: local workers)")
     parser.add_argument("--workers", type=number(1, 256, integer=True), default=None,
-                        help="local worker processes (default: one per core)")
+                        help="local workers (default: one per core)")
     parser.add_argument("--tls-ca-file", type=Path, default=None,
                         help="tls://: the CA that signed the scheduler's certificate")
     parser.add_argument("--tls-cert", type=Path, default=None, help="tls://: this client's certificate (PEM)")
@@ -136,9 +140,10 @@ def _connect(options: ClusterOptions):
 
 
 @contextmanager
-def dask_client(options: ClusterOptions | None = None):
+def dask_client(options: ClusterOptions | None = None, threads: bool = False):
     """A connected ``distributed.Client`` for the duration of the block; a local cluster is
-    started and stopped with it."""
+    started and stopped with it: worker processes, or with ``threads`` one worker in this
+    process with a thread per worker asked for (work that runs in nogil compiled code)."""
     _quiet_dask()
     from distributed import Client, LocalCluster
 
@@ -153,8 +158,9 @@ def dask_client(options: ClusterOptions | None = None):
         main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
         try:
-            cluster = LocalCluster(n_workers=options.workers or os.cpu_count() or 1, threads_per_worker=1,
-                                   processes=True, dashboard_address=None,
+            n = options.workers or os.cpu_count() or 1
+            cluster = LocalCluster(n_workers=1 if threads else n, threads_per_worker=n if threads else 1,
+                                   processes=not threads, dashboard_address=None,
                                    # no dashboard; the scheduler's health/metrics server on a free
                                    # loopback port (default :8787 warns when another cluster has it)
                                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})

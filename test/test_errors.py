@@ -162,7 +162,7 @@ BAD = [
     (["rig", "--duration", "inf"], ["--duration", "inf"]),
     (["rig", "--profile", "zigzag"], ["--profile", "zigzag", "runup"]),
     (["frobnicate"], ["frobnicate", "choose from"]),
-    # a report's folder holding its own configuration (findings.json, report.md: written over it)
+    # a report's folder holding its own configuration (its findings.json or page went over it)
     (["report", "--config", "{d}/plain.yaml", "-o", "{d}"], ["-o", "is a folder holding --config", "plain.yaml"]),
     (["detection-study", "--config", "{d}/plain.yaml", "-o", "{d}"], ["-o/--output", "is a folder holding --config"]),
     # a figure's format is its suffix: refused before any work, not by matplotlib after it

@@ -152,6 +152,26 @@ def test_finish_sees_each_point_as_it_is_done_and_the_batch_keeps_only_what_it_r
         assert p2p == pytest.approx(want, rel=TOLERANCE), (pair.relief_name, speed / RPM)
 
 
+def test_a_batch_stops_when_asked_and_runs_the_same_bits_when_not(pairs, monkeypatch):
+    """simulate_many(stop=...): asked between runs of the lanes (how a Ctrl-C reaches a worker
+    thread), it raises Stopped at the first True; the runs in between give the bits of a
+    batch run without looking (the lanes resume where they left off)."""
+    from gear_vibration.simulation import steady_state
+
+    points = [(pairs[r], speed * RPM, 2500.0) for r in ("none", "long") for speed in (3000, 4000, 5000)]
+    options = dict(min_settle=1.0, max_settle=0.0, unsettled_windows=1, warmup=0.002)
+    whole = simulate_many(points, **options)
+    monkeypatch.setattr(steady_state, "STOP_CHECK_STEPS", 997)  # many looks, none at a block's end
+    asked = []
+    looked = simulate_many(points, stop=lambda: asked.append(1) and False, **options)
+    assert len(asked) > 20
+    for a, b in zip(whole, looked):
+        assert np.array_equal(a.force, b.force) and a.summary == b.summary
+    calls = iter([False, False, True])
+    with pytest.raises(steady_state.Stopped):
+        simulate_many(points, stop=lambda: next(calls), **options)
+
+
 def test_a_lane_that_blows_up_is_parked_with_its_last_good_state(pairs):
     """The blow-up of run_block, per lane: status, steps done, last good state; the other
     lanes go on, and the parked lane keeps that state while they step."""

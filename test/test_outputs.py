@@ -372,3 +372,29 @@ def test_a_sweep_whose_cache_disk_is_full_names_the_cache_and_leaves_no_partial_
     assert code == 1 and "Traceback" not in err, err
     assert err.splitlines()[-1].endswith(f"cannot write the cache --cache {cache}: No space left on device"), err
     assert not list(cache.iterdir()) and not table.exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_a_sweep_s_worker_threads_and_keeps_its_cache_whole(tmp_path):
+    """The sweep's local workers are threads of the command's process, which a Ctrl-C cannot
+    kill: the running batches look at a stop flag between runs of their lanes (simulate_many's
+    stop, tested in test_lanes.py) and end with an exception nobody waits for. The command
+    ends with exit 130 and one line (no traceback of the stopped batches), writes no table,
+    and every cached point reads whole."""
+    import json
+
+    cache, table = tmp_path / "cache", tmp_path / "sweep.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "gear_vibration", "sweep", "speed", "--cache", str(cache), "-o",
+                             str(table)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 90
+    while time.time() < deadline and not (cache.exists() and list(cache.glob("*.json"))):
+        time.sleep(0.1)  # the fast batches have finished, the slowest is running
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)  # a hang guard: it ends in about a second
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert err.replace("\r", "\n").strip().splitlines()[-1] == "gear-vibration sweep: interrupted", err
+    assert not table.exists()
+    points = list(cache.glob("*.json"))
+    assert points and all(json.loads(p.read_text())["relief"] for p in points)
+    assert not [p.name for p in cache.iterdir() if p.name.startswith(".")]

@@ -311,7 +311,15 @@ SIMULATE_OPTIONS = {name: p.default for name, p in inspect.signature(simulate).p
                     if p.kind is inspect.Parameter.KEYWORD_ONLY}
 
 
-def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **options) -> list:
+class Stopped(RuntimeError):
+    """simulate_many's ``stop`` said so: the batch was abandoned between two runs of its lanes."""
+
+
+# lockstep steps between two looks at simulate_many's ``stop``: a few tenths of a second
+STOP_CHECK_STEPS = 1 << 16
+
+
+def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop=None, **options) -> list:
     """:func:`simulate` of every (pair, speed (rad/s), torque (N m)) in ``points``, in their
     order, with :func:`simulate`'s keyword ``options`` for all, by the lane-batched kernel:
     core.lanes.LANES points at a time in lockstep, a lane whose point is done taking the next
@@ -323,7 +331,9 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
     ``finish(index, result)``, if given, is called as each point is done, and the list holds
     what it returns instead of the SimulationResult: a caller that keeps a summary holds the
     samples of the points running, not those of the whole batch (at 50 r/min a window of the
-    eccentric pair is 1.2 M samples of 13 channels, 130 MB a point)."""
+    eccentric pair is 1.2 M samples of 13 channels, 130 MB a point). ``stop()``, if given, is
+    asked every STOP_CHECK_STEPS lockstep steps; when it returns True, :class:`Stopped` is
+    raised (a threaded worker cannot be killed: this is how it hears of a Ctrl-C)."""
     from .lanes import LaneStepper, lanes_can_run
 
     finish = finish or (lambda index, result: result)
@@ -379,7 +389,9 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, **op
     for lane in range(lanes.lanes):
         start(lane)
     while running:
-        lanes.run()
+        if stop is not None and stop():
+            raise Stopped("stopped by its caller")
+        lanes.run(STOP_CHECK_STEPS)
         for lane in list(running):
             if lanes.active(lane):
                 continue

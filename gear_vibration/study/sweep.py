@@ -15,6 +15,7 @@ import contextlib
 import hashlib
 import json
 import math
+import threading
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -71,13 +72,14 @@ def run_point(config: str, point: Point) -> dict:
     return _row(point, simulate(_pair(config, point.relief), point.speed_rpm * RPM, point.torque_nm))
 
 
-def run_points(tasks: list[tuple[str, Point]]) -> list[dict]:
+def run_points(tasks: list[tuple[str, Point]], stop=None) -> list[dict]:
     """:func:`run_point` of each (configuration JSON, point), by the lane-batched kernel
-    (LANES points at a time in lockstep; a pair it does not model runs alone). Runs in a worker."""
+    (LANES points at a time in lockstep; a pair it does not model runs alone). Runs in a worker;
+    ``stop``: see simulate_many."""
     from ..simulation.steady_state import simulate_many
 
     return simulate_many([(_pair(config, p.relief), p.speed_rpm * RPM, p.torque_nm) for config, p in tasks],
-                         finish=lambda i, result: _row(tasks[i][1], result))
+                         finish=lambda i, result: _row(tasks[i][1], result), stop=stop)
 
 
 def _row(point: Point, r) -> dict:
@@ -123,9 +125,14 @@ class _Refused:
     error: Exception
 
 
+# Set when a PointRunner closes: the batches still running in its local worker's threads (which
+# cannot be killed, unlike worker processes) stop within a fraction of a second (a Ctrl-C).
+_STOP_THREADS = threading.Event()
+
+
 def _run_points_refusing(tasks: list[tuple[str, Point]]):
     try:
-        return run_points(tasks)
+        return run_points(tasks, stop=_STOP_THREADS.is_set)
     except UserError as exc:
         return _Refused(exc)
 
@@ -149,8 +156,8 @@ class PointRunner:
     One cluster serves every batch until :meth:`close` (a sweep runs one batch; a
     calibration one per model evaluation). Where: ``cluster`` (gear_vibration.cluster: local,
     tcp:// or tls://) or a ``scheduler`` address; default: a local cluster, started at the
-    first point not in the cache, of ``workers`` single-threaded worker processes, one per
-    core (numba's kernel is serial). ``hits`` and
+    first point not in the cache, of ``workers`` threads of one worker in this process, one
+    per core (numba's kernel is serial and releases the GIL). ``hits`` and
     ``computed`` count the points read from the cache and run.
     """
 
@@ -167,7 +174,8 @@ class PointRunner:
 
     def _connect(self):
         if self._client is None:
-            self._client = self._connection.enter_context(dask_client(self.cluster))
+            _STOP_THREADS.clear()
+            self._client = self._connection.enter_context(dask_client(self.cluster, threads=True))
         return self._client
 
     def run(self, tasks: list[tuple[str, Point]], bar=None) -> list[dict]:
@@ -211,6 +219,8 @@ class PointRunner:
                 raise OutputError(f"cannot write the cache --cache {self.cache}: {exc.strerror or exc}") from None
 
     def close(self) -> None:
+        if self._client is not None:
+            _STOP_THREADS.set()  # what still runs is not wanted (an interrupted run); nothing else runs
         self._connection.close()
         self._client = None
 
