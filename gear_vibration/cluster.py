@@ -5,10 +5,9 @@ takes the same options (:func:`add_cluster_options`) and connects through :func:
 
 * no scheduler: a local cluster, one worker per core (the kernel is serial, so a worker per
   core is what scales): single-threaded worker processes, or, for the steady-state points
-  of sweeps, reports and calibrations (``threads=True``), threads of one worker in this
-  process: their time is in the compiled kernel, which releases the GIL, and threads save
-  each process's start, imports and kernel loading (a README sweep 1.16-1.27 times as fast,
-  the same table);
+  of sweeps and reports (``threads=True``), threads of one worker in this process: their
+  time is in the compiled kernel, which releases the GIL, and threads save each process's
+  start, imports and kernel loading (a README sweep 1.14-1.37 times as fast, the same table);
 * ``tcp://host:8786``: a scheduler on a trusted network;
 * ``tls://host:8786``: a scheduler that demands TLS with client certificates. The
   certificates come from :class:`ClusterOptions` (``--tls-ca-file``, ``--tls-cert``,

@@ -156,14 +156,19 @@ class PointRunner:
     One cluster serves every batch until :meth:`close` (a sweep runs one batch; a
     calibration one per model evaluation). Where: ``cluster`` (gear_vibration.cluster: local,
     tcp:// or tls://) or a ``scheduler`` address; default: a local cluster, started at the
-    first point not in the cache, of ``workers`` threads of one worker in this process, one
-    per core (numba's kernel is serial and releases the GIL). ``hits`` and
+    first point not in the cache, of ``workers`` worker processes, one per core (numba's
+    kernel is serial), or with ``threads`` threads of one worker in this process: for points
+    of a few configurations (a sweep, the report), whose time is in the kernel, which releases
+    the GIL. Not for a calibration or a relief optimisation: each evaluation builds new gear
+    pairs (stiffness tables, modes), Python's work, and two threads waiting on each other's
+    GIL made a calibration take twice as long. ``hits`` and
     ``computed`` count the points read from the cache and run.
     """
 
     def __init__(self, *, scheduler: str | None = None, cache_dir: Path | None = None, workers: int | None = None,
-                 cluster: ClusterOptions | None = None):
+                 cluster: ClusterOptions | None = None, threads: bool = False):
         self.cluster = cluster or ClusterOptions(scheduler=scheduler, workers=workers)
+        self.threads = threads
         self.cache = Path(cache_dir) if cache_dir else None
         if self.cache:
             self.cache.mkdir(parents=True, exist_ok=True)
@@ -175,7 +180,7 @@ class PointRunner:
     def _connect(self):
         if self._client is None:
             _STOP_THREADS.clear()
-            self._client = self._connection.enter_context(dask_client(self.cluster, threads=True))
+            self._client = self._connection.enter_context(dask_client(self.cluster, threads=self.threads))
         return self._client
 
     def run(self, tasks: list[tuple[str, Point]], bar=None) -> list[dict]:
@@ -237,7 +242,7 @@ def run_sweep(cfg, points: list[Point], *, scheduler: str | None = None, cache_d
 
     Where: ``cluster`` (see :mod:`gear_vibration.cluster`: local, tcp:// or tls:// with
     certificates), or just a ``scheduler`` address; default: a local cluster of ``workers``
-    single-threaded worker processes, one per core (numba's kernel is serial).
+    threads of one worker in this process, one per core (:class:`PointRunner`).
     """
     return run_tasks([(cfg, p) for p in points], scheduler=scheduler, cache_dir=cache_dir, workers=workers,
                      progress=progress, cluster=cluster)
@@ -257,7 +262,7 @@ def run_tasks(tasks: list, *, scheduler: str | None = None, cache_dir: Path | No
         if key not in configs:
             configs[key] = config_json(cfg)
         jobs.append((configs[key], p))
-    with PointRunner(scheduler=scheduler, cache_dir=cache_dir, workers=workers, cluster=cluster) as runner, \
-            tqdm(total=len(jobs), desc=desc, unit="pt", disable=not progress) as bar:
+    with PointRunner(scheduler=scheduler, cache_dir=cache_dir, workers=workers, cluster=cluster,
+                     threads=True) as runner, tqdm(total=len(jobs), desc=desc, unit="pt", disable=not progress) as bar:
         rows = runner.run(jobs, bar)
     return pd.DataFrame(rows, columns=COLUMNS)
