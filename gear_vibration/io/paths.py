@@ -11,8 +11,9 @@
 * :func:`output_files` puts them together for a command's files: checked before any work,
   written under temporary names, renamed over the targets only when the whole run
   succeeded (a failed or interrupted run leaves an old output as it was).
-* :func:`write_whole` writes one file that way, :func:`staged_files` does the same for the files of a folder that stays where it is (a
-  report beside its resumable cache): written into a hidden folder inside it, moved in whole.
+* :func:`write_whole` writes one file that way; :func:`staged_files` does the same for the
+  files of a folder that stays where it is (a report beside its resumable cache): written into
+  a hidden folder inside it, moved in whole.
 """
 
 from __future__ import annotations
