@@ -8,6 +8,7 @@ rocking supports, and kinetic energy in the torsion.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -178,8 +179,15 @@ class SteadyStateDistance:
         self.M, _, _, self.K = pair.linear_matrices(0.0, k_m)
         force = max(abs(torque / pair.geometry.rb1), 1.0)
         self.reference = 0.5 * force * force / k_m
-        rate = slowest_decay_rate(pair) if decay_rate is None else decay_rate  # given: computed once a pair
-        self.contraction = math.exp(-rate * period)
+        self.rate = slowest_decay_rate(pair) if decay_rate is None else decay_rate  # given: computed once a pair
+        self.contraction = math.exp(-self.rate * period)
+
+    def for_period(self, period: float) -> "SteadyStateDistance":
+        """The same pair and torque, a forcing that repeats every ``period`` s (the matrices and
+        the mean loaded stiffness, 4 ms of the construction, not computed again)."""
+        other = copy.copy(self)
+        other.contraction = math.exp(-self.rate * period)
+        return other
 
     def __call__(self, start: np.ndarray, end: np.ndarray) -> float:
         """Distance of state ``start`` (layout.NSTATE) from the steady response, ``end`` being

@@ -311,6 +311,15 @@ SIMULATE_OPTIONS = {name: p.default for name, p in inspect.signature(simulate).p
                     if p.kind is inspect.Parameter.KEYWORD_ONLY}
 
 
+def _gauge(gauges: dict, pair: GearPair, torque: float, rate: float) -> SteadyStateDistance:
+    """The SteadyStateDistance of (pair, torque) from ``gauges``, made once (4 ms: a speed
+    sweep's points share one)."""
+    key = (id(pair), torque)
+    if key not in gauges:
+        gauges[key] = SteadyStateDistance(pair, torque, 1.0, rate)
+    return gauges[key]
+
+
 class Stopped(RuntimeError):
     """simulate_many's ``stop`` said so: the batch was abandoned between two runs of its lanes."""
 
@@ -360,6 +369,7 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
              for i in todo}
     lanes = LaneStepper([points[i][0] for i in todo])
     running: dict[int, dict] = {}  # lane -> the point it holds and where it is
+    gauges = {}  # (id(pair), torque) -> its SteadyStateDistance
     # longest windows first: the lanes that run out of points at the end (and idle, the
     # vector loop evaluates all LANES) then wait for short points, not long ones
     queue = deque(sorted(todo, key=lambda i: -plans[i].window_steps))
@@ -378,7 +388,7 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
         pair, speed, torque = points[i]
         plan = plans[i]
         lanes.load(lane, pair, pair.static_state(torque, 0.0), 0.0, plan.dt)
-        distance = SteadyStateDistance(pair, torque, plan.window_steps * plan.dt, rates[id(pair)])
+        distance = _gauge(gauges, pair, torque, rates[id(pair)]).for_period(plan.window_steps * plan.dt)
         running[lane] = dict(index=i, time=0.0, settling=_Settling(pair, torque, options, distance))
         if plan.warmup_steps:  # its one row is not read: the next block writes over it
             running[lane]["warming"] = True
