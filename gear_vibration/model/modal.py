@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -138,24 +139,44 @@ def modal_analysis(pair, speed: float = 0.0, mesh_stiffness: float | None = None
     )
 
 
+# Figures of a pair that the steady-state driver asks for at every operating point (a modal
+# analysis and a mean loaded stiffness, 4-8 ms of Python each), kept while the pair lives:
+# id(pair) -> {key: value}. A GearPair is never changed after it is built.
+_PER_PAIR: dict[int, dict] = {}
+
+
+def _once_per_pair(pair, key, compute):
+    """compute() the first time ``key`` is asked of ``pair``, then the same object."""
+    memo = _PER_PAIR.get(id(pair))
+    if memo is None:
+        memo = _PER_PAIR[id(pair)] = {}
+        weakref.finalize(pair, _PER_PAIR.pop, id(pair), None)  # the id may be reused after
+    if key not in memo:
+        memo[key] = compute()
+    return memo[key]
+
+
 def slowest_decay_rate(pair) -> float:
     """sigma_min (1/s): the smallest -Re(lambda) of the damped eigenvalues of ``pair`` at rest
     (the unloaded mean mesh stiffness), the torsional rigid-body pair left out; the slowest
-    linearized mode's free vibration decays as exp(-sigma_min t)."""
-    sigma = -modal_analysis(pair).eigenvalues.real
-    return float(sigma[sigma > 1e-6 * sigma.max()].min())
+    linearized mode's free vibration decays as exp(-sigma_min t). Computed once a pair."""
+    def compute():
+        sigma = -modal_analysis(pair).eigenvalues.real
+        return float(sigma[sigma > 1e-6 * sigma.max()].min())
+
+    return _once_per_pair(pair, "slowest decay rate", compute)
 
 
-def decay_time(pair, tolerance: float = 1e-3, rate: float | None = None) -> float:
+def decay_time(pair, tolerance: float = 1e-3) -> float:
     """Time (s) for every linearized mode of ``pair`` to decay to ``tolerance`` of its start:
-    ln(1/tolerance)/sigma_min (:func:`slowest_decay_rate`; ``rate``: sigma_min (1/s) if known).
+    ln(1/tolerance)/sigma_min (:func:`slowest_decay_rate`).
 
     A replay segment starts from static equilibrium instead of the serial run's state; the
     difference is a free vibration that decays as exp(-sigma t) in each mode, so this is
     its warm-up. For the study pair with the short relief the slowest mode decays at
     sigma = 156 /s: 44 ms at 1e-3 (6.9 time constants).
     """
-    return float(math.log(1.0 / tolerance) / (slowest_decay_rate(pair) if rate is None else rate))
+    return float(math.log(1.0 / tolerance) / slowest_decay_rate(pair))
 
 
 class SteadyStateDistance:
@@ -174,19 +195,21 @@ class SteadyStateDistance:
     start is that far off has force samples off by about that fraction of the mean force.
     """
 
-    def __init__(self, pair, torque: float, period: float, decay_rate: float | None = None):
+    def __init__(self, pair, torque: float, period: float):
         k_m = pair.mean_loaded_stiffness(torque)
         self.M, _, _, self.K = pair.linear_matrices(0.0, k_m)
         force = max(abs(torque / pair.geometry.rb1), 1.0)
         self.reference = 0.5 * force * force / k_m
-        self.rate = slowest_decay_rate(pair) if decay_rate is None else decay_rate  # given: computed once a pair
+        self.rate = slowest_decay_rate(pair)
         self.contraction = math.exp(-self.rate * period)
 
-    def for_period(self, period: float) -> "SteadyStateDistance":
-        """The same pair and torque, a forcing that repeats every ``period`` s (the matrices and
-        the mean loaded stiffness, 4 ms of the construction, not computed again)."""
-        other = copy.copy(self)
-        other.contraction = math.exp(-self.rate * period)
+    @classmethod
+    def of(cls, pair, torque: float, period: float) -> "SteadyStateDistance":
+        """The same as the constructor, the matrices and the mean loaded stiffness (4 ms) made
+        once a (pair, torque): a speed sweep's points share them."""
+        base = _once_per_pair(pair, ("steady-state distance", float(torque)), lambda: cls(pair, torque, 1.0))
+        other = copy.copy(base)
+        other.contraction = math.exp(-base.rate * period)
         return other
 
     def __call__(self, start: np.ndarray, end: np.ndarray) -> float:

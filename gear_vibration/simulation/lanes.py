@@ -45,9 +45,11 @@ def lanes_can_run(pair: GearPair) -> bool:
 class LaneStepper:
     """Advances LANES lanes in lockstep; a lane is loaded with :meth:`load` (a pair, its
     state and angle) and stepped by :meth:`run` until some lane finishes its block.
-    ``pairs``: every pair a lane will hold (sizes the per-tooth and table rows)."""
+    ``pairs``: every pair a lane will hold (sizes the per-tooth and table rows); ``rows``: the
+    most output rows a block will have, if known (a longer block grows every lane's rows, a copy
+    of all of them)."""
 
-    def __init__(self, pairs: list[GearPair], resync: int = 512):
+    def __init__(self, pairs: list[GearPair], resync: int = 512, rows: int = 1):
         lanes = self.lanes = LANES
         self.resync = resync
         teeth = max(_tooth_data(p)[0].size for p in pairs)
@@ -70,7 +72,9 @@ class LaneStepper:
         self.speed = np.zeros((lanes, 1))
         self.torque = np.zeros((lanes, 1))
         self.n_knots = np.ones(lanes, dtype=np.int64)
-        self.out = np.zeros((lanes, lay.NOUT, 1))  # (lane, channel, row): run_lanes writes channel-major
+        # (lane, channel, row): run_lanes writes channel-major. np.empty: the pages of the rows a
+        # lane never uses are not touched
+        self.out = np.empty((lanes, lay.NOUT, max(rows, 1)))
         self._loaded = [False] * lanes
 
     def load(self, lane: int, pair: GearPair, state: np.ndarray, angle: float, dt: float) -> None:
@@ -135,7 +139,6 @@ class LaneStepper:
         self.torque[lane, :k] = torque
         self.n_knots[lane] = k
         if rows > self.out.shape[2]:  # longer rows for all lanes, keeping the others' blocks
-            # (np.empty: the pages of the lanes that never use them are not touched)
             out = np.empty((self.lanes, lay.NOUT, rows))
             out[:, :, :self.out.shape[2]] = self.out
             self.out = out

@@ -17,7 +17,7 @@ from ..analysis.measures import RIG_CHANNELS, ate_angle, rig_statistics
 from ..core import layout as lay
 from ..errors import UserError
 from ..model.gear_pair import GearPair
-from ..model.modal import SteadyStateDistance, decay_time, slowest_decay_rate
+from ..model.modal import SteadyStateDistance, decay_time
 from ..units import RPM
 from .stepper import Stepper
 
@@ -258,6 +258,10 @@ def _result(pair: GearPair, speed: float, torque: float, plan: _Plan, settling: 
     return result
 
 
+class Stopped(RuntimeError):
+    """simulate_many's ``stop`` said so: the batch was abandoned between two runs of its lanes."""
+
+
 def simulate(
     pair: GearPair,
     speed: float,
@@ -296,14 +300,25 @@ def simulate(
     stepper.dt = plan.dt
     options = dict(settle_tolerance=settle_tolerance, min_settle=min_settle, max_settle=max_settle,
                    unsettled_windows=unsettled_windows)
-    settling = _Settling(pair, torque, options, SteadyStateDistance(pair, torque, plan.window_steps * plan.dt))
+    settling = _Settling(pair, torque, options, SteadyStateDistance.of(pair, torque, plan.window_steps * plan.dt))
     block = stepper.step(plan.warmup_steps, speed, torque, plan.warmup_steps) if plan.warmup_steps else None
-    while block is None or not block.blown_up:
+    if block is None or not block.blown_up:
+        block = _windows(stepper, plan, settling, speed, torque, stride)
+    return _result(pair, speed, torque, plan, settling, block.rows, block.blown_up, plan.dt * stride, stepper.time)
+
+
+def _windows(stepper: Stepper, plan: _Plan, settling: _Settling, speed: float, torque: float, stride: int,
+             stop=None):
+    """Windows of the point in ``stepper`` from its state until ``settling`` says it is done
+    (or it blows up); the last window's BlockResult. ``stop``: as simulate_many's, asked
+    between windows."""
+    while True:
+        if stop is not None and stop():
+            raise Stopped("stopped by its caller")
         start = stepper.state.copy()
         block = stepper.step(plan.window_steps, speed, torque, stride)
         if block.blown_up or settling.add(block.rows, stepper.time, start, stepper.state):
-            break
-    return _result(pair, speed, torque, plan, settling, block.rows, block.blown_up, plan.dt * stride, stepper.time)
+            return block
 
 
 # simulate's keywords and their defaults, which simulate_many takes for all its points
@@ -311,21 +326,14 @@ SIMULATE_OPTIONS = {name: p.default for name, p in inspect.signature(simulate).p
                     if p.kind is inspect.Parameter.KEYWORD_ONLY}
 
 
-def _gauge(gauges: dict, pair: GearPair, torque: float, rate: float) -> SteadyStateDistance:
-    """The SteadyStateDistance of (pair, torque) from ``gauges``, made once (4 ms: a speed
-    sweep's points share one)."""
-    key = (id(pair), torque)
-    if key not in gauges:
-        gauges[key] = SteadyStateDistance(pair, torque, 1.0, rate)
-    return gauges[key]
-
-
-class Stopped(RuntimeError):
-    """simulate_many's ``stop`` said so: the batch was abandoned between two runs of its lanes."""
-
-
 # lockstep steps between two looks at simulate_many's ``stop``: a few tenths of a second
 STOP_CHECK_STEPS = 1 << 16
+
+# A lockstep step costs all LANES lanes' work however few of them run: when no point waits and
+# at most this many lanes still run, each goes on from the end of its window by the single-pair
+# kernel. On bench_lanes.py's points (16 and 48, December 25, AVX-512 machine) 4 did best of
+# 0, 2, 3, 4 and 8: lanes / single 2.0, 2.16, 2.18, 2.40, 1.64 at 16 points.
+TAIL_LANES = 4
 
 
 def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop=None, **options) -> list:
@@ -352,7 +360,6 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
         raise TypeError(f"simulate_many: unknown options {unknown}; allowed {sorted(SIMULATE_OPTIONS)}")
     options = {**SIMULATE_OPTIONS, **options}
     stride = options["stride"]
-    rates = {id(pair): slowest_decay_rate(pair) for pair, _, _ in points}  # 1/s, once a pair
     results: list = [None] * len(points)
     todo = []
     for i, (pair, speed, torque) in enumerate(points):
@@ -362,14 +369,10 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
             results[i] = finish(i, simulate(pair, speed, torque, **options))
     if not todo:
         return results
-    warmup = options["warmup"]
     plans = {i: _plan(points[i][0], points[i][1], options["dt"], options["record_periods"], stride,
-                      options["unsettled_windows"],
-                      decay_time(points[i][0], rate=rates[id(points[i][0])]) if warmup is None else warmup)
-             for i in todo}
-    lanes = LaneStepper([points[i][0] for i in todo])
+                      options["unsettled_windows"], options["warmup"]) for i in todo}
+    lanes = LaneStepper([points[i][0] for i in todo], rows=max(plans[i].window_steps // stride for i in todo))
     running: dict[int, dict] = {}  # lane -> the point it holds and where it is
-    gauges = {}  # (id(pair), torque) -> its SteadyStateDistance
     # longest windows first: the lanes that run out of points at the end (and idle, the
     # vector loop evaluates all LANES) then wait for short points, not long ones
     queue = deque(sorted(todo, key=lambda i: -plans[i].window_steps))
@@ -388,13 +391,30 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
         pair, speed, torque = points[i]
         plan = plans[i]
         lanes.load(lane, pair, pair.static_state(torque, 0.0), 0.0, plan.dt)
-        distance = _gauge(gauges, pair, torque, rates[id(pair)]).for_period(plan.window_steps * plan.dt)
+        distance = SteadyStateDistance.of(pair, torque, plan.window_steps * plan.dt)
         running[lane] = dict(index=i, time=0.0, settling=_Settling(pair, torque, options, distance))
         if plan.warmup_steps:  # its one row is not read: the next block writes over it
             running[lane]["warming"] = True
             lanes.start_block(lane, plan.warmup_steps, speed, torque, plan.warmup_steps, 1)
         else:
             window(lane)
+
+    def go_on(lane: int) -> None:
+        """The point in ``lane`` goes on from its state: its next window in the lanes, or, in
+        the batch's tail (TAIL_LANES), to its end by :func:`_windows` on the single-pair kernel."""
+        if queue or len(running) > TAIL_LANES:
+            window(lane)
+            return
+        point = running.pop(lane)
+        i = point["index"]
+        pair, speed, torque = points[i]
+        plan = plans[i]
+        stepper = Stepper(pair, torque, plan.dt)
+        stepper.state[:] = lanes.Y[:, lane]
+        stepper.angle, stepper.time = float(lanes.angle[lane]), point["time"]
+        block = _windows(stepper, plan, point["settling"], speed, torque, stride, stop)
+        results[i] = finish(i, _result(pair, speed, torque, plan, point["settling"], block.rows, block.blown_up,
+                                       plan.dt * stride, stepper.time))
 
     for lane in range(lanes.lanes):
         start(lane)
@@ -413,7 +433,7 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
             if point.pop("warming", False):
                 point["time"] += plan.warmup_steps * plan.dt
                 if not blown_up:
-                    window(lane)
+                    go_on(lane)
                     continue
                 rows = lanes.rows(lane, 1)
             else:
@@ -425,5 +445,5 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
                 del running[lane]
                 start(lane)
             else:
-                window(lane)
+                go_on(lane)
     return results
