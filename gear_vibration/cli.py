@@ -353,7 +353,7 @@ def cmd_bag_recover(args) -> int:
 
     # checked before anything is opened; a device (/dev/stdout) gets one MCAP stream
     _refuse_earlier_outputs(args, {"-o": args.output})
-    with output_files({"-o": args.output}, inputs={"IN": args.input}, stream_suffix=".mcap") as files:
+    with output_files({"-o": args.output}, inputs={"IN": args.input}, stream_suffix=".mcap", recordings=("-o",)) as files:
         reader = recover_mcap(args.input, files["-o"])
         state = f"cut or damaged: {reader.damage}" if reader.damage else "read whole"
         if reader.recovered == 0:  # nothing to write: an old output stays as it was

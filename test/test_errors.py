@@ -120,6 +120,8 @@ BAD = [
     (["simulate", "--speed", "1000", "--torque", "100", "--dt", "0"], ["--dt", "0", "us"]),
     (["simulate", "--speed", "1000", "--torque", "100", "-o", "{d}/folder"], ["-o", "is a folder"]),
     (["simulate", "--speed", "1000"], ["--torque", "required"]),
+    (["simulate", "--speed", "1000", "--torque", "100", "-o", "{d}/rig.mcap"],
+     ["-o", "rig.mcap", "is an MCAP recording", "allowed a new path"]),
     (["modes", "--speed", "nan"], ["--speed", "nan", "finite"]),
     (["modes", "--relief", "medium"], ["relief design 'medium'", "none, short, long"]),
     (["stiffness", "--samples", "0"], ["--samples", "0", ">= 16"]),
@@ -201,6 +203,21 @@ def test_the_refused_input_is_left_as_it_was(files, capsys):
     assert hashlib.sha256(bag.read_bytes()).hexdigest() == before
     # nothing was left beside it either
     assert sorted(p.name for p in files.glob(".*partial")) == []
+
+
+def test_a_table_or_a_figure_is_not_written_over_a_recording(files, capsys):
+    """simulate -o (a CSV) and stiffness --plot (a figure) pointed at an MCAP recording, whatever
+    its name, are refused and the recording is left as it was."""
+    bag = files / "rig.mcap"
+    as_table, as_figure = files / "rig-copy.csv", files / "rig-copy.png"
+    for copy in (as_table, as_figure):
+        copy.write_bytes(bag.read_bytes())
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (bag, as_table, as_figure)}
+    for argv in (["simulate", "--speed", "1000", "--torque", "100", "-o", str(as_table)],
+                 ["stiffness", "--plot", str(as_figure)]):
+        code, _, err = _run(capsys, argv)
+        assert code == 2 and "is an MCAP recording" in err, (argv, err)
+    assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in before} == before
 
 
 def test_a_replay_that_predicts_nothing_exits_3_with_the_reasons(files, tmp_path, capsys):

@@ -29,6 +29,8 @@ from pathlib import Path
 
 from ..errors import OutputError, UserError
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # at both ends of an MCAP file
+
 
 def _identity(path: Path):
     try:
@@ -130,6 +132,19 @@ def refuse_existing_recording(path, what: str, overwrite: str) -> None:
                     f"{overwrite} to replace it")
 
 
+def refuse_replacing_recording(path, what: str) -> None:
+    """An output that is not a recording (a table, a YAML, a figure) is not written over an MCAP
+    recording: ``simulate -o run.mcap`` where a CSV was meant would lose the recording."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError:  # nothing there, a folder, unreadable: nothing of a recording to lose
+        return
+    if head == MCAP_MAGIC:
+        raise UserError(f"{what} = {str(path)!r} is an MCAP recording, which this output would replace: allowed "
+                        f"a new path")
+
+
 class AtomicOutput:
     """A temporary file beside ``target``; :meth:`commit` renames it over the target,
     :meth:`discard` removes it. ``path`` is where to write."""
@@ -171,7 +186,7 @@ class AtomicOutput:
 
 
 @contextlib.contextmanager
-def output_files(outputs: dict, inputs: dict | None = None, folders=(), stream_suffix: str = ""):
+def output_files(outputs: dict, inputs: dict | None = None, folders=(), stream_suffix: str = "", recordings=()):
     """A command's output files, for the whole run: yields ``{name: temporary path}``.
 
     On entry, before any work, every output is checked (:func:`check_distinct` against the
@@ -188,12 +203,15 @@ def output_files(outputs: dict, inputs: dict | None = None, folders=(), stream_s
     written from a private temporary file when the run is done, so its write errors surface however the writer
     buffers, and the writer never names a file beside the device; that file ends in
     ``stream_suffix`` where the device's name has no suffix (a writer that picks its form by
-    the name: ``.mcap``, one MCAP stream, not a bag folder).
+    the name: ``.mcap``, one MCAP stream, not a bag folder). An output not named in
+    ``recordings`` is refused over an MCAP recording (:func:`refuse_replacing_recording`).
     """
     outputs = {name: Path(p) for name, p in outputs.items() if p is not None}
     check_distinct(inputs or {}, outputs)
     for name, path in outputs.items():
         check_writable(path, name, folder=name in folders)
+        if name not in recordings and name not in folders:
+            refuse_replacing_recording(path, name)
     scratch = None
     staged = {}
     for name, path in outputs.items():
