@@ -19,6 +19,7 @@ twin: /diagnostics reports it as ERROR.
 from __future__ import annotations
 
 import difflib
+import gc
 import signal
 import sys
 import threading
@@ -248,6 +249,12 @@ class TwinNode(Node):
         self.thread_times = ThreadTimes()
         self.create_timer(1.0, self._publish_diagnostics)
         self.running = True
+        # What is alive now (the imports, the kernel, the pair: some 240 000 objects) lives as
+        # long as the node; a full collection of the garbage collector scans it all, 60-160 ms
+        # with the GIL held, the twin up to six blocks late (the demo's one overrun in some runs
+        # of 1450 blocks). Frozen, collections scan only what comes after.
+        gc.collect()
+        gc.freeze()
         self.thread = threading.Thread(target=self._run, name="gear_vibration_twin", daemon=True)
         self.thread.start()
         description = (f"twin of {self.frame}: dt {self.pair.dt * 1e6:.3f} us, blocks of "

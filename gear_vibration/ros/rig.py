@@ -17,6 +17,7 @@ the GIL) so that speed and torque keep their rate.
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import sys
@@ -130,6 +131,10 @@ def main(argv=None) -> int:
               f"{args.wait_for_twin:g} s (--wait-for-twin); nothing published", file=sys.stderr)
         return 1
     sensor = _SensorThread(node, truth, args) if truth else None
+    # no pause of a full garbage collection over the start-up's objects in the publishing loop
+    # (tens of ms: the twin would wait for its inputs)
+    gc.collect()
+    gc.freeze()
     t0 = time.monotonic()
     if sensor:
         sensor.start(t0, time.time())
