@@ -40,7 +40,6 @@ import yaml
 from mcap.writer import CompressionType, IndexType, Writer
 
 from ..errors import UserError
-from .paths import MCAP_MAGIC
 
 
 def _qos(reliability: str) -> str:
@@ -309,6 +308,7 @@ class RecordedTopic:
     qos: str
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # at both ends of an MCAP file
 
 
 def _mcap_failure(exc: BaseException) -> bool:

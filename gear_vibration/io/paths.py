@@ -29,8 +29,6 @@ from pathlib import Path
 
 from ..errors import OutputError, UserError
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"  # at both ends of an MCAP file
-
 
 def _identity(path: Path):
     try:
@@ -137,10 +135,12 @@ def refuse_replacing_recording(path, what: str) -> None:
     recording: ``simulate -o run.mcap`` where a CSV was meant would lose the recording."""
     try:
         with open(path, "rb") as f:
-            head = f.read(len(MCAP_MAGIC))
+            head = f.read(16)
     except OSError:  # nothing there, a folder, unreadable: nothing of a recording to lose
         return
-    if head == MCAP_MAGIC:
+    from .bag import MCAP_MAGIC  # here: io.bag imports mcap and rosbags, a tenth of a second
+
+    if head.startswith(MCAP_MAGIC):
         raise UserError(f"{what} = {str(path)!r} is an MCAP recording, which this output would replace: allowed "
                         f"a new path")
 
