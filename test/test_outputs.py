@@ -398,3 +398,28 @@ def test_ctrl_c_stops_a_sweep_s_worker_threads_and_keeps_its_cache_whole(tmp_pat
     points = list(cache.glob("*.json"))
     assert points and all(json.loads(p.read_text())["relief"] for p in points)
     assert not [p.name for p in cache.iterdir() if p.name.startswith(".")]
+
+
+def test_a_fifo_as_an_output_is_not_opened_to_look_for_a_recording(tmp_path):
+    """output_files looks at an existing output for an MCAP recording before replacing it; a FIFO
+    (``-o /tmp/pipe`` read by another program) is not opened for that: opening one for reading
+    waits for a writer, and the command would hang before writing anything."""
+    from gear_vibration.io.paths import output_files
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    entered, failed = threading.Event(), []
+
+    def enter():
+        try:
+            with output_files({"-o": fifo}):
+                entered.set()  # then leaves without writing: the FIFO is never opened
+                raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            pass
+        except Exception as exc:  # noqa: BLE001 - reported by the assertion below
+            failed.append(exc)
+
+    threading.Thread(target=enter, daemon=True).start()
+    assert entered.wait(10) or failed, "output_files hung on a FIFO"
+    assert not failed, failed

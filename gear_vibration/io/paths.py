@@ -134,9 +134,11 @@ def refuse_replacing_recording(path, what: str) -> None:
     """An output that is not a recording (a table, a YAML, a figure) is not written over an MCAP
     recording: ``simulate -o run.mcap`` where a CSV was meant would lose the recording."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a folder, a device; a FIFO's open would wait
+            return
         with open(path, "rb") as f:
             head = f.read(16)
-    except OSError:  # nothing there, a folder, unreadable: nothing of a recording to lose
+    except OSError:  # nothing there, unreadable: nothing of a recording to lose
         return
     from .bag import MCAP_MAGIC  # here: io.bag imports mcap and rosbags, a tenth of a second
 
