@@ -94,23 +94,22 @@ def test_the_warm_up_lets_every_linearized_mode_decay_to_its_tolerance(long_pair
 
 def test_a_pair_built_where_a_dead_one_was_gets_its_own_decay_rate():
     """slowest_decay_rate is computed once a pair and kept while the pair lives (the steady-state
-    driver asks at every point). A calibration builds a pair at every evaluation, each in memory
-    a dead one freed: each must get its own rate (the eigenvalues' slowest decay, computed here
-    directly), not the one kept for the pair that lived at its address before."""
+    driver asks at every point), under the pair's id. A calibration builds a pair at every
+    evaluation, often at the address of one just freed: each must get its own rate (the
+    eigenvalues' slowest decay, computed here directly), so what was kept goes with its pair."""
     import gc
 
     from gear_vibration.config import load_config
-    from gear_vibration.model.modal import slowest_decay_rate
+    from gear_vibration.model import modal
 
     config = load_config()
     zeta = config.mesh.zeta_m
-    addresses, rates = set(), set()
-    for k in range(12):
+    for k in range(6):
         pair = GearPair.from_config(with_changes(config, {"mesh.zeta_m": zeta * (1 + 0.5 * (k % 3))}), "long")
-        sigma = -modal_analysis(pair).eigenvalues.real
-        assert slowest_decay_rate(pair) == float(sigma[sigma > 1e-6 * sigma.max()].min())
-        addresses.add(id(pair))
-        rates.add(slowest_decay_rate(pair))
+        sigma = -modal.modal_analysis(pair).eigenvalues.real
+        assert modal.slowest_decay_rate(pair) == float(sigma[sigma > 1e-6 * sigma.max()].min())
+        address = id(pair)
+        assert address in modal._PER_PAIR
         del pair
         gc.collect()
-    assert len(addresses) < 12 and len(rates) == 3  # addresses were reused; three dampings, three rates
+        assert address not in modal._PER_PAIR  # a new pair at this address starts afresh

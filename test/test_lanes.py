@@ -125,27 +125,6 @@ def test_a_lane_refilled_with_the_next_point_equals_simulate(pairs):
             assert got.summary[key] == pytest.approx(value, rel=TOLERANCE, abs=TOLERANCE * scale), key
 
 
-@pytest.mark.parametrize("tail", [0, LANES])
-def test_points_handed_to_the_single_pair_kernel_in_the_tail_equal_simulate(pairs, monkeypatch, tail):
-    """In a batch's tail (no point waiting, at most TAIL_LANES lanes running) a point goes on
-    by the single-pair kernel from the state its lane left: tail 0 never hands one over, LANES
-    hands every point over after its warm-up. Each point runs three windows (min_settle beyond
-    max_settle), so a handed-over point runs windows on both kernels; below separation (2000 to
-    3500 r/min) the two kernels' rounding differences do not grow over three windows."""
-    from gear_vibration.simulation import steady_state
-
-    monkeypatch.setattr(steady_state, "TAIL_LANES", tail)
-    points = [(pairs[r], speed * RPM, 2500.0) for r in ("short", "long")
-              for speed in (2000, 2500, 3000, 3500, 2200)]
-    assert len(points) > LANES
-    options = dict(min_settle=10.0, max_settle=0.0, unsettled_windows=3, warmup=0.005)
-    for (pair, speed, torque), got in zip(points, simulate_many(points, **options)):
-        want = simulate(pair, speed, torque, **options)
-        assert (got.steady, got.settle_time, got.force.shape) == (want.steady, want.settle_time, want.force.shape)
-        scale = np.max(np.abs(want.force))
-        assert np.max(np.abs(got.force - want.force)) < TOLERANCE * scale, (speed / RPM, pair.relief_name)
-
-
 def test_finish_sees_each_point_as_it_is_done_and_the_batch_keeps_only_what_it_returns(pairs):
     """simulate_many(finish=...): each result is handed over when its point is done, and once
     finish has taken what it keeps, nothing holds the samples: at every call, no earlier result

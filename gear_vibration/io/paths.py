@@ -140,7 +140,9 @@ def refuse_replacing_recording(path, what: str) -> None:
             head = f.read(16)
     except OSError:  # nothing there, unreadable: nothing of a recording to lose
         return
-    from .bag import MCAP_MAGIC  # here: io.bag imports mcap and rosbags, a tenth of a second
+    if not head.startswith(b"\x89"):  # no MCAP file (io.bag, which imports mcap and rosbags, not loaded)
+        return
+    from .bag import MCAP_MAGIC
 
     if head.startswith(MCAP_MAGIC):
         raise UserError(f"{what} = {str(path)!r} is an MCAP recording, which this output would replace: allowed "

@@ -258,10 +258,6 @@ def _result(pair: GearPair, speed: float, torque: float, plan: _Plan, settling: 
     return result
 
 
-class Stopped(RuntimeError):
-    """simulate_many's ``stop`` said so: the batch was abandoned between two runs of its lanes."""
-
-
 def simulate(
     pair: GearPair,
     speed: float,
@@ -302,23 +298,12 @@ def simulate(
                    unsettled_windows=unsettled_windows)
     settling = _Settling(pair, torque, options, SteadyStateDistance.of(pair, torque, plan.window_steps * plan.dt))
     block = stepper.step(plan.warmup_steps, speed, torque, plan.warmup_steps) if plan.warmup_steps else None
-    if block is None or not block.blown_up:
-        block = _windows(stepper, plan, settling, speed, torque, stride)
-    return _result(pair, speed, torque, plan, settling, block.rows, block.blown_up, plan.dt * stride, stepper.time)
-
-
-def _windows(stepper: Stepper, plan: _Plan, settling: _Settling, speed: float, torque: float, stride: int,
-             stop=None):
-    """Windows of the point in ``stepper`` from its state until ``settling`` says it is done
-    (or it blows up); the last window's BlockResult. ``stop``: as simulate_many's, asked
-    between windows."""
-    while True:
-        if stop is not None and stop():
-            raise Stopped("stopped by its caller")
+    while block is None or not block.blown_up:
         start = stepper.state.copy()
         block = stepper.step(plan.window_steps, speed, torque, stride)
         if block.blown_up or settling.add(block.rows, stepper.time, start, stepper.state):
-            return block
+            break
+    return _result(pair, speed, torque, plan, settling, block.rows, block.blown_up, plan.dt * stride, stepper.time)
 
 
 # simulate's keywords and their defaults, which simulate_many takes for all its points
@@ -326,14 +311,12 @@ SIMULATE_OPTIONS = {name: p.default for name, p in inspect.signature(simulate).p
                     if p.kind is inspect.Parameter.KEYWORD_ONLY}
 
 
+class Stopped(RuntimeError):
+    """simulate_many's ``stop`` said so: the batch was abandoned between two runs of its lanes."""
+
+
 # lockstep steps between two looks at simulate_many's ``stop``: a few tenths of a second
 STOP_CHECK_STEPS = 1 << 16
-
-# A lockstep step costs all LANES lanes' work however few of them run: when no point waits and
-# at most this many lanes still run, each goes on from the end of its window by the single-pair
-# kernel. On bench_lanes.py's points (16 and 48, December 25, AVX-512 machine) 4 did best of
-# 0, 2, 3, 4 and 8: lanes / single 2.0, 2.16, 2.18, 2.40, 1.64 at 16 points.
-TAIL_LANES = 4
 
 
 def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop=None, **options) -> list:
@@ -399,23 +382,6 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
         else:
             window(lane)
 
-    def go_on(lane: int) -> None:
-        """The point in ``lane`` goes on from its state: its next window in the lanes, or, in
-        the batch's tail (TAIL_LANES), to its end by :func:`_windows` on the single-pair kernel."""
-        if queue or len(running) > TAIL_LANES:
-            window(lane)
-            return
-        point = running.pop(lane)
-        i = point["index"]
-        pair, speed, torque = points[i]
-        plan = plans[i]
-        stepper = Stepper(pair, torque, plan.dt)
-        stepper.state[:] = lanes.Y[:, lane]
-        stepper.angle, stepper.time = float(lanes.angle[lane]), point["time"]
-        block = _windows(stepper, plan, point["settling"], speed, torque, stride, stop)
-        results[i] = finish(i, _result(pair, speed, torque, plan, point["settling"], block.rows, block.blown_up,
-                                       plan.dt * stride, stepper.time))
-
     for lane in range(lanes.lanes):
         start(lane)
     while running:
@@ -433,7 +399,7 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
             if point.pop("warming", False):
                 point["time"] += plan.warmup_steps * plan.dt
                 if not blown_up:
-                    go_on(lane)
+                    window(lane)
                     continue
                 rows = lanes.rows(lane, 1)
             else:
@@ -445,5 +411,5 @@ def simulate_many(points: list[tuple[GearPair, float, float]], finish=None, stop
                 del running[lane]
                 start(lane)
             else:
-                go_on(lane)
+                window(lane)
     return results
