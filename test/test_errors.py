@@ -205,6 +205,16 @@ def test_the_refused_input_is_left_as_it_was(files, capsys):
     assert sorted(p.name for p in files.glob(".*partial")) == []
 
 
+def test_two_outputs_may_share_dev_null_but_not_a_file(files, tmp_path, capsys):
+    """-o and --rrd both /dev/null (a dry run): a character device loses nothing to a second
+    writer, so the replay runs; the same regular file for both is still refused."""
+    code, out, err = _run(capsys, ["replay", str(files / "rig.mcap"), "-o", "/dev/null", "--rrd", "/dev/null", "-q"])
+    assert code == 0 and "Traceback" not in err, (code, err)
+    code, _, err = _run(capsys, ["replay", str(files / "rig.mcap"), "-o", str(tmp_path / "o.mcap"),
+                                 "--rrd", str(tmp_path / "o.mcap"), "-q"])
+    assert code == 2 and "are the same file" in err, err
+
+
 def test_a_table_or_a_figure_is_not_written_over_a_recording(files, capsys):
     """simulate -o (a CSV) and stiffness --plot (a figure) pointed at an MCAP recording, whatever
     its name, are refused and the recording is left as it was."""

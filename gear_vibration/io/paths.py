@@ -38,6 +38,13 @@ def _identity(path: Path):
     return st.st_dev, st.st_ino
 
 
+def _is_character_device(path: Path) -> bool:
+    try:
+        return stat.S_ISCHR(os.stat(path).st_mode)
+    except OSError:
+        return False
+
+
 def same_file(a, b) -> bool:
     """Whether ``a`` and ``b`` name the same file (existing: same inode; else same resolved path)."""
     ia, ib = _identity(Path(a)), _identity(Path(b))
@@ -67,7 +74,9 @@ def check_distinct(inputs: dict, outputs: dict) -> None:
                 raise UserError(f"{name} {out} {where} {in_name} {src}: an output must not overwrite an input; "
                                 "choose another file")
         for other in names[i + 1:]:
-            if same_file(out, outputs[other]):
+            # a character device (/dev/null) takes any number of writers, none of them losing
+            # what another wrote (a terminal interleaves them, as it would two commands)
+            if same_file(out, outputs[other]) and not _is_character_device(out):
                 raise UserError(f"{name} {out} and {other} {outputs[other]} are the same file: "
                                 "each output needs its own file")
 
