@@ -259,6 +259,14 @@ def _refuse_earlier_outputs(args, outputs: dict) -> None:
             refuse_existing_recording(path, name, "--overwrite")
 
 
+def _refuse_earlier_table(args, table: Path) -> None:
+    """A fleet's or a segmented replay's summary table already in the -o folder (an earlier
+    run's, or the user's own) is replaced only with --overwrite, as the recordings beside it."""
+    if table.exists() and not args.overwrite:
+        raise UserError(f"-o {args.output} holds {table.name} already: allowed a new folder, or --overwrite to "
+                        "replace it")
+
+
 def _refuse_shared_sources(sources: dict) -> None:
     """Speed, torque and the measured signal each from a field of its own: ``--torque
     /rig/speed`` would take the speed for the torque (the node refuses the same topics)."""
@@ -321,6 +329,7 @@ def _replay_at_scale(args, kwargs) -> int:
                             "bag folder or .db3")
         _refuse_mcap_output(args.output, "--segments")
         out = _output_folder(args.output, "-o", create=False)
+        _refuse_earlier_table(args, args.output / "segments.csv")
         table = replay_segments(args.input[0], out, args.segments, warmup=args.warmup, cluster=cluster_options(args),
                                 progress=not args.quiet, **kwargs)
         summary = args.output / "segments.csv"
@@ -328,6 +337,7 @@ def _replay_at_scale(args, kwargs) -> int:
         expand_inputs(args.input)  # the inputs' faults first
         _refuse_mcap_output(args.output, "several recordings")
         out = _output_folder(args.output, "-o", create=False)
+        _refuse_earlier_table(args, args.output / "fleet.csv")
         table = replay_many(args.input, out, cluster=cluster_options(args), progress=not args.quiet, **kwargs)
         summary = args.output / "fleet.csv"
     rate = table["simulated_s"].sum() / max(table["wall_s"].max(), 1e-9)

@@ -260,3 +260,21 @@ def test_a_fleet_with_a_recording_that_gave_nothing_says_which_and_exits_3(tmp_p
     table = pd.read_csv(tmp_path / "out" / "fleet.csv").set_index("input")
     assert table.loc[str((folder / "good.mcap").resolve()), "blocks"] == 20  # the good one is written whole: 0.5 s at 40/s
     assert table.loc[str((folder / "dead.mcap").resolve()), "blocks"] == 0
+
+
+def test_a_summary_table_in_the_output_folder_is_replaced_only_with_overwrite(tmp_path, capsys):
+    """fleet.csv (several recordings) and segments.csv (--segments) in the -o folder, with no
+    recording beside them (the user's own table, or what is left of an earlier run), are refused
+    before any cluster starts, and left as they were."""
+    from gear_vibration.cli import main
+
+    bag = write_rig_bag(tmp_path / "a.mcap", lambda t: 2000.0, lambda t: 1500.0, 0.2)
+    out = tmp_path / "out"
+    out.mkdir()
+    for table, argv in (("fleet.csv", ["replay", str(bag), str(bag), "-o", str(out)]),
+                        ("segments.csv", ["replay", str(bag), "--segments", "2", "-o", str(out)])):
+        (out / table).write_text("mine\n")
+        code = main(argv + ["--workers", "1", "-q"])
+        err = capsys.readouterr().err
+        assert code == 2 and f"holds {table} already" in err and "--overwrite" in err, err
+        assert (out / table).read_text() == "mine\n"
