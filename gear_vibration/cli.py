@@ -584,7 +584,9 @@ def _add_calibrate(sub) -> None:
     p.add_argument("--fit", action="append", default=[], metavar="PATH=LO:HI", help="a parameter and its bounds")
     p.add_argument("--config", type=Path, default=None, help="gear pair YAML to start from (default: config/gear_pair.yaml)")
     p.add_argument("--relief", default="none", help="relief design of rows without a relief column (default: none)")
-    p.add_argument("-o", "--output", type=Path, default=Path("results/calibrated.yaml"), help="calibrated config YAML")
+    # default None: --extract-only refuses an -o given (calibrate fills in results/calibrated.yaml)
+    p.add_argument("-o", "--output", type=Path, default=None, help="calibrated config YAML (default: "
+                   "results/calibrated.yaml)")
     p.add_argument("--report", type=Path, default=None, help="report folder (default: <output>_report)")
     add_cluster_options(p)
     p.add_argument("--cache", type=Path, default=Path("results/cache"), help="per-point cache folder (resume)")

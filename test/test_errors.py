@@ -122,6 +122,8 @@ BAD = [
     (["simulate", "--speed", "1000"], ["--torque", "required"]),
     (["simulate", "--speed", "1000", "--torque", "100", "-o", "{d}/rig.mcap"],
      ["-o", "rig.mcap", "is an MCAP recording", "allowed a new path"]),
+    (["calibrate", "{t}/meas.csv", "--bag", "{d}/rig.mcap", "--measure", "p2p_force_n=/rig/speed", "--extract-only",
+      "-o", "{t}/c.yaml"], ["-o with --extract-only", "meas.csv", "allowed -o without it"]),
     (["modes", "--speed", "nan"], ["--speed", "nan", "finite"]),
     (["modes", "--relief", "medium"], ["relief design 'medium'", "none, short, long"]),
     (["stiffness", "--samples", "0"], ["--samples", "0", ">= 16"]),

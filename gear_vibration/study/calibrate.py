@@ -1116,6 +1116,12 @@ def cmd_calibrate(args) -> int:
 
     from .measurements import Measure, extract_steady_windows, read_measurements
 
+    if args.extract_only:
+        given = [name for name, value in (("-o", args.output), ("--report", args.report)) if value is not None]
+        if given:
+            raise CalibrationError(f"{' and '.join(given)} with --extract-only: it writes only the table "
+                                   f"MEASUREMENTS ({args.measurements}); allowed {' and '.join(given)} without it")
+    args.output = args.output or Path("results/calibrated.yaml")
     config_path = args.config or DEFAULT_CONFIG
     cfg = load_config(config_path)
     raw = yaml.safe_load(Path(config_path).read_text())
