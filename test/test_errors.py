@@ -122,6 +122,9 @@ BAD = [
     (["simulate", "--speed", "1000"], ["--torque", "required"]),
     (["simulate", "--speed", "1000", "--torque", "100", "-o", "{d}/rig.mcap"],
      ["-o", "rig.mcap", "is an MCAP recording", "allowed a new path"]),
+    # the table extracted from --bag is named as the user named it, not by its temporary file
+    (["calibrate", "{t}/m.csv", "--bag", "{d}/rig.mcap", "--measure", "mean_force_n=/rig/speed", "--fit",
+      "mesh.zeta_m=0.01:0.2", "-o", "{t}/c.yaml", "--settle", "0.1"], ["measurements", "/m.csv:", "need more values than parameters"]),
     (["calibrate", "{t}/meas.csv", "--bag", "{d}/rig.mcap", "--measure", "p2p_force_n=/rig/speed", "--extract-only",
       "-o", "{t}/c.yaml"], ["-o with --extract-only", "meas.csv", "allowed -o without it"]),
     (["modes", "--speed", "nan"], ["--speed", "nan", "finite"]),

@@ -1114,7 +1114,7 @@ def cmd_calibrate(args) -> int:
     """``gear-vibration calibrate``: the arguments checked by the parser (cli.py); the rest here."""
     import yaml
 
-    from .measurements import Measure, extract_steady_windows, read_measurements
+    from .measurements import Measure, extract_steady_windows, measurements_from_table, read_table
 
     if args.extract_only:
         given = [name for name, value in (("-o", args.output), ("--report", args.report)) if value is not None]
@@ -1153,7 +1153,9 @@ def cmd_calibrate(args) -> int:
             print(f"{len(table)} steady windows from {args.bag} -> {args.measurements}")
             if args.extract_only:
                 return 0
-        meas = read_measurements(files.get("MEASUREMENTS", args.measurements), args.relief)
+        # the table just extracted is read from its temporary file, and named as the user named it
+        meas = measurements_from_table(read_table(files.get("MEASUREMENTS", args.measurements)),
+                                       str(args.measurements), args.relief)
         if meas.ignored:
             print(f"ignoring columns that are not sweep outputs: {', '.join(meas.ignored)}")
         for p in params:
