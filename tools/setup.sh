@@ -10,8 +10,24 @@ PY=${PYTHON:-python3.11}
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt
-.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
+# pip warns, for every package it looks up, of each index location in the machine's pip
+# configuration that does not exist (hundreds of lines on a machine whose global config names
+# missing folders); those are counted in one line, anything else pip says is shown as it is
+missing_index="^WARNING: Location '.*' is ignored: it is neither a file nor a directory\.\$"
+pip_install() {
+  local log status=0 n
+  log=$(mktemp)
+  .venv/bin/python -m pip install -q --disable-pip-version-check "$@" 2> "$log" || status=$?
+  grep -v -- "$missing_index" "$log" >&2 || true
+  n=$(grep -c -- "$missing_index" "$log" || true)
+  if [ "$n" -gt 0 ]; then
+    echo "pip: $n look-ups skipped index locations of the pip configuration that do not exist" >&2
+  fi
+  rm -f "$log"
+  return "$status"
+}
+pip_install -r requirements.txt
+pip_install --no-deps -e .
 echo "environment ready: $ROOT/.venv"
 
 # ROS 2 messages (msg/, package gear_vibration_msgs), built by colcon (docs/install.md).
