@@ -262,6 +262,12 @@ def _refuse_earlier_outputs(args, outputs: dict) -> None:
 def _refuse_earlier_table(args, table: Path) -> None:
     """A fleet's or a segmented replay's summary table already in the -o folder (an earlier
     run's, or the user's own) is replaced only with --overwrite, as the recordings beside it."""
+    from .io.paths import refuse_replacing_recording
+
+    if table.is_dir():  # found now, not by the table's write after every recording was replayed
+        raise UserError(f"-o {args.output} holds a folder named {table.name}: allowed a folder without one (the "
+                        "summary table is written under that name)")
+    refuse_replacing_recording(table, f"-o {args.output}'s {table.name}")  # not even with --overwrite
     if table.exists() and not args.overwrite:
         raise UserError(f"-o {args.output} holds {table.name} already: allowed a new folder, or --overwrite to "
                         "replace it")

@@ -121,7 +121,7 @@ BAD = [
     (["simulate", "--speed", "1000", "--torque", "100", "-o", "{d}/folder"], ["-o", "is a folder"]),
     (["simulate", "--speed", "1000"], ["--torque", "required"]),
     (["simulate", "--speed", "1000", "--torque", "100", "-o", "{d}/rig.mcap"],
-     ["-o", "rig.mcap", "is an MCAP recording", "allowed a new path"]),
+     ["-o", "rig.mcap", "is an MCAP recording", "allowed a path that holds no recording"]),
     # the table extracted from --bag is named as the user named it, not by its temporary file
     (["calibrate", "{t}/m.csv", "--bag", "{d}/rig.mcap", "--measure", "mean_force_n=/rig/speed", "--fit",
       "mesh.zeta_m=0.01:0.2", "-o", "{t}/c.yaml", "--settle", "0.1"], ["measurements", "/m.csv:", "need more values than parameters"]),

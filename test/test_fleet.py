@@ -278,3 +278,13 @@ def test_a_summary_table_in_the_output_folder_is_replaced_only_with_overwrite(tm
         err = capsys.readouterr().err
         assert code == 2 and f"holds {table} already" in err and "--overwrite" in err, err
         assert (out / table).read_text() == "mine\n"
+        # not even with --overwrite: a recording under the table's name, or a folder there
+        (out / table).write_bytes(bag.read_bytes())
+        code = main(argv + ["--workers", "1", "-q", "--overwrite"])
+        assert code == 2 and "is an MCAP recording" in capsys.readouterr().err
+        assert (out / table).read_bytes() == bag.read_bytes()
+        (out / table).unlink()
+        (out / table).mkdir()
+        code = main(argv + ["--workers", "1", "-q", "--overwrite"])
+        assert code == 2 and f"holds a folder named {table}" in capsys.readouterr().err
+        (out / table).rmdir()

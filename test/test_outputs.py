@@ -423,3 +423,27 @@ def test_a_fifo_as_an_output_is_not_opened_to_look_for_a_recording(tmp_path):
     threading.Thread(target=enter, daemon=True).start()
     assert entered.wait(10) or failed, "output_files hung on a FIFO"
     assert not failed, failed
+
+
+@pytest.mark.slow
+def test_an_output_through_a_link_writes_what_it_names_and_keeps_the_link(tmp_path):
+    """-o through a symlink: the file it names is replaced (its permissions kept) and the link
+    stays a link. -o through a link to the process's stdout (as /dev/stdout is) goes through
+    the descriptor, after the summary printed to it: a temporary file renamed over the link
+    had replaced /dev/stdout itself with a 38 MB CSV."""
+    real, link, to_stdout, printed = tmp_path / "real.csv", tmp_path / "link.csv", tmp_path / "out", tmp_path / "f.txt"
+    real.write_text("old\n")
+    real.chmod(0o600)
+    link.symlink_to(real.name)
+    to_stdout.symlink_to("/proc/self/fd/1")
+    simulate = [sys.executable, "-m", "gear_vibration", "simulate", "--speed", "1000", "--torque", "100", "-o"]
+    subprocess.run(simulate + [str(link)], cwd=ROOT, check=True, capture_output=True, timeout=120)
+    assert link.is_symlink() and os.readlink(link) == real.name
+    assert real.read_text().startswith("time_s,mesh_force_N") and (real.stat().st_mode & 0o777) == 0o600
+    with open(printed, "wb") as out:
+        subprocess.run(simulate + [str(to_stdout)], cwd=ROOT, check=True, stdout=out, timeout=120)
+    assert to_stdout.is_symlink() and os.readlink(to_stdout) == "/proc/self/fd/1"
+    lines = printed.read_text().splitlines()
+    header = lines.index(next(line for line in lines if line.startswith("time_s,")))
+    assert lines[0].startswith("operating point: 1000 r/min") and header > 3
+    assert len(lines) - header > 100_000 and lines[-1].startswith("time histories:")

@@ -24,6 +24,7 @@ import fcntl
 import os
 import shutil
 import stat
+import sys
 import tempfile
 from pathlib import Path
 
@@ -111,9 +112,27 @@ def check_writable(path, what: str, bag: bool = False, folder: bool = False) -> 
     return path
 
 
+def descriptor_of(path) -> int | None:
+    """The file descriptor of this process that ``path`` names through its links (/dev/stdout,
+    /dev/fd/1, /proc/self/fd/1: 1), or None."""
+    p = Path(path)
+    for _ in range(40):  # a chain of links; a loop of them ends here too
+        if p.name.isdigit() and p.parent.name == "fd" and str(p.parent.parent) in ("/dev", "/proc/self",
+                                                                                  f"/proc/{os.getpid()}"):
+            return int(p.name)
+        if not p.is_symlink():
+            return None
+        p = p.parent / os.readlink(p)
+    return None
+
+
 def is_regular_target(path: Path) -> bool:
     """A path that is (or will be) a regular file or a folder, which a temporary one beside it
-    can replace; False for devices, FIFOs and sockets, which are written in place."""
+    can replace; False for devices, FIFOs and sockets, which are written in place, and for
+    one of this process's descriptors (``-o /dev/stdout``, whatever stdout is: a temporary file
+    renamed over /dev/stdout would replace the link itself)."""
+    if descriptor_of(path) is not None:
+        return False
     try:
         mode = os.stat(path).st_mode
     except FileNotFoundError:
@@ -155,7 +174,7 @@ def refuse_replacing_recording(path, what: str) -> None:
 
     if head.startswith(MCAP_MAGIC):
         raise UserError(f"{what} = {str(path)!r} is an MCAP recording, which this output would replace: allowed "
-                        f"a new path")
+                        f"a path that holds no recording")
 
 
 class AtomicOutput:
@@ -163,7 +182,9 @@ class AtomicOutput:
     :meth:`discard` removes it. ``path`` is where to write."""
 
     def __init__(self, target):
-        self.target = Path(target)
+        # through a symlink to what it names: the rename replaces that file and the link stays
+        self.target = Path(os.path.realpath(target)) if Path(target).is_symlink() and is_regular_target(target) \
+            else Path(target)
         if is_regular_target(self.target):
             # the same suffix, or none: a writer that picks its form by the name (.mcap: a
             # file, none: a bag folder; a figure's format) picks the target's
@@ -182,6 +203,8 @@ class AtomicOutput:
                 os.replace(self.path, self.target)
                 shutil.rmtree(old, ignore_errors=True)
             else:
+                with contextlib.suppress(OSError):  # an earlier file's permissions stay (a new one: the umask's)
+                    shutil.copymode(self.target, self.path)
                 os.replace(self.path, self.target)
         self.done = True
         return self.target
@@ -314,7 +337,12 @@ class _DeviceOutput:
         self.target, self.path = target, path
 
     def commit(self) -> Path:
-        with open(self.path, "rb") as src, open(self.target, "wb") as dst:
+        fd = descriptor_of(self.target)
+        if fd is not None:  # through the descriptor itself, after what was printed to it
+            sys.stdout.flush()
+            sys.stderr.flush()
+        with open(self.path, "rb") as src, \
+                (os.fdopen(os.dup(fd), "wb") if fd is not None else open(self.target, "wb")) as dst:
             shutil.copyfileobj(src, dst)
             dst.flush()
         return self.target

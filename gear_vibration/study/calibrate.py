@@ -1150,7 +1150,9 @@ def cmd_calibrate(args) -> int:
                 table.to_parquet(out, index=False)
             else:
                 table.to_csv(out, index=False)
-            print(f"{len(table)} steady windows from {args.bag} -> {args.measurements}")
+            # written with the calibration's other files, all of them or none
+            later = "" if args.extract_only else " (written with the calibrated YAML when the calibration is done)"
+            print(f"{len(table)} steady windows from {args.bag} -> {args.measurements}{later}")
             if args.extract_only:
                 return 0
         # the table just extracted is read from its temporary file, and named as the user named it
