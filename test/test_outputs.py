@@ -386,10 +386,13 @@ def test_ctrl_c_stops_a_sweep_s_worker_threads_and_keeps_its_cache_whole(tmp_pat
     cache, table = tmp_path / "cache", tmp_path / "sweep.csv"
     proc = subprocess.Popen([sys.executable, "-m", "gear_vibration", "sweep", "speed", "--cache", str(cache), "-o",
                              str(table)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 90
+    # the first batch done (16 s quiet; past 90 s beside two busy loops and the suite's other
+    # worker, when the interrupt came before any point was cached)
+    deadline = time.time() + 600
     while time.time() < deadline and not (cache.exists() and list(cache.glob("*.json"))):
         time.sleep(0.1)  # the fast batches have finished, the slowest is running
     assert proc.poll() is None, proc.communicate()
+    assert list(cache.glob("*.json")), "no point cached in 600 s"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)  # a hang guard: it ends in about a second
     assert proc.returncode == 130 and "Traceback" not in err, err
