@@ -112,7 +112,7 @@ def check_writable(path, what: str, bag: bool = False, folder: bool = False) -> 
     return path
 
 
-def descriptor_of(path) -> int | None:
+def _descriptor_of(path) -> int | None:
     """The file descriptor of this process that ``path`` names through its links (/dev/stdout,
     /dev/fd/1, /proc/self/fd/1: 1), or None."""
     p = Path(path)
@@ -131,7 +131,7 @@ def is_regular_target(path: Path) -> bool:
     can replace; False for devices, FIFOs and sockets, which are written in place, and for
     one of this process's descriptors (``-o /dev/stdout``, whatever stdout is: a temporary file
     renamed over /dev/stdout would replace the link itself)."""
-    if descriptor_of(path) is not None:
+    if _descriptor_of(path) is not None:
         return False
     try:
         mode = os.stat(path).st_mode
@@ -337,7 +337,7 @@ class _DeviceOutput:
         self.target, self.path = target, path
 
     def commit(self) -> Path:
-        fd = descriptor_of(self.target)
+        fd = _descriptor_of(self.target)
         if fd is not None:  # through the descriptor itself, after what was printed to it
             sys.stdout.flush()
             sys.stderr.flush()

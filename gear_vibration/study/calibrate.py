@@ -1114,7 +1114,7 @@ def cmd_calibrate(args) -> int:
     """``gear-vibration calibrate``: the arguments checked by the parser (cli.py); the rest here."""
     import yaml
 
-    from .measurements import Measure, extract_steady_windows, measurements_from_table, read_table
+    from .measurements import Measure, extract_steady_windows, read_measurements
 
     if args.extract_only:
         given = [name for name, value in (("-o", args.output), ("--report", args.report)) if value is not None]
@@ -1155,9 +1155,7 @@ def cmd_calibrate(args) -> int:
             print(f"{len(table)} steady windows from {args.bag} -> {args.measurements}{later}")
             if args.extract_only:
                 return 0
-        # the table just extracted is read from its temporary file, and named as the user named it
-        meas = measurements_from_table(read_table(files.get("MEASUREMENTS", args.measurements)),
-                                       str(args.measurements), args.relief)
+        meas = read_measurements(files.get("MEASUREMENTS", args.measurements), args.relief, name=args.measurements)
         if meas.ignored:
             print(f"ignoring columns that are not sweep outputs: {', '.join(meas.ignored)}")
         for p in params:

@@ -148,9 +148,11 @@ def measurements_from_table(table: pd.DataFrame, source: str, relief: str = "non
     return Measurements(source, points, columns, values, sigma, ignored)
 
 
-def read_measurements(path, relief: str = "none") -> Measurements:
-    """Read a CSV or Parquet measurement table; ``relief``: the design of rows without one."""
-    return measurements_from_table(read_table(path), str(path), relief)
+def read_measurements(path, relief: str = "none", name=None) -> Measurements:
+    """Read a CSV or Parquet measurement table; ``relief``: the design of rows without one;
+    ``name``: what the messages call it (default ``path``; a table read from its temporary
+    file is named as the user named it)."""
+    return measurements_from_table(read_table(path), str(name or path), relief)
 
 
 def _is_number(v) -> bool:
