@@ -4,8 +4,8 @@ Run: ``tools/run python benchmarks/bench_ensemble.py [--members 8] [--seconds 2]
 :class:`~gear_vibration.twin.ensemble.EnsembleTwin` of N members (the default pair with 30 %
 damping and 20 % bearing-stiffness spreads, relief long) at 5000 r/min and 2500 N m in blocks
 of 25 ms, as the node does, after one block that loads the kernel, and prints the simulated
-seconds per wall second of the whole ensemble as the node builds it (the drawn members on the
-lane kernel, twin.twin.ensemble_twin, on a thread of their own beside the nominal's), of the
+seconds per wall second of the whole ensemble as the node builds it (every member, the nominal
+in lane 0, on the lane kernel, twin.twin.ensemble_twin, on the ensemble's thread), of the
 same with the process held to one core (os.sched_setaffinity: what issue 23's "4 simulated s
 per wall s on one core" counts), of the same members each on its own single-pair kernel (one
 core), and of the nominal twin alone, in the same run (alternating, best of three each,
@@ -79,7 +79,7 @@ def main() -> None:
         alone.append(simulated_per_wall(OnlineTwin(pair), args.seconds))
     cores = len(os.sched_getaffinity(0))
     print(f"5000 r/min, 2500 N m, relief long, dt = {pair.dt * 1e6:.3f} us, blocks of 25 ms")
-    print(f"  ensemble of {args.members}, drawn members on the lane kernel, their own thread ({cores} cores): "
+    print(f"  ensemble of {args.members} on the lane kernel, on the ensemble's thread ({cores} cores):         "
           f"{max(lanes):6.2f} simulated s per wall s (best of 3)")
     print(f"  the same on one core:                                               {max(pinned):6.2f}")
     print(f"  ensemble of {args.members}, every member on its own kernel, one core:             {max(serial):6.2f}")

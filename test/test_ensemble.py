@@ -98,22 +98,48 @@ def _run(twin, blocks: int):
     return twin.summary()
 
 
-def test_member_0_is_the_nominal_twin_bit_for_bit():
-    cfg, _ = _uncertain_config()
-    pair = GearPair.from_config(cfg, "long")
+def _nominal_against_alone(pair, blocks=3):
+    """(ensemble of 3 on ``pair``, the twin of ``pair`` alone), both after ``blocks`` blocks,
+    the last blocks of each."""
     ensemble = ensemble_twin(member_pairs(pair, 3, seed=5), dict(summary_window=0.05))
     alone = OnlineTwin(pair, summary_window=0.05)
     for twin in (ensemble, alone):
         twin.start(SPEED, TORQUE)
-    for _ in range(3):
+    for _ in range(blocks):
         a, b = ensemble.advance(SPEED, TORQUE), alone.advance(SPEED, TORQUE)
-        assert np.array_equal(a.force, b.force) and np.array_equal(a.dte, b.dte)
         assert a.band.members == 3 and np.all(a.band.force[0] <= a.band.force[2])
-    # the members differ: a band of width
-    assert np.ptp(a.band.force, axis=0).max() > 1.0
-    s = ensemble.summary()
-    assert s["p2p_force"] == alone.summary()["p2p_force"]
+    return ensemble, alone, a, b
+
+
+def test_member_0_is_the_nominal_twin_to_rounding_in_the_lockstep():
+    """Member 0 steps in lane 0 of the members' lockstep: it equals the twin without an
+    ensemble to rounding (the lane kernel's fused multiply-adds fall elsewhere than the
+    single-pair kernel's: test_lanes' 1e-12 of a channel's range), as the drawn members equal
+    their own twins. (This was bit for bit while the nominal stepped on its own kernel beside
+    the lockstep, which cost a fifth of an ensemble's time: issue 23's 4 simulated s per wall
+    s on one core.)"""
+    cfg, _ = _uncertain_config()
+    ensemble, alone, a, b = _nominal_against_alone(GearPair.from_config(cfg, "long"))
+    assert ensemble.lockstep and isinstance(ensemble.nominal.stepper, LaneMember)
+    assert np.max(np.abs(a.force - b.force)) < 1e-12 * np.max(np.abs(b.force))
+    assert np.max(np.abs(a.dte - b.dte)) < 1e-12 * np.max(np.abs(b.dte))
+    assert np.ptp(a.band.force, axis=0).max() > 1.0  # the members differ: a band of width
+    s, want = ensemble.summary(), alone.summary()
+    assert s["p2p_force"] == pytest.approx(want["p2p_force"], rel=1e-11)
     assert s["band"]["p2p_force"][0] <= s["band"]["p2p_force"][1] <= s["band"]["p2p_force"][2]
+
+
+def test_member_0_is_the_nominal_twin_bit_for_bit_where_the_lanes_do_not_model_the_pair():
+    """A parabolic relief (docs/relief.md) is the single-pair kernel's alone: every member
+    steps on its own kernel, the nominal exactly the twin without an ensemble."""
+    from gear_vibration.model.gear_pair import with_changes
+
+    cfg, _ = _uncertain_config()
+    cfg = with_changes(cfg, {"reliefs": {"para": {"shape": "parabolic", "length": 6e-3, "amount": 20e-6}}})
+    ensemble, alone, a, b = _nominal_against_alone(GearPair.from_config(cfg, "para"))
+    assert not ensemble.lockstep and "single-pair kernels" in ensemble.describe()
+    assert np.array_equal(a.force, b.force) and np.array_equal(a.dte, b.dte)
+    assert ensemble.summary()["p2p_force"] == alone.summary()["p2p_force"]
 
 
 def test_drawn_members_on_the_lane_kernel_equal_their_own_twins():
@@ -259,11 +285,19 @@ def _topic_messages(path):
     return out
 
 
-def _values(msg) -> dict:
-    """Every field of a message, arrays as their bytes (so -0.0 and 0.0 differ), but the
-    real-time factor (a wall-clock figure)."""
-    return {f: np.asarray(getattr(msg, f)).tobytes() if f != "header" else str(msg.header)
-            for f in msg.get_fields_and_field_types() if f != "real_time_factor"}
+def _assert_agree(got, want, rel: float) -> None:
+    """Every field of two messages alike, but the real-time factor (a wall-clock figure):
+    whole numbers, text and the header equal, floating-point fields within ``rel`` of the
+    field's largest magnitude."""
+    for f in want.get_fields_and_field_types():
+        if f == "real_time_factor":
+            continue
+        a, b = getattr(got, f), getattr(want, f)
+        if f == "header" or not np.issubdtype(np.asarray(b).dtype, np.floating):
+            assert str(a) == str(b), f
+        else:
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.max(np.abs(a - b), initial=0.0) <= rel * np.max(np.abs(b), initial=0.0), f
 
 
 UNCERTAIN_YAML = ("\nuncertainty:\n  parameters:\n"
@@ -317,12 +351,13 @@ def test_a_replay_with_an_ensemble_adds_bands_and_keeps_the_nominal_predictions(
     assert main(common + ["-o", str(tmp_path / "alone.mcap")]) == 0
     assert main(common + ["-o", str(tmp_path / "ensemble.mcap"), "--ensemble", "4", "--rrd", str(tmp_path / "e.rrd")]) == 0
     alone, ensemble = _topic_messages(tmp_path / "alone.mcap"), _topic_messages(tmp_path / "ensemble.mcap")
-    # the nominal predictions and summaries are the twin's without an ensemble, bit for bit
-    # (compared decoded: rclpy's CDR leaves its alignment padding unset)
+    # the nominal predictions and summaries are the twin's without an ensemble, to rounding (the
+    # nominal steps in the lockstep: test_member_0_is_the_nominal_twin_to_rounding_in_the_lockstep;
+    # over this second between 1e-12 and 1e-11 of a field's largest magnitude; compared decoded: rclpy's CDR leaves its alignment padding unset)
     for topic, kind in (("/gear_vibration/prediction", MeshPredictionBlock), ("/gear_vibration/summary", VibrationSummary)):
         assert len(ensemble[topic]) == len(alone[topic])
         for a, b in zip(ensemble[topic], alone[topic]):
-            assert _values(deserialize_message(a, kind)) == _values(deserialize_message(b, kind))
+            _assert_agree(deserialize_message(a, kind), deserialize_message(b, kind), 1e-9)
     assert "/gear_vibration/prediction_band" not in alone
     assert len(ensemble["/gear_vibration/prediction_band"]) == len(ensemble["/gear_vibration/prediction"])
     assert len(ensemble["/gear_vibration/summary_band"]) == len(ensemble["/gear_vibration/summary"])

@@ -78,8 +78,8 @@ def test_a_sweep_over_an_unknown_relief_names_the_option(tmp_path, capsys):
 
 @pytest.mark.parametrize("fault, kernel", [(False, "on the lane-batched kernel"), (True, "on single-pair kernels")])
 def test_an_ensemble_replay_says_its_members_and_their_kernel(fault, kernel, inputs, tmp_path, capsys):
-    # a seeded fault: the lane kernel refuses fault tables, so the drawn members fall back to
-    # single-pair kernels; said, and the band still spans the nominal crack's response
+    # a seeded fault: the lane kernel refuses fault tables, so the members step on single-pair
+    # kernels; said, and the band still spans the nominal crack's response
     import numpy as np
     from mcap.reader import make_reader
     from rclpy.serialization import deserialize_message
@@ -92,7 +92,7 @@ def test_an_ensemble_replay_says_its_members_and_their_kernel(fault, kernel, inp
     out = tmp_path / "e.mcap"
     assert main(["replay", str(inputs / "rig.mcap"), "-o", str(out), "--config", str(config), "--ensemble", "3",
                  "-q"]) == 0
-    assert f"ensemble: 3 members, the nominal and 2 drawn {kernel}" in capsys.readouterr().out
+    assert f"ensemble: 3 members, the nominal and 2 drawn, {kernel}" in capsys.readouterr().out
     got = {}
     with open(out, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages():

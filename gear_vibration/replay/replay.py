@@ -60,7 +60,7 @@ def replay(input_path, output_path, *, speed: Source, torque: Source, speed_unit
     the node does (residuals on /gear_vibration/residual); ``measured_*`` default, like the
     settings, from ``config/node.yaml``.
 
-    ``writer_thread``: write on a thread of its own, and an ensemble's drawn members compute on one
+    ``writer_thread``: write on a thread of its own, and an ensemble's members compute on one
     (False in a Dask task: see :func:`.predict.predict`).
     ``stop_requested``: called between chunks; True stops the replay as a Ctrl-C does (what was
     written is finalized, then KeyboardInterrupt): how a Dask task hears of the user's Ctrl-C.

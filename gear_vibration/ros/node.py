@@ -358,7 +358,7 @@ class TwinNode(Node):
         skips = 0
         # the last block computed and not yet recorded: it is recorded as soon as no block is
         # due, or, when the next one is due already (the twin behind the clock), while that
-        # one's drawn ensemble members compute (EnsembleTwin.run's meanwhile)
+        # one's ensemble members compute on the ensemble's thread (EnsembleTwin.run's meanwhile)
         unrecorded = None
         while self.running and rclpy.ok():
             with self.lock:

@@ -4,10 +4,10 @@ under the same inputs, and the band their predictions span.
 What is known comes from the configuration's ``uncertainty:`` section: a calibration's
 estimates and covariance (``gear-vibration calibrate`` writes it into the calibrated YAML), or
 relative spreads given by hand (config.UncertaintyConfig). Member 0 is the nominal twin, the
-configuration as written, and computes exactly what a twin without an ensemble computes;
-members 1..N-1 are draws from a normal distribution in the covariance's scaled coordinates
-(ln of the value for a positive quantity: log-normal draws, which stay positive), clipped to
-the parameters' bounds.
+configuration as written, and computes what a twin without an ensemble computes (to rounding
+in the lockstep, below; bit for bit on its own kernel); members 1..N-1 are draws from a normal
+distribution in the covariance's scaled coordinates (ln of the value for a positive quantity:
+log-normal draws, which stay positive), clipped to the parameters' bounds.
 
 Every member runs at the nominal pair's time step, so their samples fall at the same times
 and a band is taken sample by sample: the 5th, 50th and 95th percentiles (:data:`PERCENTILES`)
@@ -15,14 +15,19 @@ of mesh force and DTE at each output sample of a block, and of the summary's sta
 (peak-to-peak force, DTE rms, mean force, each mesh-order amplitude) at each summary. A member
 whose block blew up is left out of that block's band (``members`` says how many are in it).
 
-The drawn members compute their blocks in a thread of the ensemble's own while the caller's
-thread computes the nominal's: the kernels release the GIL, so on a machine with a core to
-spare the drawn members' lockstep (the lane kernel) runs beside the nominal's kernel and the
-node's Python, and an ensemble block costs about the drawn members' time, not the sum. A node
-behind the clock records the block before in that time too (``run``'s ``meanwhile``: with 8
-members the recording had come after the drawn members' 15-17 ms, now beside them; the demo's
-overruns 308-854 -> 0-22 in three alternating runs). Each member's arithmetic is its own, so
-the results are the same bits either way.
+Where the lane kernel models the pair (simulation.lanes.lanes_can_run), every member, the
+nominal in lane 0, steps in one lockstep (simulation.lanes.LaneGroup, 8 members to a
+lockstep), in a thread of the ensemble's own: each lane equals the single-pair kernel to
+rounding, not bit for bit (its fused multiply-adds fall elsewhere; test_lanes.py). With the
+nominal on its own kernel beside the lockstep, an ensemble of 8 cost the lockstep plus a fifth,
+3.45 simulated s per wall s on one core; in the lockstep, 4.99 (benchmarks/bench_ensemble.py,
+docs/ensemble.md). Where it does not (a seeded fault, a parabolic relief) every member steps
+on its own kernel, the drawn members in that thread while the caller's computes the nominal's.
+The kernels release the GIL, so a node behind the clock records the block before while the
+ensemble's thread computes the next (``run``'s ``meanwhile``: with 8 members the recording had
+come after their 15-17 ms, now beside them; the demo's overruns 308-854 -> 0-22 in three
+alternating runs). Each member's arithmetic is its own, so the results are the same bits in
+either thread.
 """
 
 from __future__ import annotations
@@ -197,6 +202,13 @@ def summary_band(summaries: list[dict]) -> dict:
     return band
 
 
+def _timed(compute, members: list) -> tuple[list, float]:
+    """([compute(m) for m in members], its wall time (s))."""
+    t0 = time.perf_counter()
+    results = [compute(m) for m in members]
+    return results, time.perf_counter() - t0
+
+
 class EnsembleTwin:
     """N :class:`~.twin.OnlineTwin` members (``members[0]`` the nominal twin) under the same
     inputs (see the module docstring); :func:`~.twin.build_twin` makes them.
@@ -210,42 +222,39 @@ class EnsembleTwin:
     NOMINAL_READS = frozenset({"pair", "dt", "stride", "steps", "block_duration", "sample_period", "time",
                                "simulated", "speed", "torque", "n_orders", "initial_torque", "stepper"})
 
-    def __init__(self, members: list, threaded: bool = True):
+    def __init__(self, members: list, threaded: bool = True, lockstep: bool = False):
         self.members = list(members)
         self.nominal = self.members[0]
         self.compute_time = 0.0  # s of wall time computing blocks, every member's (they overlap)
+        # lockstep: the nominal steps in a lane of the drawn members' lockstep, so they all
+        # compute together, in the ensemble's thread; else the nominal in the caller's beside them
+        self.lockstep = lockstep
         # threaded=False: every member in the caller's thread (a Dask task, which has one core)
         self._drawn_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gear_vibration_ensemble") \
             if threaded else None
 
     def _each(self, compute, meanwhile=None) -> list:
-        """``compute(member)`` for every member, the nominal's first: the drawn members' in the
-        ensemble's thread, the nominal's in this one, both at once (see the module docstring).
-        ``meanwhile()``, if given, runs in this thread first, while the drawn members compute;
-        its time is not the ensemble's (``compute_time``)."""
+        """``compute(member)`` for every member, the nominal's first: in the ensemble's thread
+        (the drawn members, and the nominal too when it is in their lockstep) and in this one
+        (the nominal on its own kernel), both at once (see the module docstring).
+        ``meanwhile()``, if given, runs in this thread first, while the ensemble's thread
+        computes; its time is not the ensemble's (``compute_time``)."""
         if self._drawn_thread is None:
             if meanwhile is not None:
                 meanwhile()
-            t0 = time.perf_counter()
-            results = [compute(m) for m in self.members]
-            self.compute_time += time.perf_counter() - t0
+            results, elapsed = _timed(compute, self.members)
+            self.compute_time += elapsed
             return results
-
-        def drawn_members():
-            t0 = time.perf_counter()
-            return [compute(m) for m in self.members[1:]], time.perf_counter() - t0
-
-        drawn = self._drawn_thread.submit(drawn_members)
+        in_thread = self.members if self.lockstep else self.members[1:]
+        drawn = self._drawn_thread.submit(_timed, compute, in_thread)
         try:
             if meanwhile is not None:
                 meanwhile()
-            t0 = time.perf_counter()
-            nominal = compute(self.nominal)
-            nominal_time = time.perf_counter() - t0
+            nominal, nominal_time = _timed(compute, [] if self.lockstep else [self.nominal])
         finally:  # the drawn members are done (or failed) before anything else touches them
             rest, drawn_time = drawn.result()
         self.compute_time += max(nominal_time, drawn_time)
-        return [nominal] + rest
+        return nominal + rest
 
     def __getattr__(self, name):
         if name in EnsembleTwin.NOMINAL_READS:
@@ -257,21 +266,19 @@ class EnsembleTwin:
         return len(self.members)
 
     def describe(self) -> str:
-        """One line for a user: the members and the kernel the drawn ones step on (the lane
-        kernel, or single-pair kernels where it does not model the pair: a seeded fault)."""
-        from ..simulation.lanes import LaneMember
-
-        lanes = all(isinstance(m.stepper, LaneMember) for m in self.members[1:])
-        kernel = "the lane-batched kernel" if lanes else \
-            "single-pair kernels (the lane kernel does not model this pair, e.g. a seeded fault)"
-        return f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn on {kernel}"
+        """One line for a user: the members and the kernel they step on (the lane kernel, or
+        single-pair kernels where it does not model the pair: a seeded fault)."""
+        if self.lockstep:
+            return f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn, on the lane-batched kernel"
+        return (f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn, on single-pair kernels "
+                f"(the lane kernel does not model this pair, e.g. a seeded fault)")
 
     def run(self, plans, meanwhile=None):
         """:meth:`OnlineTwin.run` of every member; the nominal's results, with their bands.
-        ``meanwhile()``, if given, runs in this thread while the drawn members compute the
+        ``meanwhile()``, if given, runs in this thread while the ensemble's thread computes the
         first plans (the node records the block before while they compute this one).
 
-        At a block that joins the machine every member starts before any computes: the drawn
+        At a block that joins the machine every member starts before any computes: the
         members' lockstep then runs once for them all, where each member starting in its own
         turn made it run once a member (a join block cost seven blocks' time: a node's first
         block came 0.1 s late). A start is the same for a member started already."""

@@ -123,7 +123,7 @@ class OnlineTwin:
         Consecutive blocks go to the kernel in one call; a block that joins the machine or
         injects a fault starts a new call. The node runs one plan at a time, the replay many:
         the numbers are the same. ``meanwhile()``, if given, is called first (an ensemble
-        calls it while its drawn members compute: :meth:`.ensemble.EnsembleTwin.run`).
+        calls it while its members compute on its thread: :meth:`.ensemble.EnsembleTwin.run`).
         """
         if meanwhile is not None:
             meanwhile()
@@ -347,8 +347,8 @@ def ramp_angles(angle: float, knots, block_duration: float, wrap: float) -> np.n
 
 def build_twin(pair: GearPair, settings: TwinSettings, *, threaded: bool = True) -> tuple[OnlineTwin, Timeline]:
     """The twin of ``pair`` and its timeline, as ``settings`` (the node's parameters) ask:
-    with ``ensemble`` > 1 an :class:`~.ensemble.EnsembleTwin` of that many members, whose drawn
-    members compute in a thread of their own unless ``threaded`` is False (a Dask task)."""
+    with ``ensemble`` > 1 an :class:`~.ensemble.EnsembleTwin` of that many members, which
+    compute in a thread of their own unless ``threaded`` is False (a Dask task)."""
     options = dict(block_duration=1.0 / settings.block_rate, output_rate=settings.output_rate,
                    summary_window=settings.summary_window, n_orders=settings.mesh_orders)
     if settings.ensemble > 1:
@@ -359,21 +359,21 @@ def build_twin(pair: GearPair, settings: TwinSettings, *, threaded: bool = True)
 
 
 def ensemble_twin(pairs: list[GearPair], options: dict, threaded: bool = True) -> EnsembleTwin:
-    """The ensemble of ``pairs`` (the nominal first): the nominal on its own kernel, exactly the
-    twin without an ensemble; the drawn members on the lane kernel, LANES to a core's lockstep
-    (where the lane kernel models them all: simulation.lanes.lanes_can_run), in a thread of
-    their own beside the nominal's (``threaded``: EnsembleTwin)."""
-    nominal = OnlineTwin(pairs[0], **options)
-    drawn = pairs[1:]
-    if not all(lanes_can_run(p) for p in drawn):
-        return EnsembleTwin([nominal] + [OnlineTwin(p, **options) for p in drawn], threaded)
-    members = [nominal]
-    for start in range(0, len(drawn), LANES):
-        group = LaneGroup(drawn[start:start + LANES], resync=nominal.steps)
-        torque = options.get("initial_torque", 0.0)
+    """The ensemble of ``pairs`` (the nominal first). Where the lane kernel models them all
+    (simulation.lanes.lanes_can_run), every member, the nominal too, steps in a lane of a
+    lockstep, LANES to a core's lockstep, in a thread of the ensemble's own (``threaded``:
+    EnsembleTwin); otherwise each member on its own kernel, the nominal exactly the twin
+    without an ensemble, the drawn members in that thread beside it."""
+    if not all(lanes_can_run(p) for p in pairs):
+        return EnsembleTwin([OnlineTwin(p, **options) for p in pairs], threaded)
+    members = []
+    steps = OnlineTwin(pairs[0], **options).steps  # the timing alone: the kernel is not loaded
+    torque = options.get("initial_torque", 0.0)
+    for start in range(0, len(pairs), LANES):
+        group = LaneGroup(pairs[start:start + LANES], resync=steps)
         members += [OnlineTwin(p, **options, stepper_factory=functools.partial(group.member, lane, torque))
                     for lane, p in enumerate(group.pairs)]
-    return EnsembleTwin(members, threaded)
+    return EnsembleTwin(members, threaded, lockstep=True)
 
 
 def build_timeline(pair: GearPair, settings: TwinSettings) -> Timeline:
