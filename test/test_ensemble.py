@@ -98,16 +98,16 @@ def _run(twin, blocks: int):
     return twin.summary()
 
 
-def _nominal_against_alone(pair, blocks=3):
-    """(ensemble of 3 on ``pair``, the twin of ``pair`` alone), both after ``blocks`` blocks,
-    the last blocks of each."""
-    ensemble = ensemble_twin(member_pairs(pair, 3, seed=5), dict(summary_window=0.05))
+def _nominal_against_alone(pair, members=3, blocks=3):
+    """(ensemble of ``members`` on ``pair``, the twin of ``pair`` alone), both after ``blocks``
+    blocks, the last blocks of each."""
+    ensemble = ensemble_twin(member_pairs(pair, members, seed=5), dict(summary_window=0.05))
     alone = OnlineTwin(pair, summary_window=0.05)
     for twin in (ensemble, alone):
         twin.start(SPEED, TORQUE)
     for _ in range(blocks):
         a, b = ensemble.advance(SPEED, TORQUE), alone.advance(SPEED, TORQUE)
-        assert a.band.members == 3 and np.all(a.band.force[0] <= a.band.force[2])
+        assert a.band.members == members and np.all(a.band.force[0] <= a.band.force[2])
     return ensemble, alone, a, b
 
 
@@ -129,15 +129,20 @@ def test_member_0_is_the_nominal_twin_to_rounding_in_the_lockstep():
     assert s["band"]["p2p_force"][0] <= s["band"]["p2p_force"][1] <= s["band"]["p2p_force"][2]
 
 
-def test_member_0_is_the_nominal_twin_bit_for_bit_where_the_lanes_do_not_model_the_pair():
+@pytest.mark.parametrize("relief, members", [("para", 3), ("long", 9)])
+def test_member_0_is_the_nominal_twin_bit_for_bit_on_its_own_kernel(relief, members):
     """A parabolic relief (docs/relief.md) is the single-pair kernel's alone: every member
-    steps on its own kernel, the nominal exactly the twin without an ensemble."""
+    steps on its own kernel. With 8 drawn members (or 16, ...) the nominal would take a
+    lockstep of its own (8 lanes' cost for one): it steps on its own kernel beside theirs.
+    Either way the nominal is exactly the twin without an ensemble."""
     from gear_vibration.model.gear_pair import with_changes
 
     cfg, _ = _uncertain_config()
-    cfg = with_changes(cfg, {"reliefs": {"para": {"shape": "parabolic", "length": 6e-3, "amount": 20e-6}}})
-    ensemble, alone, a, b = _nominal_against_alone(GearPair.from_config(cfg, "para"))
-    assert not ensemble.lockstep and "single-pair kernels" in ensemble.describe()
+    if relief == "para":
+        cfg = with_changes(cfg, {"reliefs": {"para": {"shape": "parabolic", "length": 6e-3, "amount": 20e-6}}})
+    ensemble, alone, a, b = _nominal_against_alone(GearPair.from_config(cfg, relief), members)
+    assert not ensemble.lockstep and not isinstance(ensemble.nominal.stepper, LaneMember)
+    assert all(isinstance(m.stepper, LaneMember) for m in ensemble.members[1:]) == (relief == "long")
     assert np.array_equal(a.force, b.force) and np.array_equal(a.dte, b.dte)
     assert ensemble.summary()["p2p_force"] == alone.summary()["p2p_force"]
 

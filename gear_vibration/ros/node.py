@@ -358,7 +358,8 @@ class TwinNode(Node):
         skips = 0
         # the last block computed and not yet recorded: it is recorded as soon as no block is
         # due, or, when the next one is due already (the twin behind the clock), while that
-        # one's ensemble members compute on the ensemble's thread (EnsembleTwin.run's meanwhile)
+        # one's ensemble members compute on the ensemble's thread (EnsembleTwin.run's meanwhile),
+        # with the twin's counters as they were when it was computed (that thread moves them on)
         unrecorded = None
         while self.running and rclpy.ok():
             with self.lock:
@@ -385,16 +386,17 @@ class TwinNode(Node):
                 self.get_logger().error("numerical blow-up detected: state reset to the static equilibrium")
             # the block before, recorded meanwhile, counts as recording, not as this block
             self.thread_times.add_block(time.perf_counter() - t0 - (self.thread_times.record - recorded))
-            unrecorded = (plan, block, summary)
+            unrecorded = (plan, block, summary, self.twin.real_time_factor, self.twin.blowups)
         if unrecorded is not None and rclpy.ok():
             self._record(*unrecorded)
 
-    def _record(self, plan, block, summary) -> None:
-        """A computed block's residual, and its messages to the topics, the bag and Rerun."""
+    def _record(self, plan, block, summary, real_time_factor: float, blowups: int) -> None:
+        """A computed block's residual, and its messages to the topics, the bag and Rerun, with
+        the twin's real-time factor and blow-up count when the block was computed."""
         t0 = time.perf_counter()
         residual = self.residual.add(plan, block, summary) if self.residual is not None else None
-        self.recorder.record(plan, block, summary, residual, real_time_factor=self.twin.real_time_factor,
-                             overruns=self.timeline.counters.overruns, blowups=self.twin.blowups)
+        self.recorder.record(plan, block, summary, residual, real_time_factor=real_time_factor,
+                             overruns=self.timeline.counters.overruns, blowups=blowups)
         self.thread_times.record += time.perf_counter() - t0
 
     def _publish(self, publisher, topic: str, msg) -> None:

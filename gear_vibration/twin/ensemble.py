@@ -19,10 +19,11 @@ Where the lane kernel models the pair (simulation.lanes.lanes_can_run), every me
 nominal in lane 0, steps in one lockstep (simulation.lanes.LaneGroup, 8 members to a
 lockstep), in a thread of the ensemble's own: each lane equals the single-pair kernel to
 rounding, not bit for bit (its fused multiply-adds fall elsewhere; test_lanes.py). With the
-nominal on its own kernel beside the lockstep, an ensemble of 8 cost the lockstep plus a fifth,
-3.45 simulated s per wall s on one core; in the lockstep, 4.99 (benchmarks/bench_ensemble.py,
-docs/ensemble.md). Where it does not (a seeded fault, a parabolic relief) every member steps
-on its own kernel, the drawn members in that thread while the caller's computes the nominal's.
+nominal on its own kernel beside the lockstep, an ensemble of 8 cost the lockstep plus a fifth
+(its eighth lane an idle copy): in lane 0 it runs 1.29 times as fast, alternating the two on one
+core (docs/ensemble.md). Where it does not (a seeded fault, a parabolic relief) every member
+steps on its own kernel, and with 9, 17, ... members the nominal does (it would take a lockstep
+of 8 lanes alone): the drawn members in that thread while the caller's computes the nominal's.
 The kernels release the GIL, so a node behind the clock records the block before while the
 ensemble's thread computes the next (``run``'s ``meanwhile``: with 8 members the recording had
 come after their 15-17 ms, now beside them; the demo's overruns 308-854 -> 0-22 in three

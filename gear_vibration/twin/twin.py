@@ -53,6 +53,10 @@ class Block:
     members: list | None = None  # an ensemble twin's member blocks of this time (the nominal's first), else None
 
 
+BLOCK_DURATION = 0.025  # s of simulated time a block, by default (a node's block_rate of 40 Hz)
+OUTPUT_RATE = 10000.0   # Hz, output samples a second, by default
+
+
 class OnlineTwin:
     """Steps a gear pair in fixed blocks under measured speed and torque.
 
@@ -71,7 +75,7 @@ class OnlineTwin:
         :class:`~..simulation.stepper.Stepper`; an ensemble member: a lane of a LaneGroup).
     """
 
-    def __init__(self, pair: GearPair, block_duration: float = 0.025, output_rate: float = 10000.0,
+    def __init__(self, pair: GearPair, block_duration: float = BLOCK_DURATION, output_rate: float = OUTPUT_RATE,
                  summary_window: float = 0.5, n_orders: int = 5, initial_torque: float = 0.0, stepper_factory=None):
         self.pair = pair
         self.dt = pair.dt
@@ -359,21 +363,26 @@ def build_twin(pair: GearPair, settings: TwinSettings, *, threaded: bool = True)
 
 
 def ensemble_twin(pairs: list[GearPair], options: dict, threaded: bool = True) -> EnsembleTwin:
-    """The ensemble of ``pairs`` (the nominal first). Where the lane kernel models them all
-    (simulation.lanes.lanes_can_run), every member, the nominal too, steps in a lane of a
-    lockstep, LANES to a core's lockstep, in a thread of the ensemble's own (``threaded``:
-    EnsembleTwin); otherwise each member on its own kernel, the nominal exactly the twin
-    without an ensemble, the drawn members in that thread beside it."""
+    """The ensemble of ``pairs`` (the nominal first), its members :class:`OnlineTwin` with
+    ``options``. Where the lane kernel models them all (simulation.lanes.lanes_can_run), they
+    step in lanes of lockstep groups, LANES to a group, in a thread of the ensemble's own
+    (``threaded``: EnsembleTwin): the nominal in lane 0 of the first group, unless the drawn
+    members fill their groups (N - 1 a multiple of LANES), where it would take a group of its
+    own and steps on its own kernel beside them. Otherwise every member steps on its own kernel,
+    the nominal exactly the twin without an ensemble, the drawn members in that thread beside it."""
     if not all(lanes_can_run(p) for p in pairs):
         return EnsembleTwin([OnlineTwin(p, **options) for p in pairs], threaded)
-    members = []
-    steps = OnlineTwin(pairs[0], **options).steps  # the timing alone: the kernel is not loaded
+    lockstep = (len(pairs) - 1) % LANES != 0
+    members = [] if lockstep else [OnlineTwin(pairs[0], **options)]
+    _, steps = block_steps(pairs[0].dt, options.get("block_duration", BLOCK_DURATION),
+                           options.get("output_rate", OUTPUT_RATE))
     torque = options.get("initial_torque", 0.0)
-    for start in range(0, len(pairs), LANES):
-        group = LaneGroup(pairs[start:start + LANES], resync=steps)
+    in_lanes = pairs if lockstep else pairs[1:]
+    for start in range(0, len(in_lanes), LANES):
+        group = LaneGroup(in_lanes[start:start + LANES], resync=steps)
         members += [OnlineTwin(p, **options, stepper_factory=functools.partial(group.member, lane, torque))
                     for lane, p in enumerate(group.pairs)]
-    return EnsembleTwin(members, threaded, lockstep=True)
+    return EnsembleTwin(members, threaded, lockstep=lockstep)
 
 
 def build_timeline(pair: GearPair, settings: TwinSettings) -> Timeline:
