@@ -143,6 +143,7 @@ def test_member_0_is_the_nominal_twin_bit_for_bit_on_its_own_kernel(relief, memb
     ensemble, alone, a, b = _nominal_against_alone(GearPair.from_config(cfg, relief), members)
     assert not ensemble.lockstep and not isinstance(ensemble.nominal.stepper, LaneMember)
     assert all(isinstance(m.stepper, LaneMember) for m in ensemble.members[1:]) == (relief == "long")
+    assert ensemble.describe().endswith("the nominal on its own" if relief == "long" else "e.g. a seeded fault)")
     assert np.array_equal(a.force, b.force) and np.array_equal(a.dte, b.dte)
     assert ensemble.summary()["p2p_force"] == alone.summary()["p2p_force"]
 
@@ -333,6 +334,7 @@ def test_the_node_with_an_ensemble_publishes_a_band_with_every_block_and_summary
     assert rig.wait(timeout=30) == 0
     time.sleep(0.5)
     assert stop(node) == 0
+    assert "ensemble: 3 members, the nominal and 2 drawn, on the lane-batched kernel" in (tmp_path / "node.log").read_text()
     got = _topic_messages(mcap)
     assert len(got["/gear_vibration/prediction_band"]) == len(got["/gear_vibration/prediction"]) > 40
     assert len(got["/gear_vibration/summary_band"]) == len(got["/gear_vibration/summary"]) > 0

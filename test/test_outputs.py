@@ -108,6 +108,21 @@ def test_ctrl_c_or_sigterm_during_a_replay_leaves_a_file_the_default_reader_read
     assert sum(t == "/gear_vibration/prediction" for t, _, _ in whole) > 10
 
 
+def test_a_replay_stopped_before_its_first_block_says_that_nothing_was_written(tmp_path):
+    """A stop (a Ctrl-C) before the first block: a replay that wrote no prediction writes no
+    file, and says so rather than calling a file that is not there finalized (a hostile
+    user's find: an ensemble of 64 takes seconds for its first block)."""
+    from gear_vibration.replay.recording import Source
+    from gear_vibration.replay.replay import replay
+
+    bag = write_rig_bag(tmp_path / "rig.mcap", lambda t: 2000.0, lambda t: 1000.0, 1.0)
+    out = tmp_path / "never.mcap"
+    with pytest.raises(KeyboardInterrupt, match="before its first block; nothing was written"):
+        replay(bag, out, speed=Source.parse("/rig/speed"), torque=Source.parse("/rig/torque"), progress=False,
+               stop_requested=lambda: True)
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["rig.mcap"]
+
+
 def _node(domain, path, log, *extra):
     return start(["node", "--ros-args", "-p", f"mcap_path:={path}", *extra], domain, log)
 

@@ -239,7 +239,7 @@ def predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outpu
         else:
             tracker.indicators = report.indicators
     outputs = _Outputs(output_path, rrd_path, twin.pair, settings, topics, residuals=tracker is not None)
-    interrupted = finished = False
+    interrupted = finished = kept = False
     with _quick_gil_handover(writer_thread):
         writer = _Writer(outputs.recorder, writer_thread)
         try:
@@ -253,7 +253,8 @@ def predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outpu
                 interrupted = True  # finalize what was written, then re-raise
             with _second_ctrl_c_ignored():
                 writer.finish()
-                if (report.blocks or keep_empty) and not (interrupted and outputs.replaces):
+                kept = bool(report.blocks or keep_empty) and not (interrupted and outputs.replaces)
+                if kept:
                     outputs.commit()
                 else:
                     outputs.discard()
@@ -274,5 +275,7 @@ def predict(chunks, twin, settings: TwinSettings, raw: list, topics: dict, outpu
     if interrupted and outputs.replaces:
         raise KeyboardInterrupt(f"replay interrupted after {report.blocks} blocks; the earlier {output_path} is kept "
                                 "(a replay replaces it only when it runs to the end)")
+    if interrupted and not kept:
+        raise KeyboardInterrupt(f"replay interrupted before its first block; nothing was written to {output_path}")
     if interrupted:
         raise KeyboardInterrupt(f"replay interrupted after {report.blocks} blocks; {output_path} is finalized")

@@ -262,6 +262,8 @@ class TwinNode(Node):
                        f"inputs {[t for t, _ in inputs]}")
         self._announce_ready(description)
         self.get_logger().info(description)
+        if hasattr(self.twin, "describe"):  # an ensemble: its members and the kernels they step on
+            self.get_logger().info(self.twin.describe())
         if self.live:
             self.get_logger().info(f"Foxglove: ws://127.0.0.1:{self.live.port} serves {sorted(self.live.channels)}")
 

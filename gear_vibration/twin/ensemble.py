@@ -267,12 +267,16 @@ class EnsembleTwin:
         return len(self.members)
 
     def describe(self) -> str:
-        """One line for a user: the members and the kernel they step on (the lane kernel, or
+        """One line for a user: the members and the kernels they step on (the lane kernel, or
         single-pair kernels where it does not model the pair: a seeded fault)."""
+        from ..simulation.lanes import LaneMember
+
+        head = f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn"
         if self.lockstep:
-            return f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn, on the lane-batched kernel"
-        return (f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn, on single-pair kernels "
-                f"(the lane kernel does not model this pair, e.g. a seeded fault)")
+            return f"{head}, on the lane-batched kernel"
+        if all(isinstance(m.stepper, LaneMember) for m in self.members[1:]):
+            return f"{head}, the drawn on the lane-batched kernel, the nominal on its own"
+        return f"{head}, on single-pair kernels (the lane kernel does not model this pair, e.g. a seeded fault)"
 
     def run(self, plans, meanwhile=None):
         """:meth:`OnlineTwin.run` of every member; the nominal's results, with their bands.
