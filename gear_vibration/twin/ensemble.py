@@ -231,7 +231,7 @@ class EnsembleTwin:
         # compute together, in the ensemble's thread; else the nominal in the caller's beside them
         self.lockstep = lockstep
         # threaded=False: every member in the caller's thread (a Dask task, which has one core)
-        self._drawn_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gear_vibration_ensemble") \
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gear_vibration_ensemble") \
             if threaded else None
 
     def _each(self, compute, meanwhile=None) -> list:
@@ -240,22 +240,21 @@ class EnsembleTwin:
         (the nominal on its own kernel), both at once (see the module docstring).
         ``meanwhile()``, if given, runs in this thread first, while the ensemble's thread
         computes; its time is not the ensemble's (``compute_time``)."""
-        if self._drawn_thread is None:
+        if self._thread is None:
             if meanwhile is not None:
                 meanwhile()
             results, elapsed = _timed(compute, self.members)
             self.compute_time += elapsed
             return results
-        in_thread = self.members if self.lockstep else self.members[1:]
-        drawn = self._drawn_thread.submit(_timed, compute, in_thread)
+        there = self._thread.submit(_timed, compute, self.members if self.lockstep else self.members[1:])
         try:
             if meanwhile is not None:
                 meanwhile()
-            nominal, nominal_time = _timed(compute, [] if self.lockstep else [self.nominal])
-        finally:  # the drawn members are done (or failed) before anything else touches them
-            rest, drawn_time = drawn.result()
-        self.compute_time += max(nominal_time, drawn_time)
-        return nominal + rest
+            here, here_time = _timed(compute, [] if self.lockstep else [self.nominal])
+        finally:  # the ensemble's thread is done (or failed) before anything else touches the members
+            rest, there_time = there.result()
+        self.compute_time += max(here_time, there_time)
+        return here + rest
 
     def __getattr__(self, name):
         if name in EnsembleTwin.NOMINAL_READS:
