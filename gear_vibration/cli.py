@@ -350,6 +350,8 @@ def _replay_at_scale(args, kwargs) -> int:
     print(f"replayed {len(table)} {'segments' if args.segments else 'recordings'}: {table['simulated_s'].sum():.1f} s "
           f"of telemetry, {table['blocks'].sum()} blocks ({rate:.1f} simulated s per wall s of the slowest task) "
           f"-> {summary}")
+    for ensemble in sorted(set(table["ensemble"]) - {""}):  # what the ensemble ran on, as a serial replay says
+        print(ensemble)
     what = "segments" if args.segments else "recordings"
     if table["blocks"].sum() == 0:
         raise NothingProduced(f"no {what[:-1]} gave a prediction block; see the rejected counts in {summary}")

@@ -106,6 +106,21 @@ def test_an_ensemble_replay_says_its_members_and_their_kernel(fault, kernel, inp
 
 
 @pytest.mark.slow
+def test_a_segmented_ensemble_replay_says_its_members_and_their_kernel_as_a_serial_one_does(inputs, tmp_path,
+                                                                                           capsys):
+    # a hostile user's find: the serial replay printed the ensemble line, segments and fleets did not;
+    # the fleet table carries it too
+    import pandas as pd
+
+    out = tmp_path / "parts"
+    assert main(["replay", str(inputs / "rig.mcap"), "--segments", "2", "-o", str(out), "--config",
+                 str(inputs / "uncertain.yaml"), "--ensemble", "3", "--workers", "1", "-q"]) == 0
+    said = "ensemble: 3 members, the nominal and 2 drawn, on the lane-batched kernel"
+    assert said in capsys.readouterr().out
+    assert set(pd.read_csv(out / "segments.csv")["ensemble"]) == {said}
+
+
+@pytest.mark.slow
 def test_a_node_with_the_band_alarm_and_no_measured_topic_refuses_to_start(inputs, tmp_path):
     # it started before and ran with no alarm at all
     import subprocess

@@ -53,7 +53,8 @@ class ReplayReport:
                 "wall_s": round(self.wall, 3), "speed_samples": self.inputs["speed"],
                 "torque_samples": self.inputs["torque"], "rejected": sum(self.rejected.values()),
                 "gaps": self.gaps, "restarts": self.restarts, "blowups": self.blowups,
-                "mean_force_n": round(self.mean_force, 3), "max_p2p_force_n": round(self.max_p2p_force, 3)}
+                "mean_force_n": round(self.mean_force, 3), "max_p2p_force_n": round(self.max_p2p_force, 3),
+                "ensemble": self.ensemble}
 
     def format(self) -> str:
         rate = self.simulated / self.wall if self.wall > 0 else float("inf")
