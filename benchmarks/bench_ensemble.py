@@ -79,11 +79,12 @@ def main() -> None:
         alone.append(simulated_per_wall(OnlineTwin(pair), args.seconds))
     cores = len(os.sched_getaffinity(0))
     print(f"5000 r/min, 2500 N m, relief long, dt = {pair.dt * 1e6:.3f} us, blocks of 25 ms")
-    print(f"  ensemble of {args.members} on the lane kernel, on the ensemble's thread ({cores} cores):         "
-          f"{max(lanes):6.2f} simulated s per wall s (best of 3)")
-    print(f"  the same on one core:                                               {max(pinned):6.2f}")
-    print(f"  ensemble of {args.members}, every member on its own kernel, one core:             {max(serial):6.2f}")
-    print(f"  nominal twin alone:                                                 {max(alone):6.2f}")
+    rows = [(f"ensemble of {args.members} on the lane kernel, on the ensemble's thread ({cores} cores)", max(lanes)),
+            ("the same on one core", max(pinned)),
+            (f"ensemble of {args.members}, every member on its own kernel, one core", max(serial)),
+            ("nominal twin alone", max(alone))]
+    for label, value in rows:
+        print(f"  {label + ':':72s}{value:6.2f} simulated s per wall s (best of 3)")
     print(f"  one core: lanes / own kernels = {max(pinned) / max(serial):.2f}; "
           f"ensemble on lanes / (alone / {args.members}) = {max(pinned) * args.members / max(alone):.3f}")
 

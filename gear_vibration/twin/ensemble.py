@@ -271,11 +271,11 @@ class EnsembleTwin:
         from ..simulation.lanes import LaneMember
 
         head = f"ensemble: {self.size} members, the nominal and {self.size - 1} drawn"
-        if self.lockstep:
-            return f"{head}, on the lane-batched kernel"
-        if all(isinstance(m.stepper, LaneMember) for m in self.members[1:]):
-            return f"{head}, the drawn on the lane-batched kernel, the nominal on its own"
-        return f"{head}, on single-pair kernels (the lane kernel does not model this pair, e.g. a seeded fault)"
+        nominal, *drawn = (isinstance(m.stepper, LaneMember) for m in self.members)
+        if not all(drawn):
+            return f"{head}, on single-pair kernels (the lane kernel does not model this pair, e.g. a seeded fault)"
+        return f"{head}, on the lane-batched kernel" if nominal else \
+            f"{head}, the drawn on the lane-batched kernel, the nominal on its own"
 
     def run(self, plans, meanwhile=None):
         """:meth:`OnlineTwin.run` of every member; the nominal's results, with their bands.
